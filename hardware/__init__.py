@@ -1,0 +1,1 @@
+"""Arm, gripper and penetrometer: interfaces, kinematics, control, and their backends."""

@@ -1,0 +1,43 @@
+"""Progress reporting and cancellation for long operations.
+
+Every long operation in the library takes ``progress`` and ``cancel`` keyword arguments so the
+server can show a progress bar and stop a run without threads being killed. Both are optional.
+"""
+
+import threading
+from collections.abc import Callable
+
+from pipeline.errors import Cancelled
+
+ProgressCallback = Callable[[float, str], None]
+"""Called with (fraction done in [0, 1], short description of the current step)."""
+
+
+class CancelToken:
+    """A thread-safe flag a caller sets to ask a running operation to stop at its next check."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+
+    def cancel(self) -> None:
+        self._event.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._event.is_set()
+
+    def raise_if_cancelled(self) -> None:
+        if self._event.is_set():
+            raise Cancelled("operation cancelled")
+
+
+def report(progress: ProgressCallback | None, fraction: float, message: str) -> None:
+    """Call ``progress`` if one was given, with the fraction clamped to [0, 1]."""
+    if progress is not None:
+        progress(min(1.0, max(0.0, fraction)), message)
+
+
+def check(cancel: CancelToken | None) -> None:
+    """Raise :class:`Cancelled` if ``cancel`` was set."""
+    if cancel is not None:
+        cancel.raise_if_cancelled()

@@ -1,0 +1,92 @@
+"""Plain-data results every pipeline returns: stalks, grasp points and the detection result.
+
+These are the result JSON of SPEC section 3, shared by ``stalkbot detect --json``, the REST API
+and batch runs. Coordinates are metres in the frame of the input cloud.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pipeline.cloud import atomic_write
+from pipeline.errors import InputFileError
+
+Vec3 = tuple[float, float, float]
+PipelineName = Literal["cylinder", "stalks", "grasp"]
+
+
+class Stalk(BaseModel):
+    """A detected stalk: its axis from ``base`` (at the ground, or the lowest point seen) to
+    ``top`` (the highest point seen), in metres; ``radius`` in metres or None if not estimated."""
+
+    model_config = ConfigDict(extra="allow")
+
+    base: Vec3
+    top: Vec3
+    radius: float | None = Field(default=None, ge=0.0, description="stalk radius, metres")
+    score: float = Field(default=0.0, description="pipeline-specific confidence (votes, inliers)")
+
+
+class GraspPoint(BaseModel):
+    """A place to grip a stalk: ``position`` in metres; ``stalk`` is an index into ``stalks``."""
+
+    model_config = ConfigDict(extra="allow")
+
+    position: Vec3
+    stalk: int | None = None
+    reachable: bool | None = None
+
+
+class DetectionResult(BaseModel):
+    """The result JSON of SPEC section 3."""
+
+    model_config = ConfigDict(extra="allow")
+
+    pipeline: PipelineName
+    stalks: list[Stalk] = Field(default_factory=list)
+    grasp_points: list[GraspPoint] = Field(default_factory=list)
+    target: int | None = None
+    timings_s: dict[str, float] = Field(default_factory=dict)
+    params: dict[str, Any] = Field(default_factory=dict)
+    reason: str | None = Field(
+        default=None, description="why the result is empty, when it is (e.g. all points pruned)"
+    )
+
+    def write(self, path: str | os.PathLike[str]) -> Path:
+        """Write the result as JSON, atomically."""
+        p = Path(path)
+        with atomic_write(p, "w") as f:
+            f.write(self.model_dump_json(indent=2))  # type: ignore[arg-type]
+        return p
+
+    @staticmethod
+    def read(path: str | os.PathLike[str]) -> DetectionResult:
+        p = Path(path)
+        data = read_json(p)
+        try:
+            return DetectionResult.model_validate(data)
+        except ValidationError as exc:
+            raise InputFileError(p, f"not a detection result: {first_validation_error(exc)}") from exc
+
+
+def read_json(path: Path) -> Any:
+    """Read a JSON file, turning every way it can fail into an :class:`InputFileError`."""
+    if not path.exists():
+        raise InputFileError(path, "no such file")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputFileError(path, f"not valid JSON (line {exc.lineno}: {exc.msg})") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"could not be read ({exc})") from exc
+
+
+def first_validation_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    where = ".".join(str(x) for x in err["loc"]) or "top level"
+    return f"{where}: {err['msg']}"

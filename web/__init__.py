@@ -1,0 +1,1 @@
+"""The browser console (static assets served by :mod:`server`)."""
