@@ -19,6 +19,7 @@ import os
 import re
 import tempfile
 import warnings
+import zipfile
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -288,8 +289,11 @@ def _read_ply(path: Path) -> PointCloud:
 def _cloud_from_columns(columns: dict[str, NDArray[np.generic]]) -> PointCloud:
     xyz = np.column_stack([columns["x"], columns["y"], columns["z"]]).astype(np.float64)
     rgb = None
-    for keys in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green",
-                                                            "diffuse_blue")):
+    for keys in (
+        ("red", "green", "blue"),
+        ("r", "g", "b"),
+        ("diffuse_red", "diffuse_green", "diffuse_blue"),
+    ):
         if all(k in columns for k in keys):
             rgb = np.column_stack([columns[k] for k in keys])
             if np.issubdtype(rgb.dtype, np.floating) and rgb.size and rgb.max() <= 1.0:
@@ -298,9 +302,7 @@ def _cloud_from_columns(columns: dict[str, NDArray[np.generic]]) -> PointCloud:
             break
     normals = None
     if all(k in columns for k in ("nx", "ny", "nz")):
-        normals = np.column_stack([columns["nx"], columns["ny"], columns["nz"]]).astype(
-            np.float64
-        )
+        normals = np.column_stack([columns["nx"], columns["ny"], columns["nz"]]).astype(np.float64)
     return PointCloud(xyz, rgb, normals)
 
 
@@ -361,8 +363,10 @@ def _read_pcd(path: Path) -> PointCloud:
             sizes = [int(s) for s in header["SIZE"]]
             types = header["TYPE"]
             counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
-            points = int(header["POINTS"][0]) if "POINTS" in header else (
-                int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
+            points = (
+                int(header["POINTS"][0])
+                if "POINTS" in header
+                else (int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0]))
             )
             data_kind = header["DATA"][0].lower()
         except (KeyError, IndexError, ValueError) as exc:
@@ -401,7 +405,9 @@ def _read_pcd(path: Path) -> PointCloud:
             return _read_with_open3d(path)
         else:
             raise InputFileError(path, f"unknown PCD DATA kind {data_kind!r}")
-    columns: dict[str, NDArray[np.generic]] = {n: rec[n] for n in fields if counts[fields.index(n)] == 1}
+    columns: dict[str, NDArray[np.generic]] = {
+        n: rec[n] for n in fields if counts[fields.index(n)] == 1
+    }
     if "rgb" in fields or "rgba" in fields:
         name = "rgb" if "rgb" in fields else "rgba"
         packed = np.ascontiguousarray(rec[name]).view(np.uint32)
@@ -427,11 +433,11 @@ def _read_npz(path: Path) -> PointCloud:
             if "xyz" not in z:
                 raise InputFileError(path, "NPZ has no 'xyz' array")
             xyz = z["xyz"]
-            rgb = z["rgb"] if "rgb" in z else None
-            normals = z["normals"] if "normals" in z else None
+            rgb = z.get("rgb")
+            normals = z.get("normals")
     except InputFileError:
         raise
-    except (ValueError, OSError, EOFError) as exc:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
         raise InputFileError(path, f"not a readable NPZ archive ({exc})") from exc
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise InputFileError(path, f"'xyz' must have shape (N, 3), got {xyz.shape}")
@@ -467,9 +473,7 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[Bin
         raise
 
 
-def write_cloud(
-    cloud: PointCloud, path: str | os.PathLike[str], *, binary: bool = True
-) -> Path:
+def write_cloud(cloud: PointCloud, path: str | os.PathLike[str], *, binary: bool = True) -> Path:
     """Write ``cloud`` as PLY, PCD or NPZ (by suffix), atomically. Returns the path written."""
     p = Path(path)
     suffix = p.suffix.lower()

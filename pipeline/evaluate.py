@@ -100,8 +100,11 @@ class Truth(BaseModel):
         up = t[:3, :3] @ np.asarray(self.up)
         stalks = [s.model_copy(update={"base": m(s.base), "top": m(s.top)}) for s in self.stalks]
         return self.model_copy(
-            update={"frame": frame, "up": (float(up[0]), float(up[1]), float(up[2])),
-                    "stalks": stalks}
+            update={
+                "frame": frame,
+                "up": (float(up[0]), float(up[1]), float(up[2])),
+                "stalks": stalks,
+            }
         )
 
 
@@ -255,9 +258,7 @@ class GraspEvaluation(BaseModel):
     per_point_truth_ids: list[int | None]
 
 
-def distance_to_segments(
-    points: ArrayLike, base: ArrayLike, top: ArrayLike
-) -> NDArray[np.float64]:
+def distance_to_segments(points: ArrayLike, base: ArrayLike, top: ArrayLike) -> NDArray[np.float64]:
     """(P, S) 3-D distances from each point to each segment base[s]-top[s], in metres."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     b = np.asarray(base, dtype=np.float64).reshape(-1, 3)
@@ -285,9 +286,7 @@ def score_grasp_points(
             per_point_truth_ids=[None] * len(grasp_points),
         )
     pts = np.array([g.position for g in grasp_points])
-    dist = distance_to_segments(
-        pts, [s.base for s in truth.stalks], [s.top for s in truth.stalks]
-    )
+    dist = distance_to_segments(pts, [s.base for s in truth.stalks], [s.top for s in truth.stalks])
     radius = np.array([s.radius for s in truth.stalks])
     slack = dist - (radius[None, :] + p.grasp_margin_m)
     best = np.argmin(slack, axis=1)

@@ -71,7 +71,9 @@ class DetectionResult(BaseModel):
         try:
             return DetectionResult.model_validate(data)
         except ValidationError as exc:
-            raise InputFileError(p, f"not a detection result: {first_validation_error(exc)}") from exc
+            raise InputFileError(
+                p, f"not a detection result: {first_validation_error(exc)}"
+            ) from exc
 
 
 def read_json(path: Path) -> Any:

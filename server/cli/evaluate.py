@@ -18,8 +18,10 @@ def evaluate(
     truth: Annotated[Path, typer.Argument(help="truth JSON (twin truth.json or labels)")],
     pose: Annotated[
         Path | None,
-        typer.Option(help="JSON 4x4 row-major T_truth_result: maps the result's frame into the "
-                     "truth's frame (e.g. the first frame's pose for a stitched twin cloud)"),
+        typer.Option(
+            help="JSON 4x4 row-major T_truth_result: maps the result's frame into the "
+            "truth's frame (e.g. the first frame's pose for a stitched twin cloud)"
+        ),
     ] = None,
     max_angle: Annotated[float, typer.Option(help="axis angle tolerance, radians")] = 0.15,
     max_offset: Annotated[float, typer.Option(help="horizontal axis offset tolerance, m")] = 0.03,
