@@ -63,7 +63,7 @@ class SgbmParams(BaseModel):
     uniqueness_ratio: int = Field(10, ge=0, le=100)
     speckle_window_size: int = Field(100, ge=0)
     speckle_range: int = Field(2, ge=0)
-    mode: Literal["sgbm", "hh", "3way", "hh4"] = "hh"
+    mode: Literal["sgbm", "hh", "3way", "hh4"] = "3way"
     downsample: int = Field(1, ge=1, le=16)
     pad_left: bool = True
     lr_check: bool = True
