@@ -1,0 +1,163 @@
+"""Parameters of pipeline C (grasp points, thesis chapter 7, Table 7.1) and the arm's reach.
+
+:class:`GraspParams` holds every tunable number of :mod:`pipeline.grasp` with Table 7.1's values
+as defaults; :func:`preset` names the published set and the set tuned on the digital twin.
+The reach volumes (:class:`ReachSphere`, :class:`ReachCylinder`) describe where the arm can
+grip, in the cloud's frame, for the pruning step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Annotated, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from pipeline.errors import StalkbotError
+from pipeline.results import Vec3
+
+Rgb = tuple[int, int, int]
+Reachability = Callable[[NDArray[np.float64]], NDArray[np.bool_]]
+"""Maps (N, 3) points in the cloud's frame to (N,) booleans: can the arm reach each one."""
+
+
+class ReachSphere(BaseModel):
+    """The arm's reach as a ball: points within ``radius_m`` of ``center_m`` (cloud frame, m)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["sphere"] = "sphere"
+    center_m: Vec3
+    radius_m: float = Field(gt=0.0)
+
+    def contains(self, xyz: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.bool_]:
+        d2 = ((xyz - np.asarray(self.center_m)) ** 2).sum(axis=1)
+        return d2 <= self.radius_m**2
+
+
+class ReachCylinder(BaseModel):
+    """The arm's reach as an upright cylinder (a linear stage carrying a planar arm).
+
+    The axis runs along ``up`` through ``center_m`` (cloud frame, m); heights ``z_min_m`` ..
+    ``z_max_m`` are measured along ``up`` from ``center_m``.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["cylinder"] = "cylinder"
+    center_m: Vec3
+    radius_m: float = Field(gt=0.0)
+    z_min_m: float
+    z_max_m: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ReachCylinder:
+        if self.z_min_m >= self.z_max_m:
+            raise ValueError(f"z_min_m ({self.z_min_m}) must be below z_max_m ({self.z_max_m})")
+        return self
+
+    def contains(self, xyz: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.bool_]:
+        rel = xyz - np.asarray(self.center_m)
+        h = rel @ up
+        r2 = (rel * rel).sum(axis=1) - h * h
+        return (h >= self.z_min_m) & (h <= self.z_max_m) & (r2 <= self.radius_m**2)
+
+
+Reach = Annotated[ReachSphere | ReachCylinder, Field(discriminator="kind")]
+
+
+class GraspParams(BaseModel):
+    """Grasp point detection settings; defaults are thesis Table 7.1 (chapter 7).
+
+    Table 7.1: N_slices 6, step 0.1 m, z_max 0.2 (largest |normal . up| kept), color_min
+    (70, 80, 40), r_neighbor 10 mm, r_normal 10 mm, hotspot_factor 100 (beta = N / 100),
+    noise_factor 200 (alpha = N / 200), N the number of points being sliced. Slice thickness
+    (0.2 m) and 1 cm bins are chapter 6.1.3's, which chapter 7 reuses. The grouping of
+    centroids into stalks reuses Table 6.1's cone angle theta (0.2 rad) and inlier distance rho
+    (0.025 m). The fields after ``reach`` are this implementation's choices; their defaults
+    reproduce the thesis's method (see :meth:`tuned` for the set measured on the twin).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    n_slices: int = Field(default=6, ge=1, le=100, description="Table 7.1 N_slices")
+    step_m: float = Field(default=0.1, gt=0.0, description="Table 7.1 step, m")
+    thickness_m: float = Field(default=0.2, gt=0.0, description="slice thickness, m (6.1.3)")
+    bin_m: float = Field(default=0.01, gt=0.0, le=0.5, description="histogram bin side (6.1.3)")
+    max_normal_up: float = Field(default=0.2, ge=0.0, le=1.0, description="Table 7.1 z_max")
+    color_min_rgb: Rgb = Field(default=(70, 80, 40), description="Table 7.1 color_min")
+    neighbor_radius_m: float = Field(default=0.01, gt=0.0, description="Table 7.1 r_neighbor")
+    normal_radius_m: float = Field(default=0.01, gt=0.0, description="Table 7.1 r_normal")
+    normal_max_nn: int = Field(default=30, ge=3, description="neighbour cap of the normal PCA")
+    hotspot_factor: float = Field(default=100.0, gt=0.0, description="Table 7.1, beta = N/this")
+    noise_factor: float = Field(default=200.0, gt=0.0, description="Table 7.1, alpha = N/this")
+    reach: Reach | None = Field(default=None, description="prune outside this volume")
+    slices_cover_cloud: bool = Field(
+        default=False, description="use as many slices as cover the pruned cloud's height"
+    )
+    refine_iterations: int = Field(default=1, ge=1, le=20, description="mean-of-neighbour steps")
+    min_neighbors: int = Field(default=1, ge=1, description="neighbours a centroid needs")
+    group_link_m: float = Field(default=0.025, gt=0.0, description="Table 6.1 rho, m")
+    group_cone_rad: float = Field(default=0.2, ge=0.0, lt=math.pi / 2, description="Table 6.1")
+    group_max_gap: int = Field(default=2, ge=1, description="slices a stalk link may span")
+    min_group_size: int = Field(default=1, ge=1, description="centroids a stalk needs")
+    refine_in: Literal["color", "normals"] = Field(
+        default="color",
+        description="cloud whose points are a centroid's neighbours and whose mean colour it "
+        "must beat: after colour pruning (7.3: 'even after color-based pruning') or also "
+        "after normal pruning",
+    )
+
+    @field_validator("color_min_rgb")
+    @classmethod
+    def _rgb_range(cls, v: Rgb) -> Rgb:
+        if any(not 0 <= c <= 255 for c in v):
+            raise ValueError(f"RGB values must be in 0..255, got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _thresholds_ordered(self) -> GraspParams:
+        if self.hotspot_factor > self.noise_factor:
+            raise ValueError(
+                f"hotspot_factor ({self.hotspot_factor}) must not exceed noise_factor "
+                f"({self.noise_factor}): the seed threshold must be at least the noise one"
+            )
+        return self
+
+    @classmethod
+    def published(cls) -> GraspParams:
+        """Exactly thesis Table 7.1 (the defaults)."""
+        return cls()
+
+    @classmethod
+    def tuned(cls) -> GraspParams:
+        """Table 7.1 with the changes measured on the twin's s7 scenes to raise coverage.
+
+        Slices cover the whole pruned height instead of the lowest 0.7 m, and centroids are
+        refined three times (mean shift) so a centroid beside a stalk settles on it.
+        """
+        return cls(slices_cover_cloud=True, refine_iterations=3)
+
+
+PRESETS = ("thesis", "tuned")
+
+
+def preset(name: str) -> GraspParams:
+    """The named parameter set: ``thesis`` (Table 7.1) or ``tuned`` (:meth:`GraspParams.tuned`)."""
+    if name == "thesis":
+        return GraspParams.published()
+    if name == "tuned":
+        return GraspParams.tuned()
+    raise StalkbotError(f"unknown grasp parameter preset {name!r}; use one of {', '.join(PRESETS)}")
+
+
+def unit_up(up: ArrayLike) -> NDArray[np.float64]:
+    """``up`` as a unit 3-vector; a user error if it is not a finite non-zero 3-vector."""
+    a = np.asarray(up, dtype=np.float64).reshape(-1)
+    n = float(np.linalg.norm(a)) if a.shape == (3,) else 0.0
+    if not math.isfinite(n) or n == 0.0:
+        raise StalkbotError(f"the up vector must be a non-zero 3-vector, got {up!r}")
+    return a / n
