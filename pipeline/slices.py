@@ -15,9 +15,13 @@ cm^2 for its cameras and range; they do not carry over to another density. ``thr
 chooses how they are expressed:
 
 - ``"absolute"``: ``alpha`` / ``beta`` are weighted counts per bin (the thesis, Table 6.1).
-- ``"relative"``: ``alpha_rel`` / ``beta_rel`` are multiples of the layer's mean value over its
-  occupied bins. Doubling the density doubles every bin and the mean alike, so the same
-  numbers work at any density (and per layer, so a sparse top layer is not lost).
+- ``"density"``: ``alpha_strips`` / ``beta_strips`` count in *strips*: one strip is what a
+  vertical surface crossing a bin fully adds to it, ``D * thickness_m / bin_m`` points, where
+  ``D`` is the cloud's surface density in points per ``bin_m`` cube (:func:`surface_density`,
+  the median over points of their cube's count). Doubling the density doubles every bin and
+  ``D`` alike, so the same numbers work at any density, and they do not depend on what the
+  scene holds (a threshold relative to the slice's mean bin would: a slice of bare stalks
+  would be judged against the stalks themselves).
 - ``"cloud_size"``: alpha = N / ``noise_factor``, beta = N / ``hotspot_factor`` with N the
   cloud's point count (chapter 7, Table 7.1: 200 and 100); assumes a fixed scene extent.
 
@@ -38,7 +42,7 @@ from scipy import ndimage
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 
-ThresholdMode = Literal["absolute", "relative", "cloud_size"]
+ThresholdMode = Literal["absolute", "density", "cloud_size"]
 
 MAX_GRID_BINS = 20_000_000
 """Largest histogram (bins) a slice may need; a wider cloud should be cropped first."""
@@ -60,8 +64,8 @@ class SliceParams(BaseModel):
     threshold_mode: ThresholdMode = "absolute"
     alpha: float = Field(default=40.0, ge=0.0, description="Table 6.1 noise threshold (counts)")
     beta: float = Field(default=80.0, ge=0.0, description="Table 6.1 seed threshold (counts)")
-    alpha_rel: float = Field(default=1.5, ge=0.0, description="noise threshold / layer mean")
-    beta_rel: float = Field(default=3.0, ge=0.0, description="seed threshold / layer mean")
+    alpha_strips: float = Field(default=0.3, ge=0.0, description="noise threshold, strips")
+    beta_strips: float = Field(default=0.6, ge=0.0, description="seed threshold, strips")
     noise_factor: float = Field(default=200.0, gt=0.0, description="Table 7.1 noise_factor")
     hotspot_factor: float = Field(default=100.0, gt=0.0, description="Table 7.1 hotspot_factor")
 
@@ -69,9 +73,10 @@ class SliceParams(BaseModel):
     def _ordered(self) -> SliceParams:
         if self.alpha > self.beta:
             raise ValueError(f"alpha ({self.alpha}) must not exceed beta ({self.beta})")
-        if self.alpha_rel > self.beta_rel:
+        if self.alpha_strips > self.beta_strips:
             raise ValueError(
-                f"alpha_rel ({self.alpha_rel}) must not exceed beta_rel ({self.beta_rel})"
+                f"alpha_strips ({self.alpha_strips}) must not exceed beta_strips "
+                f"({self.beta_strips})"
             )
         if self.hotspot_factor > self.noise_factor:
             raise ValueError(
@@ -196,17 +201,25 @@ def point_weights(cloud: PointCloud, normal_weighting: bool = True) -> NDArray[n
     return 1.0 - np.abs(cloud.normals[:, 2])
 
 
-def thresholds(
-    params: SliceParams, histogram: NDArray[np.float64], cloud_size: int
-) -> tuple[float, float]:
-    """(alpha, beta) in weighted counts per bin for one layer (module docstring)."""
+def surface_density(xyz: NDArray[np.float64], cube_m: float) -> float:
+    """Median over points of how many points share their ``cube_m`` voxel (0 if no points)."""
+    if not len(xyz):
+        return 0.0
+    key = np.floor((xyz - xyz.min(axis=0)) / cube_m).astype(np.int64)
+    span = key.max(axis=0) + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    return float(np.median(counts[inverse]))
+
+
+def thresholds(params: SliceParams, cloud_size: int, density: float) -> tuple[float, float]:
+    """(alpha, beta) in weighted counts per bin (module docstring); ``density`` is ``D``."""
     if params.threshold_mode == "absolute":
         return params.alpha, params.beta
     if params.threshold_mode == "cloud_size":
         return cloud_size / params.noise_factor, cloud_size / params.hotspot_factor
-    occupied = histogram[histogram > 0]
-    mean = float(occupied.mean()) if occupied.size else 0.0
-    return params.alpha_rel * mean, params.beta_rel * mean
+    strip = density * params.thickness_m / params.bin_m
+    return params.alpha_strips * strip, params.beta_strips * strip
 
 
 def slice_histograms(
@@ -243,6 +256,8 @@ def slice_histograms(
     flat_all = ij[:, 0] * shape[1] + ij[:, 1]
     z_any = z[in_any]
     w_any = w[in_any]
+    density = surface_density(cloud.xyz[in_any], p.bin_m) if p.threshold_mode == "density" else 0.0
+    alpha, beta = thresholds(p, len(cloud), density)
     out: list[SliceResult] = []
     for s in range(p.n_slices):
         lo, hi = p.slice_bounds(s)
@@ -250,7 +265,6 @@ def slice_histograms(
         flat = flat_all[sel]
         hist = np.bincount(flat, weights=w_any[sel], minlength=shape[0] * shape[1])
         hist = hist.reshape(shape)
-        alpha, beta = thresholds(p, hist, len(cloud))
         regions = region_centroids(hist, alpha, beta)
         ci = regions.centroids_ij
         cxy = origin + (ci + 0.5) * p.bin_m

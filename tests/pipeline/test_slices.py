@@ -73,16 +73,14 @@ def test_empty_slices_and_no_normals() -> None:
         slice_histograms(PointCloud(xyz))
 
 
-def test_relative_thresholds_carry_over_density() -> None:
+def test_density_thresholds_carry_over_density() -> None:
     rng = np.random.default_rng(2)
     counts = []
     for n in (4000, 40000):
         p, nrm = cylinder(0.0, 0.0, 0.01, 0.7, n, rng)
         noise = rng.uniform([-0.5, -0.5, 0], [0.5, 0.5, 0.7], (n // 2, 3))
         cloud = PointCloud(np.concatenate([p, noise]), normals=np.concatenate([nrm, nrm[: n // 2]]))
-        res = slice_histograms(
-            cloud, SliceParams(threshold_mode="relative", alpha_rel=3, beta_rel=6)
-        )
+        res = slice_histograms(cloud, SliceParams(threshold_mode="density"))
         counts.append([s.n_regions for s in res])
     assert counts[0] == counts[1] == [1] * 6
 
@@ -91,6 +89,6 @@ def test_params_validation_and_json_round_trip() -> None:
     with pytest.raises(ValidationError):
         SliceParams(alpha=90, beta=80)
     with pytest.raises(ValidationError):
-        SliceParams(alpha_rel=5, beta_rel=2)
+        SliceParams(alpha_strips=5, beta_strips=2)
     p = SliceParams(threshold_mode="cloud_size", bin_m=0.02)
     assert SliceParams.model_validate_json(p.model_dump_json()) == p
