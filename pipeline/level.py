@@ -1,0 +1,197 @@
+"""Ground levelling (thesis 6.1.2): RANSAC plane on the brown points, then rotate the cloud so the
+ground is horizontal at z = 0 with +z up.
+
+The thesis notes that about 70 % of the brown pixels are ground (the rest dead leaves), so a plane
+fitted to brown points by RANSAC is the ground. If too few brown points exist, all points are
+used. "Up" is the side of the plane the camera is on (a camera only sees the ground from
+above); when the camera lies on the plane, the side holding most of the off-plane points
+(the plants). The transform is the smallest rotation taking the ground normal to +z followed by
+a shift putting the plane at z = 0, so the heading of the input frame is kept.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline.cloud import PointCloud
+from pipeline.errors import StalkbotError
+
+
+class LevelParams(BaseModel):
+    """Ground plane RANSAC and the "brown" colour rule.
+
+    The thesis gives neither a distance threshold nor a brown definition; ours: inliers within
+    2 cm, 500 hypotheses on a 20,000-point sample, then a least-squares refit on the inliers.
+    Brown = hue 10-50 degrees, saturation 0.15-0.85, value 0.08-0.85 (HSV). Refused unless at
+    least ``min_inlier_fraction`` of the points used lie on the plane.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    distance_threshold_m: float = Field(0.02, gt=0.0)
+    iterations: int = Field(500, ge=1, le=100_000)
+    sample_points: int = Field(20_000, ge=100)
+    hue_min_deg: float = Field(10.0, ge=0.0, le=360.0)
+    hue_max_deg: float = Field(50.0, ge=0.0, le=360.0)
+    sat_min: float = Field(0.15, ge=0.0, le=1.0)
+    sat_max: float = Field(0.85, ge=0.0, le=1.0)
+    val_min: float = Field(0.08, ge=0.0, le=1.0)
+    val_max: float = Field(0.85, ge=0.0, le=1.0)
+    min_brown_points: int = Field(500, ge=3)
+    min_inlier_fraction: float = Field(0.2, gt=0.0, le=1.0)
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _check(self) -> LevelParams:
+        for lo, hi in (("hue_min_deg", "hue_max_deg"), ("sat_min", "sat_max"),
+                       ("val_min", "val_max")):  # fmt: skip
+            if getattr(self, lo) >= getattr(self, hi):
+                raise ValueError(f"{lo} must be below {hi}")
+        return self
+
+
+class LevelResult(BaseModel):
+    """The levelled cloud, the 4x4 transform applied (T_level_input), and the plane found."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+
+    cloud: PointCloud
+    transform: list[list[float]]
+    plane: list[float]  # a, b, c, d of the ground in the input frame, unit normal pointing up
+    inliers: int
+    used_brown: bool
+
+    def transform_array(self) -> NDArray[np.float64]:
+        return np.asarray(self.transform, dtype=np.float64)
+
+
+def brown_mask(rgb: NDArray[np.uint8], params: LevelParams) -> NDArray[np.bool_]:
+    """Points whose colour counts as brown (soil, dead leaves) under ``params``."""
+    c = rgb.astype(np.float64) / 255.0
+    mx, mn = c.max(axis=1), c.min(axis=1)
+    span = mx - mn
+    safe = np.where(span > 0, span, 1.0)
+    r, g, b = c[:, 0], c[:, 1], c[:, 2]
+    hue = (
+        np.where(
+            mx == r,
+            ((g - b) / safe) % 6.0,
+            np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0),
+        )
+        * 60.0
+    )
+    sat = np.where(mx > 0, span / np.where(mx > 0, mx, 1.0), 0.0)
+    return (
+        (span > 0)
+        & (hue >= params.hue_min_deg) & (hue <= params.hue_max_deg)
+        & (sat >= params.sat_min) & (sat <= params.sat_max)
+        & (mx >= params.val_min) & (mx <= params.val_max)
+    )  # fmt: skip
+
+
+def fit_plane_ransac(
+    xyz: NDArray[np.float64], params: LevelParams, rng: np.random.Generator
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """RANSAC plane (unit normal n, offset d with n.p + d = 0) and the inlier mask over ``xyz``."""
+    n = len(xyz)
+    if n < 3:
+        raise StalkbotError(f"no ground plane: only {n} points to fit")
+    sample = xyz if n <= params.sample_points else xyz[rng.choice(n, params.sample_points, False)]
+    tri = sample[rng.integers(0, len(sample), size=(params.iterations, 3))]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        raise StalkbotError("no ground plane: the points are collinear or coincide")
+    normals = normals[ok] / norm[ok, None]
+    d = -(normals * tri[ok, 0]).sum(axis=1)
+    # Score hypotheses in chunks so memory stays bounded (hypotheses x sample distances).
+    best, best_count = 0, -1
+    for start in range(0, len(normals), 64):
+        dist = np.abs(sample @ normals[start : start + 64].T + d[start : start + 64])
+        counts = (dist <= params.distance_threshold_m).sum(axis=0)
+        i = int(np.argmax(counts))
+        if counts[i] > best_count:
+            best, best_count = start + i, int(counts[i])
+    plane = np.append(normals[best], d[best])
+    for _ in range(2):  # least-squares refit on the inliers of the full set
+        inl = np.abs(xyz @ plane[:3] + plane[3]) <= params.distance_threshold_m
+        if inl.sum() < 3:
+            break
+        pts = xyz[inl]
+        centre = pts.mean(axis=0)
+        normal = np.linalg.svd(pts - centre, full_matrices=False)[2][2]
+        plane = np.append(normal, -normal @ centre)
+    inl = np.abs(xyz @ plane[:3] + plane[3]) <= params.distance_threshold_m
+    return plane, inl
+
+
+def rotation_between(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """The smallest rotation taking unit vector ``a`` onto unit vector ``b``."""
+    u = np.asarray(a, dtype=np.float64) / np.linalg.norm(a)
+    v = np.asarray(b, dtype=np.float64) / np.linalg.norm(b)
+    axis = np.cross(u, v)
+    s, c = float(np.linalg.norm(axis)), float(u @ v)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+        perp /= np.linalg.norm(perp)
+        return 2.0 * np.outer(perp, perp) - np.eye(3)  # 180 degrees about perp
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kx + (1 - c) * (kx @ kx)
+
+
+def level_ground(
+    cloud: PointCloud,
+    params: LevelParams | None = None,
+    *,
+    viewpoint: ArrayLike | None = None,
+) -> LevelResult:
+    """Level ``cloud`` so its ground is the plane z = 0 with +z up; see the module doc.
+
+    ``viewpoint``: the camera position in the cloud's frame (default the origin).
+    """
+    params = params or LevelParams()
+    rng = np.random.default_rng(params.seed)
+    n = len(cloud)
+    if n < 3:
+        raise StalkbotError(f"no ground plane: the cloud has only {n} points")
+    used_brown = False
+    xyz = cloud.xyz
+    if cloud.rgb is not None:
+        brown = brown_mask(cloud.rgb, params)
+        if int(brown.sum()) >= params.min_brown_points:
+            xyz, used_brown = cloud.xyz[brown], True
+    plane, inl = fit_plane_ransac(xyz, params, rng)
+    count = int(inl.sum())
+    if count < params.min_inlier_fraction * len(xyz):
+        what = "brown points" if used_brown else "points"
+        raise StalkbotError(
+            f"no ground plane: the best plane holds {count} of {len(xyz)} {what} "
+            f"({100 * count / len(xyz):.0f} %, need {100 * params.min_inlier_fraction:.0f} %); "
+            "is the ground in view?"
+        )
+    vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
+    side = float(vp @ plane[:3] + plane[3])
+    if abs(side) < params.distance_threshold_m:
+        off = cloud.xyz @ plane[:3] + plane[3]
+        off = off[np.abs(off) > params.distance_threshold_m]
+        side = float(np.sum(np.sign(off)))
+    if side < 0:
+        plane = -plane
+    rot = rotation_between(plane[:3], [0.0, 0.0, 1.0])
+    t = np.eye(4)
+    t[:3, :3] = rot
+    # A point p on the plane has n.p = -d, so after rotation its z is -d: shift by +d.
+    t[2, 3] = plane[3]
+    return LevelResult(
+        cloud=cloud.transformed(t),
+        transform=t.tolist(),
+        plane=plane.tolist(),
+        inliers=count,
+        used_brown=used_brown,
+    )
