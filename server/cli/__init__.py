@@ -1,6 +1,7 @@
 """The ``stalkbot`` command line. Importing this package registers every command."""
 
 from server.cli import evaluate as _evaluate  # noqa: F401
+from server.cli import frontend as _frontend  # noqa: F401
 from server.cli.app import app, main
 
 __all__ = ["app", "main"]

@@ -1,0 +1,179 @@
+"""Front-end commands: ``calibrate``, ``stereo disparity``, ``stereo cloud``, ``stitch``,
+``level`` (thin wrappers over ``pipeline``)."""
+
+from __future__ import annotations
+
+import glob
+import json
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from pipeline.calibration import (
+    CalibrationParams,
+    calibrate_stereo,
+    check_image_size,
+    load_calibration,
+    rectify_pair,
+)
+from pipeline.cloud import atomic_write, read_cloud, write_cloud
+from pipeline.errors import StalkbotError
+from pipeline.level import LevelParams, level_ground
+from pipeline.stereo import SgbmParams, compute_disparity, disparity_to_cloud, read_image
+from pipeline.stitch import StitchParams, read_poses, stitch_clouds, write_poses
+from server.cli.app import app, fail, stereo_app
+
+
+def _board(text: str) -> tuple[int, int]:
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        fail(f"--board must be COLSxROWS inner corners like 9x6, got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def _glob(pattern: str, side: str) -> list[str]:
+    files = sorted(glob.glob(pattern))
+    if not files:
+        fail(f"--{side} {pattern!r} matches no files")
+    return files
+
+
+@app.command("calibrate")
+def calibrate(
+    left: Annotated[str, typer.Option(help="glob of the left chessboard images, e.g. 'L*.jpg'")],
+    right: Annotated[str, typer.Option(help="glob of the right images (same sort order)")],
+    out: Annotated[Path, typer.Option(help="calibration JSON to write")],
+    board: Annotated[str, typer.Option(help="inner corners COLSxROWS")] = "9x6",
+    square: Annotated[float, typer.Option(help="chessboard square side, metres")] = 0.025,
+) -> None:
+    """Calibrate a stereo pair from chessboard images; print RMS and rejected pairs."""
+    if not square > 0:
+        fail(f"--square must be a positive length in metres, got {square}")
+    params = CalibrationParams(board=_board(board), square_m=square)
+    rep = calibrate_stereo(_glob(left, "left"), _glob(right, "right"), params)
+    rep.calibration.write(out)
+    c = rep.calibration
+    used = len(rep.pairs) - len(rep.rejected)
+    print(f"RMS reprojection error: {c.rms_px:.3f} px over {used} of {len(rep.pairs)} pairs")
+    print(f"baseline: {c.baseline_m:.4f} m; image size {c.image_size[0]}x{c.image_size[1]}")
+    for p in rep.rejected:
+        print(f"rejected: {Path(p.left).name} / {Path(p.right).name}: {p.reason}")
+    print(f"wrote {out}")
+
+
+def _sgbm_params(num_disparities: int, block_size: int, downsample: int) -> SgbmParams:
+    try:
+        return SgbmParams(
+            num_disparities=num_disparities, block_size=block_size, downsample=downsample
+        )
+    except ValueError as exc:
+        raise StalkbotError(f"bad stereo parameters: {exc.errors()[0]['msg']}") from exc  # type: ignore[attr-defined]
+
+
+NumDisp = Annotated[int, typer.Option(help="disparity search range, full-resolution px")]
+Block = Annotated[int, typer.Option(help="SGBM block size (odd)")]
+Down = Annotated[int, typer.Option(help="shrink the images this many times before matching")]
+
+
+@stereo_app.command("disparity")
+def disparity(
+    left: Annotated[Path, typer.Argument(help="rectified left image")],
+    right: Annotated[Path, typer.Argument(help="rectified right image")],
+    out: Annotated[Path, typer.Option(help=".npy to write: float32 px of the left image, NaN")],
+    num_disparities: NumDisp = 256,
+    block_size: Block = 5,
+    downsample: Down = 1,
+) -> None:
+    """Disparity map of a rectified pair (StereoSGBM), saved as float32 .npy."""
+    params = _sgbm_params(num_disparities, block_size, downsample)
+    disp = compute_disparity(read_image(left), read_image(right), params)
+    with atomic_write(out) as f:
+        np.save(f, disp)
+    valid = float(np.isfinite(disp).mean())
+    print(f"wrote {out}: {disp.shape[1]}x{disp.shape[0]}, {100 * valid:.1f} % valid")
+
+
+@stereo_app.command("cloud")
+def cloud(
+    left: Annotated[Path, typer.Argument(help="left image from the calibrated camera")],
+    right: Annotated[Path, typer.Argument(help="right image")],
+    calib: Annotated[
+        Path,
+        typer.Option(
+            help="stalkbot calibrate JSON, or a rectified camera's K/baseline_m/"
+            "image_size JSON such as a twin manifest.json"
+        ),
+    ],
+    out: Annotated[Path, typer.Option(help="cloud to write (.ply/.pcd/.npz)")],
+    num_disparities: NumDisp = 256,
+    block_size: Block = 5,
+    downsample: Down = 1,
+    max_depth: Annotated[float | None, typer.Option(help="drop points farther, metres")] = None,
+) -> None:
+    """Rectify (unless the camera is already rectified), match and reproject to a cloud."""
+    cal = load_calibration(calib)
+    params = _sgbm_params(num_disparities, block_size, downsample)
+    li, ri = read_image(left), read_image(right)
+    if li.shape != ri.shape:
+        fail(
+            f"{left} is {li.shape[1]}x{li.shape[0]} but {right} is {ri.shape[1]}x{ri.shape[0]}; "
+            "a stereo pair has equal sizes"
+        )
+    check_image_size(li, cal, f"left ({left})")
+    li, ri = rectify_pair(li, ri, cal)
+    disp = compute_disparity(li, ri, params)
+    pc = disparity_to_cloud(disp, li, cal.array("Q"), max_depth_m=max_depth)
+    if len(pc) == 0:
+        fail(f"no valid disparities in {left} / {right}; check the pair and --num-disparities")
+    write_cloud(pc, out)
+    print(f"wrote {out}: {len(pc)} points")
+
+
+@app.command("stitch")
+def stitch(
+    frames: Annotated[list[Path], typer.Argument(help="clouds in camera frames, in order")],
+    out: Annotated[Path, typer.Option(help="stitched cloud, in the first frame's camera frame")],
+    odometry: Annotated[
+        Path | None,
+        typer.Option(help="JSON list of 4x4 row-major T_world_camera, one per frame"),
+    ] = None,
+    poses_out: Annotated[
+        Path | None, typer.Option(help="write the refined T_world_camera list here")
+    ] = None,
+    min_fitness: Annotated[float, typer.Option(help="refuse a pair below this fitness")] = 0.3,
+    max_rmse: Annotated[float, typer.Option(help="refuse a pair above this RMSE, m")] = 0.01,
+) -> None:
+    """Stitch clouds by chained point-to-plane ICP (from odometry or from identity)."""
+    odo = None if odometry is None else read_poses(odometry)
+    if odo is not None and len(odo) != len(frames):
+        fail(f"{odometry} holds {len(odo)} poses but {len(frames)} frames were given")
+    clouds = [read_cloud(f) for f in frames]
+    params = StitchParams(min_fitness=min_fitness, max_rmse_m=max_rmse)
+    res = stitch_clouds(clouds, odo, params)
+    write_cloud(res.cloud, out)
+    if poses_out is not None:
+        write_poses(res.poses, poses_out)
+    for p in res.pairs:
+        print(f"{frames[p.index].name} -> {frames[p.index - 1].name}: fitness {p.fitness:.3f}, "
+              f"RMSE {1000 * p.rmse_m:.2f} mm")  # fmt: skip
+    print(f"wrote {out}: {len(res.cloud)} points")
+
+
+@app.command("level")
+def level(
+    cloud_in: Annotated[Path, typer.Argument(metavar="IN", help="cloud to level")],
+    out: Annotated[Path, typer.Option(help="levelled cloud: ground at z = 0, +z up")],
+    transform_out: Annotated[
+        Path | None, typer.Option(help="write the 4x4 row-major transform applied here")
+    ] = None,
+) -> None:
+    """Find the ground by RANSAC on brown points and rotate it to z = 0."""
+    res = level_ground(read_cloud(cloud_in), LevelParams())
+    write_cloud(res.cloud, out)
+    if transform_out is not None:
+        with atomic_write(transform_out) as f:
+            f.write(json.dumps(res.transform, indent=1).encode())
+    src = "brown" if res.used_brown else "all (too few brown)"
+    print(f"ground plane from {src} points: {res.inliers} inliers; wrote {out}")
