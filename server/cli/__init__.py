@@ -2,6 +2,7 @@
 
 from server.cli import evaluate as _evaluate  # noqa: F401
 from server.cli import frontend as _frontend  # noqa: F401
+from server.cli import stalks as _stalks  # noqa: F401
 from server.cli.app import app, main
 
 __all__ = ["app", "main"]

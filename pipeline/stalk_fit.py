@@ -1,0 +1,159 @@
+"""Confirm and size a stalk line of pipeline B with a cylinder fit to the cloud around it.
+
+The slice centroids of :mod:`pipeline.stalks` give a stalk's axis to about a centimetre but
+say nothing of its shape: a vertical leaf near the ground passes the line test as well
+(thesis Figure 6.7). Here the cloud points near the line are fitted with a cylinder by the
+geometric least squares of pipeline A (:func:`pipeline.cylinder_fit.refine`); the line is a
+stalk when enough of those points lie on the fitted surface with their normals radial
+(a stalk's normals point away from its axis; a flat leaf's all point one way) and the radius is
+plausible. The fitted radius is the stalk's reported radius.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, Field, model_validator
+from scipy.spatial import cKDTree
+
+from pipeline.cloud import PointCloud
+from pipeline.cylinder_fit import Cylinder, inlier_mask, refine
+
+
+class CylinderCheckParams(BaseModel):
+    """Cylinder confirmation of a stalk line (our improvement; not in the thesis).
+
+    Radius limits follow SPEC's reading of Table 5.1 (20-30 mm diameters) widened for the
+    thinner young stalks of chapter 6.
+    """
+
+    search_m: float = Field(default=0.035, gt=0.0, description="points this near the line, m")
+    min_radius_m: float = Field(default=0.004, gt=0.0, description="smallest stalk radius, m")
+    max_radius_m: float = Field(default=0.03, gt=0.0, description="largest stalk radius, m")
+    surface_tol_m: float = Field(default=0.004, gt=0.0, description="inlier band, m")
+    cos_normal: float = Field(default=0.7, ge=0.0, le=1.0, description="normal vs radial")
+    min_inlier_fraction: float = Field(default=0.3, ge=0.0, le=1.0)
+    min_inliers: int = Field(default=30, ge=6)
+    max_shift_m: float = Field(default=0.025, gt=0.0, description="fitted axis vs line, m")
+    max_tilt_rad: float = Field(default=0.25, gt=0.0, description="fitted axis vs line, rad")
+    max_normal_alignment: float = Field(
+        default=0.75, ge=0.0, le=1.0, description="axial resultant of inlier normals, at most"
+    )
+    max_points: int = Field(default=1500, ge=10, description="points used by the fit")
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _ordered(self) -> CylinderCheckParams:
+        if self.min_radius_m >= self.max_radius_m:
+            raise ValueError(
+                f"min_radius_m ({self.min_radius_m}) must be below max_radius_m "
+                f"({self.max_radius_m})"
+            )
+        return self
+
+
+@dataclass(frozen=True)
+class StalkFit:
+    """A confirmed stalk's cylinder (metres) and how many points support it."""
+
+    cylinder: Cylinder
+    inliers: int
+    near: int
+
+    @property
+    def radius_m(self) -> float:
+        return self.cylinder.radius
+
+
+class CloudIndex:
+    """A k-d tree over a cloud, built once and shared by every stalk's fit."""
+
+    def __init__(self, cloud: PointCloud) -> None:
+        self.cloud = cloud
+        self.tree = cKDTree(cloud.xyz) if len(cloud) else None
+
+    def near_segment(
+        self, base: NDArray[np.float64], top: NDArray[np.float64], radius_m: float
+    ) -> NDArray[np.intp]:
+        """Indices of the points within ``radius_m`` of the segment base-top."""
+        if self.tree is None:
+            return np.empty(0, dtype=np.intp)
+        d = top - base
+        length = float(np.linalg.norm(d))
+        n = max(2, int(np.ceil(length / radius_m)) + 1)
+        centres = base + np.linspace(0.0, 1.0, n)[:, None] * d
+        # Balls of radius r * sqrt(2) every r along the segment cover its r-neighbourhood.
+        hits = self.tree.query_ball_point(centres, radius_m * 1.5)
+        idx = np.unique(np.concatenate([np.asarray(h, dtype=np.intp) for h in hits]))
+        if not len(idx):
+            return idx
+        q = self.cloud.xyz[idx] - base
+        s = np.clip(q @ d / max(length**2, 1e-12), 0.0, 1.0)
+        dist = np.linalg.norm(q - s[:, None] * d, axis=1)
+        return idx[dist <= radius_m]
+
+
+def fit_stalk_cylinder(
+    index: CloudIndex,
+    base: NDArray[np.float64],
+    top: NDArray[np.float64],
+    params: CylinderCheckParams | None = None,
+) -> StalkFit | None:
+    """The cylinder of the stalk along base-top, or None when the points are not a stalk."""
+    p = params or CylinderCheckParams()
+    near = index.near_segment(base, top, p.search_m)
+    if len(near) < p.min_inliers:
+        return None
+    pts = index.cloud.xyz[near]
+    nrm = None if index.cloud.normals is None else index.cloud.normals[near]
+    axis = (top - base) / np.linalg.norm(top - base)
+    q = pts - base
+    dist = np.linalg.norm(q - (q @ axis)[:, None] * axis, axis=1)
+    start = Cylinder(
+        base.copy(), axis, float(np.clip(np.median(dist), p.min_radius_m, p.max_radius_m))
+    )
+    rng = np.random.default_rng(p.seed)
+    cyl = start
+    # Two rounds: fit to every near point, then to the inliers of the first fit only (leaves
+    # and neighbours near the stalk pull the first fit; they fall out of its inlier band).
+    for _ in range(2):
+        mask = inlier_mask(
+            pts, None, cyl, tol_m=max(p.surface_tol_m, 0.5 * cyl.radius), cos_normal=0.0
+        )
+        if mask.sum() < 6:
+            return None
+        cyl = refine(pts[mask], cyl, max_points=p.max_points, rng=rng)
+    if not p.min_radius_m <= cyl.radius <= p.max_radius_m:
+        return None
+    if np.arccos(min(1.0, abs(float(cyl.axis @ axis)))) > p.max_tilt_rad:
+        return None
+    mid = 0.5 * (base + top)
+    off = mid - cyl.center
+    if np.linalg.norm(off - (off @ cyl.axis) * cyl.axis) > p.max_shift_m:
+        return None
+    inl = inlier_mask(pts, nrm, cyl, tol_m=p.surface_tol_m, cos_normal=p.cos_normal)
+    count = int(inl.sum())
+    if count < p.min_inliers or count < p.min_inlier_fraction * len(near):
+        return None
+    if nrm is not None and normal_alignment(nrm[inl], cyl.axis) > p.max_normal_alignment:
+        return None
+    return StalkFit(cyl, count, len(near))
+
+
+def normal_alignment(normals: NDArray[np.float64], axis: NDArray[np.float64]) -> float:
+    """How much ``normals`` agree in direction across ``axis``, sign ignored: 0 to 1.
+
+    The mean resultant length of their doubled angles around the axis: a flat leaf's normals
+    all point one way (about 1); a stalk's turn with its surface (half a circle seen: 0, a
+    quarter: 0.64).
+    """
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    ang = 2.0 * np.arctan2(normals @ e2, normals @ e1)
+    if not len(ang):
+        return 1.0
+    return float(np.hypot(np.cos(ang).mean(), np.sin(ang).mean()))

@@ -1,0 +1,70 @@
+"""``stalkbot detect stalks`` and ``stalkbot bench stalks``: pipeline B (thesis chapter 6).
+
+``detect stalks CLOUD`` takes a stitched cloud in any frame: the ground is found (RANSAC on the
+brown points, the camera at the origin above it) and levelled, and the stalks are reported in
+the input frame. ``--up`` gives the cloud's rough vertical: a plane far from it is not taken for
+the ground, and if no ground is found the lowest points along ``--up`` are (without ``--up``
+that is an error). ``--set published`` runs the thesis's method and values (Table 6.1),
+``--set default`` (the default) our improved one; ``--params FILE`` reads a StalkParams JSON.
+
+``bench stalks`` scores both sets on twin scenes (discrete, thesis 6.2.1) and along a twin row
+(continuous, 6.2.2) and prints per-stage median times; see :mod:`pipeline.stalk_bench`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from pydantic import ValidationError
+
+from pipeline.cloud import parse_vector, read_cloud
+from pipeline.results import first_validation_error, read_json
+from pipeline.stalks import PARAMETER_SETS, StalkParams, detect_stalks
+from server.cli.app import detect_app, fail
+
+
+def load_stalk_params(set_name: str, params_file: Path | None) -> StalkParams:
+    """The named parameter set, or a StalkParams JSON file."""
+    if params_file is not None:
+        try:
+            return StalkParams.model_validate(read_json(params_file))
+        except ValidationError as exc:
+            fail(f"{params_file}: not stalk parameters ({first_validation_error(exc)})")
+    if set_name not in PARAMETER_SETS:
+        fail(f"unknown parameter set {set_name!r}; choose one of {', '.join(PARAMETER_SETS)}")
+    return PARAMETER_SETS[set_name]()
+
+
+@detect_app.command("stalks")
+def detect_stalks_command(
+    cloud: Annotated[Path, typer.Argument(help="stitched cloud (PLY, PCD or NPZ), metres")],
+    json_out: Annotated[Path, typer.Option("--json", help="write the result JSON here")],
+    up: Annotated[
+        str | None, typer.Option(help="the cloud's rough vertical x,y,z (see the module doc)")
+    ] = None,
+    params: Annotated[
+        Path | None, typer.Option("--params", help="StalkParams JSON (overrides --set)")
+    ] = None,
+    set_name: Annotated[
+        str, typer.Option("--set", help="parameter set: default (improved) or published")
+    ] = "default",
+    levelled: Annotated[
+        bool, typer.Option(help="the cloud already has ground z = 0 and +z up")
+    ] = False,
+) -> None:
+    """Find the stalks of a stitched cloud; print a summary, write the result JSON."""
+    p = load_stalk_params(set_name, params)
+    up_vec = None if up is None else parse_vector(up, "--up")
+    t0 = time.perf_counter()
+    pc = read_cloud(cloud)
+    load_s = time.perf_counter() - t0
+    result = detect_stalks(pc, p, up=up_vec, levelled=levelled)
+    result.timings_s = {"load": load_s, **result.timings_s}
+    result.write(json_out)
+    total = sum(result.timings_s.values())
+    summary = {"stalks": len(result.stalks), "points": len(pc), "time_s": round(total, 3)}
+    print(json.dumps({**summary, "json": str(json_out)}))

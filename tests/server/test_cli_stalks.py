@@ -1,0 +1,104 @@
+"""``stalkbot detect stalks`` and ``stalkbot bench stalks`` end to end (subprocess)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cloud import PointCloud, write_cloud
+from pipeline.results import DetectionResult
+
+VERTICAL = [(0.0, 0.0), (0.15, 0.02), (0.4, -0.03)]
+
+
+def scene(rng: np.random.Generator) -> PointCloud:
+    """Brown ground at z = 0 and the camera-facing halves of three 1 cm stalks, 0.9 m tall."""
+    parts = []
+    for x, y in VERTICAL:
+        t, z = rng.uniform(-np.pi, 0.0, 12000), rng.uniform(0.0, 0.9, 12000)
+        parts.append(np.column_stack([x + 0.01 * np.cos(t), y + 0.01 * np.sin(t), z]))
+    g = rng.uniform((-0.3, -0.3, -0.002), (1.0, 0.3, 0.002), (120000, 3))
+    rgb = np.concatenate([np.tile((60, 160, 60), (36000, 1)), np.tile((120, 90, 50), (len(g), 1))])
+    return PointCloud(np.concatenate([*parts, g]), rgb.astype(np.uint8))
+
+
+def random_pose(rng: np.random.Generator) -> np.ndarray:
+    """A camera-like rigid transform: tilted, turned and shifted."""
+    a, b = rng.uniform(0.1, 0.3, 2)
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    rz = np.array([[np.cos(b), -np.sin(b), 0], [np.sin(b), np.cos(b), 0], [0, 0, 1]])
+    t = np.eye(4)
+    t[:3, :3] = rz @ rx
+    t[:3, 3] = rng.uniform(-1, 1, 3)
+    return t
+
+
+STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*STALKBOT, *args], capture_output=True, text=True, timeout=300, check=False
+    )
+
+
+@pytest.fixture(scope="module")
+def tilted_scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.ndarray]:
+    rng = np.random.default_rng(0)
+    pose = random_pose(rng)
+    path = tmp_path_factory.mktemp("stalks") / "scene.ply"
+    write_cloud(scene(rng).transformed(pose), path)
+    return path, pose
+
+
+def test_detect_stalks_writes_result_in_input_frame(tilted_scene, tmp_path: Path) -> None:
+    path, pose = tilted_scene
+    out = tmp_path / "r.json"
+    up = ",".join(str(v) for v in pose[:3, 2])
+    proc = run("detect", "stalks", str(path), "--json", str(out), "--up", up)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["stalks"] == 3
+    res = DetectionResult.read(out)
+    assert res.pipeline == "stalks" and "load" in res.timings_s
+    # Bases back in the input frame: the true bases mapped by the pose.
+    bases = np.array([s.base for s in res.stalks])
+    true = np.array([pose[:3, :3] @ (x, y, 0.0) + pose[:3, 3] for x, y in VERTICAL])
+    d = np.linalg.norm(bases[:, None] - true[None], axis=2).min(axis=0)
+    assert (d < 0.02).all()
+
+
+def test_detect_stalks_published_set_and_params_file(tilted_scene, tmp_path: Path) -> None:
+    path, pose = tilted_scene
+    up = ",".join(str(v) for v in pose[:3, 2])
+    proc = run("detect", "stalks", str(path), "--json", str(tmp_path / "a.json"), "--up", up,
+               "--set", "published")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert DetectionResult.read(tmp_path / "a.json").params["slices"]["alpha"] == 40.0
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"cone_angle_rad": -1}))
+    proc = run("detect", "stalks", str(path), "--json", str(tmp_path / "b.json"),
+               "--params", str(bad))  # fmt: skip
+    assert proc.returncode == 1
+    assert proc.stderr.startswith("error:") and "cone_angle_rad" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_detect_stalks_user_errors(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    blob = tmp_path / "blob.ply"
+    write_cloud(PointCloud(rng.normal(0, 0.3, (3000, 3))), blob)
+    cases = [
+        (["detect", "stalks", str(blob), "--json", str(tmp_path / "o.json")], "--up"),
+        (["detect", "stalks", str(tmp_path / "none.ply"), "--json", "o.json"], "no such file"),
+        (["detect", "stalks", str(blob), "--json", "o.json", "--up", "0,1"], "three"),
+        (["detect", "stalks", str(blob), "--json", "o.json", "--set", "best"], "published"),
+    ]
+    for args, needle in cases:
+        proc = run(*args)
+        assert proc.returncode == 1, (args, proc.stderr)
+        assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
