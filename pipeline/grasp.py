@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +41,7 @@ from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.filters import color_threshold, estimate_normals
 from pipeline.grasp_params import (
+    CloudStage,
     GraspParams,
     Reachability,
     ReachCylinder,
@@ -50,6 +52,7 @@ from pipeline.grasp_params import (
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import DetectionResult, GraspPoint, Stalk, Vec3
 from pipeline.slices import SliceParams, slice_histograms
+from pipeline.stitch import StitchParams, stitch_clouds
 
 __all__ = [
     "GraspParams",
@@ -59,14 +62,17 @@ __all__ = [
     "Reachability",
     "Refined",
     "detect_grasp_points",
+    "detect_grasp_points_in_frames",
     "group_into_stalks",
     "level_basis",
+    "mean_brightness",
     "order_for_planner",
     "preset",
     "prune",
     "reach_mask",
     "refine_centroids",
     "slice_centroids",
+    "up_from_pose",
 ]
 
 
@@ -102,6 +108,17 @@ class Pruned:
     color_kept: NDArray[np.intp]
     counts: dict[str, int]
     timings_s: dict[str, float] = field(default_factory=dict)
+
+    def stage(self, name: CloudStage) -> PointCloud:
+        """The cloud after the colour test (``"color"``) or after the normal test too."""
+        return self.color_cloud if name == "color" else self.cloud
+
+
+def mean_brightness(cloud: PointCloud) -> float:
+    """Mean over points of the mean of R, G, B (0-255); NaN for an empty or colourless cloud."""
+    if cloud.rgb is None or len(cloud) == 0:
+        return math.nan
+    return float(cloud.rgb.astype(np.float64).mean())
 
 
 def reach_mask(
@@ -218,7 +235,7 @@ class Refined:
         positions: (K, 3) centroids moved to the mean of their neighbours (unmoved if none).
         n_neighbors: (K,) neighbours within the radius at the last step.
         brightness: (K,) mean RGB brightness (0-255) of those neighbours, NaN if none.
-        cloud_brightness: the cloud's mean brightness.
+        cloud_brightness: the brightness they had to beat.
         keep: (K,) enough neighbours and brighter than the cloud.
     """
 
@@ -234,12 +251,13 @@ def refine_centroids(
     cloud: PointCloud,
     params: GraspParams | None = None,
     *,
-    tree: cKDTree | None = None,
+    reference_brightness: float | None = None,
 ) -> Refined:
     """Step 4: move centroids to their neighbours' mean, keep those brighter than the cloud.
 
     Neighbours are the points of ``cloud`` within ``neighbor_radius_m``; the move is repeated
-    ``refine_iterations`` times (the thesis does it once). Brightness is the mean of R, G, B.
+    ``refine_iterations`` times (the thesis does it once). Brightness is the mean of R, G, B;
+    the neighbours must beat ``reference_brightness`` (default: ``cloud``'s mean).
     """
     p = params or GraspParams()
     c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3).copy()
@@ -248,7 +266,7 @@ def refine_centroids(
         raise StalkbotError("centroid refinement needs a coloured cloud")
     if k == 0 or len(cloud) == 0:
         return Refined(c, np.zeros(k, np.int64), np.full(k, np.nan), math.nan, np.zeros(k, bool))
-    t = tree if tree is not None else cKDTree(cloud.xyz)
+    t = cKDTree(cloud.xyz)
     bright = cloud.rgb.astype(np.float64).mean(axis=1)
     n = np.zeros(k, dtype=np.int64)
     mean_b = np.full(k, np.nan)
@@ -259,7 +277,7 @@ def refine_centroids(
             if g:
                 c[i] = cloud.xyz[g].mean(axis=0)
                 mean_b[i] = bright[g].mean()
-    cloud_b = float(bright.mean())
+    cloud_b = float(bright.mean()) if reference_brightness is None else reference_brightness
     keep = (n >= p.min_neighbors) & (np.nan_to_num(mean_b, nan=-1.0) > cloud_b)
     return Refined(c, n, mean_b, cloud_b, keep)
 
@@ -393,7 +411,12 @@ def detect_grasp_points(
     timings["slices"] = t1 - t0
     report(progress, 0.7, "refining centroids")
     check(cancel)
-    ref = refine_centroids(centroids, pr.color_cloud if p.refine_in == "color" else pr.cloud, p)
+    ref = refine_centroids(
+        centroids,
+        pr.stage(p.neighbors_in),
+        p,
+        reference_brightness=mean_brightness(pr.stage(p.mean_color_of)),
+    )
     pos, sl = ref.positions[ref.keep], slice_index[ref.keep]
     t2 = time.perf_counter()
     timings["refine"] = t2 - t1
@@ -449,3 +472,74 @@ def _pruned_reason(counts: dict[str, int], p: GraspParams) -> str:
         f"all {counts['color']} bright points in reach have normals more than "
         f"{p.max_normal_up} along up (no vertical surface)"
     )
+
+
+def up_from_pose(pose: ArrayLike) -> NDArray[np.float64]:
+    """World +z in the camera frame of ``pose`` (``T_world_camera``): ``R^T @ [0, 0, 1]``."""
+    t = np.asarray(pose, dtype=np.float64)
+    if t.shape != (4, 4):
+        raise StalkbotError(f"a pose must be a 4x4 matrix, got shape {t.shape}")
+    return unit_up(t[:3, :3].T @ np.array([0.0, 0.0, 1.0]))
+
+
+def detect_grasp_points_in_frames(
+    frames: Sequence[PointCloud],
+    odometry: ArrayLike,
+    params: GraspParams | None = None,
+    *,
+    stitch_params: StitchParams | None = None,
+    up: ArrayLike | None = None,
+    reachable: Reachability | None = None,
+    arm_origin: ArrayLike | None = None,
+    reach_frame: int = 0,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> DetectionResult:
+    """Stitch the mast camera's frames from wheel odometry (7.3), then :func:`detect_grasp_points`.
+
+    ``odometry`` holds one ``T_world_camera`` per frame. The result is in the first frame's
+    camera frame. ``params.reach``, ``reachable`` and ``arm_origin`` are in the camera frame of
+    frame ``reach_frame`` (0, the first, by default; -1 is the last, where the robot stopped to
+    grasp), placed by the stitching; ``arm_origin`` defaults to that camera. ``up`` defaults to
+    the world's +z seen from the first odometry pose (:func:`up_from_pose`).
+    """
+    t0 = time.perf_counter()
+    n = len(frames)
+    if not -n <= reach_frame < n:
+        raise StalkbotError(f"reach_frame {reach_frame} is not a frame index for {n} frames")
+    report(progress, 0.0, "stitching")
+    st = stitch_clouds(frames, odometry, stitch_params, cancel=cancel)
+    t_stitch = time.perf_counter() - t0
+    odo = np.asarray(odometry, dtype=np.float64)
+    u = up_from_pose(odo[0]) if up is None else unit_up(up)
+    poses = st.pose_arrays()
+    t_0k = np.linalg.inv(poses[0]) @ poses[reach_frame]  # frame k's camera in frame 0
+    p = params or GraspParams()
+    if p.reach is not None:
+        center = t_0k[:3, :3] @ np.asarray(p.reach.center_m) + t_0k[:3, 3]
+        p = p.model_copy(update={"reach": p.reach.model_copy(update={"center_m": _vec(center)})})
+    reach0: Reachability | None = None
+    if reachable is not None:
+        t_k0 = np.linalg.inv(t_0k)
+        inner = reachable
+
+        def reach0(xyz: NDArray[np.float64]) -> NDArray[np.bool_]:
+            return inner(xyz @ t_k0[:3, :3].T + t_k0[:3, 3])
+
+    origin_k = np.zeros(3) if arm_origin is None else np.asarray(arm_origin, dtype=np.float64)
+    origin0 = t_0k[:3, :3] @ origin_k.reshape(3) + t_0k[:3, 3]
+
+    def sub(fraction: float, message: str) -> None:
+        report(progress, 0.5 + 0.5 * fraction, message)
+
+    res = detect_grasp_points(
+        st.cloud,
+        p,
+        up=u,
+        reachable=reach0,
+        arm_origin=origin0,
+        progress=sub if progress is not None else None,
+        cancel=cancel,
+    )
+    timings = {"stitch": t_stitch, **res.timings_s, "total": time.perf_counter() - t0}
+    return res.model_copy(update={"timings_s": timings})

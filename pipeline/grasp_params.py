@@ -20,6 +20,8 @@ from pipeline.errors import StalkbotError
 from pipeline.results import Vec3
 
 Rgb = tuple[int, int, int]
+CloudStage = Literal["color", "normals"]
+"""A stage of the pruned cloud: after the colour test, or after the normal test as well."""
 Reachability = Callable[[NDArray[np.float64]], NDArray[np.bool_]]
 """Maps (N, 3) points in the cloud's frame to (N,) booleans: can the arm reach each one."""
 
@@ -104,11 +106,15 @@ class GraspParams(BaseModel):
     group_cone_rad: float = Field(default=0.2, ge=0.0, lt=math.pi / 2, description="Table 6.1")
     group_max_gap: int = Field(default=2, ge=1, description="slices a stalk link may span")
     min_group_size: int = Field(default=1, ge=1, description="centroids a stalk needs")
-    refine_in: Literal["color", "normals"] = Field(
+    neighbors_in: CloudStage = Field(
+        default="normals",
+        description="cloud whose points are a centroid's neighbours: the sliced one (after "
+        "normal pruning) or the one before normal pruning",
+    )
+    mean_color_of: CloudStage = Field(
         default="color",
-        description="cloud whose points are a centroid's neighbours and whose mean colour it "
-        "must beat: after colour pruning (7.3: 'even after color-based pruning') or also "
-        "after normal pruning",
+        description="cloud whose mean colour a centroid's neighbours must beat (7.3: 'the "
+        "total cloud ... even after color-based pruning')",
     )
 
     @field_validator("color_min_rgb")

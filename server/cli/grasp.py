@@ -1,0 +1,259 @@
+"""``stalkbot detect grasp`` and ``stalkbot bench grasp``: pipeline C (thesis chapter 7).
+
+Frames and up. A single CLOUD is taken as it is; ``--up`` gives the vertical in its frame. The
+default, 0,-1,0, is "up" for a mast camera's own frame (OpenCV axes: y points down) held level;
+give ``--up 0,0,1`` for a cloud in a world or robot frame. With ``--frames`` the clouds are the
+camera's frames, stitched from ``--odometry`` (a JSON list of 4x4 ``T_world_camera``); the
+result is in the first frame's camera frame and ``up`` defaults to world +z seen from the first
+odometry pose.
+
+Reach. ``--reach-center x,y,z --reach-radius R`` (cloud frame, metres) prunes to a ball;
+adding ``--reach-height LO,HI`` makes it an upright cylinder around ``up`` through the centre,
+between those heights above it. ``--arm-ik`` instead uses the hardware's inverse kinematics
+(:mod:`hardware.kinematics`, link lengths and stage stroke from ``--robot-config`` or the
+defaults) with the robot standing where the last frame was taken and the camera on its mast at
+:data:`MAST_CAMERA_IN_ROBOT` (thesis 7.2: 1.0 m above the ground, 25 mm in front of the stage,
+looking level across the row to the robot's left); the reach sphere/cylinder, when also given,
+prunes first. Without any of them nothing is pruned for reach and ``reachable`` is null.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from pipeline.cloud import read_cloud
+from pipeline.grasp import (
+    GraspParams,
+    ReachCylinder,
+    ReachSphere,
+    detect_grasp_points,
+    detect_grasp_points_in_frames,
+    preset,
+)
+from pipeline.grasp_params import PRESETS, Reachability
+from pipeline.results import DetectionResult, read_json
+from pipeline.stitch import read_poses
+from server.cli.app import bench_app, detect_app, fail
+
+MAST_CAMERA_IN_ROBOT = np.array(
+    [[1.0, 0.0, 0.0, 0.025], [0.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]]
+)
+"""T_robot_camera of the S7 on the mast (thesis 7.2): camera x = robot +x (forward), camera y
+(down) = robot -z, optical axis = robot +y (left, towards the row); 1.0 m up, 25 mm ahead of the
+stage axis (the robot frame's origin is the stage's foot on the ground)."""
+
+
+def arm_reachability(robot_config: Path | None) -> Reachability:
+    """Points in the mast camera's frame -> reachable by the arm's IK (:mod:`hardware`)."""
+    from hardware.config import RobotConfig
+    from hardware.kinematics import inverse
+
+    if robot_config is None:
+        config = RobotConfig()
+    else:
+        try:
+            config = RobotConfig.model_validate(read_json(robot_config))
+        except ValueError as exc:
+            fail(f"{robot_config}: not a robot configuration ({str(exc).splitlines()[-1]})")
+    rot, shift = MAST_CAMERA_IN_ROBOT[:3, :3], MAST_CAMERA_IN_ROBOT[:3, 3]
+
+    def reachable(xyz: np.ndarray) -> np.ndarray:
+        return inverse(config.arm, config.stage, xyz @ rot.T + shift).ok
+
+    return reachable
+
+
+def parse_vec3(text: str, option: str) -> tuple[float, float, float]:
+    """``"x,y,z"`` as three floats, or a one-line error naming ``option``."""
+    parts = text.split(",")
+    try:
+        values = tuple(float(v) for v in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(np.isfinite(values)):
+        fail(f"{option} must be three numbers separated by commas (x,y,z), got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def load_params(
+    preset_name: str,
+    params_file: Path | None,
+    reach_center: str | None,
+    reach_radius: float | None,
+    reach_height: str | None,
+) -> GraspParams:
+    """The preset (or a GraspParams JSON file) with the reach options applied."""
+    if params_file is not None:
+        try:
+            params = GraspParams.model_validate(read_json(params_file))
+        except ValueError as exc:
+            fail(f"{params_file}: not grasp parameters ({str(exc).splitlines()[-1].strip()})")
+    else:
+        params = preset(preset_name)
+    if (reach_center is None) != (reach_radius is None):
+        fail("give both --reach-center and --reach-radius, or neither")
+    if reach_height is not None and reach_center is None:
+        fail("--reach-height needs --reach-center and --reach-radius")
+    if reach_center is None or reach_radius is None:
+        return params
+    center = parse_vec3(reach_center, "--reach-center")
+    if not reach_radius > 0:
+        fail(f"--reach-radius must be positive (metres), got {reach_radius}")
+    if reach_height is None:
+        reach: ReachSphere | ReachCylinder = ReachSphere(center_m=center, radius_m=reach_radius)
+    else:
+        lo_hi = reach_height.split(",")
+        try:
+            lo, hi = (float(v) for v in lo_hi)
+        except ValueError:
+            fail(f"--reach-height must be two numbers LO,HI in metres, got {reach_height!r}")
+        if not lo < hi:
+            fail(f"--reach-height must have LO < HI, got {reach_height!r}")
+        reach = ReachCylinder(center_m=center, radius_m=reach_radius, z_min_m=lo, z_max_m=hi)
+    return params.model_copy(update={"reach": reach})
+
+
+@detect_app.command("grasp")
+def detect_grasp(
+    clouds: Annotated[
+        list[Path], typer.Argument(help="a cloud, or with --frames the frames to stitch")
+    ],
+    json_out: Annotated[Path, typer.Option("--json", help="write the result JSON here")],
+    frames: Annotated[
+        bool, typer.Option("--frames", help="the clouds are camera frames to stitch")
+    ] = False,
+    odometry: Annotated[
+        Path | None, typer.Option(help="JSON list of 4x4 T_world_camera, one per frame")
+    ] = None,
+    up: Annotated[
+        str | None,
+        typer.Option(help="vertical x,y,z in the cloud frame [0,-1,0; from odometry w/ frames]"),
+    ] = None,
+    reach_center: Annotated[
+        str | None, typer.Option(help="reach centre x,y,z in the cloud frame, m")
+    ] = None,
+    reach_radius: Annotated[float | None, typer.Option(help="reach radius, m")] = None,
+    reach_height: Annotated[
+        str | None, typer.Option(help="LO,HI: cylinder reach heights above the centre, m")
+    ] = None,
+    preset_name: Annotated[
+        str, typer.Option("--preset", help=f"parameter set: {' or '.join(PRESETS)}")
+    ] = "thesis",
+    params_file: Annotated[
+        Path | None, typer.Option("--params", help="GraspParams JSON (overrides --preset)")
+    ] = None,
+    arm_ik: Annotated[
+        bool, typer.Option("--arm-ik", help="reach = the arm's IK, robot at the last frame")
+    ] = False,
+    robot_config: Annotated[
+        Path | None, typer.Option(help="hardware RobotConfig JSON for --arm-ik")
+    ] = None,
+) -> None:
+    """Grasp points of a mast-camera cloud (or stitched frames), as result JSON."""
+    params = load_params(preset_name, params_file, reach_center, reach_radius, reach_height)
+    up_vec = None if up is None else parse_vec3(up, "--up")
+    if len(clouds) > 1 and not frames:
+        fail(f"got {len(clouds)} clouds; give --frames (and --odometry) to stitch them")
+    if frames and odometry is None:
+        fail("--frames needs --odometry POSES.json (one 4x4 T_world_camera per frame)")
+    if robot_config is not None and not arm_ik:
+        fail("--robot-config is only used with --arm-ik")
+    reach = arm_reachability(robot_config) if arm_ik else None
+    t0 = time.perf_counter()
+    loaded = [read_cloud(c) for c in clouds]
+    t_load = time.perf_counter() - t0
+    if frames:
+        poses = read_poses(odometry)  # type: ignore[arg-type]
+        if len(poses) != len(loaded):
+            fail(f"{odometry}: {len(poses)} poses for {len(loaded)} frames; give one per frame")
+        result = detect_grasp_points_in_frames(
+            loaded, poses, params, up=up_vec, reachable=reach, reach_frame=-1
+        )
+    else:
+        result = detect_grasp_points(
+            loaded[0], params, up=up_vec or (0.0, -1.0, 0.0), reachable=reach
+        )
+    result = result.model_copy(update={"timings_s": {"load": t_load, **result.timings_s}})
+    result.write(json_out)
+    summary = f"{len(result.grasp_points)} grasp points on {len(result.stalks)} stalks"
+    typer.echo(summary if result.reason is None else f"{summary}: {result.reason}")
+
+
+@bench_app.command("grasp")
+def bench_grasp(
+    scenes: Annotated[int, typer.Option(help="twin s7 datasets to run", min=1)] = 30,
+    seed: Annotated[int, typer.Option(help="seed of the first scene")] = 1000,
+    frames: Annotated[int, typer.Option(help="frames per dataset", min=1)] = 5,
+    scale: Annotated[float, typer.Option(help="twin image scale (1 = full S7 resolution)")] = 0.5,
+    preset_name: Annotated[
+        str, typer.Option("--preset", help=f"parameter set: {' or '.join(PRESETS)}")
+    ] = "thesis",
+    params_file: Annotated[
+        Path | None, typer.Option("--params", help="GraspParams JSON (overrides --preset)")
+    ] = None,
+    data_dir: Annotated[
+        Path | None, typer.Option(help="keep the generated datasets here (default: a temp dir)")
+    ] = None,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="also write the figures as JSON")
+    ] = None,
+) -> None:
+    """Precision, coverage and per-stage median times of pipeline C on twin s7 scenes."""
+    from pipeline.evaluate import score_grasp_points
+    from pipeline.twin import generate_dataset, load_dataset
+
+    params = load_params(preset_name, params_file, None, None, None)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="stalkbot-bench-grasp-") as tmp:
+        root = data_dir or Path(tmp)
+        for k in range(scenes):
+            s = seed + k
+            path = root / f"s7-{s}"
+            if not (path / "manifest.json").exists():
+                generate_dataset(path, "s7", s, frames=frames, scale=scale)
+            ds = load_dataset(path)
+            clouds = [f.cloud() for f in ds.frames]
+            odo = np.stack([f.odometry for f in ds.frames])
+            result = detect_grasp_points_in_frames(clouds, odo, params)
+            truth = ds.truth.transformed(np.linalg.inv(ds.frames[0].pose), frame="camera0")
+            ev = score_grasp_points(result.grasp_points, truth)
+            rows.append((s, sum(len(c) for c in clouds), result, ev))
+            typer.echo(
+                f"seed {s}: {len(result.grasp_points)} points, {ev.wrong} wrong, coverage "
+                f"{ev.coverage:.2f}, {result.timings_s['total']:.2f} s"
+            )
+    print_bench(rows, json_out)
+
+
+def print_bench(rows: list[tuple[int, int, DetectionResult, object]], json_out: Path | None):
+    correct = sum(ev.correct for *_, ev in rows)  # type: ignore[attr-defined]
+    wrong = sum(ev.wrong for *_, ev in rows)  # type: ignore[attr-defined]
+    covered = sum(len(ev.covered_truth_ids) for *_, ev in rows)  # type: ignore[attr-defined]
+    required = sum(
+        round(len(ev.covered_truth_ids) / ev.coverage) if ev.coverage else 0  # type: ignore[attr-defined]
+        for *_, ev in rows
+    )
+    stages = sorted({k for _, _, r, _ in rows for k in r.timings_s})
+    medians = {k: statistics.median(r.timings_s.get(k, 0.0) for _, _, r, _ in rows) for k in stages}
+    figures = {
+        "scenes": len(rows),
+        "median_points_per_dataset": statistics.median(n for _, n, _, _ in rows),
+        "grasp_points": correct + wrong,
+        "wrong": wrong,
+        "precision": correct / (correct + wrong) if correct + wrong else 1.0,
+        "covered_stalks": covered,
+        "required_stalks": required,
+        "coverage": covered / required if required else 1.0,
+        "median_times_s": medians,
+    }
+    typer.echo(json.dumps(figures, indent=2))
+    if json_out is not None:
+        json_out.write_text(json.dumps(figures, indent=2))

@@ -1,0 +1,237 @@
+"""Pipeline C (grasp points, thesis chapter 7): hand-made clouds for each step, twin s7 scenes
+for the whole pipeline."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.cloud import PointCloud
+from pipeline.errors import StalkbotError
+from pipeline.grasp import (
+    GraspParams,
+    ReachCylinder,
+    ReachSphere,
+    detect_grasp_points,
+    group_into_stalks,
+    level_basis,
+    mean_brightness,
+    order_for_planner,
+    preset,
+    prune,
+    refine_centroids,
+    up_from_pose,
+)
+
+STALK_RGB = (150, 190, 90)
+LEAF_RGB = (75, 95, 45)  # passes the colour threshold but darker than a stalk
+UP_CAM = (0.0, -1.0, 0.0)  # OpenCV camera frame on a level mast
+
+
+def stalk_points(
+    rng: np.random.Generator, x: float, depth: float, n: int, radius: float = 0.012
+) -> np.ndarray:
+    """The camera-facing half of a vertical cylinder at (x, depth) in a camera frame."""
+    th = rng.uniform(-np.pi / 2 - 1.2, -np.pi / 2 + 1.2, n)
+    h = rng.uniform(-0.15, 0.15, n)
+    return np.column_stack([x + radius * np.cos(th), h, depth + radius * np.sin(th)])
+
+
+def scene(seed: int = 0) -> tuple[PointCloud, np.ndarray, list[float]]:
+    """Three bright stalks and dark sloping leaves; labels 1000+i stalks, 2 leaves."""
+    rng = np.random.default_rng(seed)
+    xs = [-0.12, 0.0, 0.13]
+    parts, cols, labels = [], [], []
+    for i, x in enumerate(xs):
+        p = stalk_points(rng, x, 0.35, 8000)
+        parts.append(p)
+        cols.append(np.tile(STALK_RGB, (len(p), 1)) + rng.integers(-10, 10, (len(p), 3)))
+        labels.append(np.full(len(p), 1000 + i))
+    for _ in range(6):
+        a, b = rng.uniform(0, 0.12, 6000), rng.uniform(0, 0.04, 6000)
+        c = np.array([rng.uniform(-0.15, 0.1), rng.uniform(-0.12, 0.1), rng.uniform(0.3, 0.4)])
+        d1 = np.array([1.0, 0.0, 0.3]) / np.hypot(1.0, 0.3)
+        d2 = np.array([0.0, 0.6, 0.8])  # slopes: normal far from horizontal
+        p = c + a[:, None] * d1 + b[:, None] * d2
+        parts.append(p)
+        cols.append(np.tile(LEAF_RGB, (len(p), 1)) + rng.integers(-5, 5, (len(p), 3)))
+        labels.append(np.full(len(p), 2))
+    # Dark background the colour test must remove.
+    bg = rng.uniform([-0.3, -0.15, 0.5], [0.3, 0.15, 0.9], (20000, 3))
+    parts.append(bg)
+    cols.append(rng.integers(0, 60, (len(bg), 3)))
+    labels.append(np.zeros(len(bg), dtype=np.int64))
+    rgb = np.clip(np.concatenate(cols), 0, 255).astype(np.uint8)
+    return PointCloud(np.concatenate(parts), rgb), np.concatenate(labels), xs
+
+
+def test_params_defaults_are_table_7_1_and_round_trip() -> None:
+    p = GraspParams()
+    assert (p.n_slices, p.step_m, p.max_normal_up, p.color_min_rgb) == (6, 0.1, 0.2, (70, 80, 40))
+    assert (p.neighbor_radius_m, p.normal_radius_m) == (0.01, 0.01)
+    assert (p.hotspot_factor, p.noise_factor) == (100.0, 200.0)
+    assert preset("thesis") == p
+    for q in (
+        p,
+        preset("tuned"),
+        p.model_copy(update={"reach": ReachSphere(center_m=(0, 0, 0.3), radius_m=0.5)}),
+    ):
+        assert GraspParams.model_validate_json(q.model_dump_json()) == q
+
+
+def test_params_validation() -> None:
+    with pytest.raises(ValueError, match="hotspot_factor"):
+        GraspParams(hotspot_factor=300, noise_factor=200)
+    with pytest.raises(ValueError, match="RGB"):
+        GraspParams(color_min_rgb=(70, 300, 40))
+    with pytest.raises(ValueError, match="z_min_m"):
+        ReachCylinder(center_m=(0, 0, 0), radius_m=0.5, z_min_m=0.5, z_max_m=0.1)
+    with pytest.raises(StalkbotError, match="preset"):
+        preset("fast")
+
+
+def test_level_basis_and_up_from_pose() -> None:
+    for up in ([0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.3, -0.9, 0.1]):
+        u = np.asarray(up) / np.linalg.norm(up)
+        b = level_basis(u)
+        np.testing.assert_allclose(b @ b.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(b) == pytest.approx(1.0)
+        np.testing.assert_allclose(b[2], u)
+    # A level camera looking along world +y with OpenCV axes: world up is camera -y.
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+    np.testing.assert_allclose(up_from_pose(pose), [0.0, -1.0, 0.0], atol=1e-12)
+
+
+def test_pruning_removes_dark_points_and_sloping_leaves() -> None:
+    cloud, labels, _ = scene()
+    pr = prune(cloud, GraspParams(), up=UP_CAM)
+    color_labels = labels[pr.color_kept]
+    assert not (color_labels == 0).any(), "dark background must go"
+    assert (color_labels >= 1000).sum() == (labels >= 1000).sum(), "bright stalks must stay"
+    kept_labels = labels[pr.kept]
+    # Sloping leaves go almost entirely; most stalk points (horizontal normals) stay.
+    assert (kept_labels == 2).sum() < 0.05 * (labels == 2).sum()
+    assert (kept_labels >= 1000).sum() > 0.8 * (labels >= 1000).sum()
+    assert pr.counts["input"] == len(cloud) >= pr.counts["color"] >= pr.counts["normals"]
+
+
+def test_reach_pruning() -> None:
+    cloud, labels, xs = scene()
+    sphere = ReachSphere(center_m=(xs[0], 0.0, 0.35), radius_m=0.06)
+    pr = prune(cloud, GraspParams(reach=sphere), up=UP_CAM)
+    ids = set(np.unique(labels[pr.kept]).tolist())
+    assert ids <= {1000, 2}
+    cyl = ReachCylinder(center_m=(xs[2], 0.0, 0.35), radius_m=0.05, z_min_m=-0.05, z_max_m=0.05)
+    pr = prune(cloud, GraspParams(reach=cyl), up=UP_CAM)
+    assert set(np.unique(labels[pr.kept]).tolist()) <= {1002, 2}
+    # Heights are along up: camera y from -0.05 to 0.05.
+    assert np.abs(pr.cloud.xyz[:, 1]).max() <= 0.05 + 1e-9
+    # A reachability callable prunes when no volume is given.
+    pr = prune(cloud, GraspParams(), up=UP_CAM, reachable=lambda p: p[:, 0] > 0.06)
+    assert (pr.cloud.xyz[:, 0] > 0.06).all()
+
+
+def test_grasp_points_lie_on_the_stalks() -> None:
+    cloud, _, xs = scene()
+    res = detect_grasp_points(cloud, GraspParams(), up=UP_CAM)
+    assert res.reason is None
+    pts = np.array([g.position for g in res.grasp_points])
+    offsets = np.abs(pts[:, :1] - np.asarray(xs)[None, :]).min(axis=1)
+    assert (offsets < 0.012).all()
+    assert np.all(np.abs(pts[:, 2] - 0.35) < 0.02)
+    # One stalk per true stalk, each grasp point numbered with its stalk.
+    assert len(res.stalks) == 3
+    for g in res.grasp_points:
+        s = res.stalks[g.stalk]
+        assert abs(s.base[0] - g.position[0]) < 0.02
+    assert {"prune_color", "normals", "slices", "refine", "group"} <= res.timings_s.keys()
+
+
+def test_refinement_moves_a_centroid_between_stalk_and_leaf_onto_the_stalk() -> None:
+    rng = np.random.default_rng(3)
+    stalk = stalk_points(rng, 0.0, 0.35, 12000)
+    # A leaf blade leaving the stalk's side at x = 12 mm, sloping down and outwards (its
+    # normal is far from horizontal), at a similar point density; darker than the stalk.
+    s_, w_ = rng.uniform(0.0, 0.1, 4000), rng.uniform(-0.02, 0.02, 4000)
+    leaf = np.column_stack([0.012 + 0.8 * s_, 0.6 * s_, 0.35 + w_])
+    xyz = np.vstack([stalk, leaf])
+    rgb = np.vstack([np.tile(STALK_RGB, (len(stalk), 1)), np.tile(LEAF_RGB, (len(leaf), 1))])
+    cloud = PointCloud(xyz, rgb.astype(np.uint8))
+    params = GraspParams()
+    pr = prune(cloud, params, up=UP_CAM)
+    reference = mean_brightness(pr.stage(params.mean_color_of))
+    # Where a histogram region spanning the stalk and the leaf's root puts its centroid:
+    # 7 mm outside the stalk surface, beside the leaf's root.
+    between = np.array([[0.018, 0.0, 0.343]])
+    ref = refine_centroids(
+        between, pr.stage(params.neighbors_in), params, reference_brightness=reference
+    )
+    assert ref.keep[0]
+    axis_offset = np.hypot(ref.positions[0, 0], ref.positions[0, 2] - 0.35)
+    assert axis_offset < 0.012 + 0.004, ref.positions
+    # A centroid out on the leaf has dark neighbours (or none left): rejected.
+    on_leaf = refine_centroids(
+        [[0.06, 0.06, 0.35]], pr.stage("color"), params, reference_brightness=reference
+    )
+    assert not on_leaf.keep[0]
+    # No neighbours at all: rejected, not moved.
+    lonely = refine_centroids([[1.0, 1.0, 1.0]], cloud, params)
+    assert not lonely.keep[0] and lonely.n_neighbors[0] == 0
+    np.testing.assert_allclose(lonely.positions[0], [1.0, 1.0, 1.0])
+
+
+def test_grouping_chains_vertical_centroids_and_keeps_neighbours_apart() -> None:
+    up = np.array([0.0, 0.0, 1.0])
+    pts = np.array(
+        [[0.0, 0.0, 0.1], [0.005, 0.0, 0.2], [0.01, 0.0, 0.3],  # stalk A
+         [0.08, 0.0, 0.1], [0.08, 0.005, 0.2],  # stalk B, 8 cm away
+         [0.3, 0.0, 0.5]]  # alone
+    )  # fmt: skip
+    slices = np.array([0, 1, 2, 0, 1, 4])
+    labels, stalks = group_into_stalks(pts, slices, GraspParams(), up=up)
+    assert labels.tolist() == [0, 0, 0, 1, 1, 2]
+    assert len(stalks) == 3
+    np.testing.assert_allclose(stalks[0].base, [0.0, 0.0, 0.1], atol=1e-9)
+    np.testing.assert_allclose(stalks[0].top, [0.01, 0.0, 0.3], atol=1e-9)
+    assert stalks[2].top[2] - stalks[2].base[2] == pytest.approx(0.2)
+    # Same slice never links, however close.
+    labels, _ = group_into_stalks(pts[:2], np.array([0, 0]), GraspParams(), up=up)
+    assert labels.tolist() == [0, 1]
+
+
+def test_planner_order_reachable_first_then_nearest() -> None:
+    pos = np.array([[0.5, 0, 0], [0.1, 0, 0], [0.3, 0, 0], [0.2, 0, 0]])
+    reach = np.array([True, False, True, True])
+    assert order_for_planner(pos, reach, np.zeros(3)).tolist() == [3, 2, 0, 1]
+    assert order_for_planner(pos, None, np.zeros(3)).tolist() == [1, 3, 2, 0]
+    cloud, _, _ = scene()
+    # The reach volume prunes (here nothing); the callable flags each grasp point.
+    big = GraspParams(reach=ReachSphere(center_m=(0.0, 0.0, 0.35), radius_m=1.0))
+    res = detect_grasp_points(cloud, big, up=UP_CAM, reachable=lambda p: p[:, 0] > 0.05)
+    flags = [g.reachable for g in res.grasp_points]
+    assert flags == sorted(flags, reverse=True) and any(flags) and not all(flags)
+    assert all(g.reachable == (g.position[0] > 0.05) for g in res.grasp_points)
+
+
+def test_everything_pruned_gives_an_empty_result_with_a_reason() -> None:
+    cloud, labels, _ = scene()
+    dark = cloud.select(labels == 0)
+    res = detect_grasp_points(dark, GraspParams(), up=UP_CAM)
+    assert res.grasp_points == [] and res.stalks == []
+    assert "darker than RGB (70, 80, 40)" in (res.reason or "")
+    far = GraspParams(reach=ReachSphere(center_m=(5.0, 5.0, 5.0), radius_m=0.5))
+    res = detect_grasp_points(cloud, far, up=UP_CAM)
+    assert res.grasp_points == [] and "outside the arm's reach" in (res.reason or "")
+    # Only sloping bright leaves: the normal test removes them all.
+    leaves = cloud.select(labels == 2)
+    res = detect_grasp_points(leaves, GraspParams(max_normal_up=0.05), up=UP_CAM)
+    assert res.grasp_points == [] and res.reason is not None
+
+
+def test_bad_inputs_are_user_errors() -> None:
+    cloud, _, _ = scene()
+    with pytest.raises(StalkbotError, match="up vector"):
+        detect_grasp_points(cloud, up=(0, 0, 0))
+    with pytest.raises(StalkbotError, match="rgb"):
+        detect_grasp_points(PointCloud(cloud.xyz), up=UP_CAM)
