@@ -311,9 +311,15 @@ def _from_dict(data: Any, path: Path) -> StereoCalibration:
                 path, "a rectified-camera calibration needs K, baseline_m and image_size"
             )
         try:
-            return StereoCalibration.rectified(
+            calib = StereoCalibration.rectified(
                 np.asarray(data["K"], dtype=np.float64), float(baseline), tuple(size)
             )
+            if "Q" in data:  # the camera's own reprojection matrix wins over ours
+                q = np.asarray(data["Q"], dtype=np.float64)
+                if q.shape != (4, 4) or not np.isfinite(q).all():
+                    raise ValueError(f"Q must be a finite 4x4 matrix, got shape {q.shape}")
+                calib = calib.model_copy(update={"Q": q.tolist()})
+            return calib
         except (TypeError, ValueError) as exc:
             raise InputFileError(path, f"bad rectified-camera calibration ({exc})") from exc
         except StalkbotError as exc:

@@ -23,7 +23,7 @@ class LevelParams(BaseModel):
     """Ground plane RANSAC and the "brown" colour rule.
 
     The thesis gives neither a distance threshold nor a brown definition; ours: inliers within
-    2 cm, 500 hypotheses on a 20,000-point sample, then a least-squares refit on the inliers.
+    2 cm, 500 hypotheses scored on a 5,000-point sample, then a least-squares refit on the inliers.
     Brown = hue 10-50 degrees, saturation 0.15-0.85, value 0.08-0.85 (HSV). Refused unless at
     least ``min_inlier_fraction`` of the points used lie on the plane.
     """
@@ -32,7 +32,7 @@ class LevelParams(BaseModel):
 
     distance_threshold_m: float = Field(0.02, gt=0.0)
     iterations: int = Field(500, ge=1, le=100_000)
-    sample_points: int = Field(20_000, ge=100)
+    sample_points: int = Field(5_000, ge=100)
     hue_min_deg: float = Field(10.0, ge=0.0, le=360.0)
     hue_max_deg: float = Field(50.0, ge=0.0, le=360.0)
     sat_min: float = Field(0.15, ge=0.0, le=1.0)
