@@ -1,0 +1,64 @@
+"""Clocks for the control loop: simulated (faster than real time, for tests and batch runs)
+and real (wall-clock, for the console and real hardware).
+
+The control loop only calls ``now()`` and ``sleep_until(t)``; the simulation integrates its
+physics up to ``now()`` whenever it is read or commanded, so both clocks drive it alike.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    """Seconds since the clock started."""
+
+    realtime: bool
+
+    def now(self) -> float: ...
+
+    def sleep_until(self, t_s: float) -> None: ...
+
+
+class SimClock:
+    """A clock that jumps to the time it is asked to sleep until: no waiting."""
+
+    realtime = False
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._t = float(start_s)
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        with self._lock:
+            return self._t
+
+    def sleep_until(self, t_s: float) -> None:
+        with self._lock:
+            self._t = max(self._t, float(t_s))
+
+    def advance(self, dt_s: float) -> None:
+        self.sleep_until(self.now() + dt_s)
+
+
+class RealClock:
+    """Monotonic wall-clock time; sleeps coarsely, then spins the last ``spin_s`` for accuracy
+    (the OS sleep alone overshoots by up to a millisecond or more)."""
+
+    realtime = True
+
+    def __init__(self, spin_s: float = 0.0015) -> None:
+        self._t0 = time.perf_counter()
+        self._spin_s = spin_s
+
+    def now(self) -> float:
+        return time.perf_counter() - self._t0
+
+    def sleep_until(self, t_s: float) -> None:
+        remaining = t_s - self.now()
+        if remaining > self._spin_s:
+            time.sleep(remaining - self._spin_s)
+        while self.now() < t_s:
+            pass

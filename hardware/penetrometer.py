@@ -1,0 +1,282 @@
+"""The automated penetrometer routine (thesis sections 4.4-4.6, Figure 4.4).
+
+Approach (hold, stage, align, line in), close the fingers until the v-block circuit closes and
+read the stalk's diameter from the plunger encoder at that moment, drive the needle while the
+load cell is sampled (2 kHz in simulation), detect the puncture and the peak force, retract,
+open, line out, home. Returns a :class:`Reading`. A fault at any point stops the routine with
+zero velocity commanded and the supervisor in fault; the reading says so.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from hardware import kinematics as kin
+from hardware.robot import Phase, Robot
+from hardware.trajectory import Segment, plan_approach, plan_return
+from pipeline.errors import Cancelled
+from pipeline.progress import CancelToken, ProgressCallback, check, report
+
+Outcome = Literal["measured", "missed", "fault"]
+WIND_DOWN_S = 0.5
+
+
+class Reading(BaseModel):
+    """One automated penetrometer reading (forces in N, lengths in m, times in s)."""
+
+    outcome: Outcome
+    reason: str = ""
+    stalk: int | None = None
+    target_m: tuple[float, float, float]
+    diameter_m: float | None = None
+    peak_force_n: float | None = None
+    force_trace_n: list[float] = Field(default_factory=list)
+    trace_t_s: list[float] = Field(default_factory=list)
+    time_s: float = 0.0
+    time_to_target_s: float | None = None
+    arm_pose: list[float] = Field(default_factory=list, description="(z, theta1, theta2)")
+    phases: list[dict[str, object]] = Field(default_factory=list)
+    events: list[dict[str, object]] = Field(default_factory=list)
+    final_state: dict[str, list[float]] = Field(default_factory=dict)
+
+    def summary(self) -> dict[str, object]:
+        """The JSON of ``stalkbot arm simulate`` (issue 7)."""
+        return {
+            "outcome": self.outcome,
+            "time_s": self.time_s,
+            "diameter_m": self.diameter_m,
+            "peak_force_n": self.peak_force_n,
+            "phases": self.phases,
+            "events": self.events,
+            "final_state": self.final_state,
+        }
+
+
+class _Run:
+    """State of one routine run."""
+
+    def __init__(self, robot: Robot, target: np.ndarray) -> None:
+        self.robot = robot
+        self.target = target
+        self.t0 = robot.clock.now()
+        self.diameter: float | None = None
+        self.peak: float | None = None
+        self.trace_t: np.ndarray = np.zeros(0)
+        self.trace_f: np.ndarray = np.zeros(0)
+        self.reason = ""
+        self.contact_p = 0.0
+
+    def phase(self, name: str) -> int:
+        now = self.robot.clock.now()
+        self.robot.phases.append(Phase(name, now, now))
+        return len(self.robot.phases) - 1
+
+    def end(self, idx: int) -> None:
+        self.robot.phases[idx].t_end = self.robot.clock.now()
+
+    def timed_out(self, t_start: float) -> bool:
+        return self.robot.clock.now() - t_start > self.robot.config.penetrometer.phase_timeout_s
+
+
+def _plunger_to(
+    run: _Run, name: str, target_p: float, speed: float, cancel: CancelToken | None
+) -> bool:
+    """Move the plunger back to ``target_p`` (retract / open)."""
+    r, idx = run.robot, run.phase(name)
+    t_start = r.clock.now()
+    ok = True
+    while True:
+        check(cancel)
+        fb = r.backend.plunger.feedback(r.config.supervisor.feedback_timeout_s)
+        if fb is None or fb.position_m <= target_p + 1e-5 or run.timed_out(t_start):
+            break
+        r.plunger_velocity_m_s = -speed
+        if not r.tick():
+            ok = False
+            break
+    r.plunger_velocity_m_s = 0.0
+    run.end(idx)
+    return ok
+
+
+def _close(run: _Run, cancel: CancelToken | None) -> Outcome | None:
+    """Close until the v-block circuit closes; None on success (diameter set)."""
+    r, cfg = run.robot, run.robot.config
+    g, pp = cfg.gripper, cfg.penetrometer
+    idx = run.phase("close")
+    t_start, still_since = r.clock.now(), None
+    shut = g.open_gap_m / g.gap_per_travel
+    outcome: Outcome | None = None
+    while True:
+        check(cancel)
+        r.plunger_velocity_m_s = pp.close_speed_m_s
+        if not r.tick():
+            outcome = "fault"
+            break
+        fb = r.backend.plunger.feedback(cfg.supervisor.feedback_timeout_s)
+        if fb is None:
+            continue
+        if r.backend.vblock.closed():
+            # The switch closed somewhere in the last period: take the middle of it.
+            p = fb.position_m - 0.5 * max(fb.velocity_m_s, 0.0) * r.period_s - g.switch_travel_m
+            run.contact_p = p
+            run.diameter = g.open_gap_m - g.gap_per_travel * p
+            break
+        if fb.position_m >= shut - 2 * g.encoder_resolution_m:
+            outcome, run.reason = "missed", "the fingers closed on nothing"
+            break
+        moving = abs(fb.velocity_m_s) >= pp.plunger_stall_speed_m_s
+        now = r.clock.now()
+        still_since = (
+            None
+            if moving or now - t_start < pp.plunger_stall_time_s
+            else (still_since if still_since is not None else now)
+        )
+        if still_since is not None and now - still_since >= pp.plunger_stall_time_s:
+            r.supervisor.fault("vblock_stuck", "plunger blocked on a stalk, v-block circuit open")
+            outcome = "fault"
+            break
+        if run.timed_out(t_start):
+            r.supervisor.fault("vblock_stuck", "gripper did not close within the timeout")
+            outcome = "fault"
+            break
+    r.plunger_velocity_m_s = 0.0
+    run.end(idx)
+    return outcome
+
+
+def _needle(run: _Run, cancel: CancelToken | None) -> Outcome | None:
+    """Drive the needle, watching the force for the puncture; None on success."""
+    r, cfg = run.robot, run.robot.config
+    g, pp = cfg.gripper, cfg.penetrometer
+    idx = run.phase("needle")
+    first = len(r.force_n)
+    t_start = r.clock.now()
+    p_end = run.contact_p + g.switch_travel_m + g.needle_standoff_m + g.needle_length_m
+    punctured_at: float | None = None
+    outcome: Outcome | None = None
+    while True:
+        check(cancel)
+        r.plunger_velocity_m_s = pp.needle_speed_m_s
+        if not r.tick():
+            outcome = "fault"
+            break
+        f = np.concatenate(r.force_n[first:]) if len(r.force_n) > first else np.zeros(0)
+        fb = r.backend.plunger.feedback(cfg.supervisor.feedback_timeout_s)
+        pos = fb.position_m if fb is not None else np.nan
+        if punctured_at is None and f.size:
+            peak_i = int(np.argmax(f))
+            peak = float(f[peak_i])
+            if (
+                peak >= pp.min_peak_force_n
+                and f[peak_i:].min() < (1 - pp.puncture_drop_fraction) * peak
+            ):
+                punctured_at = pos
+                run.peak = peak
+        if punctured_at is not None and pos >= punctured_at + pp.after_puncture_m:
+            break
+        if pos >= p_end - 2 * g.encoder_resolution_m:
+            outcome, run.reason = "missed", "needle at full depth without a puncture"
+            break
+        if run.timed_out(t_start):
+            outcome, run.reason = "missed", "no puncture within the timeout"
+            break
+    r.plunger_velocity_m_s = 0.0
+    if len(r.force_t) > first:
+        run.trace_t = np.concatenate(r.force_t[first:])
+        run.trace_f = np.concatenate(r.force_n[first:])
+    run.end(idx)
+    return outcome
+
+
+def run_routine(
+    robot: Robot,
+    target: np.ndarray,
+    *,
+    stalk: int | None = None,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> Reading:
+    """Run the whole routine on ``target`` (robot frame, m). Raises
+    :class:`hardware.kinematics.Unreachable` before any motion for a bad target."""
+    cfg = robot.config
+    t = np.asarray(target, dtype=np.float64).reshape(3)
+    q_now = robot.read_state()
+    approach = plan_approach(cfg, q_now, t)  # refuses bad targets: nothing has moved
+    q_target = kin.solve(cfg.arm, cfg.stage, t)
+    back = plan_return(cfg, q_target, t)
+    run = _Run(robot, t)
+    robot.activate()
+    outcome: Outcome = "measured"
+    time_to_target = None
+    try:
+        outcome, time_to_target = _sequence(run, approach, back, progress, cancel)
+    except Cancelled:
+        robot.stop()
+        raise
+    if outcome == "fault":
+        run.reason = run.reason or (robot.supervisor.fault_name or "fault")
+        robot.wind_down(WIND_DOWN_S)
+    else:
+        robot.stop()
+    report(progress, 1.0, outcome)
+    sup = robot.supervisor
+    return Reading(
+        outcome=outcome,
+        reason=run.reason,
+        stalk=stalk,
+        target_m=(float(t[0]), float(t[1]), float(t[2])),
+        diameter_m=run.diameter,
+        peak_force_n=run.peak if outcome == "measured" else None,
+        force_trace_n=[float(v) for v in run.trace_f],
+        trace_t_s=[float(v) for v in run.trace_t],
+        time_s=robot.clock.now() - run.t0,
+        time_to_target_s=time_to_target,
+        arm_pose=[float(v) for v in q_target],
+        phases=[
+            {"name": p.name, "t_start": p.t_start - run.t0, "t_end": p.t_end - run.t0}
+            for p in robot.phases
+        ],
+        events=[{**e.to_dict(), "t_s": e.t_s - run.t0} for e in sup.events],
+        final_state=robot.final_state(),
+    )
+
+
+def _sequence(
+    run: _Run,
+    approach: list[Segment],
+    back: list[Segment],
+    progress: ProgressCallback | None,
+    cancel: CancelToken | None,
+) -> tuple[Outcome, float | None]:
+    r, g = run.robot, run.robot.config.gripper
+    steps = len(approach) + len(back) + 4
+    time_to_target = None
+    for i, seg in enumerate(approach):
+        report(progress, i / steps, seg.name)
+        if not r.follow(seg, cancel=cancel):
+            return "fault", None
+        if seg.name == "hold":
+            t_move = r.clock.now()
+    time_to_target = r.clock.now() - t_move
+    report(progress, len(approach) / steps, "close")
+    result = _close(run, cancel)
+    if result is None:
+        report(progress, (len(approach) + 1) / steps, "needle")
+        result = _needle(run, cancel)
+        if result == "fault":
+            return "fault", time_to_target
+        contact = run.contact_p
+        if not _plunger_to(run, "retract", contact, g.max_speed_m_s, cancel):
+            return "fault", time_to_target
+    elif result == "fault":
+        return "fault", time_to_target
+    if not _plunger_to(run, "open", 0.0, g.max_speed_m_s, cancel):
+        return "fault", time_to_target
+    for seg in back:
+        if not r.follow(seg, cancel=cancel):
+            return "fault", time_to_target
+    return (result or "measured"), time_to_target

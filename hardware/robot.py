@@ -1,0 +1,233 @@
+"""The robot: a backend driven through the supervisor and the axis controllers at 250 Hz.
+
+:class:`Robot` owns the control loop. Each period it reads joint and stage feedback and the
+load cell, lets the supervisor check them, runs the controllers on the current reference (or
+commands zero velocity when motion is not allowed) and sleeps until the next period on its
+clock. :meth:`Robot.estop` may be called from any thread and commands zero velocity at once.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from hardware.clock import Clock
+from hardware.config import RobotConfig
+from hardware.control import AxisController
+from hardware.interfaces import Backend
+from hardware.supervisor import State, Supervisor
+from hardware.trajectory import Segment
+from pipeline.errors import StalkbotError
+from pipeline.progress import CancelToken, ProgressCallback, check, report
+
+
+@dataclass
+class Phase:
+    name: str
+    t_start: float
+    t_end: float
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+@dataclass
+class TickLog:
+    """Per-period record (kept for benchmarks and tests)."""
+
+    t_s: list[float] = field(default_factory=list)
+    q: list[np.ndarray] = field(default_factory=list)
+    qd: list[np.ndarray] = field(default_factory=list)
+    v_cmd: list[np.ndarray] = field(default_factory=list)
+
+
+class Robot:
+    def __init__(
+        self,
+        backend: Backend,
+        config: RobotConfig,
+        clock: Clock,
+        *,
+        auto_heartbeat: bool = True,
+        log: bool = False,
+    ) -> None:
+        self.backend = backend
+        self.config = config
+        self.clock = clock
+        self.period_s = config.period_s
+        self.supervisor = Supervisor(clock)
+        self.supervisor.configure(config)
+        self.controller = AxisController(config.gains, np.asarray(config.velocity_limits()))
+        self.auto_heartbeat = auto_heartbeat
+        self.q = np.full(3, np.nan)
+        self.qd = np.zeros(3)
+        self.effort = np.zeros(3)
+        self.q_ref = np.full(3, np.nan)
+        self.qd_ref = np.zeros(3)
+        self.v_cmd = np.zeros(3)
+        self.plunger_velocity_m_s = 0.0
+        self.force_t: list[np.ndarray] = []
+        self.force_n: list[np.ndarray] = []
+        self.phases: list[Phase] = []
+        self.log = TickLog() if log else None
+        self._lock = threading.RLock()
+        self._next_t = clock.now()
+
+    # -- state ---------------------------------------------------------------------------
+    def _read(self) -> float:
+        """Read joint and stage feedback into ``q``/``qd``; return the oldest timestamp."""
+        b, timeout = self.backend, self.config.supervisor.feedback_timeout_s
+        jf, sf = b.joints.feedback(timeout), b.stage.feedback(timeout)
+        if jf is None or sf is None:
+            self.q = np.full(3, np.nan)
+            return -np.inf
+        self.q = np.array([sf.position_m, *jf.position_rad])
+        self.qd = np.array([sf.velocity_m_s, *jf.velocity_rad_s])
+        self.effort = np.array([sf.force_n, *jf.effort_nm])
+        return min(jf.t_s, sf.t_s)
+
+    def read_state(self) -> np.ndarray:
+        """Read feedback now (no command); the measured joint vector (3,)."""
+        with self._lock:
+            self._read()
+            return self.q.copy()
+
+    def activate(self) -> None:
+        """Bumpless activation: the reference starts at the measured position."""
+        with self._lock:
+            t_fb = self._read()
+            if not np.isfinite(self.q).all() or self.clock.now() - t_fb > 1.0:
+                raise StalkbotError("cannot activate: no valid feedback from the robot")
+            self.q_ref = self.controller.activate(self.q)
+            self.qd_ref = np.zeros(3)
+            self.supervisor.activate()
+            self._next_t = self.clock.now()
+
+    def heartbeat(self) -> None:
+        self.supervisor.heartbeat()
+
+    def estop(self, detail: str = "") -> None:
+        """Latch the e-stop and command zero velocity immediately (any thread)."""
+        with self._lock:
+            self.supervisor.estop(detail)
+            self._command_zero()
+
+    def _command_zero(self) -> None:
+        self.v_cmd = np.zeros(3)
+        self.plunger_velocity_m_s = 0.0
+        self.controller.reset()
+        self.backend.joints.stop()
+        self.backend.stage.command(0.0)
+        self.backend.plunger.command(0.0)
+
+    @property
+    def moving_allowed(self) -> bool:
+        return self.supervisor.state is State.ACTIVE
+
+    # -- the loop ------------------------------------------------------------------------
+    def tick(self) -> bool:
+        """One control period; returns whether motion is still allowed."""
+        with self._lock:
+            t_fb = self._read()
+            now = self.clock.now()
+            if self.auto_heartbeat:
+                self.supervisor.heartbeat()
+            self.supervisor.check(now, self.q, self.qd, self.effort, self.v_cmd, t_fb)
+            samples = self.backend.loadcell.read()
+            if samples.force_n.size:
+                self.force_t.append(samples.t_s)
+                self.force_n.append(samples.force_n)
+                self.supervisor.check_force(float(np.max(np.abs(samples.force_n))))
+            allowed = self.supervisor.motion_allowed
+            if allowed:
+                self.v_cmd = self.controller.update(
+                    self.q_ref, self.qd_ref, self.q, self.qd, self.period_s
+                )
+                b = self.backend
+                b.joints.command(self.v_cmd[1:], self.q_ref[1:])
+                b.stage.command(float(self.v_cmd[0]))
+                b.plunger.command(self.plunger_velocity_m_s)
+            else:
+                self._command_zero()
+            if self.log is not None:
+                self.log.t_s.append(now)
+                self.log.q.append(self.q.copy())
+                self.log.qd.append(self.qd.copy())
+                self.log.v_cmd.append(self.v_cmd.copy())
+        self._next_t += self.period_s
+        if self._next_t < self.clock.now() - self.period_s:
+            self._next_t = self.clock.now()  # overran: skip, do not burst to catch up
+        self.clock.sleep_until(self._next_t)
+        return allowed
+
+    def hold(self, duration_s: float, cancel: CancelToken | None = None) -> bool:
+        """Hold the current reference for ``duration_s``."""
+        t_end = self.clock.now() + duration_s
+        self.qd_ref = np.zeros(3)
+        while self.clock.now() < t_end:
+            check(cancel)
+            if not self.tick():
+                return False
+        return True
+
+    def follow(
+        self,
+        segment: Segment,
+        *,
+        progress: ProgressCallback | None = None,
+        cancel: CancelToken | None = None,
+    ) -> bool:
+        """Track ``segment``, then settle on its end; False if motion was stopped."""
+        t0 = self.clock.now()
+        start = len(self.phases)
+        self.phases.append(Phase(segment.name, t0, t0))
+        ok = True
+        while (t := self.clock.now() - t0) < segment.duration_s:
+            check(cancel)
+            self.q_ref, self.qd_ref = segment.sample(t)
+            report(progress, t / max(segment.duration_s, 1e-9), segment.name)
+            if not self.tick():
+                ok = False
+                break
+        if ok:
+            ok = self._settle(segment.q1, cancel)
+        self.phases[start].t_end = self.clock.now()
+        return ok
+
+    def _settle(self, q_goal: np.ndarray, cancel: CancelToken | None) -> bool:
+        tp = self.config.trajectory
+        self.q_ref, self.qd_ref = np.asarray(q_goal, dtype=np.float64), np.zeros(3)
+        tol = np.array([tp.settle_tolerance_m, tp.settle_tolerance_rad, tp.settle_tolerance_rad])
+        t_end = self.clock.now() + tp.settle_timeout_s
+        while self.clock.now() < t_end:
+            check(cancel)
+            if not self.tick():
+                return False
+            if (np.abs(self.q - q_goal) <= tol).all() and (
+                np.abs(self.qd) <= tp.settle_speed_rad_s
+            ).all():
+                return True
+        return True  # still within the PID's reach; the supervisor judges real trouble
+
+    def wind_down(self, duration_s: float) -> None:
+        """Keep commanding zero for ``duration_s`` after a stop, so the machine comes to rest
+        under the loop's watch."""
+        t_end = self.clock.now() + duration_s
+        while self.clock.now() < t_end:
+            self.tick()
+
+    def stop(self) -> None:
+        """Stop motion normally (not a fault): zero velocity and deactivate."""
+        with self._lock:
+            self.supervisor.deactivate()
+            self._command_zero()
+
+    def final_state(self) -> dict[str, list[float]]:
+        with self._lock:
+            self._read()
+            return {
+                "positions": [float(v) for v in self.q],
+                "velocities": [float(v) for v in self.qd],
+            }

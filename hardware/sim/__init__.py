@@ -1,0 +1,1 @@
+"""Physical simulation backend: the arm, stage, plunger, v-block and load cell of chapter 4."""
