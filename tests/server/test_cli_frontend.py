@@ -1,0 +1,154 @@
+"""The front-end commands end to end through the ``stalkbot`` executable: outputs, and one-line
+errors with exit code 1 for bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.cloud import PointCloud, read_cloud, write_cloud
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipeline"))
+from frontend_scenes import drifted, frames, scene
+
+STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
+
+
+def run(*args: object, ok: bool = True) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run([*STALKBOT, *map(str, args)], capture_output=True, text=True, timeout=300)
+    if ok:
+        assert proc.returncode == 0, proc.stderr
+    else:
+        assert proc.returncode == 1, proc.stdout + proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+        assert "Traceback" not in proc.stderr
+    return proc
+
+
+@pytest.fixture(scope="module")
+def aloe_crop(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A 480x360 crop of the real Aloe pair (same rows and columns in both views)."""
+    out = tmp_path_factory.mktemp("aloe")
+    paths = []
+    for side in ("L", "R"):
+        img = cv2.imread(str(shared_data / "stereo_aloe" / f"aloe{side}.jpg"))
+        path = out / f"aloe{side}.png"
+        cv2.imwrite(str(path), img[400:760, 400:880])
+        paths.append(path)
+    return paths[0], paths[1]
+
+
+def test_calibrate_real_pairs(shared_data: Path, tmp_path: Path) -> None:
+    folder = shared_data / "stereo_aloe" / "calib_pairs"
+    out = tmp_path / "calib.json"
+    proc = run("calibrate", "--left", folder / "left*.jpg", "--right", folder / "right*.jpg",
+               "--board", "9x6", "--square", "1.0", "--out", out)  # fmt: skip
+    rms = float(proc.stdout.split("RMS reprojection error: ")[1].split()[0])
+    assert rms < 1.0
+    assert json.loads(out.read_text())["image_size"] == [640, 480]
+    err = run("calibrate", "--left", folder / "nothing*.jpg", "--right", folder / "right*.jpg",
+              "--out", out, ok=False)  # fmt: skip
+    assert "matches no files" in err.stderr
+    assert "must be COLSxROWS" in run("calibrate", "--left", folder / "left*.jpg", "--right",
+                                      folder / "right*.jpg", "--board", "nine", "--out", out,
+                                      ok=False).stderr  # fmt: skip
+
+
+def test_stereo_disparity_and_cloud(aloe_crop: tuple[Path, Path], tmp_path: Path) -> None:
+    left, right = aloe_crop
+    disp_path = tmp_path / "disp.npy"
+    run("stereo", "disparity", left, right, "--out", disp_path, "--num-disparities", "256",
+        "--block-size", "5")  # fmt: skip
+    disp = np.load(disp_path)
+    assert disp.dtype == np.float32 and disp.shape == (360, 480)
+    assert 0.5 < np.isfinite(disp).mean() <= 1.0
+    assert 40 < np.nanmedian(disp) < 215  # the aloe's disparities are 43-211 px
+    calib = tmp_path / "manifest.json"
+    k = [[800.0, 0, 240], [0, 800.0, 180], [0, 0, 1]]
+    calib.write_text(json.dumps({"calibration": {"K": k, "baseline_m": 0.1, "width": 480,
+                                                 "height": 360}}))  # fmt: skip
+    cloud_path = tmp_path / "cloud.ply"
+    run("stereo", "cloud", left, right, "--calib", calib, "--out", cloud_path)
+    cloud = read_cloud(cloud_path)
+    assert cloud.rgb is not None and len(cloud) > 50_000
+    z = np.median(cloud.xyz[:, 2])
+    assert z == pytest.approx(800 * 0.1 / np.nanmedian(disp), rel=0.05)
+
+
+def test_stereo_bad_input(aloe_crop: tuple[Path, Path], tmp_path: Path, shared_data: Path) -> None:
+    left, right = aloe_crop
+    small = shared_data / "stereo_aloe" / "calib_pairs" / "left01.jpg"
+    out = tmp_path / "d.npy"
+    assert "differ in size" in run("stereo", "disparity", left, small, "--out", out,
+                                   ok=False).stderr  # fmt: skip
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"\x89PNG broken")
+    assert "not a readable image" in run("stereo", "disparity", junk, right, "--out", out,
+                                         ok=False).stderr  # fmt: skip
+    calib = tmp_path / "cam.json"
+    calib.write_text(json.dumps({"K": [[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]],
+                                 "baseline_m": 0.1, "image_size": [640, 480]}))  # fmt: skip
+    err = run("stereo", "cloud", left, right, "--calib", calib, "--out", tmp_path / "c.ply",
+              ok=False).stderr  # fmt: skip
+    assert "480x360" in err and "640x480" in err
+    assert not out.exists() and not (tmp_path / "c.ply").exists()
+
+
+@pytest.fixture(scope="module")
+def frame_files(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[Path], np.ndarray, Path]:
+    rng = np.random.default_rng(11)
+    clouds, poses = frames(rng, scene(rng, n_ground=30_000, n_stalks=12), n=3)
+    out = tmp_path_factory.mktemp("frames")
+    paths = [write_cloud(c, out / f"f{i}.ply") for i, c in enumerate(clouds)]
+    odo = out / "odometry.json"
+    odo.write_text(json.dumps(drifted(rng, poses, 0.02, 1.0).tolist()))
+    return paths, poses, odo
+
+
+def test_stitch_with_odometry(frame_files, tmp_path: Path) -> None:
+    paths, poses, odo = frame_files
+    out, poses_out = tmp_path / "stitched.ply", tmp_path / "poses.json"
+    proc = run("stitch", *paths, "--odometry", odo, "--out", out, "--poses-out", poses_out)
+    assert proc.stdout.count("fitness") == 2
+    est = np.asarray(json.loads(poses_out.read_text()))
+    assert est.shape == (3, 4, 4)
+    truth_rel = np.linalg.inv(poses[0]) @ poses[2]
+    est_rel = np.linalg.inv(est[0]) @ est[2]
+    assert np.linalg.norm(truth_rel[:3, 3] - est_rel[:3, 3]) < 0.005
+    assert len(read_cloud(out)) == sum(len(read_cloud(p)) for p in paths)
+
+
+def test_stitch_bad_odometry(frame_files, tmp_path: Path) -> None:
+    paths, poses, _ = frame_files
+    bad = tmp_path / "odo.json"
+    bad.write_text(json.dumps(poses[:2].tolist()))
+    out = tmp_path / "s.ply"
+    err = run("stitch", *paths, "--odometry", bad, "--out", out, ok=False).stderr
+    assert "2 poses but 3 frames" in err
+    skew = poses.copy()
+    skew[1, 0, 0] = 2.0
+    bad.write_text(json.dumps(skew.tolist()))
+    assert "not a rigid" in run("stitch", *paths, "--odometry", bad, "--out", out, ok=False).stderr
+    assert not out.exists()
+
+
+def test_level(tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    world = scene(rng, n_ground=20_000, n_stalks=5)
+    tilt = np.eye(4)
+    tilt[:3, :3] = cv2.Rodrigues(np.array([0.2, -0.1, 0.3]))[0]
+    src = write_cloud(world.transformed(tilt), tmp_path / "in.ply")
+    out, t_out = tmp_path / "out.ply", tmp_path / "t.json"
+    run("level", src, "--out", out, "--transform-out", t_out)
+    levelled = read_cloud(out)
+    ground = levelled.xyz[(levelled.rgb == world.rgb[0]).all(axis=1)]
+    assert abs(np.median(ground[:, 2])) < 0.01
+    t = np.asarray(json.loads(t_out.read_text()))
+    assert t.shape == (4, 4)
+    flat = write_cloud(PointCloud(rng.normal(size=(500, 3))), tmp_path / "blob.ply")
+    assert "no ground plane" in run("level", flat, "--out", out, ok=False).stderr
