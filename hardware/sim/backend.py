@@ -86,6 +86,7 @@ class SimRobot:
         self.p_cmd_t = self.t
         self.needle_force = 0.0
         self.stalk: int | None = None  # the stalk between the fingers
+        self.last_gripped: int | None = None
         self.contact_p = math.nan
         self.strength = math.nan
         self.broken = False
@@ -173,6 +174,7 @@ class SimRobot:
         if self.stalk is None and v_goal > 0.0 and self.p < 1e-3:
             self.stalk = self._captured_stalk()
             if self.stalk is not None:
+                self.last_gripped = self.stalk
                 s = self.stalks[self.stalk]
                 d = 2.0 * s.radius_m + p.diameter_noise_sd_m * self.rng.standard_normal()
                 self.contact_p = (g.open_gap_m - d) / g.gap_per_travel

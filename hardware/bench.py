@@ -1,0 +1,103 @@
+"""Measurements behind ``stalkbot bench arm``: batched IK rate, real-time loop period error,
+time to target and e-stop stopping time. Each returns plain numbers; the CLI prints them."""
+
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+
+import numpy as np
+
+from hardware import kinematics as kin
+from hardware.config import RobotConfig
+from hardware.penetrometer import run_routine
+from hardware.sim.run import make_sim_robot
+from hardware.sim.stalks import upright_stalk
+from hardware.trajectory import plan_approach
+
+TARGETS_M = np.array([[0.10, 0.38, 0.60], [-0.15, 0.40, 1.10], [0.20, -0.38, 0.35]])
+"""Stalks in the next row on either side (rows 0.76 m apart, robot centred)."""
+
+
+def ik_rate(config: RobotConfig, n: int = 1_000_000, runs: int = 5, seed: int = 0) -> float:
+    """Median batched IK solves per second over ``runs`` batches of ``n`` random targets."""
+    rng = np.random.default_rng(seed)
+    targets = rng.uniform([-0.7, -0.7, 0.0], [0.7, 0.7, 1.6], (n, 3))
+    rates = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        kin.inverse(config.arm, config.stage, targets)
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def loop_periods(config: RobotConfig, duration_s: float = 3.0) -> dict[str, float]:
+    """Run the routine's approach in real time on the simulation; period error stats (s)."""
+    robot, _ = make_sim_robot(config, [upright_stalk(TARGETS_M[0])], realtime=True, log=True)
+    segs = plan_approach(config, robot.read_state(), TARGETS_M[0])
+    robot.activate()
+    t_end = robot.clock.now() + duration_s
+    for seg in segs:
+        if robot.clock.now() >= t_end:
+            break
+        robot.follow(seg)
+    robot.hold(max(0.0, t_end - robot.clock.now()))
+    robot.stop()
+    periods = np.diff(np.asarray(robot.log.t_s))
+    err = np.abs(periods - robot.period_s)
+    return {
+        "ticks": float(periods.size + 1),
+        "period_mean_s": float(periods.mean()),
+        "error_p50_s": float(np.percentile(err, 50)),
+        "error_p99_s": float(np.percentile(err, 99)),
+        "error_max_s": float(err.max()),
+    }
+
+
+def time_to_target(config: RobotConfig) -> list[float]:
+    """Simulated time from the end of the imaging hold to arrival at each of TARGETS_M."""
+    out = []
+    for target in TARGETS_M:
+        robot, _ = make_sim_robot(config, [upright_stalk(target)])
+        reading = run_routine(robot, target)
+        out.append(float(reading.time_to_target_s or np.nan))
+    return out
+
+
+def estop_stop(config: RobotConfig, at_s: float = 0.9) -> dict[str, float]:
+    """E-stop during the align move (fast joints), real time: the control loop runs in a
+    thread, the e-stop comes from this one. Returns the zero-command latency and the time
+    until every joint is below 1 % of its velocity limit (both s), and the speed at e-stop."""
+    robot, sim = make_sim_robot(config, [upright_stalk(TARGETS_M[0])], realtime=True)
+    segs = plan_approach(config, robot.read_state(), TARGETS_M[0])
+    robot.activate()
+
+    def loop() -> None:
+        for seg in segs:
+            if not robot.follow(seg):
+                return
+
+    worker = threading.Thread(target=loop, daemon=True)
+    worker.start()
+    robot.clock.sleep_until(at_s)
+    speed0 = np.abs(sim.qd[1:]).copy()
+    t_call = robot.clock.now()
+    robot.estop("benchmark")
+    zero = [t for t, v in sim.commands if t >= t_call and not np.any(v)]
+    latency = zero[0] - t_call if zero else np.inf
+    limit = 0.01 * np.asarray(config.arm.velocity_limit_rad_s)
+    t_slow = np.inf
+    while robot.clock.now() - t_call < 1.0:
+        fb = sim.joints.feedback(0.01)
+        if fb is not None and (np.abs(fb.velocity_rad_s) < limit).all():
+            t_slow = fb.t_s - t_call
+            break
+        time.sleep(0.0005)
+    worker.join(timeout=2.0)
+    return {
+        "zero_command_latency_s": float(latency),
+        "time_to_1pct_s": float(t_slow),
+        "joint_speed_at_estop_rad_s": float(speed0.max()),
+        "period_s": robot.period_s,
+    }
