@@ -1,0 +1,472 @@
+"""The twin's sorghum field: plants, stalks, leaves, vines and ground, and their meshes.
+
+World frame (SPEC 2): x along the rows (the direction the robot drives), y across them (the
+cameras look towards +y), z up; metres. Row 0, the row the cameras image, runs along
+``y = row_y_m``; row 1, the far row, 0.76 m behind it (thesis 3.1: rows 30 inches apart) is
+background clutter, dimmer because the flash falls off with distance.
+
+A plant is a root base with one stalk, or with 2-3 tillers. A stalk is a straight, slightly
+tapered tube (its truth is a segment from ``base`` at the ground to ``top``) with nodes every
+10-20 cm; each node may carry a leaf blade: an arched, drooping, twisted strip leaving at a
+random azimuth. Low nodes carry brown necrotic leaves; some plants have a near-vertical leaf
+near the ground (the false positive of thesis Figure 6.7). Vines optionally spiral up stalks.
+The ground is an uneven, slightly tilted heightfield with low ridges along the rows.
+
+:func:`generate_field` draws all of that from a seed; :func:`mesh_field` turns it into one
+:class:`pipeline.twin.mesh.FieldMesh`, only over the x span and up to the height the cameras
+can see.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline.twin import labels
+from pipeline.twin.mesh import FieldMesh, Material, MeshBuilder, heightfield, strip, tube
+
+F64 = NDArray[np.float64]
+Stage = Literal["young", "mature"]
+
+# Stalk diameters (m) by growth stage, from issue 2: young 10-25 mm, mature energy sorghum 20-35 mm.
+STAGE_DIAMETER_M: dict[str, tuple[float, float]] = {
+    "young": (0.010, 0.025),
+    "mature": (0.020, 0.035),
+}
+STAGE_HEIGHT_M: dict[str, tuple[float, float]] = {"young": (0.8, 1.6), "mature": (2.5, 4.0)}
+
+
+class FieldParams(BaseModel):
+    """Everything that shapes the field. Defaults: issue 2 and thesis 3.1 / 5.3 / 6.1.
+
+    Rows 0.76 m apart, a plant every 5-12 cm, stalk lean up to 0.17 rad (the cylinder
+    pipeline's vertical limit, Table 5.1), nodes every 10-20 cm.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    stage: Stage = "mature"
+    row_spacing_m: float = Field(0.76, gt=0.2, le=2.0)
+    far_row: bool = True
+    plant_spacing_min_m: float = Field(0.05, gt=0.0)
+    plant_spacing_max_m: float = Field(0.12, gt=0.0)
+    lateral_scatter_m: float = Field(0.02, ge=0.0, le=0.2, description="sd across the row")
+    diameter_min_m: float | None = Field(None, gt=0.0, description="None: by stage")
+    diameter_max_m: float | None = Field(None, gt=0.0, description="None: by stage")
+    taper: float = Field(0.75, gt=0.1, le=1.0, description="top radius / base radius")
+    lean_max_rad: float = Field(0.17, ge=0.0, le=0.6)
+    tiller_probability: float = Field(0.25, ge=0.0, le=1.0)
+    tiller_spread_m: float = Field(0.015, ge=0.0, le=0.1)
+    node_spacing_min_m: float = Field(0.10, gt=0.0)
+    node_spacing_max_m: float = Field(0.20, gt=0.0)
+    first_node_m: float = Field(0.06, ge=0.0)
+    node_bulge: float = Field(0.06, ge=0.0, le=0.5, description="radius swelling at a node")
+    leaf_probability: float = Field(0.55, ge=0.0, le=1.0, description="per node")
+    leaf_length_min_m: float = Field(0.35, gt=0.0)
+    leaf_length_max_m: float = Field(0.80, gt=0.0)
+    leaf_width_min_m: float = Field(0.04, gt=0.0)
+    leaf_width_max_m: float = Field(0.08, gt=0.0)
+    leaf_droop_min_rad_per_m: float = Field(1.5, ge=0.0)
+    leaf_droop_max_rad_per_m: float = Field(4.5, ge=0.0)
+    leaf_twist_max_rad: float = Field(1.5, ge=0.0)
+    vertical_leaf_probability: float = Field(0.12, ge=0.0, le=1.0, description="per plant")
+    dead_leaf_max_height_m: float = Field(0.35, ge=0.0)
+    dead_leaf_probability: float = Field(0.6, ge=0.0, le=1.0, description="per low node")
+    vine_probability: float = Field(0.05, ge=0.0, le=1.0, description="per stalk")
+    ground_roughness_m: float = Field(0.015, ge=0.0, le=0.2)
+    ground_tilt_max_rad: float = Field(0.04, ge=0.0, le=0.3)
+    ridge_height_m: float = Field(0.02, ge=0.0, le=0.2)
+    rind_strength_mean_n: float = Field(76.0, gt=0.0)
+    rind_strength_sd_n: float = Field(10.0, ge=0.0)
+    stalk_sides: int = Field(24, ge=6, le=256, description="tessellation around a stalk")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> FieldParams:
+        for lo, hi in (
+            ("plant_spacing_min_m", "plant_spacing_max_m"),
+            ("diameter_min_m", "diameter_max_m"),
+            ("node_spacing_min_m", "node_spacing_max_m"),
+            ("leaf_length_min_m", "leaf_length_max_m"),
+            ("leaf_width_min_m", "leaf_width_max_m"),
+            ("leaf_droop_min_rad_per_m", "leaf_droop_max_rad_per_m"),
+        ):
+            a, b = getattr(self, lo), getattr(self, hi)
+            if a is not None and b is not None and a > b:
+                raise ValueError(f"{lo} ({a}) must not exceed {hi} ({b})")
+        return self
+
+    def diameter_range_m(self) -> tuple[float, float]:
+        lo, hi = STAGE_DIAMETER_M[self.stage]
+        return (self.diameter_min_m or lo, self.diameter_max_m or hi)
+
+
+@dataclass(frozen=True)
+class StalkSpec:
+    """One stalk: a straight axis from ``base`` along unit ``axis`` for ``height_m``."""
+
+    id: int
+    plant: int
+    row: int
+    base: F64
+    axis: F64
+    height_m: float
+    radius_base_m: float
+    taper: float
+    nodes_m: F64  # distances of the nodes along the axis from the base
+    rind_strength_n: float
+    tint: F64
+
+    def radius_at(self, s_m: float | F64) -> F64:
+        """Radius (m) at distance ``s_m`` along the axis, nodes excluded."""
+        s = np.clip(np.asarray(s_m, dtype=np.float64), 0.0, self.height_m)
+        return self.radius_base_m * (1.0 - (1.0 - self.taper) * s / self.height_m)
+
+    @property
+    def top(self) -> F64:
+        return self.base + self.height_m * self.axis
+
+
+@dataclass(frozen=True)
+class LeafSpec:
+    """A blade as a centre line with across-vectors, widths and the V-fold of the midrib."""
+
+    label: int
+    centers: F64
+    sides: F64
+    widths: F64
+    fold_m: F64
+    tint: F64
+
+
+@dataclass(frozen=True)
+class VineSpec:
+    centers: F64
+    radius_m: float
+    tint: F64
+
+
+@dataclass(frozen=True)
+class Ground:
+    """z(x, y) = tilt + ridges along the rows + a sum of smooth bumps."""
+
+    tilt_x: float = 0.0
+    tilt_y: float = 0.0
+    origin: tuple[float, float] = (0.0, 0.0)
+    rows_y: tuple[float, ...] = ()
+    ridge_height_m: float = 0.0
+    ridge_width_m: float = 0.15
+    bumps: F64 = field(default_factory=lambda: np.zeros((0, 4)))  # (amp, kx, ky, phase)
+
+    def height(self, x: F64 | float, y: F64 | float) -> F64:
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        z = self.tilt_x * (x - self.origin[0]) + self.tilt_y * (y - self.origin[1])
+        for ry in self.rows_y:
+            z = z + self.ridge_height_m * np.exp(-0.5 * ((y - ry) / self.ridge_width_m) ** 2)
+        for amp, kx, ky, ph in self.bumps:
+            z = z + amp * np.sin(kx * x + ky * y + ph)
+        return z
+
+
+@dataclass(frozen=True)
+class Field:
+    """All objects of a field; the truth is ``stalks``."""
+
+    stalks: list[StalkSpec]
+    leaves: list[LeafSpec]
+    vines: list[VineSpec]
+    ground: Ground
+    x_range_m: tuple[float, float]
+    y_range_m: tuple[float, float]
+
+
+STALK_RGB = np.array([0.60, 0.70, 0.40])
+LEAF_RGB = np.array([0.20, 0.36, 0.13])
+DEAD_RGB = np.array([0.50, 0.37, 0.22])
+VINE_RGB = np.array([0.26, 0.42, 0.16])
+SOIL_RGB = np.array([0.42, 0.30, 0.20])
+
+
+def _jitter(rng: np.random.Generator, rgb: F64, amount: float) -> F64:
+    return np.clip(
+        rgb * (1.0 + amount * rng.uniform(-1.0, 1.0, 3)) * rng.uniform(0.9, 1.1), 0.0, 1.0
+    )
+
+
+def make_ground(
+    params: FieldParams,
+    rows_y: tuple[float, ...],
+    origin: tuple[float, float],
+    rng: np.random.Generator,
+) -> Ground:
+    tilt = params.ground_tilt_max_rad
+    n = 6
+    wavelength = rng.uniform(0.3, 2.0, n)
+    theta = rng.uniform(0.0, np.pi, n)
+    k = 2.0 * np.pi / wavelength
+    amp = rng.normal(0.0, params.ground_roughness_m / np.sqrt(n / 2.0), n)
+    bumps = np.stack([amp, k * np.cos(theta), k * np.sin(theta), rng.uniform(0, 2 * np.pi, n)], 1)
+    return Ground(
+        # Mostly across the row (the robot rolls on it); along it only gently, so long rows
+        # stay near z = 0.
+        tilt_x=float(np.tan(rng.uniform(-tilt, tilt) / 4.0)),
+        tilt_y=float(np.tan(rng.uniform(-tilt, tilt))),
+        origin=origin,
+        rows_y=rows_y,
+        ridge_height_m=params.ridge_height_m,
+        bumps=bumps,
+    )
+
+
+def _leaf(
+    rng: np.random.Generator,
+    ground: Ground,
+    attach: F64,
+    azimuth: float,
+    length: float,
+    width: float,
+    elevation: float,
+    droop: float,
+    twist: float,
+    label: int,
+    tint: F64,
+) -> LeafSpec:
+    n = 14
+    s = np.linspace(0.0, length, n)
+    ds = length / (n - 1)
+    theta = elevation - droop * s
+    phi = azimuth + rng.normal(0.0, 0.4) * s
+    d = np.stack([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), np.sin(theta)], 1)
+    centers = attach + np.vstack([np.zeros(3), np.cumsum(d[:-1] * ds, axis=0)])
+    floor = ground.height(centers[:, 0], centers[:, 1]) + 0.004
+    centers[:, 2] = np.maximum(centers[:, 2], floor)
+    horiz = np.stack([-np.sin(phi), np.cos(phi), np.zeros(n)], 1)
+    # Twist the across-vector about the blade direction (Rodrigues, axis d perpendicular to it).
+    tau = twist * s / length
+    sides = horiz * np.cos(tau)[:, None] + np.cross(d, horiz) * np.sin(tau)[:, None]
+    u = s / length
+    widths = width * np.sin(np.pi * np.clip(0.08 + 0.92 * u, 0.0, 1.0)) ** 0.6
+    fold = 0.12 * widths
+    return LeafSpec(label, centers, sides, widths, fold, tint)
+
+
+def generate_field(
+    params: FieldParams,
+    rng: np.random.Generator,
+    x_range_m: tuple[float, float],
+    row_y_m: float,
+    max_height_m: float,
+) -> Field:
+    """Draw a field over ``x_range_m`` with row 0 at ``row_y_m``.
+
+    Leaves are only grown on nodes up to ``max_height_m`` above the ground plus a margin
+    (higher ones cannot droop into any view), so tall mature stalks stay cheap.
+    """
+    rows_y = (row_y_m, row_y_m + params.row_spacing_m) if params.far_row else (row_y_m,)
+    y_range = (-0.3, rows_y[-1] + 0.8)
+    ground = make_ground(params, rows_y, (x_range_m[0], row_y_m), rng)
+    dmin, dmax = params.diameter_range_m()
+    hmin, hmax = STAGE_HEIGHT_M[params.stage]
+    leaf_scale = 1.0 if params.stage == "mature" else 0.7
+    stalks: list[StalkSpec] = []
+    leaves: list[LeafSpec] = []
+    vines: list[VineSpec] = []
+    plant = 0
+    for row, ry in enumerate(rows_y):
+        x = x_range_m[0] + rng.uniform(0.0, params.plant_spacing_max_m)
+        while x < x_range_m[1]:
+            py = ry + rng.normal(0.0, params.lateral_scatter_m)
+            n_stalks = 1
+            if rng.random() < params.tiller_probability:
+                n_stalks = int(rng.integers(2, 4))
+            out_az = rng.uniform(0.0, 2.0 * np.pi)
+            for k in range(n_stalks):
+                az = out_az + 2.0 * np.pi * k / n_stalks
+                off = params.tiller_spread_m * (k > 0 or n_stalks > 1)
+                bx, by = x + off * np.cos(az), py + off * np.sin(az)
+                lean = min(abs(rng.normal(0.0, params.lean_max_rad / 2.0)), params.lean_max_rad)
+                lean_az = az if n_stalks > 1 else rng.uniform(0.0, 2.0 * np.pi)
+                axis = np.array(
+                    [np.sin(lean) * np.cos(lean_az), np.sin(lean) * np.sin(lean_az), np.cos(lean)]
+                )
+                base = np.array([bx, by, float(ground.height(bx, by))])
+                height = rng.uniform(hmin, hmax) * (0.85 if k else 1.0)
+                gaps = rng.uniform(params.node_spacing_min_m, params.node_spacing_max_m, 64)
+                nodes = params.first_node_m + np.concatenate([[0.0], np.cumsum(gaps)])
+                nodes = nodes[nodes < height]
+                sid = len(stalks)
+                spec = StalkSpec(
+                    id=sid,
+                    plant=plant,
+                    row=row,
+                    base=base,
+                    axis=axis,
+                    height_m=float(height),
+                    radius_base_m=0.5 * rng.uniform(dmin, dmax),
+                    taper=params.taper,
+                    nodes_m=nodes,
+                    rind_strength_n=float(
+                        max(
+                            10.0, rng.normal(params.rind_strength_mean_n, params.rind_strength_sd_n)
+                        )
+                    ),
+                    tint=_jitter(rng, STALK_RGB, 0.06),
+                )
+                stalks.append(spec)
+                leaves += _stalk_leaves(params, rng, ground, spec, max_height_m, leaf_scale)
+                if rng.random() < params.vine_probability:
+                    vines.append(_vine(rng, spec, params.node_bulge))
+            if rng.random() < params.vertical_leaf_probability:
+                s0 = stalks[-1]
+                h = rng.uniform(0.02, 0.12)
+                attach = s0.base + h * s0.axis
+                leaves.append(
+                    _leaf(
+                        rng,
+                        ground,
+                        attach,
+                        rng.uniform(0, 2 * np.pi),
+                        rng.uniform(0.3, 0.6),
+                        rng.uniform(0.03, 0.06),
+                        rng.uniform(1.35, 1.52),
+                        rng.uniform(0.2, 0.8),
+                        rng.uniform(0.0, 0.4),
+                        labels.LEAF,
+                        _jitter(rng, LEAF_RGB, 0.08),
+                    )
+                )
+            plant += 1
+            x += rng.uniform(params.plant_spacing_min_m, params.plant_spacing_max_m)
+    return Field(stalks, leaves, vines, ground, x_range_m, y_range)
+
+
+def _stalk_leaves(
+    params: FieldParams,
+    rng: np.random.Generator,
+    ground: Ground,
+    s: StalkSpec,
+    max_height_m: float,
+    scale: float,
+) -> list[LeafSpec]:
+    out = []
+    az = rng.uniform(0.0, 2.0 * np.pi)
+    for node in s.nodes_m:
+        if node * s.axis[2] > max_height_m + 0.6:
+            break
+        az += np.pi + rng.normal(0.0, 0.8)  # roughly alternating, scattered azimuths
+        dead = node < params.dead_leaf_max_height_m and rng.random() < params.dead_leaf_probability
+        if not dead and rng.random() >= params.leaf_probability:
+            continue
+        r = float(s.radius_at(node))
+        dir_h = np.array([np.cos(az), np.sin(az), 0.0])
+        attach = s.base + node * s.axis + r * dir_h
+        length = scale * rng.uniform(params.leaf_length_min_m, params.leaf_length_max_m)
+        width = scale * rng.uniform(params.leaf_width_min_m, params.leaf_width_max_m)
+        droop = rng.uniform(params.leaf_droop_min_rad_per_m, params.leaf_droop_max_rad_per_m)
+        twist = rng.uniform(-params.leaf_twist_max_rad, params.leaf_twist_max_rad)
+        if dead:
+            out.append(
+                _leaf(
+                    rng,
+                    ground,
+                    attach,
+                    az,
+                    length * 0.8,
+                    width * 0.7,
+                    rng.uniform(-0.2, 0.5),
+                    droop * 1.8,
+                    twist * 1.5,
+                    labels.DEAD_LEAF,
+                    _jitter(rng, DEAD_RGB, 0.1),
+                )
+            )
+        else:
+            out.append(
+                _leaf(
+                    rng,
+                    ground,
+                    attach,
+                    az,
+                    length,
+                    width,
+                    rng.uniform(0.5, 1.15),
+                    droop,
+                    twist,
+                    labels.LEAF,
+                    _jitter(rng, LEAF_RGB, 0.1),
+                )
+            )
+    return out
+
+
+def _vine(rng: np.random.Generator, s: StalkSpec, bulge: float) -> VineSpec:
+    top = rng.uniform(0.4, 1.0)
+    pitch = rng.uniform(0.1, 0.2)
+    radius = rng.uniform(0.0015, 0.0025)
+    h = np.arange(-0.02, top, 0.01)
+    ang = rng.uniform(0, 2 * np.pi) + 2.0 * np.pi * h / pitch
+    ref = np.array([1.0, 0.0, 0.0])
+    u = np.cross(s.axis, ref)
+    u /= np.linalg.norm(u)
+    v = np.cross(s.axis, u)
+    # Clear the node swellings so the vine never sinks into the stalk.
+    r = s.radius_at(h) * (1.0 + bulge) + radius
+    centers = (
+        s.base
+        + h[:, None] * s.axis
+        + r[:, None] * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v)
+    )
+    return VineSpec(centers, radius, _jitter(rng, VINE_RGB, 0.1))
+
+
+def _stalk_stations(s: StalkSpec, bulge: float, top_s: float) -> tuple[F64, F64]:
+    """Distances along the axis and radii of the rings of a stalk mesh, up to ``top_s``."""
+    sv = np.arange(-0.03, top_s + 0.05, 0.05)
+    nodes = s.nodes_m[s.nodes_m < top_s + 0.05]
+    if bulge > 0.0 and len(nodes):
+        sv = np.concatenate([sv, nodes - 0.008, nodes, nodes + 0.008])
+    sv = np.unique(np.round(sv, 6))
+    r = s.radius_at(sv)
+    if bulge > 0.0 and len(nodes):
+        near = np.min(np.abs(sv[:, None] - nodes[None, :]), axis=1)
+        r = r * (1.0 + bulge * np.clip(1.0 - near / 0.008, 0.0, 1.0))
+    return sv, r
+
+
+def mesh_field(
+    f: Field,
+    params: FieldParams,
+    max_height_m: float,
+    ground_step_m: float = 0.03,
+) -> FieldMesh:
+    """One mesh of ``f``: stalks cut ``max_height_m`` above the ground (above every view),
+    leaves, vines, ground."""
+    mb = MeshBuilder()
+    for s in f.stalks:
+        top_s = min(s.height_m, max_height_m / max(s.axis[2], 0.1))
+        sv, r = _stalk_stations(s, params.node_bulge, top_s)
+        centers = s.base + sv[:, None] * s.axis
+        v, n, st, t = tube(centers, r, params.stalk_sides)
+        mb.add(v, n, st, t, labels.stalk_label(s.id), Material.STALK, s.tint)
+    for leaf in f.leaves:
+        above = leaf.centers[:, 2] - f.ground.height(leaf.centers[:, 0], leaf.centers[:, 1])
+        if above.min() > max_height_m:
+            continue
+        v, n, st, t = strip(leaf.centers, leaf.sides, leaf.widths, leaf.fold_m)
+        mat = Material.DEAD_LEAF if leaf.label == labels.DEAD_LEAF else Material.LEAF
+        mb.add(v, n, st, t, leaf.label, mat, leaf.tint)
+    for vine in f.vines:
+        v, n, st, t = tube(vine.centers, np.full(len(vine.centers), vine.radius_m), 6)
+        mb.add(v, n, st, t, labels.VINE, Material.VINE, vine.tint)
+    x0, x1 = f.x_range_m
+    y0, y1 = f.y_range_m
+    xs = np.arange(x0 - 0.5, x1 + 0.5 + ground_step_m, ground_step_m)
+    ys = np.arange(y0, y1 + ground_step_m, ground_step_m)
+    gz = f.ground.height(xs[None, :], ys[:, None])
+    v, n, st, t = heightfield(xs, ys, gz)
+    mb.add(v, n, st, t, labels.GROUND, Material.SOIL, SOIL_RGB)
+    return mb.build()

@@ -1,0 +1,378 @@
+"""Generate a twin dataset: field, poses, rendered stereo pairs, clouds, stereo clouds, truth.
+
+Everything random comes from the seed through independent streams (variation, field, motion,
+odometry, cloud noise, sensor noise), so the same seed gives byte-identical files, and nothing
+time-dependent goes into them. The dataset is written into a temporary sibling of ``out`` and
+renamed into place at the end; on any failure or interruption the temporary directory is
+removed, so ``out`` is either complete or absent.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline.cloud import atomic_write, write_cloud
+from pipeline.errors import StalkbotError
+from pipeline.evaluate import Truth, TruthStalk
+from pipeline.progress import CancelToken, ProgressCallback, check, report
+from pipeline.stereo import BmParams, SgbmParams, compute_disparity, disparity_to_cloud
+from pipeline.twin import labels as lab
+from pipeline.twin.cameras import PROFILES, CameraProfile, q_matrix, shrink_intrinsics
+from pipeline.twin.dataset import (
+    FORMAT_VERSION,
+    MANIFEST,
+    CalibrationModel,
+    FrameModel,
+    Manifest,
+    TwinDataset,
+    load_dataset,
+    write_image,
+)
+from pipeline.twin.field import FieldParams, generate_field, mesh_field
+from pipeline.twin.noise import NoiseParams, noisy_cloud
+from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
+from pipeline.twin.render import RenderParams, Scene, render_view, sensor, shrink
+
+F64 = NDArray[np.float64]
+DEPTH_SCALE_M = 1e-4
+MIN_VISIBLE_POINTS = 50
+
+
+class VariationParams(BaseModel):
+    """Per-seed randomisation of density, lean, occlusion and lighting, so pipelines are tuned
+    for fields in general, not one field. Each pair is a (low, high) uniform range; with
+    ``enabled`` false the parameters are used as given."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True
+    density: tuple[float, float] = (0.8, 1.25)
+    lean_max_rad: tuple[float, float] = (0.08, 0.17)
+    leaf_probability: tuple[float, float] = (0.35, 0.75)
+    tiller_probability: tuple[float, float] = (0.1, 0.4)
+    vine_probability: tuple[float, float] = (0.0, 0.1)
+    flash_gain: tuple[float, float] = (0.8, 1.25)
+    ambient: tuple[float, float] = (0.02, 0.08)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> VariationParams:
+        for name in type(self).model_fields:
+            v = getattr(self, name)
+            if isinstance(v, tuple) and v[0] > v[1]:
+                raise ValueError(f"{name}: low {v[0]} exceeds high {v[1]}")
+        return self
+
+
+class TwinParams(BaseModel):
+    """Every setting of a twin generation; the manifest records the one actually used."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    field: FieldParams = Field(default_factory=FieldParams)
+    render: RenderParams = Field(default_factory=RenderParams)
+    noise: NoiseParams = Field(default_factory=NoiseParams)
+    motion: MotionParams = Field(default_factory=MotionParams)
+    odometry: OdometryParams = Field(default_factory=OdometryParams)
+    variation: VariationParams = Field(default_factory=VariationParams)
+    sgbm: SgbmParams | None = Field(None, description="None: derived from the profile")
+    bm: BmParams | None = Field(None, description="None: derived from the profile")
+
+
+def apply_variation(params: TwinParams, rng: np.random.Generator) -> TwinParams:
+    """``params`` with the variation ranges drawn (a no-op if variation is disabled)."""
+    v = params.variation
+    if not v.enabled:
+        return params
+    f = params.field
+    density = rng.uniform(*v.density)
+    field = f.model_copy(
+        update={
+            "plant_spacing_min_m": f.plant_spacing_min_m / density,
+            "plant_spacing_max_m": f.plant_spacing_max_m / density,
+            "lean_max_rad": rng.uniform(*v.lean_max_rad),
+            "leaf_probability": rng.uniform(*v.leaf_probability),
+            "tiller_probability": rng.uniform(*v.tiller_probability),
+            "vine_probability": rng.uniform(*v.vine_probability),
+        }
+    )
+    render = params.render.model_copy(
+        update={"flash_gain": rng.uniform(*v.flash_gain), "ambient": rng.uniform(*v.ambient)}
+    )
+    return params.model_copy(
+        update={
+            "field": field,
+            "render": render,
+            "variation": v.model_copy(update={"enabled": False}),
+        }
+    )
+
+
+def _ceil16(x: float) -> int:
+    return max(16, int(np.ceil(x / 16.0)) * 16)
+
+
+def stereo_matcher_params(profile: CameraProfile, focal_px: float) -> SgbmParams | BmParams:
+    """Search range from the profile's depth range at the matched images' focal length."""
+    fb = focal_px * profile.baseline_m
+    lo = int(np.floor(fb / profile.max_range_m))
+    num = _ceil16(fb / profile.min_range_m - lo + 1)
+    if profile.matcher == "bm":
+        return BmParams(min_disparity=lo, num_disparities=num, block_size=11)
+    return SgbmParams(min_disparity=lo, num_disparities=num, block_size=5, mode="sgbm")
+
+
+def _check_args(out: Path, profile: str, seed: int, frames: int, scale: float) -> None:
+    if profile not in PROFILES:
+        raise StalkbotError(f"unknown profile {profile!r}; use one of {', '.join(PROFILES)}")
+    if seed < 0:
+        raise StalkbotError(f"seed must be >= 0, got {seed}")
+    if frames < 1:
+        raise StalkbotError(f"frames must be at least 1, got {frames}")
+    if not 0.0 < scale <= 1.0:
+        raise StalkbotError(f"scale must be in (0, 1], got {scale}")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise StalkbotError(
+            f"{out}: already exists and is not an empty directory; choose a new output directory"
+        )
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise StalkbotError(f"{out}: parent directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise StalkbotError(f"{out}: parent directory {parent} is not writable")
+
+
+def generate_dataset(
+    out: Path,
+    profile: str,
+    seed: int,
+    frames: int = 5,
+    row_length_m: float | None = None,
+    scale: float = 0.5,
+    *,
+    stereo: bool = True,
+    params: TwinParams | None = None,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> TwinDataset:
+    """Generate a twin dataset in ``out`` (which must not exist or be empty); see the module
+    docstring of :mod:`pipeline.twin.dataset` for the format."""
+    out = Path(out)
+    _check_args(out, profile, seed, frames, scale)
+    parent = out.resolve().parent
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
+    try:
+        _generate_into(
+            tmp,
+            PROFILES[profile],
+            seed,
+            frames,
+            row_length_m,
+            scale,
+            stereo,
+            params or TwinParams(),
+            progress,
+            cancel,
+        )
+        if out.exists():
+            out.rmdir()
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    report(progress, 1.0, "done")
+    return load_dataset(out)
+
+
+def _translate(x: float) -> F64:
+    t = np.eye(4)
+    t[0, 3] = x
+    return t
+
+
+def _layout(
+    prof: CameraProfile, frames: int, row_length_m: float | None, far_m: float
+) -> tuple[float, float]:
+    """(row length, x of the first frame)."""
+    span = (frames - 1) * prof.step_m
+    half_far = prof.view_half_width(far_m) + 0.1
+    half_near = prof.view_half_width(prof.distance_m) + 0.05
+    if row_length_m is None:
+        return span + 2.0 * half_far, half_far
+    if row_length_m < span + 2.0 * half_near:
+        raise StalkbotError(
+            f"row length {row_length_m} m is too short for {frames} frames every "
+            f"{prof.step_m} m; it needs at least {span + 2.0 * half_near:.2f} m"
+        )
+    return row_length_m, min(half_far, 0.5 * (row_length_m - span))
+
+
+def _generate_into(
+    root: Path,
+    prof: CameraProfile,
+    seed: int,
+    n_frames: int,
+    row_length_m: float | None,
+    scale: float,
+    stereo: bool,
+    base_params: TwinParams,
+    progress: ProgressCallback | None,
+    cancel: CancelToken | None,
+) -> None:
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)]
+    r_var, r_field, r_motion, r_odo, r_noise, r_sensor = streams
+    params = apply_variation(base_params, r_var)
+    fp = params.field
+    far_m = min(prof.max_range_m, prof.distance_m + (fp.row_spacing_m if fp.far_row else 0.0) + 0.3)
+    length, x_start = _layout(prof, n_frames, row_length_m, far_m)
+    z_cap = prof.view_heights(far_m)[1] + 0.15
+    report(progress, 0.0, "growing the field")
+    field = generate_field(fp, r_field, (0.0, length), prof.distance_m, z_cap)
+    mesh = mesh_field(field, fp, z_cap)
+    check(cancel)
+    poses, planar = trajectory(prof, n_frames, x_start, field.ground, params.motion, r_motion)
+    odo = odometry(prof, planar, float(poses[0][2, 3]), params.odometry, r_odo)
+
+    K, w, h = prof.intrinsics(scale)
+    k = prof.cloud_factor(scale)
+    Kc = shrink_intrinsics(K, k)
+    B = prof.baseline_m
+    matcher = (params.bm if prof.matcher == "bm" else params.sgbm) or stereo_matcher_params(
+        prof, float(Kc[0, 0])
+    )
+    tri_x = mesh.vertices[mesh.triangles, 0]
+    tri_lo, tri_hi = tri_x.min(axis=1), tri_x.max(axis=1)
+    half = prof.view_half_width(prof.max_range_m) + 0.1
+    (root / "frames").mkdir()
+    entries: list[FrameModel] = []
+    counts: list[dict[int, int]] = []
+    for i, (pose, odo_pose) in enumerate(zip(poses, odo, strict=True)):
+        check(cancel)
+        report(progress, 0.05 + 0.9 * i / n_frames, f"frame {i + 1} of {n_frames}")
+        cx = pose[0, 3]
+        scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)))
+        light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
+        args = (prof.distance_m, prof.max_range_m, params.render)
+        left = render_view(scene, K, w, h, pose, light, *args)
+        right = render_view(scene, K, w, h, pose @ _translate(B), light, *args)
+        truth_view = render_view(scene, Kc, w // k, h // k, pose, light, *args, shade=False)
+        left_img = sensor(left.rgb, params.render, r_sensor, prof.grayscale)
+        right_img = sensor(right.rgb, params.render, r_sensor, prof.grayscale)
+        left_small = shrink(left_img, k)
+        cloud, cloud_labels = noisy_cloud(
+            truth_view.depth,
+            truth_view.labels,
+            left_small,
+            Kc,
+            B,
+            (0.05, prof.max_range_m),
+            params.noise,
+            r_noise,
+        )
+        counts.append(_count(cloud_labels))
+        stem = f"frames/{i:04d}"
+        e = FrameModel(
+            index=i,
+            left=f"{stem}_left.png",
+            right=f"{stem}_right.png",
+            cloud=f"{stem}_cloud.ply",
+            pose=pose.tolist(),
+            odometry=odo_pose.tolist(),
+            labels=f"{stem}_labels.npy",
+            depth=f"{stem}_depth.png",
+            label_image=f"{stem}_label.png",
+            stereo_cloud=f"{stem}_stereo.ply" if stereo else None,
+        )
+        write_image(root / e.left, left_img)
+        write_image(root / e.right, right_img)
+        write_image(root / e.depth, _depth_png(left.depth))  # type: ignore[operator]
+        write_image(root / e.label_image, _label_png(left.labels))  # type: ignore[operator]
+        write_cloud(cloud, root / e.cloud)
+        with atomic_write(root / e.labels) as f:  # type: ignore[operator]
+            np.save(f, cloud_labels, allow_pickle=False)
+        if stereo:
+            check(cancel)
+            right_small = shrink(right_img, k)
+            disp = compute_disparity(left_small, right_small, matcher)
+            sc = disparity_to_cloud(disp, left_small, q_matrix(Kc, B), max_depth_m=prof.max_range_m)
+            write_cloud(sc, root / e.stereo_cloud)  # type: ignore[operator]
+        entries.append(e)
+
+    heights = prof.view_heights(prof.distance_m)
+    ground_z = float(field.ground.height(x_start, prof.distance_m))
+    window = (max(0.0, heights[0]) + ground_z, heights[1] + ground_z)
+    mid = 0.5 * (window[0] + window[1])
+    stalks = []
+    for s in field.stalks:
+        per_frame = [c.get(s.id, 0) for c in counts]
+        along = (mid - s.base[2]) / max(s.axis[2], 0.1)
+        stalks.append(
+            TruthStalk(
+                id=s.id,
+                base=tuple(s.base.tolist()),
+                top=tuple(s.top.tolist()),
+                radius=float(s.radius_at(along)),
+                visible_points=int(sum(per_frame)),
+                plant=s.plant,
+                row=s.row,
+                height_m=s.height_m,
+                rind_strength_n=s.rind_strength_n,
+                visible_points_per_frame=per_frame,
+            )
+        )
+    truth = Truth(
+        frame="world", window_m=window, min_visible_points=MIN_VISIBLE_POINTS, stalks=stalks
+    )
+    truth.write(root / "truth.json")
+    manifest = Manifest(
+        format_version=FORMAT_VERSION,
+        profile=prof.name,
+        seed=seed,
+        calibration=CalibrationModel(
+            K=K.tolist(),
+            Q=q_matrix(K, B).tolist(),
+            baseline_m=B,
+            width=w,
+            height=h,
+            grayscale=prof.grayscale,
+        ),
+        cloud_downsample=k,
+        depth_scale_m=DEPTH_SCALE_M,
+        frames=entries,
+        truth="truth.json",
+        generator={
+            "name": "stalkbot twin",
+            "scale": scale,
+            "row_length_m": length,
+            "camera": prof.model_dump(),
+            "params": params.model_dump(mode="json"),
+            "matcher": matcher.model_dump(mode="json") if stereo else None,
+        },
+    )
+    with atomic_write(root / MANIFEST, "w") as f:
+        f.write(manifest.model_dump_json(indent=1))  # type: ignore[arg-type]
+
+
+def _count(cloud_labels: NDArray[np.int32]) -> dict[int, int]:
+    sid = cloud_labels[cloud_labels >= lab.STALK_BASE] - lab.STALK_BASE
+    if not len(sid):
+        return {}
+    c = np.bincount(sid)
+    return {int(i): int(n) for i, n in enumerate(c) if n}
+
+
+def _depth_png(depth: NDArray[np.float32]) -> NDArray[np.uint16]:
+    q = np.rint(np.nan_to_num(depth, nan=0.0) / DEPTH_SCALE_M)
+    return np.where((q > 0) & (q < 65536), q, 0).astype(np.uint16)
+
+
+def _label_png(labels: NDArray[np.int32]) -> NDArray[np.uint16]:
+    if labels.max(initial=0) > 65535:
+        raise StalkbotError("too many stalks for the 16-bit label image (at most 64535)")
+    return labels.astype(np.uint16)

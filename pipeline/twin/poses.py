@@ -1,0 +1,130 @@
+"""True camera poses along the row and wheel odometry that drifts.
+
+The robot drives along +x, wandering a little in heading and sideways; the camera rides on it
+at the profile's mount (height above the ground under the robot, pitch), shaken slightly per
+frame (the mast oscillates, thesis 3.2.2). Wheel odometry integrates the true planar steps with
+a per-run scale error, per-step noise and a heading drift, starting at the true first pose, so
+its error grows with distance (about 1-2 % of the distance travelled by default). It knows
+nothing of the per-frame shake.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from pipeline.twin.cameras import CameraProfile
+from pipeline.twin.field import Ground
+
+F64 = NDArray[np.float64]
+
+
+class MotionParams(BaseModel):
+    """How the true path departs from a straight line (no thesis values)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    heading_wander_rad: float = Field(0.01, ge=0.0, le=0.3)
+    shake_rad: float = Field(0.004, ge=0.0, le=0.1)
+    shake_m: float = Field(0.002, ge=0.0, le=0.05)
+
+
+class OdometryParams(BaseModel):
+    """Wheel-odometry error model: scale error and heading drift accumulate with distance."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scale_error_sd: float = Field(0.015, ge=0.0, le=0.2, description="fraction of distance")
+    step_noise_sd: float = Field(0.005, ge=0.0, le=0.2, description="fraction of each step")
+    yaw_drift_sd_rad_per_m: float = Field(0.01, ge=0.0, le=0.5)
+    yaw_noise_sd_rad_per_sqrt_m: float = Field(0.002, ge=0.0, le=0.5)
+
+
+def rotation_camera_in_robot(pitch_rad: float) -> F64:
+    """Columns: camera x (right) = +x, y (down), z (forward, towards +y pitched up)."""
+    fwd = np.array([0.0, np.cos(pitch_rad), np.sin(pitch_rad)])
+    right = np.array([1.0, 0.0, 0.0])
+    down = np.cross(fwd, right)
+    return np.column_stack([right, down, fwd])
+
+
+def _rot(axis: F64, angle: float) -> F64:
+    a = axis / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def _planar(x: float, y: float, yaw: float, z: float) -> F64:
+    t = np.eye(4)
+    t[:3, :3] = _rot(np.array([0.0, 0.0, 1.0]), yaw)
+    t[:3, 3] = (x, y, z)
+    return t
+
+
+def _mount(profile: CameraProfile) -> F64:
+    t = np.eye(4)
+    t[:3, :3] = rotation_camera_in_robot(profile.pitch_rad)
+    return t
+
+
+def trajectory(
+    profile: CameraProfile,
+    frames: int,
+    x_start_m: float,
+    ground: Ground,
+    motion: MotionParams,
+    rng: np.random.Generator,
+) -> tuple[list[F64], F64]:
+    """True T_world_camera per frame and the robot's planar poses (frames, 3: x, y, yaw)."""
+    phase = rng.uniform(0, 2 * np.pi)
+    wavelength = rng.uniform(2.0, 6.0)
+    planar = np.zeros((frames, 3))
+    x, y = x_start_m, 0.0
+    for i in range(frames):
+        yaw = motion.heading_wander_rad * np.sin(2 * np.pi * x / wavelength + phase)
+        planar[i] = (x, y, yaw)
+        x += profile.step_m * np.cos(yaw)
+        y += profile.step_m * np.sin(yaw)
+    poses = []
+    mount = _mount(profile)
+    for px, py, yaw in planar:
+        z = float(ground.height(px, py)) + profile.mount_height_m
+        t = _planar(px, py, yaw, z) @ mount
+        shake = np.eye(4)
+        shake[:3, :3] = _rot(rng.normal(0, 1, 3), rng.normal(0.0, motion.shake_rad))
+        shake[:3, 3] = rng.normal(0.0, motion.shake_m, 3)
+        poses.append(t @ shake)
+    return poses, planar
+
+
+def odometry(
+    profile: CameraProfile,
+    planar: F64,
+    z_m: float,
+    params: OdometryParams,
+    rng: np.random.Generator,
+) -> list[F64]:
+    """Odometry T_world_camera per frame: the true first pose, then drifting dead reckoning
+    (planar: the camera height stays ``z_m``)."""
+    scale = 1.0 + rng.normal(0.0, params.scale_error_sd)
+    yaw_rate = rng.normal(0.0, params.yaw_drift_sd_rad_per_m)
+    mount = _mount(profile)
+    x, y, yaw = planar[0]
+    est = [(x, y, yaw)]
+    for i in range(1, len(planar)):
+        dx, dy = planar[i, :2] - planar[i - 1, :2]
+        # The step in the robot's own frame, as the wheels measured it.
+        c, s = np.cos(planar[i - 1, 2]), np.sin(planar[i - 1, 2])
+        fwd, side = c * dx + s * dy, -s * dx + c * dy
+        dist = float(np.hypot(dx, dy))
+        fwd *= scale * (1.0 + rng.normal(0.0, params.step_noise_sd))
+        dyaw = planar[i, 2] - planar[i - 1, 2]
+        dyaw += yaw_rate * dist + rng.normal(0.0, params.yaw_noise_sd_rad_per_sqrt_m) * np.sqrt(
+            dist
+        )
+        x += np.cos(yaw) * fwd - np.sin(yaw) * side
+        y += np.sin(yaw) * fwd + np.cos(yaw) * side
+        yaw += dyaw
+        est.append((x, y, yaw))
+    return [_planar(ex, ey, eyaw, z_m) @ mount for ex, ey, eyaw in est]

@@ -1,0 +1,194 @@
+"""Ray-cast rendering of the twin field with Open3D's CPU RaycastingScene.
+
+One ray per pixel centre (OpenCV pinhole, pixel centres at integer coordinates) gives, per
+pixel, the hit triangle, the z-depth along the optical axis (the truth depth) and the label.
+The image is Lambertian shading from the flash beside the lenses with 1/d^2 fall-off (the
+flash dominates, as in thesis 6.1.1 and 7.2; a little ambient light remains), times the
+triangle's albedo tint and its procedural texture (:mod:`pipeline.twin.texture`). Normals are
+interpolated from the vertices so tubes look round. :func:`sensor` then adds optical blur,
+sensor noise and 8-bit quantisation. Everything is vectorised over pixels, in row chunks to
+bound memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from pipeline.twin.mesh import FieldMesh
+from pipeline.twin.texture import texture
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+_CHUNK_RAYS = 1 << 20
+_INVALID = np.uint32(0xFFFFFFFF)
+
+
+class RenderParams(BaseModel):
+    """Lighting and sensor settings (no thesis values; chosen so that, at the camera's nominal
+    distance, stalks pass the chapter-7 colour rule RGB >= (70, 80, 40) and most leaves fail)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    flash_gain: float = Field(
+        1.0,
+        gt=0.0,
+        description="brightness of a facing white surface "
+        "at the nominal distance, as a fraction of full scale",
+    )
+    ambient: float = Field(0.04, ge=0.0, le=1.0)
+    background: float = Field(0.015, ge=0.0, le=1.0, description="grey level of empty sky")
+    noise_sd: float = Field(1.5, ge=0.0, description="sensor noise, 8-bit levels")
+    blur_sigma_px: float = Field(0.5, ge=0.0, le=5.0)
+
+
+@dataclass(frozen=True)
+class View:
+    """A rendered view before the sensor: linear RGB in [0, 1], z-depth (NaN: nothing within
+    range), labels (int32 codes of :mod:`pipeline.twin.labels`)."""
+
+    rgb: F32
+    depth: F32
+    labels: NDArray[np.int32]
+
+
+class Scene:
+    """A :class:`FieldMesh` loaded into an Open3D ray-casting scene."""
+
+    def __init__(self, mesh: FieldMesh, nthreads: int = 0) -> None:
+        self.mesh = mesh
+        self.nthreads = nthreads
+        self._rc = o3d.t.geometry.RaycastingScene()
+        if len(mesh.triangles):
+            self._rc.add_triangles(
+                o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
+            )
+
+    def cast(self, origins: F32, dirs: F32) -> tuple[F32, NDArray[np.int64], F32]:
+        """t (inf: miss; hit = origin + t * dir), triangle index (-1: miss), barycentric uv."""
+        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+        if not len(self.mesh.triangles):
+            n = len(rays)
+            return np.full(n, np.inf, np.float32), np.full(n, -1), np.zeros((n, 2), np.float32)
+        out = self._rc.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+        t = out["t_hit"].numpy()
+        prim = out["primitive_ids"].numpy()
+        tri = np.where(prim == _INVALID, -1, prim.astype(np.int64))
+        return t, tri, out["primitive_uvs"].numpy()
+
+
+def _interp(values: F32, tri_vertices: NDArray[np.int32], uv: F32) -> F32:
+    """Barycentric interpolation of per-vertex ``values`` at hits (Open3D: p = (1-u-v) a +
+    u b + v c)."""
+    u, v = uv[:, :1], uv[:, 1:2]
+    a = values[tri_vertices[:, 0]]
+    out = a + u * (values[tri_vertices[:, 1]] - a)
+    out += v * (values[tri_vertices[:, 2]] - a)
+    return out
+
+
+def render_view(
+    scene: Scene,
+    K: F64,
+    width: int,
+    height: int,
+    T_world_camera: F64,
+    light_world: F64,
+    nominal_distance_m: float,
+    max_range_m: float,
+    params: RenderParams,
+    *,
+    shade: bool = True,
+) -> View:
+    """Render one pinhole view: shaded colour, truth z-depth and labels per pixel.
+
+    With ``shade=False`` only depth and labels are computed (the colour stays background).
+    """
+    R = np.asarray(T_world_camera, dtype=np.float64)[:3, :3]
+    origin = np.asarray(T_world_camera, dtype=np.float64)[:3, 3]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    rgb = np.empty((height * width, 3), np.float32)
+    depth = np.empty(height * width, np.float32)
+    lab = np.empty(height * width, np.int32)
+    rows_per_chunk = max(1, _CHUNK_RAYS // width)
+    us = ((np.arange(width) - cx) / fx).astype(np.float32)
+    R32 = R.T.astype(np.float32)
+    light = np.asarray(light_world, dtype=np.float32)
+    mesh = scene.mesh
+    for r0 in range(0, height, rows_per_chunk):
+        r1 = min(height, r0 + rows_per_chunk)
+        vs = ((np.arange(r0, r1) - cy) / fy).astype(np.float32)
+        d_cam = np.empty((r1 - r0, width, 3), np.float32)
+        d_cam[..., 0] = us[None, :]
+        d_cam[..., 1] = vs[:, None]
+        d_cam[..., 2] = 1.0
+        d_cam = d_cam.reshape(-1, 3)
+        dirs = d_cam @ R32  # camera z component 1, so t is the z-depth
+        t, tri, uv = scene.cast(np.broadcast_to(origin.astype(np.float32), dirs.shape), dirs)
+        hit = (tri >= 0) & (t <= max_range_m)
+        sl = slice(r0 * width, r1 * width)
+        out = np.full((len(t), 3), params.background, np.float32)
+        lab_c = np.zeros(len(t), np.int32)
+        dep_c = np.full(len(t), np.nan, np.float32)
+        idx = np.nonzero(hit)[0]
+        if len(idx):
+            tr = tri[idx]
+            th = t[idx]
+            lab_c[idx] = mesh.labels[tr]
+            dep_c[idx] = th
+        if len(idx) and shade:
+            tv = mesh.triangles[tr]
+            d = dirs[idx]
+            uvh = uv[idx]
+            n = _interp(mesh.normals, tv, uvh)
+            n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
+            st = _interp(mesh.st, tv, uvh)
+            to_light = light - origin.astype(np.float32) - th[:, None] * d
+            dist = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
+            cos = np.abs(np.einsum("ij,ij->i", n, to_light)) / np.maximum(dist, 1e-9)
+            # Pixel footprint on the surface, for band-limiting the texture.
+            dlen = np.sqrt(np.einsum("ij,ij->i", d, d))
+            view_cos = np.abs(np.einsum("ij,ij->i", n, d)) / dlen
+            footprint = th * dlen / (fx * np.maximum(view_cos, 0.2))
+            tex = texture(mesh.materials[tr], st, footprint)
+            shade_c = params.ambient + params.flash_gain * cos * (nominal_distance_m / dist) ** 2
+            out[idx] = mesh.tints[tr] * (tex * shade_c)[:, None]
+        rgb[sl] = out
+        lab[sl] = lab_c
+        depth[sl] = dep_c
+    return View(
+        rgb.reshape(height, width, 3), depth.reshape(height, width), lab.reshape(height, width)
+    )
+
+
+def sensor(
+    rgb: F32, params: RenderParams, rng: np.random.Generator, grayscale: bool
+) -> NDArray[np.uint8]:
+    """Blur, noise and quantise a linear view to an 8-bit RGB (H, W, 3) or grey (H, W) image."""
+    img = rgb
+    if grayscale:
+        img = (rgb @ np.array([0.299, 0.587, 0.114], np.float32))[:, :, None]
+    img = img * 255.0
+    if params.blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), params.blur_sigma_px)
+        if img.ndim == 2:
+            img = img[:, :, None]
+    if params.noise_sd > 0:
+        img = img + rng.normal(0.0, params.noise_sd, img.shape).astype(np.float32)
+    out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    return out[:, :, 0] if grayscale else out
+
+
+def shrink(image: NDArray[np.generic], factor: int) -> NDArray[np.generic]:
+    """Area-average ``image`` down ``factor`` times (cropping to a multiple of it first)."""
+    if factor == 1:
+        return image
+    h, w = image.shape[0] // factor, image.shape[1] // factor
+    crop = image[: h * factor, : w * factor]
+    return cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA)

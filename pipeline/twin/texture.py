@@ -1,0 +1,112 @@
+"""Procedural surface textures of the twin, so stereo matching has something to lock onto.
+
+Textures are functions of a surface point's ``st`` coordinates (metres along and across the
+surface, attached to the surface, so the left and right views see the same pattern). They are
+band-limited to the pixel footprint: octaves finer than about two pixels fade out instead of
+aliasing into noise that differs between the two views. All functions are vectorised over
+points and return a brightness factor around 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.twin.mesh import Material
+
+F32 = NDArray[np.float32]
+
+
+def _hash(ix: NDArray[np.int32], iy: NDArray[np.int32], seed: int) -> F32:
+    """A deterministic hash of integer lattice points to [0, 1) (uint32 arithmetic wraps)."""
+    with np.errstate(over="ignore"):
+        h = ix.astype(np.uint32) * np.uint32(374761393)
+        h += iy.astype(np.uint32) * np.uint32(668265263)
+        h += np.uint32(seed * 2246822519 % 2**32)
+        h ^= h >> np.uint32(13)
+        h *= np.uint32(1274126177)
+        h ^= h >> np.uint32(16)
+    return h.astype(np.float32) * np.float32(1.0 / 2**32)
+
+
+def value_noise(x: F32, y: F32, seed: int) -> F32:
+    """Smooth value noise in [-1, 1] on the unit lattice."""
+    fx, fy = np.floor(x), np.floor(y)
+    ix, iy = fx.astype(np.int32), fy.astype(np.int32)
+    tx, ty = x - fx, y - fy
+    tx = tx * tx * (3.0 - 2.0 * tx)
+    ty = ty * ty * (3.0 - 2.0 * ty)
+    a = _hash(ix, iy, seed)
+    b = _hash(ix + 1, iy, seed)
+    c = _hash(ix, iy + 1, seed)
+    d = _hash(ix + 1, iy + 1, seed)
+    top = a + (b - a) * tx
+    bottom = c + (d - c) * tx
+    return 2.0 * (top + (bottom - top) * ty) - 1.0
+
+
+def band_noise(
+    s: F32, t: F32, wavelengths: tuple[tuple[float, float], ...], footprint_m: F32, seed: int
+) -> F32:
+    """Sum of value-noise octaves with (along, across) wavelengths in metres, each faded out
+    where it is finer than two pixel footprints; the result is roughly in [-1, 1]."""
+    out = np.zeros_like(s)
+    total = 0.0
+    for i, (ws, wt) in enumerate(wavelengths):
+        finest = min(ws, wt)
+        weight = np.clip(finest / (2.0 * footprint_m) - 1.0, 0.0, 1.0)
+        total += 1.0
+        if not weight.any():
+            continue
+        out += weight * value_noise(s / ws, t / wt, seed + 7919 * i)
+    return out * np.float32(1.6 / max(total, 1.0))
+
+
+def _stalk(s: F32, t: F32, fp: F32) -> F32:
+    # Fine longitudinal striations (long along the stalk, narrow across) and mottling.
+    stri = band_noise(s, t, ((0.08, 0.0015), (0.03, 0.0008), (0.2, 0.004)), fp, 11)
+    mottle = band_noise(s, t, ((0.02, 0.006), (0.006, 0.003)), fp, 23)
+    return 1.0 + 0.22 * stri + 0.14 * mottle
+
+
+def _leaf(s: F32, t: F32, fp: F32) -> F32:
+    # Parallel veins along the blade, a lighter midrib, blotches.
+    veins = band_noise(s, t, ((0.1, 0.0012), (0.05, 0.0025)), fp, 31)
+    blotch = band_noise(s, t, ((0.015, 0.008), (0.005, 0.004)), fp, 37)
+    midrib = 0.3 * np.exp(-0.5 * (t / 0.0015) ** 2)
+    return 1.0 + 0.15 * veins + 0.18 * blotch + midrib
+
+
+def _dead(s: F32, t: F32, fp: F32) -> F32:
+    streak = band_noise(s, t, ((0.05, 0.002), (0.01, 0.003)), fp, 41)
+    spots = band_noise(s, t, ((0.006, 0.006), (0.02, 0.015)), fp, 43)
+    return 1.0 + 0.25 * streak + 0.25 * spots
+
+
+def _soil(s: F32, t: F32, fp: F32) -> F32:
+    clods = band_noise(s, t, ((0.08, 0.08), (0.025, 0.025)), fp, 51)
+    speckle = band_noise(s, t, ((0.006, 0.006), (0.003, 0.003), (0.0015, 0.0015)), fp, 53)
+    return 1.0 + 0.25 * clods + 0.35 * speckle
+
+
+def _vine(s: F32, t: F32, fp: F32) -> F32:
+    return 1.0 + 0.2 * band_noise(s, t, ((0.01, 0.002),), fp, 61)
+
+
+_TEXTURES = {
+    Material.SOIL: _soil,
+    Material.STALK: _stalk,
+    Material.LEAF: _leaf,
+    Material.DEAD_LEAF: _dead,
+    Material.VINE: _vine,
+}
+
+
+def texture(material: NDArray[np.uint8], st: F32, footprint_m: F32) -> F32:
+    """Brightness factor (>= 0) per point of the given materials and surface coordinates."""
+    out = np.ones(len(material), dtype=np.float32)
+    for mat, fn in _TEXTURES.items():
+        m = material == mat
+        if m.any():
+            out[m] = fn(st[m, 0], st[m, 1], footprint_m[m])
+    return np.maximum(out, 0.05)

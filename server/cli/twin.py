@@ -1,0 +1,72 @@
+"""``stalkbot twin``: generate digital-twin sorghum datasets and summarise them."""
+
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from pipeline.twin import PROFILES, generate_dataset, load_dataset
+from server.cli.app import fail, twin_app
+
+
+@twin_app.command("generate")
+def generate(
+    out: Annotated[Path, typer.Argument(help="new (or empty) output directory")],
+    profile: Annotated[str, typer.Option(help=f"camera: {', '.join(PROFILES)}")] = "flash",
+    seed: Annotated[int, typer.Option(help="random seed (>= 0); same seed, same files")] = 0,
+    frames: Annotated[int, typer.Option(help="stereo frames, one every 0.1 m")] = 5,
+    row_length: Annotated[
+        float | None, typer.Option(help="row length in metres (default: just what the frames see)")
+    ] = None,
+    scale: Annotated[
+        float, typer.Option(help="image resolution / the camera's full, (0, 1]")
+    ] = 0.5,
+    stereo: Annotated[bool, typer.Option(help="also reconstruct clouds by OpenCV stereo")] = True,
+) -> None:
+    """Render a twin row: stereo pairs, truth depth and labels, clouds, poses, odometry, truth."""
+    if profile not in PROFILES:
+        fail(f"unknown profile {profile!r}; use one of {', '.join(PROFILES)}")
+    start = time.perf_counter()
+    ds = generate_dataset(out, profile, seed, frames, row_length, scale, stereo=stereo)
+    seconds = time.perf_counter() - start
+    points = sum(len(f.cloud()) for f in ds.frames)
+    seen = sum(1 for s in ds.truth.stalks if s.visible_points >= ds.truth.min_visible_points)
+    print(
+        f"{out}: {len(ds.frames)} frames ({ds.profile}, {ds.calibration.width}x"
+        f"{ds.calibration.height}), {points} cloud points, {len(ds.truth.stalks)} stalks "
+        f"({seen} visible), {seconds:.1f} s"
+    )
+
+
+@twin_app.command("info")
+def info(path: Annotated[Path, typer.Argument(help="dataset directory")]) -> None:
+    """Print a dataset's manifest summary."""
+    ds = load_dataset(path)
+    m = ds.manifest
+    c = ds.calibration
+    print(f"format {m.format_version}, profile {m.profile}, seed {m.seed}")
+    print(
+        f"images {c.width}x{c.height} {'grey' if c.grayscale else 'colour'}, "
+        f"f {c.K[0, 0]:.1f} px, baseline {c.baseline_m * 1000:.0f} mm, "
+        f"clouds shrunk {m.cloud_downsample}x"
+    )
+    xs = [f.pose[0, 3] for f in ds.frames]
+    drift = [
+        np.linalg.norm(f.pose[:3, 3] - f.odometry[:3, 3])
+        for f in ds.frames
+        if f.odometry is not None
+    ]
+    print(
+        f"{len(ds.frames)} frames, x {min(xs):.2f}..{max(xs):.2f} m"
+        + (f", odometry drift up to {max(drift) * 1000:.1f} mm" if drift else "")
+        + (", stereo clouds" if ds.frames[0].entry.stereo_cloud else "")
+    )
+    if m.truth is not None:
+        t = ds.truth
+        seen = sum(1 for s in t.stalks if s.visible_points >= t.min_visible_points)
+        window = f", window {t.window_m[0]:.2f}..{t.window_m[1]:.2f} m" if t.window_m else ""
+        print(
+            f"truth: {len(t.stalks)} stalks, {seen} with >= {t.min_visible_points} points{window}"
+        )
