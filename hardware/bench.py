@@ -33,7 +33,9 @@ def ik_rate(config: RobotConfig, n: int = 1_000_000, runs: int = 5, seed: int = 
 
 
 def loop_periods(config: RobotConfig, duration_s: float = 3.0) -> dict[str, float]:
-    """Run the routine's approach in real time on the simulation; period error stats (s)."""
+    """Run the routine's approach in real time on the simulation. Period error: |actual period
+    - nominal|; lateness: wake-up time - scheduled time (a late period is followed by a short
+    one, as the loop keeps its schedule)."""
     robot, _ = make_sim_robot(config, [upright_stalk(TARGETS_M[0])], realtime=True, log=True)
     segs = plan_approach(config, robot.read_state(), TARGETS_M[0])
     robot.activate()
@@ -46,7 +48,10 @@ def loop_periods(config: RobotConfig, duration_s: float = 3.0) -> dict[str, floa
     robot.stop()
     periods = np.diff(np.asarray(robot.log.t_s))
     err = np.abs(periods - robot.period_s)
+    late = np.asarray(robot.log.late_s)
     return {
+        "late_p50_s": float(np.percentile(late, 50)),
+        "late_p99_s": float(np.percentile(late, 99)),
         "ticks": float(periods.size + 1),
         "period_mean_s": float(periods.mean()),
         "error_p50_s": float(np.percentile(err, 50)),

@@ -41,6 +41,7 @@ class TickLog:
     q: list[np.ndarray] = field(default_factory=list)
     qd: list[np.ndarray] = field(default_factory=list)
     v_cmd: list[np.ndarray] = field(default_factory=list)
+    late_s: list[float] = field(default_factory=list)
 
 
 class Robot:
@@ -129,6 +130,7 @@ class Robot:
     # -- the loop ------------------------------------------------------------------------
     def tick(self) -> bool:
         """One control period; returns whether motion is still allowed."""
+        t_wake = self.clock.now()
         with self._lock:
             t_fb = self._read()
             now = self.clock.now()
@@ -152,7 +154,8 @@ class Robot:
             else:
                 self._command_zero()
             if self.log is not None:
-                self.log.t_s.append(now)
+                self.log.t_s.append(t_wake)
+                self.log.late_s.append(t_wake - self._next_t)
                 self.log.q.append(self.q.copy())
                 self.log.qd.append(self.qd.copy())
                 self.log.v_cmd.append(self.v_cmd.copy())

@@ -96,7 +96,8 @@ def bench_arm(
     print(
         f"control loop at {cfg.gains.rate_hz:.0f} Hz, real time, {int(lp['ticks'])} periods: "
         f"period error p50 {lp['error_p50_s'] * 1e3:.3f} ms, p99 {lp['error_p99_s'] * 1e3:.3f} ms,"
-        f" max {lp['error_max_s'] * 1e3:.3f} ms"
+        f" max {lp['error_max_s'] * 1e3:.3f} ms; wake-up lateness p50 "
+        f"{lp['late_p50_s'] * 1e3:.3f} ms, p99 {lp['late_p99_s'] * 1e3:.3f} ms"
     )
     times = bench.time_to_target(cfg)
     print(
