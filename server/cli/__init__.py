@@ -1,6 +1,7 @@
 """The ``stalkbot`` command line. Importing this package registers every command."""
 
 from server.cli import arm as _arm  # noqa: F401
+from server.cli import cylinder as _cylinder  # noqa: F401
 from server.cli import evaluate as _evaluate  # noqa: F401
 from server.cli import frontend as _frontend  # noqa: F401
 from server.cli import stalks as _stalks  # noqa: F401

@@ -30,7 +30,7 @@ def cylinder_points(
     axis: np.ndarray,
     length: float = 0.3,
     noise: float = 0.0,
-    camera: np.ndarray | None = np.zeros(3),
+    camera: tuple[float, float, float] | None = (0.0, 0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Points (and true normals) on a cylinder; only the side facing ``camera`` if given."""
     a = _unit(axis)
@@ -42,7 +42,7 @@ def cylinder_points(
     pts = center + t[:, None] * a + radius * nrm
     if camera is not None:
         # What one camera sees: the arc whose normals face it (less than half the cylinder).
-        to_cam = _unit_rows(camera - pts)
+        to_cam = _unit_rows(np.asarray(camera) - pts)
         seen = (nrm * to_cam).sum(axis=1) > 0.15
         pts, nrm = pts[seen], nrm[seen]
     pts, nrm = pts[:n], nrm[:n]
@@ -81,8 +81,9 @@ def test_two_point_hypothesis_is_exact_on_a_clean_cylinder() -> None:
     axis = _unit(np.array([0.1, -1.0, 0.05]))
     center = np.array([0.02, 0.0, 0.4])
     pts, nrm = cylinder_points(rng, 200, radius=0.013, center=center, axis=axis, camera=None)
-    hyp, valid = two_point_hypotheses(pts[:100], nrm[:100], pts[100:], nrm[100:], UP_CAM,
-                                      min_normal_sin=0.1)  # fmt: skip
+    hyp, valid = two_point_hypotheses(
+        pts[:100], nrm[:100], pts[100:], nrm[100:], UP_CAM, min_normal_sin=0.1
+    )
     assert valid.sum() > 50
     h = hyp.take(valid)
     assert np.allclose(h.radius, 0.013, atol=1e-9)
@@ -104,8 +105,9 @@ def test_parallel_normals_are_invalid() -> None:
 def test_refine_gives_an_unbiased_radius_on_a_partial_arc() -> None:
     rng = np.random.default_rng(3)
     axis = _unit(np.array([0.0, -1.0, 0.1]))
-    pts, _ = cylinder_points(rng, 3000, radius=0.011, center=np.array([0.0, 0.0, 0.5]),
-                             axis=axis, noise=0.001)  # fmt: skip
+    pts, _ = cylinder_points(
+        rng, 3000, radius=0.011, center=np.array([0.0, 0.0, 0.5]), axis=axis, noise=0.001
+    )
     start = Cylinder(np.array([0.003, 0.0, 0.503]), _unit(np.array([0.05, -1.0, 0.0])), 0.014)
     fit = refine(pts, start, max_points=3000, rng=rng)
     assert abs(fit.radius - 0.011) < 3e-4
@@ -148,8 +150,15 @@ def test_partial_arc_with_noise_and_outliers(
 def test_full_cylinder_seen_all_round() -> None:
     rng = np.random.default_rng(12)
     axis = np.array([0.1, 0.05, 1.0])
-    pts, _ = cylinder_points(rng, 15_000, radius=0.0125, center=np.array([1.0, 2.0, 0.5]),
-                             axis=axis, noise=0.001, camera=None)  # fmt: skip
+    pts, _ = cylinder_points(
+        rng,
+        15_000,
+        radius=0.0125,
+        center=np.array([1.0, 2.0, 0.5]),
+        axis=axis,
+        noise=0.001,
+        camera=None,
+    )
     xyz = np.vstack([pts, rng.uniform([0.8, 1.8, 0.3], [1.2, 2.2, 0.7], (4000, 3))])
     params = CylinderParams(pass_through_m=None)  # a world-frame cloud: no camera z filter
     res = detect_cylinders(PointCloud(xyz), params=params, seed=1).result
@@ -161,10 +170,22 @@ def test_full_cylinder_seen_all_round() -> None:
 def test_two_similar_stalks_are_two_clusters() -> None:
     # Two stalks of the same size: the repeats split between them, each a cluster of votes.
     rng = np.random.default_rng(13)
-    a, _ = cylinder_points(rng, 15_000, radius=0.012, center=np.array([0.0, 0.0, 0.4]),
-                           axis=np.array([0.0, -1.0, 0.0]), noise=0.001)  # fmt: skip
-    b, _ = cylinder_points(rng, 15_000, radius=0.012, center=np.array([0.1, 0.0, 0.4]),
-                           axis=np.array([0.05, -1.0, 0.0]), noise=0.001)  # fmt: skip
+    a, _ = cylinder_points(
+        rng,
+        15_000,
+        radius=0.012,
+        center=np.array([0.0, 0.0, 0.4]),
+        axis=np.array([0.0, -1.0, 0.0]),
+        noise=0.001,
+    )
+    b, _ = cylinder_points(
+        rng,
+        15_000,
+        radius=0.012,
+        center=np.array([0.1, 0.0, 0.4]),
+        axis=np.array([0.05, -1.0, 0.0]),
+        noise=0.001,
+    )
     res = detect_cylinders(PointCloud(np.vstack([a, b])), up=UP_CAM, seed=2).result
     assert len(res.stalks) == 2
     xs = sorted(s.crossing[0] for s in res.stalks)  # type: ignore[attr-defined]
@@ -252,7 +273,7 @@ def test_a_plane_gives_no_cylinder() -> None:
 
 
 def test_everything_filtered_out_gives_no_cylinder() -> None:
-    xyz = np.random.default_rng(18).uniform(-0.1, 0.1, (500, 3)) + [0, 0, 0.5]
+    xyz = np.random.default_rng(18).uniform(-0.1, 0.1, (500, 3)) + np.array([0, 0, 0.5])
     dark = PointCloud(xyz, np.zeros((500, 3), np.uint8))
     res = detect_cylinders(dark, up=UP_CAM, seed=0).result
     assert res.stalks == [] and "0 points left" in (res.reason or "")
