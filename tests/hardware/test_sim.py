@@ -1,0 +1,110 @@
+"""The simulation behaves like the machine: motors, stage, plunger, rind, faults end safe."""
+
+import numpy as np
+import pytest
+
+from hardware.config import X5_MOTORS, RobotConfig
+from hardware.faults import INJECTABLE_FAULTS
+from hardware.sim.models import clip_torque, manual_readings, rind_force
+from hardware.sim.run import make_sim_robot, simulate_reading
+from hardware.sim.stalks import upright_stalk
+from hardware.supervisor import State
+from pipeline.errors import StalkbotError
+
+TARGET = np.array([0.1, 0.38, 0.6])
+
+
+def test_motor_model_is_appendix_a_line() -> None:
+    m = X5_MOTORS["X5-4"]
+    tau, w_m = m.continuous_torque_nm, m.no_load_speed_rad_s
+    assert np.isclose(w_m, 32 * 2 * np.pi / 60)
+    assert clip_torque(100.0, 0.0, tau, w_m) == tau  # stall: full torque
+    assert np.isclose(clip_torque(100.0, w_m / 2, tau, w_m), tau / 2)  # tau_m - tau_m/w_m w
+    assert clip_torque(100.0, w_m, tau, w_m) == 0.0  # no-load speed: nothing left
+    assert clip_torque(-100.0, w_m / 2, tau, w_m) == -tau  # braking capped at tau_m
+
+
+def test_joint_reaches_at_most_no_load_speed_and_stage_respects_m75_limits() -> None:
+    robot, sim = make_sim_robot(RobotConfig())
+    sim.joints.command(np.array([10.0, 10.0]))  # beyond any limit, straight to the modules
+    sim.stage.command(5.0)
+    qd_max, acc_max, prev = np.zeros(3), 0.0, 0.0
+    for _ in range(100):
+        robot.clock.advance(0.002)
+        sim.joints.command(np.array([10.0, 10.0]))
+        fb = sim.stage.feedback(0.01)
+        acc_max = max(acc_max, abs(fb.velocity_m_s - prev) / 0.002)
+        prev = fb.velocity_m_s
+        qd_max = np.maximum(qd_max, np.abs(sim.qd))
+    w_m = X5_MOTORS["X5-4"].no_load_speed_rad_s
+    assert (qd_max[1:] <= w_m + 1e-9).all() and qd_max[1:].max() > 0.5 * w_m
+    assert qd_max[0] <= 1.6 + 1e-9 and acc_max <= 8.0 + 1e-6
+
+
+def test_plunger_travels_80_mm_in_under_a_second() -> None:
+    robot, sim = make_sim_robot(RobotConfig())
+    t0 = robot.clock.now()
+    for _ in range(300):
+        sim.plunger.command(0.1)
+        robot.clock.advance(0.004)
+        if sim.plunger.feedback(0.01).position_m >= 0.060 - 1e-5:  # fingers fully shut
+            break
+    # the fingers shut at 60 mm; the remaining stroke drives the needle: same free speed
+    assert robot.clock.now() - t0 < 0.060 / 0.080 * 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("diameter_mm", [12.0, 22.0, 30.0])
+def test_diameter_estimate_within_1_mm(diameter_mm: float) -> None:
+    errors = []
+    for seed in range(2):
+        r = simulate_reading(TARGET, diameter_m=diameter_mm / 1000, seed=seed)
+        assert r.outcome == "measured"
+        errors.append(abs(r.diameter_m - diameter_mm / 1000))
+    assert max(errors) <= 0.001
+
+
+def test_poorly_aimed_grasp_misses() -> None:
+    stalk = upright_stalk(TARGET + np.array([0.05, 0.0, 0.0]))  # 5 cm off the grasp point
+    r = simulate_reading(TARGET, stalks=[stalk])
+    assert r.outcome == "missed" and "nothing" in r.reason
+    assert r.peak_force_n is None and r.stalk is None
+    assert np.abs(r.final_state["velocities"]).max() < 0.05
+
+
+@pytest.mark.parametrize("fault", INJECTABLE_FAULTS)
+def test_each_fault_ends_in_a_safe_state(fault: str) -> None:
+    robot, sim = make_sim_robot(RobotConfig(), [upright_stalk(TARGET)], fault=fault)
+    from hardware.penetrometer import run_routine
+
+    r = run_routine(robot, TARGET)
+    assert r.outcome == "fault"
+    assert robot.supervisor.state is State.FAULT
+    assert robot.supervisor.fault_name == fault
+    assert any(e["name"] == fault and e["to_state"] == "fault" for e in r.events)
+    assert not sim.commands[-1][1].any()  # zero velocity commanded
+    assert sim.p_target == 0.0 and sim.v_target[0] == 0.0
+    assert np.abs(sim.qd).max() < 0.05  # and the machine came to rest
+
+
+def test_unknown_fault_name_is_refused() -> None:
+    with pytest.raises(StalkbotError, match="unknown fault 'gremlins'.*motor_stall"):
+        make_sim_robot(RobotConfig(), fault="gremlins")
+
+
+def test_rind_model_and_load_cell_resolution() -> None:
+    assert rind_force(0.0, 76.0, 0.0012, False, 0.25) == 0.0
+    assert np.isclose(rind_force(0.0006, 76.0, 0.0012, False, 0.25), 38.0)
+    assert rind_force(0.002, 76.0, 0.0012, True, 0.25) < 0.5 * 76.0
+    r = simulate_reading(TARGET, rind_strength_n=150.0, seed=4)
+    f = np.asarray(r.force_trace_n)
+    assert np.allclose(f / 0.25, np.round(f / 0.25))  # 0.25 N resolution
+    assert np.median(np.diff(r.trace_t_s)) <= 1e-3  # sampled at >= 1 kHz
+    assert r.peak_force_n == pytest.approx(150.0, rel=0.25)
+    assert f.max() <= 222.0
+
+
+def test_manual_readings_scatter() -> None:
+    m = manual_readings(76.0, 20000, np.random.default_rng(0))
+    assert m.mean() == pytest.approx(76.0, rel=0.01)
+    assert m.std() / m.mean() == pytest.approx(2.32 / 17.15, rel=0.05)
