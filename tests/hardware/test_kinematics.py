@@ -86,7 +86,7 @@ def test_reach_requirement_and_margin() -> None:
     # Table 4.2: grasp plants more than 0.5 m away; never at full extension.
     assert ARM.max_reach_m > 0.5
     kin.solve(ARM, STAGE, np.array([0.0, 0.52, 0.6]))
-    with pytest.raises(ValueError, match="0.5 m"):
+    with pytest.raises(ValueError, match=r"0\.5 m"):
         ArmParams(link1_length_m=0.25, link2_length_m=0.25)
 
 

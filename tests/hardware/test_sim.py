@@ -88,7 +88,7 @@ def test_each_fault_ends_in_a_safe_state(fault: str) -> None:
 
 
 def test_unknown_fault_name_is_refused() -> None:
-    with pytest.raises(StalkbotError, match="unknown fault 'gremlins'.*motor_stall"):
+    with pytest.raises(StalkbotError, match=r"unknown fault 'gremlins'.*motor_stall"):
         make_sim_robot(RobotConfig(), fault="gremlins")
 
 

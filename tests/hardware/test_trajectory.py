@@ -1,5 +1,7 @@
 """Figure 4.4 plan: stage first, link 2 in line with the target, straight lines, limits."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -40,13 +42,13 @@ def test_plan_stays_within_velocity_and_acceleration_limits(target) -> None:
         assert (q[:, 0] >= CFG.stage.min_z_m).all() and (q[:, 0] <= CFG.stage.max_z_m).all()
         # continuity between segments and rest at both ends
         assert np.allclose(qd[0], 0, atol=1e-9) and np.allclose(qd[-1], 0, atol=1e-6)
-    for a, b in zip(segs, segs[1:], strict=False):
+    for a, b in itertools.pairwise(segs):
         assert np.allclose(a.sample(a.duration_s)[0], b.sample(0.0)[0], atol=1e-6)
 
 
 def test_stage_moves_first_then_link2_in_line_then_straight_line() -> None:
     t = np.array([-0.15, 0.40, 1.1])
-    hold, stage, align, approach = plan_approach(CFG, HOME, t)
+    _, stage, align, approach = plan_approach(CFG, HOME, t)
     _, q, _ = _sampled(stage)
     assert np.allclose(q[:, 1:], HOME[1:])  # only the stage moves
     assert np.isclose(q[-1, 0], t[2] - CFG.stage.tool_offset_m)
