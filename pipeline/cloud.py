@@ -463,6 +463,8 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[Bin
         raise StalkbotError(f"{target}: directory {directory} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
     try:
+        # mkstemp makes the file private (0600); data files are meant to be shared.
+        os.chmod(tmp, 0o644)
         with os.fdopen(fd, mode) as f:
             yield f  # type: ignore[misc]
             f.flush()
