@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
-from pipeline.filters import color_threshold, estimate_normals
+from pipeline.filters import color_threshold, estimate_normals, voxel_downsample
 from pipeline.grasp_params import (
     CloudStage,
     GraspParams,
@@ -52,7 +52,7 @@ from pipeline.grasp_params import (
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import DetectionResult, GraspPoint, Stalk, Vec3
 from pipeline.slices import SliceParams, slice_histograms
-from pipeline.stitch import StitchParams, stitch_clouds
+from pipeline.stitch import stitch_clouds
 
 __all__ = [
     "GraspParams",
@@ -69,6 +69,7 @@ __all__ = [
     "order_for_planner",
     "preset",
     "prune",
+    "prune_frame",
     "reach_mask",
     "refine_centroids",
     "slice_centroids",
@@ -474,6 +475,21 @@ def _pruned_reason(counts: dict[str, int], p: GraspParams) -> str:
     )
 
 
+def prune_frame(frame: PointCloud, params: GraspParams) -> PointCloud:
+    """The per-frame tests that may run before stitching (cheap, and they shrink the ICP):
+    depth beyond ``frame_max_depth_m`` along the optical axis, and the colour test when
+    ``color_before_stitch`` (a per-point test, so moving it before stitching changes nothing
+    but the time)."""
+    keep = np.ones(len(frame), dtype=bool)
+    if params.frame_max_depth_m is not None:
+        keep &= frame.xyz[:, 2] <= params.frame_max_depth_m
+    if params.color_before_stitch:
+        if frame.rgb is None:
+            raise StalkbotError("grasp point detection needs coloured clouds; a frame has no rgb")
+        keep &= (frame.rgb >= np.asarray(params.color_min_rgb, dtype=np.uint8)).all(axis=1)
+    return frame if keep.all() else frame.select(keep)
+
+
 def up_from_pose(pose: ArrayLike) -> NDArray[np.float64]:
     """World +z in the camera frame of ``pose`` (``T_world_camera``): ``R^T @ [0, 0, 1]``."""
     t = np.asarray(pose, dtype=np.float64)
@@ -487,7 +503,6 @@ def detect_grasp_points_in_frames(
     odometry: ArrayLike,
     params: GraspParams | None = None,
     *,
-    stitch_params: StitchParams | None = None,
     up: ArrayLike | None = None,
     reachable: Reachability | None = None,
     arm_origin: ArrayLike | None = None,
@@ -497,24 +512,34 @@ def detect_grasp_points_in_frames(
 ) -> DetectionResult:
     """Stitch the mast camera's frames from wheel odometry (7.3), then :func:`detect_grasp_points`.
 
-    ``odometry`` holds one ``T_world_camera`` per frame. The result is in the first frame's
-    camera frame. ``params.reach``, ``reachable`` and ``arm_origin`` are in the camera frame of
-    frame ``reach_frame`` (0, the first, by default; -1 is the last, where the robot stopped to
-    grasp), placed by the stitching; ``arm_origin`` defaults to that camera. ``up`` defaults to
-    the world's +z seen from the first odometry pose (:func:`up_from_pose`).
+    ``odometry`` holds one ``T_world_camera`` per frame. Each frame is first cut by
+    :func:`prune_frame`, the frames are stitched by ICP from the odometry (``params.stitch``,
+    :func:`pipeline.stitch.stitch_clouds`) and, with ``params.voxel_m``, thinned to one point
+    per voxel (five overlapping frames hold each surface up to five times). The result is in
+    the first frame's camera frame. ``params.reach``, ``reachable`` and ``arm_origin`` are in
+    the camera frame of frame ``reach_frame`` (0, the first, by default; -1 is the last, where
+    the robot stopped to grasp), placed by the stitching; ``arm_origin`` defaults to that
+    camera. ``up`` defaults to the world's +z seen from the first odometry pose
+    (:func:`up_from_pose`).
     """
+    p = params or GraspParams()
     t0 = time.perf_counter()
     n = len(frames)
     if not -n <= reach_frame < n:
         raise StalkbotError(f"reach_frame {reach_frame} is not a frame index for {n} frames")
-    report(progress, 0.0, "stitching")
-    st = stitch_clouds(frames, odometry, stitch_params, cancel=cancel)
-    t_stitch = time.perf_counter() - t0
+    report(progress, 0.0, "pruning frames")
+    check(cancel)
+    frames = [prune_frame(f, p) for f in frames]
+    t1 = time.perf_counter()
+    report(progress, 0.1, "stitching")
+    st = stitch_clouds(frames, odometry, p.stitch, cancel=cancel)
+    t2 = time.perf_counter()
+    merged = st.cloud if p.voxel_m is None else voxel_downsample(st.cloud, p.voxel_m)[0]
+    t3 = time.perf_counter()
     odo = np.asarray(odometry, dtype=np.float64)
     u = up_from_pose(odo[0]) if up is None else unit_up(up)
     poses = st.pose_arrays()
     t_0k = np.linalg.inv(poses[0]) @ poses[reach_frame]  # frame k's camera in frame 0
-    p = params or GraspParams()
     if p.reach is not None:
         center = t_0k[:3, :3] @ np.asarray(p.reach.center_m) + t_0k[:3, 3]
         p = p.model_copy(update={"reach": p.reach.model_copy(update={"center_m": _vec(center)})})
@@ -533,7 +558,7 @@ def detect_grasp_points_in_frames(
         report(progress, 0.5 + 0.5 * fraction, message)
 
     res = detect_grasp_points(
-        st.cloud,
+        merged,
         p,
         up=u,
         reachable=reach0,
@@ -541,5 +566,11 @@ def detect_grasp_points_in_frames(
         progress=sub if progress is not None else None,
         cancel=cancel,
     )
-    timings = {"stitch": t_stitch, **res.timings_s, "total": time.perf_counter() - t0}
+    timings = {
+        "prune_frames": t1 - t0,
+        "stitch": t2 - t1,
+        "voxel": t3 - t2,
+        **res.timings_s,
+        "total": time.perf_counter() - t0,
+    }
     return res.model_copy(update={"timings_s": timings})

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from pipeline.errors import StalkbotError
 from pipeline.results import Vec3
+from pipeline.stitch import IcpStage, StitchParams
 
 Rgb = tuple[int, int, int]
 CloudStage = Literal["color", "normals"]
@@ -71,6 +72,10 @@ class ReachCylinder(BaseModel):
 Reach = Annotated[ReachSphere | ReachCylinder, Field(discriminator="kind")]
 
 
+THESIS_ICP_STAGE = IcpStage(voxel_m=0.03, max_correspondence_m=0.15, max_iterations=30)
+"""The thesis's ICP (6.1.2): 3 cm voxels, 0.15 m maximum correspondence distance."""
+
+
 class GraspParams(BaseModel):
     """Grasp point detection settings; defaults are thesis Table 7.1 (chapter 7).
 
@@ -79,8 +84,10 @@ class GraspParams(BaseModel):
     noise_factor 200 (alpha = N / 200), N the number of points being sliced. Slice thickness
     (0.2 m) and 1 cm bins are chapter 6.1.3's, which chapter 7 reuses. The grouping of
     centroids into stalks reuses Table 6.1's cone angle theta (0.2 rad) and inlier distance rho
-    (0.025 m). The fields after ``reach`` are this implementation's choices; their defaults
-    reproduce the thesis's method (see :meth:`tuned` for the set measured on the twin).
+    (0.025 m). Stitching defaults to the thesis's single ICP stage (6.1.2: 3 cm voxels, 0.15 m
+    correspondences; a pair is refused above 5 cm RMSE, a limit the thesis does not give). The
+    other fields after ``reach`` are this implementation's choices; their defaults reproduce
+    the thesis's method (see :meth:`tuned` for the set measured on the twin).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -97,6 +104,19 @@ class GraspParams(BaseModel):
     hotspot_factor: float = Field(default=100.0, gt=0.0, description="Table 7.1, beta = N/this")
     noise_factor: float = Field(default=200.0, gt=0.0, description="Table 7.1, alpha = N/this")
     reach: Reach | None = Field(default=None, description="prune outside this volume")
+    stitch: StitchParams = Field(
+        default_factory=lambda: StitchParams(stages=[THESIS_ICP_STAGE], max_rmse_m=0.05),
+        description="ICP stitching of the frames (6.1.2 / 7.3)",
+    )
+    frame_max_depth_m: float | None = Field(
+        default=None, gt=0.0, description="before stitching, drop points deeper than this"
+    )
+    color_before_stitch: bool = Field(
+        default=False, description="apply the colour test to each frame before stitching"
+    )
+    voxel_m: float | None = Field(
+        default=None, gt=0.0, description="after stitching, one point per cube this size"
+    )
     slices_cover_cloud: bool = Field(
         default=False, description="use as many slices as cover the pruned cloud's height"
     )
@@ -145,7 +165,15 @@ class GraspParams(BaseModel):
         Slices cover the whole pruned height instead of the lowest 0.7 m, and centroids are
         refined three times (mean shift) so a centroid beside a stalk settles on it.
         """
-        return cls(slices_cover_cloud=True, refine_iterations=3)
+        return cls(
+            stitch=StitchParams(
+                stages=[IcpStage(voxel_m=0.006, max_correspondence_m=0.02, max_iterations=20)],
+                max_rmse_m=0.02,
+            ),
+            frame_max_depth_m=0.7,
+            color_before_stitch=True,
+            voxel_m=0.003,
+        )
 
 
 PRESETS = ("thesis", "tuned")
