@@ -255,9 +255,12 @@ def _sequence(
     r, g = run.robot, run.robot.config.gripper
     steps = len(approach) + len(back) + 4
     time_to_target = None
+
+    def part(i: int) -> ProgressCallback:
+        return lambda f, m: report(progress, (i + f) / steps, m)
+
     for i, seg in enumerate(approach):
-        report(progress, i / steps, seg.name)
-        if not r.follow(seg, cancel=cancel):
+        if not r.follow(seg, progress=part(i), cancel=cancel):
             return "fault", None
         if seg.name == "hold":
             t_move = r.clock.now()
@@ -276,7 +279,7 @@ def _sequence(
         return "fault", time_to_target
     if not _plunger_to(run, "open", 0.0, g.max_speed_m_s, cancel):
         return "fault", time_to_target
-    for seg in back:
-        if not r.follow(seg, cancel=cancel):
+    for i, seg in enumerate(back, start=steps - len(back)):
+        if not r.follow(seg, progress=part(i), cancel=cancel):
             return "fault", time_to_target
     return (result or "measured"), time_to_target

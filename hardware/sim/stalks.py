@@ -75,8 +75,8 @@ def from_truth(
         lo, hi = (ends[0], ends[1]) if ends[0, 2] <= ends[1, 2] else (ends[1], ends[0])
         out.append(
             StalkGeometry(
-                tuple(lo),
-                tuple(hi),
+                (float(lo[0]), float(lo[1]), float(lo[2])),
+                (float(hi[0]), float(hi[1]), float(hi[2])),
                 float(radius),
                 float(strength) if strength is not None else default_strength_n,
             )

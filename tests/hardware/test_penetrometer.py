@@ -1,0 +1,89 @@
+"""The penetrometer routine: phases, reading contents, progress/cancel, TOST vs manual."""
+
+import numpy as np
+import pytest
+
+from hardware.config import RobotConfig
+from hardware.equivalence import TostParams, compare_readings
+from hardware.penetrometer import run_routine
+from hardware.sim.models import manual_readings
+from hardware.sim.run import make_sim_robot, simulate_reading
+from hardware.sim.stalks import from_truth, upright_stalk
+from hardware.supervisor import State
+from pipeline.errors import Cancelled
+from pipeline.evaluate import Truth, TruthStalk
+from pipeline.progress import CancelToken
+
+TARGET = np.array([0.1, 0.38, 0.6])
+PHASES = ["hold", "stage", "align", "approach", "close", "needle", "retract", "open",
+          "retreat", "home"]  # fmt: skip
+
+
+def test_full_routine_reading() -> None:
+    seen: list[tuple[float, str]] = []
+    robot, _ = make_sim_robot(RobotConfig(), [upright_stalk(TARGET)], seed=2)
+    r = run_routine(robot, TARGET, progress=lambda f, m: seen.append((f, m)))
+    assert r.outcome == "measured"
+    assert [p["name"] for p in r.phases] == PHASES
+    ends = [(p["t_start"], p["t_end"]) for p in r.phases]
+    assert all(a <= b for a, b in ends) and all(
+        ends[i][1] <= ends[i + 1][0] + 1e-9 for i in range(9)
+    )
+    assert r.time_to_target_s is not None and r.time_to_target_s <= 2.5
+    assert abs(r.diameter_m - 0.022) <= 0.001
+    assert r.peak_force_n == pytest.approx(76.3, rel=0.25)
+    assert len(r.force_trace_n) == len(r.trace_t_s) > 100
+    assert max(r.force_trace_n) == r.peak_force_n
+    assert np.allclose(r.arm_pose[0], 0.6)
+    assert np.abs(r.final_state["velocities"]).max() < 0.05
+    assert robot.supervisor.state is State.INACTIVE
+    assert seen[-1][0] == 1.0 and all(0 <= f <= 1 for f, _ in seen)
+    assert set(r.summary()) == {"outcome", "time_s", "diameter_m", "peak_force_n", "phases",
+                                "events", "final_state"}  # fmt: skip
+
+
+def test_cancel_stops_the_robot() -> None:
+    token = CancelToken()
+    robot, sim = make_sim_robot(RobotConfig(), [upright_stalk(TARGET)])
+
+    def progress(frac: float, msg: str) -> None:
+        if msg == "align" and frac > 0.25:
+            token.cancel()
+
+    with pytest.raises(Cancelled):
+        run_routine(robot, TARGET, progress=progress, cancel=token)
+    assert robot.supervisor.state is State.INACTIVE
+    assert not sim.commands[-1][1].any()
+
+
+def test_twin_truth_adapter_places_stalks_in_the_robot_frame() -> None:
+    truth = Truth(stalks=[
+        TruthStalk(id=1, base=(5.1, 2.38, 0.0), top=(5.1, 2.38, 2.0), radius=0.012,
+                   rind_strength_n=90.0),
+        TruthStalk(id=2, base=(5.6, 2.38, 0.0), top=(5.6, 2.38, 2.0), radius=0.010),
+    ])  # fmt: skip
+    T_robot_world = np.eye(4)
+    T_robot_world[:3, 3] = (-5.0, -2.0, 0.0)  # the robot stands at (5, 2) in the world
+    stalks = from_truth(truth.stalks, T_robot_world)
+    assert np.allclose(stalks[0].base, (0.1, 0.38, 0.0)) and np.allclose(
+        stalks[0].top[:2], (0.1, 0.38)
+    )
+    assert (stalks[0].radius_m, stalks[0].rind_strength_n) == (0.012, 90.0)
+    assert stalks[1].rind_strength_n == pytest.approx(76.3)
+    r = simulate_reading(TARGET, stalks=stalks, seed=1)
+    assert r.outcome == "measured" and r.stalk == 0
+    assert abs(r.diameter_m - 0.024) <= 0.001
+
+
+@pytest.mark.slow
+def test_simulated_automated_readings_are_equivalent_to_manual_ones() -> None:
+    rng = np.random.default_rng(11)
+    strengths = rng.normal(76.3, 10.0, 24)
+    auto, manual = [], []
+    for i, s in enumerate(strengths):
+        r = simulate_reading(TARGET, rind_strength_n=float(s), seed=100 + i)
+        assert r.outcome == "measured"
+        auto.append(r.peak_force_n)
+        manual.append(manual_readings(float(s), 6, rng))
+    result = compare_readings(auto, manual, TostParams(margin_fraction=0.15))
+    assert result.equivalent, result
