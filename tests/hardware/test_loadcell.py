@@ -2,7 +2,6 @@
 the LJM library or the extra."""
 
 import sys
-import threading
 import time
 import types
 
@@ -80,11 +79,7 @@ def test_stream_conversion_with_a_stand_in_device(monkeypatch: pytest.MonkeyPatc
     finally:
         cell.close()
     assert fake.calls["stopped"] and fake.calls["closed"]
-    assert not any(
-        t.name.startswith("Thread") and t.is_alive()
-        for t in threading.enumerate()
-        if t is not threading.main_thread() and t.daemon and "reader" in t.name
-    )
+    assert not cell._thread.is_alive()
 
 
 def test_missing_ljm_library_is_a_clear_error() -> None:
