@@ -166,23 +166,21 @@ def generate_dataset(
     out = Path(out)
     _check_args(out, profile, seed, frames, scale)
     parent = out.resolve().parent
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
+    except OSError as exc:
+        raise StalkbotError(f"{out}: cannot create the dataset there ({exc.strerror})") from exc
     try:
         _generate_into(
-            tmp,
-            PROFILES[profile],
-            seed,
-            frames,
-            row_length_m,
-            scale,
-            stereo,
-            params or TwinParams(),
-            progress,
-            cancel,
-        )
+            tmp, PROFILES[profile], seed, frames, row_length_m, scale, stereo,
+            params or TwinParams(), progress, cancel,
+        )  # fmt: skip
         if out.exists():
             out.rmdir()
         tmp.rename(out)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise StalkbotError(f"{out}: could not write the dataset ({exc})") from exc
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

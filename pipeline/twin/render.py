@@ -64,15 +64,18 @@ class Scene:
     def __init__(self, mesh: FieldMesh, nthreads: int = 0) -> None:
         self.mesh = mesh
         self.nthreads = nthreads
+        # Per-triangle corner attributes (normal, st), so a hit gathers one contiguous row.
+        tri = mesh.triangles
+        self.corners = np.concatenate([mesh.normals[tri], mesh.st[tri]], axis=2)
         self._rc = o3d.t.geometry.RaycastingScene()
         if len(mesh.triangles):
             self._rc.add_triangles(
                 o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
             )
 
-    def cast(self, origins: F32, dirs: F32) -> tuple[F32, NDArray[np.int64], F32]:
-        """t (inf: miss; hit = origin + t * dir), triangle index (-1: miss), barycentric uv."""
-        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+    def cast(self, rays: F32) -> tuple[F32, NDArray[np.int64], F32]:
+        """For (N, 6) float32 rays (origin, direction): t (inf: miss; hit = origin + t * dir),
+        triangle index (-1: miss), barycentric uv."""
         if not len(self.mesh.triangles):
             n = len(rays)
             return np.full(n, np.inf, np.float32), np.full(n, -1), np.zeros((n, 2), np.float32)
@@ -83,14 +86,11 @@ class Scene:
         return t, tri, out["primitive_uvs"].numpy()
 
 
-def _interp(values: F32, tri_vertices: NDArray[np.int32], uv: F32) -> F32:
-    """Barycentric interpolation of per-vertex ``values`` at hits (Open3D: p = (1-u-v) a +
-    u b + v c)."""
-    u, v = uv[:, :1], uv[:, 1:2]
-    a = values[tri_vertices[:, 0]]
-    out = a + u * (values[tri_vertices[:, 1]] - a)
-    out += v * (values[tri_vertices[:, 2]] - a)
-    return out
+def _interp(corners: F32, uv: F32) -> F32:
+    """Barycentric interpolation of (N, 3, k) corner values at hits (Open3D's convention:
+    p = (1-u-v) a + u b + v c)."""
+    a = corners[:, 0]
+    return a + uv[:, :1] * (corners[:, 1] - a) + uv[:, 1:2] * (corners[:, 2] - a)
 
 
 def render_view(
@@ -118,19 +118,20 @@ def render_view(
     lab = np.empty(height * width, np.int32)
     rows_per_chunk = max(1, _CHUNK_RAYS // width)
     us = ((np.arange(width) - cx) / fx).astype(np.float32)
-    R32 = R.T.astype(np.float32)
     light = np.asarray(light_world, dtype=np.float32)
     mesh = scene.mesh
     for r0 in range(0, height, rows_per_chunk):
         r1 = min(height, r0 + rows_per_chunk)
         vs = ((np.arange(r0, r1) - cy) / fy).astype(np.float32)
-        d_cam = np.empty((r1 - r0, width, 3), np.float32)
-        d_cam[..., 0] = us[None, :]
-        d_cam[..., 1] = vs[:, None]
-        d_cam[..., 2] = 1.0
-        d_cam = d_cam.reshape(-1, 3)
-        dirs = d_cam @ R32  # camera z component 1, so t is the z-depth
-        t, tri, uv = scene.cast(np.broadcast_to(origin.astype(np.float32), dirs.shape), dirs)
+        # Direction = R @ (u, v, 1): camera z component 1, so t is the z-depth. Written
+        # column by column (a thin matmul is slow in numpy).
+        rays = np.empty((r1 - r0, width, 6), np.float32)
+        rays[..., :3] = origin
+        for k in range(3):
+            rays[..., 3 + k] = R[k, 0] * us[None, :] + (R[k, 1] * vs + R[k, 2])[:, None]
+        rays = rays.reshape(-1, 6)
+        dirs = rays[:, 3:]
+        t, tri, uv = scene.cast(rays)
         hit = (tri >= 0) & (t <= max_range_m)
         sl = slice(r0 * width, r1 * width)
         out = np.full((len(t), 3), params.background, np.float32)
@@ -143,12 +144,12 @@ def render_view(
             lab_c[idx] = mesh.labels[tr]
             dep_c[idx] = th
         if len(idx) and shade:
-            tv = mesh.triangles[tr]
             d = dirs[idx]
             uvh = uv[idx]
-            n = _interp(mesh.normals, tv, uvh)
+            attr = _interp(scene.corners[tr], uvh)
+            n = attr[:, :3]
             n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
-            st = _interp(mesh.st, tv, uvh)
+            st = attr[:, 3:]
             to_light = light - origin.astype(np.float32) - th[:, None] * d
             dist = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
             cos = np.abs(np.einsum("ij,ij->i", n, to_light)) / np.maximum(dist, 1e-9)

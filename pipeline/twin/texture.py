@@ -17,16 +17,15 @@ from pipeline.twin.mesh import Material
 F32 = NDArray[np.float32]
 
 
+_PERM = np.random.default_rng(20170817).permutation(1024).astype(np.int32)
+_VALUES = np.random.default_rng(61).random(1024).astype(np.float32)
+
+
 def _hash(ix: NDArray[np.int32], iy: NDArray[np.int32], seed: int) -> F32:
-    """A deterministic hash of integer lattice points to [0, 1) (uint32 arithmetic wraps)."""
-    with np.errstate(over="ignore"):
-        h = ix.astype(np.uint32) * np.uint32(374761393)
-        h += iy.astype(np.uint32) * np.uint32(668265263)
-        h += np.uint32(seed * 2246822519 % 2**32)
-        h ^= h >> np.uint32(13)
-        h *= np.uint32(1274126177)
-        h ^= h >> np.uint32(16)
-    return h.astype(np.float32) * np.float32(1.0 / 2**32)
+    """A deterministic hash of integer lattice points to [0, 1) (permutation-table lookups;
+    the pattern repeats every 1024 cells, far beyond any view)."""
+    h = _PERM[(ix + seed) & 1023]
+    return _VALUES[(h + iy) & 1023]
 
 
 def value_noise(x: F32, y: F32, seed: int) -> F32:
