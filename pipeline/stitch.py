@@ -4,7 +4,8 @@ Each frame ``i`` is registered onto frame ``i - 1`` with Open3D's point-to-plane
 voxel-downsampled copies, coarse to fine: the thesis's 3 cm voxels and 0.15 m maximum
 correspondence distance (6.1.2) first, then finer stages to reach millimetres. The start is the
 relative odometry pose when wheel odometry is given (7.3: fewer local minima, 10 s -> 3.2 s),
-identity otherwise. A pair whose final fitness is too low or RMSE too high is refused with a
+identity otherwise, refined by a translation search (see :class:`StitchParams`). A pair whose
+final fit is poor, or that ICP moved far from its odometry, is refused with a
 :class:`StalkbotError` rather than yielding a silently wrong cloud.
 
 Poses are ``T_world_camera`` 4x4 matrices (SPEC 2). The stitched cloud is in the frame of the
@@ -29,41 +30,56 @@ from pipeline.progress import CancelToken, ProgressCallback, check, report
 
 
 class IcpStage(BaseModel):
-    """One ICP pass: voxel size for the downsampled copies and the correspondence cut-off."""
+    """One ICP pass: voxel size of the downsampled copies, correspondence cut-off, and the scale
+    of the Tukey robust kernel (None: plain least squares)."""
 
     model_config = ConfigDict(extra="forbid")
 
     voxel_m: float = Field(gt=0.0)
     max_correspondence_m: float = Field(gt=0.0)
     max_iterations: int = Field(30, ge=1, le=1000)
+    tukey_m: float | None = Field(None, gt=0.0)
 
 
 class StitchParams(BaseModel):
     """ICP stitching settings.
 
     The first stage is the thesis's (6.1.2): 3 cm voxels, 0.15 m maximum correspondence
-    distance. The finer stages are ours: the thesis does not report the stitching accuracy, and
-    a 3 cm grid alone leaves centimetre-level error. ``normal_radius_factor`` times the voxel is
-    the radius for the point-to-plane normals (at most ``normal_max_nn`` neighbours: on a voxel
-    grid a dozen neighbours already fix the plane, and more cost time). A pair is refused when
-    its final fitness (share of source points with a correspondence) is below ``min_fitness``
-    or its inlier RMSE above ``max_rmse_m``.
+    distance. The rest is ours (the thesis reports no stitching accuracy): a finer 1 cm stage
+    to reach millimetres, and a Tukey robust kernel in both, because near leaves seen from two
+    positions overlap only in part and pull plain least squares centimetres off.
+    ``normal_radius_factor`` times the voxel is the radius for the point-to-plane normals (at
+    most ``normal_max_nn`` neighbours: on a voxel grid a dozen already fix the plane).
+
+    Without odometry each pair starts from identity, then (unless ``translation_search_m`` is 0)
+    the translation within that range that best overlaps the two clouds' ``search_voxel_m``
+    occupancy grids (FFT correlation) is taken as the start: leaves slide along themselves, so
+    ICP alone stays in the identity's local minimum once frames are 10 cm apart.
+
+    A pair is refused when its final fitness (share of source points with a correspondence) is
+    below ``min_fitness``, its inlier RMSE is above ``max_rmse_m``, or, with odometry, ICP
+    moved it more than ``max_odometry_correction_m`` / ``max_odometry_correction_rad`` from the
+    odometry's relative pose (a sign that it slid into a wrong minimum).
     """
 
     model_config = ConfigDict(extra="forbid")
 
     stages: list[IcpStage] = Field(
         default_factory=lambda: [
-            IcpStage(voxel_m=0.03, max_correspondence_m=0.15, max_iterations=30),
-            IcpStage(voxel_m=0.01, max_correspondence_m=0.03, max_iterations=30),
+            IcpStage(voxel_m=0.03, max_correspondence_m=0.15, tukey_m=0.015),
+            IcpStage(voxel_m=0.01, max_correspondence_m=0.03, tukey_m=0.01),
         ]
     )
     normal_radius_factor: float = Field(2.0, gt=1.0)
     normal_max_nn: int = Field(12, ge=3, le=100)
     relative_fitness: float = Field(1e-6, gt=0.0)
     relative_rmse: float = Field(1e-6, gt=0.0)
-    min_fitness: float = Field(0.3, ge=0.0, le=1.0)
-    max_rmse_m: float = Field(0.01, gt=0.0)
+    translation_search_m: float = Field(0.3, ge=0.0, le=5.0)
+    search_voxel_m: float = Field(0.02, gt=0.0)
+    min_fitness: float = Field(0.15, ge=0.0, le=1.0)
+    max_rmse_m: float = Field(0.02, gt=0.0)
+    max_odometry_correction_m: float = Field(0.1, gt=0.0)
+    max_odometry_correction_rad: float = Field(0.1, gt=0.0)
 
     @model_validator(mode="after")
     def _check(self) -> StitchParams:
@@ -177,13 +193,56 @@ def register_pair(
             relative_rmse=params.relative_rmse,
             max_iteration=stage.max_iterations,
         )
-        res = reg.registration_icp(
-            src, tgt, stage.max_correspondence_m, t,
-            reg.TransformationEstimationPointToPlane(), crit,
-        )  # fmt: skip
+        est = (
+            reg.TransformationEstimationPointToPlane()
+            if stage.tukey_m is None
+            else reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=stage.tukey_m))
+        )
+        res = reg.registration_icp(src, tgt, stage.max_correspondence_m, t, est, crit)
         t = np.asarray(res.transformation, dtype=np.float64).copy()
         fitness, rmse = float(res.fitness), float(res.inlier_rmse)
     return t, fitness, rmse
+
+
+def search_translation(
+    source: NDArray[np.float64],
+    target: NDArray[np.float64],
+    range_m: float,
+    voxel_m: float,
+    max_cells: int = 16_000_000,
+) -> NDArray[np.float64]:
+    """The shift (3,) within ``range_m`` per axis that best overlaps the occupancy grids of
+    ``source + shift`` and ``target``, by FFT cross-correlation."""
+    from scipy import fft
+
+    lo = np.minimum(source.min(axis=0), target.min(axis=0)) - range_m
+    hi = np.maximum(source.max(axis=0), target.max(axis=0)) + range_m
+    # Coarsen the grid rather than exhaust memory on clouds with a far background.
+    voxel = max(voxel_m, float(np.cbrt(np.prod(hi - lo) / max_cells)))
+    dims = [fft.next_fast_len(int(np.ceil(e / voxel)) + 1, real=True) for e in hi - lo]
+
+    def grid(x: NDArray[np.float64]) -> NDArray[np.float32]:
+        g = np.zeros(dims, np.float32)
+        i = np.floor((x - lo) / voxel).astype(np.intp)
+        g[i[:, 0], i[:, 1], i[:, 2]] = 1.0
+        return g
+
+    corr = fft.irfftn(
+        fft.rfftn(grid(target), workers=-1) * np.conj(fft.rfftn(grid(source), workers=-1)),
+        s=dims,
+        workers=-1,
+    )
+    r = int(range_m / voxel)
+    axes = [np.r_[0 : r + 1, d - r : d] for d in dims]
+    sub = corr[np.ix_(*axes)]
+    best = np.unravel_index(int(np.argmax(sub)), sub.shape)
+    cells = np.array([axes[a][best[a]] for a in range(3)])
+    cells = np.where(cells > np.array(dims) // 2, cells - np.array(dims), cells)
+    return cells * voxel
+
+
+def _rotation_angle(r: NDArray[np.float64]) -> float:
+    return float(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def stitch_clouds(
@@ -221,15 +280,37 @@ def stitch_clouds(
         check(cancel)
         report(progress, (i - 1) / max(1, n - 1), f"registering cloud {i + 1} of {n}")
         cur = _prepare(clouds[i], params)
-        init = np.eye(4) if odo is None else np.linalg.inv(odo[i - 1]) @ odo[i]
+        init = np.eye(4)
+        if odo is not None:
+            init = np.linalg.inv(odo[i - 1]) @ odo[i]
+        elif params.translation_search_m > 0:
+            init[:3, 3] = search_translation(
+                clouds[i].xyz, clouds[i - 1].xyz, params.translation_search_m,
+                params.search_voxel_m,
+            )  # fmt: skip
         t, fitness, rmse = register_pair(cur, prev, init, params)
+        where = f"ICP of cloud {i} onto cloud {i - 1}"
         if fitness < params.min_fitness or rmse > params.max_rmse_m:
             raise StalkbotError(
-                f"ICP of cloud {i} onto cloud {i - 1} did not converge: fitness {fitness:.3f} "
-                f"(need >= {params.min_fitness}), RMSE {rmse * 1000:.1f} mm (need <= "
+                f"{where} did not converge: fitness {fitness:.3f} (need >= "
+                f"{params.min_fitness}), RMSE {rmse * 1000:.1f} mm (need <= "
                 f"{params.max_rmse_m * 1000:.1f} mm); the clouds may not overlap enough"
                 + (" - try giving odometry" if odo is None else " - check the odometry")
             )
+        if odo is not None:
+            fix = np.linalg.inv(init) @ t
+            moved, turned = float(np.linalg.norm(fix[:3, 3])), _rotation_angle(fix[:3, :3])
+            if (
+                moved > params.max_odometry_correction_m
+                or turned > params.max_odometry_correction_rad
+            ):
+                raise StalkbotError(
+                    f"{where} did not converge near the odometry: it moved the cloud "
+                    f"{moved * 1000:.0f} mm / {np.degrees(turned):.1f} deg (limits "
+                    f"{params.max_odometry_correction_m * 1000:.0f} mm / "
+                    f"{np.degrees(params.max_odometry_correction_rad):.1f} deg); check the "
+                    "odometry poses and their order"
+                )
         pairs.append(PairFit(index=i, fitness=fitness, rmse_m=rmse, transform=t.tolist()))
         chain.append(chain[-1] @ t)
         prev = cur
