@@ -66,7 +66,7 @@ class StitchParams(BaseModel):
 
     stages: list[IcpStage] = Field(
         default_factory=lambda: [
-            IcpStage(voxel_m=0.03, max_correspondence_m=0.15, tukey_m=0.015),
+            IcpStage(voxel_m=0.03, max_correspondence_m=0.15, tukey_m=0.05),
             IcpStage(voxel_m=0.01, max_correspondence_m=0.03, tukey_m=0.01),
         ]
     )
