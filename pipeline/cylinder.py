@@ -36,6 +36,7 @@ from pipeline.cylinder_fit import (
     Cylinder,
     Hypotheses,
     PairSampler,
+    ScoringCloud,
     count_inliers,
     distance_to_axis,
     inlier_mask,
@@ -91,7 +92,8 @@ class CylinderParams(BaseModel):
     verify_top: int = Field(8, ge=1, description="best screened hypotheses re-scored")
     verify_points: int = Field(8192, ge=16, description="subset the best few are re-scored on")
     batch_size: int = Field(2000, ge=1, description="pairs drawn per numpy batch")
-    refine_points: int = Field(1000, ge=6, description="inliers used by the least squares")
+    refine_points: int = Field(600, ge=6, description="inliers used by the least squares")
+    refine_robust_scale_m: float | None = Field(0.002, gt=0.0, description="soft-L1 scale")
     cluster_radius_m: float = Field(0.02, gt=0.0, description="crossings this close: one stalk")
     dark_min_rgb: tuple[int, int, int] = (15, 15, 15)
     pass_through_m: tuple[float, float] | None = Field(
@@ -214,19 +216,19 @@ def _valid(cyl: Cylinder, up: F64, p: CylinderParams) -> bool:
 
 
 def ransac_once(
-    xyz: F64,
-    normals: F64,
+    cloud: ScoringCloud,
     pairs: PairSampler | None,
     up: F64,
     p: CylinderParams,
     rng: np.random.Generator,
 ) -> tuple[Cylinder, NDArray[np.bool_], int] | None:
     """One RANSAC run on centred points: the best cylinder, its inlier mask, pairs drawn."""
+    xyz, normals = cloud.xyz, cloud.normals
     n = len(xyz)
     cos_n = math.cos(p.inlier_normal_angle_rad) if p.inlier_normal_angle_rad else 0.0
     tol = p.inlier_distance_m
     screen = rng.choice(n, size=min(n, p.screen_points), replace=False)
-    s_xyz, s_nrm = xyz[screen], normals[screen]
+    subset = cloud.take(screen)
     best = Hypotheses(np.empty((0, 3)), np.empty((0, 3)), np.empty(0))
     best_counts = np.empty(0, dtype=np.int64)
     draws, needed = 0, p.max_iterations
@@ -235,7 +237,7 @@ def ransac_once(
         hyp = _draw_batch(xyz, normals, pairs, up, size, p, rng)
         draws += size
         if len(hyp):
-            counts = count_inliers(s_xyz, s_nrm, hyp, tol_m=tol, cos_normal=cos_n)
+            counts = count_inliers(subset, hyp, tol_m=tol, cos_normal=cos_n)
             pool = Hypotheses(
                 np.concatenate([best.center, hyp.center]),
                 np.concatenate([best.axis, hyp.axis]),
@@ -253,21 +255,20 @@ def ransac_once(
     if len(best) == 0:
         return None
     if n <= p.verify_points:
-        counts = count_inliers(xyz, normals, best, tol_m=tol, cos_normal=cos_n)
+        counts = count_inliers(cloud, best, tol_m=tol, cos_normal=cos_n)
     else:
-        idx = rng.choice(n, size=p.verify_points, replace=False)
-        counts = count_inliers(xyz[idx], normals[idx], best, tol_m=tol, cos_normal=cos_n)
+        idx = rng.integers(n, size=p.verify_points)  # repeats are harmless, and cheaper
+        counts = count_inliers(cloud.take(idx), best, tol_m=tol, cos_normal=cos_n)
     for i in np.argsort(-counts, kind="stable"):
         winner = best.cylinder(int(i))
-        mask = inlier_mask(xyz, normals, winner, tol_m=tol, cos_normal=cos_n)
+        mask = inlier_mask(cloud, winner, tol_m=tol, cos_normal=cos_n)
         if p.min_arc_rad == 0.0 or normal_arc(normals[mask], winner.axis) >= p.min_arc_rad:
             return winner, mask, draws
     return None
 
 
 def _refine_fit(
-    xyz: F64,
-    normals: F64,
+    cloud: ScoringCloud,
     start: Cylinder,
     mask: NDArray[np.bool_],
     up: F64,
@@ -276,10 +277,16 @@ def _refine_fit(
 ) -> tuple[Cylinder, NDArray[np.bool_]]:
     """Least squares on the inliers, which are then re-taken around the refined cylinder."""
     cos_n = math.cos(p.inlier_normal_angle_rad) if p.inlier_normal_angle_rad else 0.0
-    new = refine(xyz[mask], start, max_points=p.refine_points, rng=rng)
+    new = refine(
+        cloud.xyz[mask],
+        start,
+        max_points=p.refine_points,
+        rng=rng,
+        robust_scale_m=p.refine_robust_scale_m,
+    )
     if not _valid(new, up, p):
         return start, mask
-    new_mask = inlier_mask(xyz, normals, new, tol_m=p.inlier_distance_m, cos_normal=cos_n)
+    new_mask = inlier_mask(cloud, new, tol_m=p.inlier_distance_m, cos_normal=cos_n)
     # A refit that loses many inliers slid off the stalk (onto a leaf edge, say): keep the start.
     if new_mask.sum() < 0.8 * mask.sum():
         return start, mask
@@ -361,6 +368,7 @@ def detect_cylinders(
     heights = xyz @ upv
     height = float(np.median(heights)) if plane_height_m is None else plane_height_m - origin @ upv
     t = time.perf_counter()
+    scoring = ScoringCloud.of(xyz, normals)
     pairs = PairSampler(xyz, p.pair_cell_m) if p.pair_cell_m is not None else None
     timings["ransac"] = time.perf_counter() - t
     timings["refine"] = 0.0
@@ -369,14 +377,14 @@ def detect_cylinders(
         check(cancel)
         report(progress, 0.05 + 0.9 * r / p.repeats, f"RANSAC repeat {r + 1}/{p.repeats}")
         t = time.perf_counter()
-        found = ransac_once(xyz, normals, pairs, upv, p, rng)
+        found = ransac_once(scoring, pairs, upv, p, rng)
         timings["ransac"] += time.perf_counter() - t
         if found is None:
             continue
         t = time.perf_counter()
         cyl, mask, draws = found
         if _valid(cyl, upv, p):
-            cyl, mask = _refine_fit(xyz, normals, cyl, mask, upv, p, rng)
+            cyl, mask = _refine_fit(scoring, cyl, mask, upv, p, rng)
         timings["refine"] += time.perf_counter() - t
         if mask.sum() < p.min_inliers:
             continue

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 F64 = NDArray[np.float64]
 
@@ -138,57 +137,69 @@ def distance_to_axis(points: F64, cyl: Cylinder) -> F64:
     return np.sqrt(np.maximum((q * q).sum(axis=1) - along * along, 0.0))
 
 
+@dataclass(frozen=True)
+class ScoringCloud:
+    """Points and normals with the per-point terms of the scoring formulas precomputed."""
+
+    xyz: F64
+    normals: F64
+    pp: F64  # |p|^2
+    pn: F64  # n . p
+
+    @staticmethod
+    def of(xyz: F64, normals: F64) -> ScoringCloud:
+        return ScoringCloud(xyz, normals, _rows_dot(xyz, xyz), _rows_dot(normals, xyz))
+
+    def take(self, index: NDArray[np.intp]) -> ScoringCloud:
+        return ScoringCloud(self.xyz[index], self.normals[index], self.pp[index], self.pn[index])
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+def _inlier_table(
+    cloud: ScoringCloud, hyp: Hypotheses, tol_m: float, cos_normal: float
+) -> NDArray[np.bool_]:
+    """(M points x H hypotheses) inlier flags; see :func:`count_inliers` for the rule."""
+    h = len(hyp)
+    ca = np.hstack([hyp.center, hyp.axis]).reshape(h, 2, 3).transpose(2, 1, 0).reshape(3, 2 * h)
+    prod = (cloud.xyz @ ca).reshape(-1, 2, h)  # p.c and p.a for every pair, one BLAS call
+    along = prod[:, 1] - _rows_dot(hyp.center, hyp.axis)[None, :]
+    d2 = cloud.pp[:, None] - 2.0 * prod[:, 0] + _rows_dot(hyp.center, hyp.center)[None, :]
+    d2 -= along * along
+    ok = (d2 >= (np.maximum(hyp.radius - tol_m, 0.0) ** 2)[None, :]) & (
+        d2 <= ((hyp.radius + tol_m) ** 2)[None, :]
+    )
+    if cos_normal > 0.0:
+        # n . radial = n.p - n.c - (q.a)(n.a); |n . radial| >= cos * |radial| = cos * sqrt(d2)
+        nprod = (cloud.normals @ ca).reshape(-1, 2, h)
+        nr = cloud.pn[:, None] - nprod[:, 0] - along * nprod[:, 1]
+        ok &= nr * nr >= (cos_normal * cos_normal) * d2
+    return ok
+
+
 def count_inliers(
-    points: F64,
-    normals: F64 | None,
-    hyp: Hypotheses,
-    *,
-    tol_m: float,
-    cos_normal: float,
+    cloud: ScoringCloud, hyp: Hypotheses, *, tol_m: float, cos_normal: float
 ) -> NDArray[np.int64]:
-    """Inlier counts of every hypothesis on ``points`` (H hypotheses x M points at once).
+    """Inlier counts of every hypothesis on ``cloud`` (H hypotheses x M points at once).
 
     A point is an inlier when its distance to the cylinder surface is at most ``tol_m`` and,
-    if ``normals`` are given and ``cos_normal > 0``, its normal is within acos(cos_normal) of
-    the cylinder's radial direction there (the two thresholds are separate, not a weighted sum
-    as in PCL). Squared distances are expanded into matrix products so BLAS does the work:
-    |q|^2 - (q.a)^2 with q = p - c.
+    if ``cos_normal > 0``, its normal is within acos(cos_normal) of the cylinder's radial
+    direction there (the two thresholds are separate, not a weighted sum as in PCL). Squared
+    distances are expanded, |q|^2 - (q.a)^2 with q = p - c, into matrix products so BLAS does
+    the work.
     """
     if len(hyp) == 0:
         return np.zeros(0, dtype=np.int64)
-    pc = points @ hyp.center.T  # (M, H)
-    pa = points @ hyp.axis.T
-    ca = _rows_dot(hyp.center, hyp.axis)
-    pp = (points * points).sum(axis=1)[:, None]
-    cc = _rows_dot(hyp.center, hyp.center)[None, :]
-    along = pa - ca[None, :]
-    d2 = pp - 2.0 * pc + cc - along * along
-    lo = np.maximum(hyp.radius - tol_m, 0.0) ** 2
-    hi = (hyp.radius + tol_m) ** 2
-    ok = (d2 >= lo[None, :]) & (d2 <= hi[None, :])
-    if normals is not None and cos_normal > 0.0:
-        # n . radial = n.p - n.c - (q.a)(n.a); |n . radial| >= cos * |radial| = cos * sqrt(d2)
-        nr = (
-            _rows_dot(normals, points)[:, None]
-            - normals @ hyp.center.T
-            - along * (normals @ hyp.axis.T)
-        )
-        ok &= nr * nr >= (cos_normal * cos_normal) * d2
-    return ok.sum(axis=0)
+    return _inlier_table(cloud, hyp, tol_m, cos_normal).sum(axis=0)
 
 
 def inlier_mask(
-    points: F64, normals: F64 | None, cyl: Cylinder, *, tol_m: float, cos_normal: float
+    cloud: ScoringCloud, cyl: Cylinder, *, tol_m: float, cos_normal: float
 ) -> NDArray[np.bool_]:
     """Which points are inliers of one cylinder (same rule as :func:`count_inliers`)."""
-    q = points - cyl.center
-    along = q @ cyl.axis
-    d2 = np.einsum("ij,ij->i", q, q) - along * along
-    ok = (d2 >= max(cyl.radius - tol_m, 0.0) ** 2) & (d2 <= (cyl.radius + tol_m) ** 2)
-    if normals is not None and cos_normal > 0.0:
-        nr = np.einsum("ij,ij->i", normals, q) - along * (normals @ cyl.axis)
-        ok &= nr * nr >= (cos_normal * cos_normal) * d2
-    return ok
+    hyp = Hypotheses(cyl.center[None, :], cyl.axis[None, :], np.array([cyl.radius]))
+    return _inlier_table(cloud, hyp, tol_m, cos_normal)[:, 0]
 
 
 def normal_arc(normals: F64, axis: F64) -> float:
@@ -217,53 +228,85 @@ def _basis(axis: F64) -> tuple[F64, F64]:
     return e1, np.cross(axis, e1)
 
 
-def refine(points: F64, start: Cylinder, *, max_points: int, rng: np.random.Generator) -> Cylinder:
+def refine(
+    points: F64,
+    start: Cylinder,
+    *,
+    max_points: int,
+    rng: np.random.Generator,
+    robust_scale_m: float | None = None,
+    max_iterations: int = 30,
+) -> Cylinder:
     """Least-squares cylinder through ``points`` (the inliers of ``start``).
 
-    Minimises sum (distance to axis - r)^2 over the axis (2 tilt parameters), its position
-    (2 parameters across the axis) and r itself, so the radius is a geometric, unbiased
-    estimate (no algebraic fit on r^2, which is biased on partial arcs and can go negative).
+    Minimises sum rho(distance to axis - r) over the axis (2 tilt parameters), its position
+    (2 parameters across the axis) and r itself, so the radius is a geometric estimate (no
+    algebraic fit on r^2, which is biased on partial arcs and can go negative). rho is the
+    square, or with ``robust_scale_m`` the soft-L1 loss 2 s^2 (sqrt(1 + (f/s)^2) - 1): points
+    within the inlier band but off the stalk (a leaf edge, clutter) lie mostly outside the
+    surface, and a plain square lets them inflate the radius. Solved by Levenberg-Marquardt
+    with iteratively reweighted normal equations (5 x 5), analytic Jacobian.
     At most ``max_points`` points (a random subset) are used: more adds time, not accuracy.
     """
     if len(points) < 6:
         return start
     if len(points) > max_points:
-        points = points[rng.choice(len(points), size=max_points, replace=False)]
+        points = points[rng.integers(len(points), size=max_points)]
     e1, e2 = _basis(start.axis)
     # Work relative to the start centre projected near the points, for conditioning.
     mid = start.center + float(np.mean((points - start.center) @ start.axis)) * start.axis
     q = points - mid
+    s2 = None if robust_scale_m is None else robust_scale_m * robust_scale_m
 
     def model(x: F64) -> tuple[F64, F64, float]:
         raw = start.axis + x[0] * e1 + x[1] * e2
         length = float(np.linalg.norm(raw))
         return x[2] * e1 + x[3] * e2, raw / length, length
 
-    def parts(x: F64) -> tuple[F64, F64, F64, float]:
+    def evaluate(x: F64) -> tuple[F64, F64, F64, float]:
+        """Residuals, their Jacobian, the loss weights and the cost at ``x``."""
         c, axis, length = model(x)
         r = q - c
         along = r @ axis
         perp = r - along[:, None] * axis
         dist = np.maximum(np.linalg.norm(perp, axis=1), 1e-12)
-        return perp / dist[:, None], along, dist, length
-
-    def residuals(x: F64) -> F64:
-        return parts(x)[2] - x[4]
-
-    def jacobian(x: F64) -> F64:
-        # d dist / d centre = -u; d dist / d axis = -(r.a) u / |raw| along e1, e2 (u = unit
-        # radial direction, perpendicular to the axis).
-        u, along, _, length = parts(x)
-        ue1, ue2 = u @ e1, u @ e2
-        return np.column_stack(
+        f = dist - x[4]
+        # d dist / d centre = -u; d dist / d axis = -(r.a) u / |raw| along e1, e2, with u the
+        # unit radial direction (perpendicular to the axis).
+        ue1, ue2 = (perp @ e1) / dist, (perp @ e2) / dist
+        jac = np.column_stack(
             [-along * ue1 / length, -along * ue2 / length, -ue1, -ue2, -np.ones(len(q))]
         )
+        if s2 is None:
+            return f, jac, np.ones(len(q)), float(f @ f)
+        root = np.sqrt(1.0 + f * f / s2)
+        return f, jac, 1.0 / root, float(2.0 * s2 * (root - 1.0).sum())
 
-    x0 = np.array([0.0, 0.0, 0.0, 0.0, start.radius])
-    fit = least_squares(residuals, x0, jac=jacobian, method="lm", x_scale="jac", max_nfev=100)
-    if not fit.success or not np.all(np.isfinite(fit.x)) or fit.x[4] <= 0.0:
+    x = np.array([0.0, 0.0, 0.0, 0.0, start.radius])
+    f, jac, w, cost = evaluate(x)
+    damping = 1e-3
+    for _ in range(max_iterations):
+        jw = jac * w[:, None]
+        normal = jac.T @ jw
+        grad = jw.T @ f
+        try:
+            step = -np.linalg.solve(normal + damping * np.diag(np.diag(normal)), grad)
+        except np.linalg.LinAlgError:
+            break
+        trial = x + step
+        f_t, jac_t, w_t, cost_t = evaluate(trial)
+        if np.isfinite(cost_t) and cost_t <= cost:
+            x, f, jac, w, cost = trial, f_t, jac_t, w_t, cost_t
+            damping = max(damping * 0.3, 1e-9)
+            if np.abs(step).max() < 1e-8:
+                break
+        else:
+            damping *= 10.0
+            if damping > 1e6:
+                break
+    if not np.all(np.isfinite(x)) or x[4] <= 0.0:
         return start
-    c, axis, _ = model(fit.x)
+    c, axis, _ = model(x)
     if axis @ start.axis < 0:
         axis = -axis
-    return Cylinder(mid + c, axis, float(fit.x[4]))
+    return Cylinder(mid + c, axis, float(x[4]))

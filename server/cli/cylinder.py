@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import resource
 import shutil
 import subprocess
 import tempfile
@@ -185,14 +186,18 @@ def bench_cylinder(
             frame = ds.frames[0]
             cloud, pose = frame.cloud(), frame.pose
             up = pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+            cpu = time.process_time()
             det = detect_cylinders(cloud, up=up, params=p, seed=i)
+            cpu = time.process_time() - cpu
             res = det.result
             target = res.stalks[res.target] if res.target is not None else None
             crossing = getattr(target, "crossing", None)
             row: dict[str, Any] = {
                 "seed": seed + i,
                 "points": len(cloud),
-                "times_s": res.timings_s,
+                # CPU seconds of the whole detection (all threads): wall times on a shared
+                # machine are pessimistic, CPU time is what an idle machine would take.
+                "times_s": {**res.timings_s, "cpu_total": cpu},
                 **_score_target(target, crossing, pose, ds.truth),
             }
             if peer is not None:
@@ -200,9 +205,13 @@ def bench_cylinder(
                 _write_float_ply(cloud, ply)
                 height = getattr(res, "plane_height_m", float(np.median(cloud.xyz @ up)))
                 t = time.perf_counter()
+                child = resource.getrusage(resource.RUSAGE_CHILDREN)
                 out = _run_peer(peer[1], ply, work / f"peer{i}.json", p, up, height, peer_timeout)
                 wall = time.perf_counter() - t
+                after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpu = after.ru_utime + after.ru_stime - child.ru_utime - child.ru_stime
                 row["peer"] = _peer_row(out, wall, pose, ds.truth, up, height)
+                row["peer"]["times_s"]["cpu_total"] = cpu
             rows.append(row)
             print(_row_line(row), flush=True)
             shutil.rmtree(work / f"scene{i}", ignore_errors=True)
@@ -287,6 +296,9 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         ]
         theirs = [pr["times_s"].get("ransac", pr["times_s"]["wall"]) for pr in peers]
         out["ransac_time_ratio_pcl_over_stalkbot"] = median(theirs) / median(ours)
+        out["cpu_time_ratio_pcl_over_stalkbot"] = median(
+            pr["times_s"]["cpu_total"] for pr in peers
+        ) / median(r["times_s"]["cpu_total"] for r in rows)
         out["pcl_timeouts"] = sum(1 for pr in peers if pr.get("timeout"))
     return out
 
@@ -305,7 +317,8 @@ def _summary_lines(summary: dict[str, Any], with_peer: bool) -> list[str]:
     if with_peer:
         lines.append(
             f"RANSAC stage time ratio PCL / stalkbot (medians, stalkbot incl. refine and vote): "
-            f"{summary['ransac_time_ratio_pcl_over_stalkbot']:.1f}x; PCL timeouts "
+            f"{summary['ransac_time_ratio_pcl_over_stalkbot']:.1f}x; whole-run CPU time ratio "
+            f"{summary['cpu_time_ratio_pcl_over_stalkbot']:.1f}x; PCL timeouts "
             f"{summary['pcl_timeouts']}"
         )
     return lines
