@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hardware.clock import RealClock
-from hardware.config import RobotConfig
+from hardware.config import RobotConfig, SupervisorParams
 from hardware.hebi_backend import HebiJointGroup, HebiParams, require_hebi
 from hardware.robot import Robot
 from hardware.sim.backend import SimRobot
@@ -48,19 +48,22 @@ def test_group_settings_and_commands_move_the_imitation_group() -> None:
 def test_robot_drives_the_imitation_group_through_the_control_loop() -> None:
     group = _imitation()
     clock = RealClock()
-    backend = SimRobot(CFG, clock)  # stage, plunger and load cell simulated
-    joints = HebiJointGroup(group, CFG, clock)
+    # A loaded CI machine can stall a thread for tens of ms: timing is not under test here.
+    cfg = CFG.model_copy(update={"supervisor": SupervisorParams(feedback_timeout_s=0.5)})
+    backend = SimRobot(cfg, clock)  # stage, plunger and load cell simulated
+    joints = HebiJointGroup(group, cfg, clock)
     backend.joints = joints
     start = np.array([CFG.stage.home_z_m, 3.0, 0.0])
     try:
         joints.command(np.zeros(2), start[1:])
         clock.sleep_until(clock.now() + 0.05)
-        robot = Robot(backend, CFG, clock)
+        robot = Robot(backend, cfg, clock)
         q0 = robot.read_state()
         assert np.allclose(q0, start, atol=1e-6)
         robot.activate()
         goal = start + np.array([0.0, 0.2, -0.3])
-        assert robot.follow(joint_move("move", CFG, q0, goal))
+        ok = robot.follow(joint_move("move", cfg, q0, goal))
+        assert ok, robot.supervisor.events
         q = robot.read_state()
         assert np.allclose(q[1:], goal[1:], atol=0.02)
         robot.estop("test")
