@@ -38,7 +38,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from pipeline.cloud import PointCloud
-from pipeline.errors import StalkbotError
+from pipeline.errors import Cancelled, StalkbotError
 from pipeline.filters import color_threshold, estimate_normals, voxel_downsample
 from pipeline.grasp_params import (
     CloudStage,
@@ -52,7 +52,7 @@ from pipeline.grasp_params import (
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import DetectionResult, GraspPoint, Stalk, Vec3
 from pipeline.slices import SliceParams, slice_histograms
-from pipeline.stitch import stitch_clouds
+from pipeline.stitch import check_rigid, stitch_clouds
 
 __all__ = [
     "GraspParams",
@@ -71,6 +71,7 @@ __all__ = [
     "prune",
     "prune_frame",
     "reach_mask",
+    "red_green_mask",
     "refine_centroids",
     "slice_centroids",
     "up_from_pose",
@@ -113,6 +114,11 @@ class Pruned:
     def stage(self, name: CloudStage) -> PointCloud:
         """The cloud after the colour test (``"color"``) or after the normal test too."""
         return self.color_cloud if name == "color" else self.cloud
+
+
+def red_green_mask(rgb: NDArray[np.uint8], ratio: float) -> NDArray[np.bool_]:
+    """Points whose red is at least ``ratio`` times their green (stalks are yellower)."""
+    return rgb[:, 0].astype(np.float64) >= ratio * rgb[:, 1].astype(np.float64)
 
 
 def mean_brightness(cloud: PointCloud) -> float:
@@ -173,6 +179,9 @@ def prune(
     t1 = time.perf_counter()
     timings["prune_reach"] = t1 - t0
     color_cloud, ckept = color_threshold(reach_cloud, p.color_min_rgb)
+    if p.min_red_green_ratio is not None:
+        yellowish = red_green_mask(color_cloud.rgb, p.min_red_green_ratio)  # type: ignore[arg-type]
+        color_cloud, ckept = color_cloud.select(yellowish), ckept[yellowish]
     kept = kept[ckept]
     counts["color"] = len(kept)
     t2 = time.perf_counter()
@@ -416,7 +425,7 @@ def detect_grasp_points(
         centroids,
         pr.stage(p.neighbors_in),
         p,
-        reference_brightness=mean_brightness(pr.stage(p.mean_color_of)),
+        reference_brightness=p.brightness_factor * mean_brightness(pr.stage(p.mean_color_of)),
     )
     pos, sl = ref.positions[ref.keep], slice_index[ref.keep]
     t2 = time.perf_counter()
@@ -487,6 +496,8 @@ def prune_frame(frame: PointCloud, params: GraspParams) -> PointCloud:
         if frame.rgb is None:
             raise StalkbotError("grasp point detection needs coloured clouds; a frame has no rgb")
         keep &= (frame.rgb >= np.asarray(params.color_min_rgb, dtype=np.uint8)).all(axis=1)
+        if params.min_red_green_ratio is not None:
+            keep &= red_green_mask(frame.rgb, params.min_red_green_ratio)
     return frame if keep.all() else frame.select(keep)
 
 
@@ -529,16 +540,32 @@ def detect_grasp_points_in_frames(
         raise StalkbotError(f"reach_frame {reach_frame} is not a frame index for {n} frames")
     report(progress, 0.0, "pruning frames")
     check(cancel)
+    odo = np.asarray(odometry, dtype=np.float64)
+    if odo.ndim != 3 or odo.shape[0] != n:
+        raise StalkbotError(f"got {n} frames but odometry of shape {odo.shape}; give one 4x4 each")
+    odo = np.stack([check_rigid(m, f"odometry pose {i}") for i, m in enumerate(odo)])
     frames = [prune_frame(f, p) for f in frames]
     t1 = time.perf_counter()
     report(progress, 0.1, "stitching")
-    st = stitch_clouds(frames, odometry, p.stitch, cancel=cancel)
+    stitching = "icp"
+    try:
+        st = stitch_clouds(frames, odo, p.stitch, cancel=cancel)
+        stitched, poses = st.cloud, st.pose_arrays()
+    except Cancelled:
+        raise
+    except StalkbotError as exc:
+        # ICP refused a pair (too little overlap, or it slid off the odometry): the odometry
+        # alone still places the frames to about a centimetre, which beats no result.
+        stitching = f"odometry only ({exc})"
+        poses = odo
+        rel = [np.linalg.inv(odo[0]) @ t for t in odo]
+        stitched = PointCloud.concatenate(
+            [f.transformed(t) for f, t in zip(frames, rel, strict=True)]
+        )
     t2 = time.perf_counter()
-    merged = st.cloud if p.voxel_m is None else voxel_downsample(st.cloud, p.voxel_m)[0]
+    merged = stitched if p.voxel_m is None else voxel_downsample(stitched, p.voxel_m)[0]
     t3 = time.perf_counter()
-    odo = np.asarray(odometry, dtype=np.float64)
     u = up_from_pose(odo[0]) if up is None else unit_up(up)
-    poses = st.pose_arrays()
     t_0k = np.linalg.inv(poses[0]) @ poses[reach_frame]  # frame k's camera in frame 0
     if p.reach is not None:
         center = t_0k[:3, :3] @ np.asarray(p.reach.center_m) + t_0k[:3, 3]
@@ -573,4 +600,4 @@ def detect_grasp_points_in_frames(
         **res.timings_s,
         "total": time.perf_counter() - t0,
     }
-    return res.model_copy(update={"timings_s": timings})
+    return res.model_copy(update={"timings_s": timings, "stitching": stitching})

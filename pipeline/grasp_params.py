@@ -98,6 +98,12 @@ class GraspParams(BaseModel):
     bin_m: float = Field(default=0.01, gt=0.0, le=0.5, description="histogram bin side (6.1.3)")
     max_normal_up: float = Field(default=0.2, ge=0.0, le=1.0, description="Table 7.1 z_max")
     color_min_rgb: Rgb = Field(default=(70, 80, 40), description="Table 7.1 color_min")
+    min_red_green_ratio: float | None = Field(
+        default=None,
+        ge=0.0,
+        le=5.0,
+        description="also drop points whose red is below this times their green (not thesis)",
+    )
     neighbor_radius_m: float = Field(default=0.01, gt=0.0, description="Table 7.1 r_neighbor")
     normal_radius_m: float = Field(default=0.01, gt=0.0, description="Table 7.1 r_normal")
     normal_max_nn: int = Field(default=30, ge=3, description="neighbour cap of the normal PCA")
@@ -130,6 +136,12 @@ class GraspParams(BaseModel):
         default="normals",
         description="cloud whose points are a centroid's neighbours: the sliced one (after "
         "normal pruning) or the one before normal pruning",
+    )
+    brightness_factor: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=2.0,
+        description="a centroid's neighbours must be brighter than this times the mean colour",
     )
     mean_color_of: CloudStage = Field(
         default="color",
