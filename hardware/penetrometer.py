@@ -149,11 +149,14 @@ def _close(run: _Run, cancel: CancelToken | None) -> Outcome | None:
 
 
 def _needle(run: _Run, cancel: CancelToken | None) -> Outcome | None:
-    """Drive the needle, watching the force for the puncture; None on success."""
+    """Drive the needle, watching the force for the puncture (the force falling by
+    ``puncture_drop_fraction`` from its peak); None on success."""
     r, cfg = run.robot, run.robot.config
     g, pp = cfg.gripper, cfg.penetrometer
     idx = run.phase("needle")
-    first = len(r.force_n)
+    r.start_recording()
+    seen = 0
+    peak, low_after_peak = -np.inf, np.inf
     t_start = r.clock.now()
     p_end = run.contact_p + g.switch_travel_m + g.needle_standoff_m + g.needle_length_m
     punctured_at: float | None = None
@@ -164,18 +167,21 @@ def _needle(run: _Run, cancel: CancelToken | None) -> Outcome | None:
         if not r.tick():
             outcome = "fault"
             break
-        f = np.concatenate(r.force_n[first:]) if len(r.force_n) > first else np.zeros(0)
+        for _, f in r.recorded(seen):
+            i = int(np.argmax(f))
+            if f[i] > peak:
+                peak, low_after_peak = float(f[i]), float(f[i:].min())
+            else:
+                low_after_peak = min(low_after_peak, float(f.min()))
+            seen += 1
         fb = r.backend.plunger.feedback(cfg.supervisor.feedback_timeout_s)
         pos = fb.position_m if fb is not None else np.nan
-        if punctured_at is None and f.size:
-            peak_i = int(np.argmax(f))
-            peak = float(f[peak_i])
-            if (
-                peak >= pp.min_peak_force_n
-                and f[peak_i:].min() < (1 - pp.puncture_drop_fraction) * peak
-            ):
-                punctured_at = pos
-                run.peak = peak
+        if (
+            punctured_at is None
+            and peak >= pp.min_peak_force_n
+            and low_after_peak < (1 - pp.puncture_drop_fraction) * peak
+        ):
+            punctured_at, run.peak = pos, peak
         if punctured_at is not None and pos >= punctured_at + pp.after_puncture_m:
             break
         if pos >= p_end - 2 * g.encoder_resolution_m:
@@ -185,9 +191,7 @@ def _needle(run: _Run, cancel: CancelToken | None) -> Outcome | None:
             outcome, run.reason = "missed", "no puncture within the timeout"
             break
     r.plunger_velocity_m_s = 0.0
-    if len(r.force_t) > first:
-        run.trace_t = np.concatenate(r.force_t[first:])
-        run.trace_f = np.concatenate(r.force_n[first:])
+    run.trace_t, run.trace_f = r.stop_recording()
     run.end(idx)
     return outcome
 

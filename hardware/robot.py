@@ -69,8 +69,7 @@ class Robot:
         self.qd_ref = np.zeros(3)
         self.v_cmd = np.zeros(3)
         self.plunger_velocity_m_s = 0.0
-        self.force_t: list[np.ndarray] = []
-        self.force_n: list[np.ndarray] = []
+        self._recording: list[tuple[np.ndarray, np.ndarray]] | None = None
         self.phases: list[Phase] = []
         self.log = TickLog() if log else None
         self._lock = threading.RLock()
@@ -106,6 +105,21 @@ class Robot:
             self.supervisor.activate()
             self._next_t = self.clock.now()
 
+    def start_recording(self) -> None:
+        """Keep the load-cell samples from now on (the supervisor checks them regardless)."""
+        self._recording = []
+
+    def recorded(self, since: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Chunks of (times, forces) recorded so far, from chunk ``since``."""
+        return [] if self._recording is None else self._recording[since:]
+
+    def stop_recording(self) -> tuple[np.ndarray, np.ndarray]:
+        """Stop keeping samples; all of them as (times s, forces N)."""
+        chunks, self._recording = self._recording or [], None
+        if not chunks:
+            return np.zeros(0), np.zeros(0)
+        return np.concatenate([c[0] for c in chunks]), np.concatenate([c[1] for c in chunks])
+
     def heartbeat(self) -> None:
         self.supervisor.heartbeat()
 
@@ -139,8 +153,8 @@ class Robot:
             self.supervisor.check(now, self.q, self.qd, self.effort, self.v_cmd, t_fb)
             samples = self.backend.loadcell.read()
             if samples.force_n.size:
-                self.force_t.append(samples.t_s)
-                self.force_n.append(samples.force_n)
+                if self._recording is not None:
+                    self._recording.append((samples.t_s, samples.force_n))
                 self.supervisor.check_force(float(np.max(np.abs(samples.force_n))))
             allowed = self.supervisor.motion_allowed
             if allowed:

@@ -14,6 +14,8 @@ injected at a time.
 from __future__ import annotations
 
 import math
+import threading
+from collections import deque
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -25,6 +27,9 @@ from hardware.faults import check_fault_name
 from hardware.interfaces import AxisFeedback, ForceSamples, JointFeedback
 from hardware.sim.models import ArmDynamics, clip_torque, rind_force
 from hardware.sim.stalks import StalkGeometry
+
+COMMAND_HISTORY = 5000
+"""Joint commands kept for inspection (20 s at 250 Hz)."""
 
 
 class SimParams(BaseModel):
@@ -79,7 +84,7 @@ class SimRobot:
         self.effort = np.zeros(3)
         self.v_target = np.zeros(3)
         self.cmd_t = self.t
-        self.commands: list[tuple[float, np.ndarray]] = []
+        self.commands: deque[tuple[float, np.ndarray]] = deque(maxlen=COMMAND_HISTORY)
         self.p = 0.0  # plunger position, m (0 = open)
         self.pd = 0.0
         self.p_target = 0.0
@@ -95,6 +100,7 @@ class SimRobot:
         self._offset_n = 0.0
         self._frozen: tuple[JointFeedback, AxisFeedback] | None = None
         self._noise_buf: list[float] = []
+        self._lock = threading.RLock()
         self.joints = _Joints(self)
         self.stage = _Stage(self)
         self.plunger = _Plunger(self)
@@ -110,10 +116,11 @@ class SimRobot:
 
     # -- physics -------------------------------------------------------------------------
     def sync(self) -> None:
-        """Integrate up to the clock's current time."""
-        t_now = self.clock.now()
-        while self.t + self._dt <= t_now + 1e-12:
-            self._step(self._dt)
+        """Integrate up to the clock's current time (thread-safe)."""
+        with self._lock:
+            t_now = self.clock.now()
+            while self.t + self._dt <= t_now + 1e-12:
+                self._step(self._dt)
 
     def _step(self, dt: float) -> None:
         p = self.params
@@ -255,19 +262,22 @@ class _Joints:
         return JointFeedback(s.t, pos, s.qd[1:].copy(), s.effort[1:].copy())
 
     def feedback(self, timeout_s: float) -> JointFeedback | None:
-        self._sim.sync()
-        if self._sim._frozen is not None:
-            return self._sim._frozen[0]
-        return self.read()
+        with self._sim._lock:
+            self._sim.sync()
+            if self._sim._frozen is not None:
+                return self._sim._frozen[0]
+            return self.read()
 
     def command(self, velocity_rad_s: np.ndarray, position_rad: np.ndarray | None = None) -> None:
         s = self._sim
-        s.sync()
-        if s.fault_active("comm_timeout"):
-            return  # lost on the wire
-        s.v_target[1:] = velocity_rad_s
-        s.cmd_t = s.t
-        s.commands.append((s.clock.now(), np.asarray(velocity_rad_s, dtype=np.float64).copy()))
+        with s._lock:
+            s.sync()
+            if s.fault_active("comm_timeout"):
+                return  # lost on the wire
+            s.v_target[1:] = velocity_rad_s
+            s.cmd_t = s.t
+            v = np.asarray(velocity_rad_s, dtype=np.float64).copy()
+            s.commands.append((s.clock.now(), v))
 
     def stop(self) -> None:
         self.command(np.zeros(2))
@@ -328,9 +338,10 @@ class _LoadCell:
 
     def read(self) -> ForceSamples:
         s = self._sim
-        s.sync()
-        out = ForceSamples(np.asarray(s._samples_t), np.asarray(s._samples_f))
-        s._samples_t, s._samples_f = [], []
+        with s._lock:
+            s.sync()
+            out = ForceSamples(np.asarray(s._samples_t), np.asarray(s._samples_f))
+            s._samples_t, s._samples_f = [], []
         return out
 
     def zero(self) -> None:

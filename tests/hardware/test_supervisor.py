@@ -50,7 +50,7 @@ def test_estop_latches_and_blocks_motion_until_reset() -> None:
     assert not robot.follow(segs[2])
     robot.wind_down(0.2)
     assert np.allclose(robot.read_state(), q_before, atol=1e-3)
-    assert all(not v.any() for _, v in sim.commands[-10:])
+    assert all(not v.any() for _, v in list(sim.commands)[-10:])
     with pytest.raises(StalkbotError, match="reset"):
         robot.activate()
     robot.supervisor.fault("joint_limit")  # a fault does not replace the e-stop
