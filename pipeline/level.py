@@ -3,10 +3,20 @@ ground is horizontal at z = 0 with +z up.
 
 The thesis notes that about 70 % of the brown pixels are ground (the rest dead leaves), so a plane
 fitted to brown points by RANSAC is the ground. If too few brown points exist, all points are
-used. "Up" is the side of the plane the camera is on (a camera only sees the ground from
-above); when the camera lies on the plane, the side holding most of the off-plane points
-(the plants). The transform is the smallest rotation taking the ground normal to +z followed by
-a shift putting the plane at z = 0, so the heading of the input frame is kept.
+used. Plane hypotheses more than ``max_tilt_rad`` from ``up_hint`` are rejected: a row of
+plants is itself close to a (vertical) plane, and dead leaves are brown too. The default hint
+is the camera's up, -y in OpenCV camera axes, since stereo clouds (and clouds stitched into the
+first camera's frame) come in that frame; give (0, 0, 1) for a world-frame cloud, or None to
+allow any orientation. "Up" is the hint's side of the plane; without a hint, the side the
+camera is on (a camera sees the ground from above), or when the camera lies on the plane, the
+side holding most of the off-plane points (the plants). The transform is the smallest
+rotation taking the ground normal to +z followed by a shift putting the plane at z = 0, so the
+heading of the input frame is kept.
+
+Limits: the method assumes a roughly planar ground that is a good share of the brown points.
+On twin frames with the default rough, ridged soil (which the twin renders almost black) and
+many brown dead leaves, the plane found can be several degrees off; on planar ground it is
+within a fraction of a degree.
 """
 
 from __future__ import annotations
@@ -24,8 +34,13 @@ class LevelParams(BaseModel):
 
     The thesis gives neither a distance threshold nor a brown definition; ours: inliers within
     2 cm, 500 hypotheses scored on a 5,000-point sample, then a least-squares refit on the inliers.
-    Brown = hue 10-50 degrees, saturation 0.15-0.85, value 0.08-0.85 (HSV). Refused unless at
-    least ``min_inlier_fraction`` of the points used lie on the plane.
+    Brown = hue 10-50 degrees, saturation 0.15-0.85, value 0.02-0.85 (HSV; soil under a flash
+    at a grazing angle is very dark). Refused unless at least ``min_inlier_fraction`` of the
+    points used lie on the plane. ``up_hint`` / ``max_tilt_rad``: see the module docstring (the
+    flash camera of chapter 6 is pitched up 0.25 rad and fields tilt a few degrees, so 0.6 rad
+    leaves room). With a hint, a plane also loses ``below_weight`` times the share of all points
+    more than ``below_margin_m`` under it, so a slanted sheet of dead leaves (brown, and in
+    the twin more of them than soil) does not win over the ground beneath it.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -37,10 +52,14 @@ class LevelParams(BaseModel):
     hue_max_deg: float = Field(50.0, ge=0.0, le=360.0)
     sat_min: float = Field(0.15, ge=0.0, le=1.0)
     sat_max: float = Field(0.85, ge=0.0, le=1.0)
-    val_min: float = Field(0.08, ge=0.0, le=1.0)
+    val_min: float = Field(0.02, ge=0.0, le=1.0)
     val_max: float = Field(0.85, ge=0.0, le=1.0)
     min_brown_points: int = Field(500, ge=3)
-    min_inlier_fraction: float = Field(0.2, gt=0.0, le=1.0)
+    min_inlier_fraction: float = Field(0.03, gt=0.0, le=1.0)
+    up_hint: tuple[float, float, float] | None = (0.0, -1.0, 0.0)
+    max_tilt_rad: float = Field(0.6, gt=0.0, le=np.pi / 2)
+    below_weight: float = Field(1.0, ge=0.0)
+    below_margin_m: float = Field(0.05, gt=0.0)
     seed: int = 0
 
     @model_validator(mode="after")
@@ -49,6 +68,8 @@ class LevelParams(BaseModel):
                        ("val_min", "val_max")):  # fmt: skip
             if getattr(self, lo) >= getattr(self, hi):
                 raise ValueError(f"{lo} must be below {hi}")
+        if self.up_hint is not None and not np.linalg.norm(self.up_hint) > 0:
+            raise ValueError("up_hint must be a non-zero vector (or None)")
         return self
 
 
@@ -92,9 +113,17 @@ def brown_mask(rgb: NDArray[np.uint8], params: LevelParams) -> NDArray[np.bool_]
 
 
 def fit_plane_ransac(
-    xyz: NDArray[np.float64], params: LevelParams, rng: np.random.Generator
+    xyz: NDArray[np.float64],
+    params: LevelParams,
+    rng: np.random.Generator,
+    context: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """RANSAC plane (unit normal n, offset d with n.p + d = 0) and the inlier mask over ``xyz``."""
+    """RANSAC plane (unit normal n, offset d with n.p + d = 0) and the inlier mask over ``xyz``.
+
+    With ``params.up_hint`` the normal points to the hint's side, and a hypothesis loses
+    ``below_weight`` times the share of ``context`` points (default ``xyz``) lying more than
+    ``below_margin_m`` under it: nothing should be under the ground.
+    """
     n = len(xyz)
     if n < 3:
         raise StalkbotError(f"no ground plane: only {n} points to fit")
@@ -107,14 +136,34 @@ def fit_plane_ransac(
         raise StalkbotError("no ground plane: the points are collinear or coincide")
     normals = normals[ok] / norm[ok, None]
     d = -(normals * tri[ok, 0]).sum(axis=1)
+    below_sample = None
+    if params.up_hint is not None:
+        hint = np.asarray(params.up_hint, dtype=np.float64)
+        cos = normals @ (hint / np.linalg.norm(hint))
+        normals, d = normals * np.sign(cos)[:, None], d * np.sign(cos)
+        upright = np.abs(cos) >= np.cos(params.max_tilt_rad)
+        if not upright.any():
+            raise StalkbotError(
+                f"no ground plane within {np.degrees(params.max_tilt_rad):.0f} deg of the up "
+                f"direction {params.up_hint}; is the cloud in the camera frame?"
+            )
+        normals, d = normals[upright], d[upright]
+        ctx = xyz if context is None else context
+        below_sample = (
+            ctx if len(ctx) <= params.sample_points
+            else ctx[rng.choice(len(ctx), params.sample_points, False)]
+        )  # fmt: skip
     # Score hypotheses in chunks so memory stays bounded (hypotheses x sample distances).
-    best, best_count = 0, -1
+    best, best_score = 0, -np.inf
     for start in range(0, len(normals), 64):
-        dist = np.abs(sample @ normals[start : start + 64].T + d[start : start + 64])
-        counts = (dist <= params.distance_threshold_m).sum(axis=0)
-        i = int(np.argmax(counts))
-        if counts[i] > best_count:
-            best, best_count = start + i, int(counts[i])
+        nrm, off = normals[start : start + 64], d[start : start + 64]
+        score = (np.abs(sample @ nrm.T + off) <= params.distance_threshold_m).mean(axis=0)
+        if below_sample is not None:
+            under = (below_sample @ nrm.T + off < -params.below_margin_m).mean(axis=0)
+            score = score - params.below_weight * under
+        i = int(np.argmax(score))
+        if score[i] > best_score:
+            best, best_score = start + i, float(score[i])
     plane = np.append(normals[best], d[best])
     for _ in range(2):  # least-squares refit on the inliers of the full set
         inl = np.abs(xyz @ plane[:3] + plane[3]) <= params.distance_threshold_m
@@ -123,6 +172,7 @@ def fit_plane_ransac(
         pts = xyz[inl]
         centre = pts.mean(axis=0)
         normal = np.linalg.svd(pts - centre, full_matrices=False)[2][2]
+        normal = normal if normal @ plane[:3] >= 0 else -normal
         plane = np.append(normal, -normal @ centre)
     inl = np.abs(xyz @ plane[:3] + plane[3]) <= params.distance_threshold_m
     return plane, inl
@@ -153,7 +203,8 @@ def level_ground(
 ) -> LevelResult:
     """Level ``cloud`` so its ground is the plane z = 0 with +z up; see the module doc.
 
-    ``viewpoint``: the camera position in the cloud's frame (default the origin).
+    ``viewpoint``: the camera position in the cloud's frame (default the origin); it decides
+    which side is up only when ``params.up_hint`` is None.
     """
     params = params or LevelParams()
     rng = np.random.default_rng(params.seed)
@@ -166,7 +217,7 @@ def level_ground(
         brown = brown_mask(cloud.rgb, params)
         if int(brown.sum()) >= params.min_brown_points:
             xyz, used_brown = cloud.xyz[brown], True
-    plane, inl = fit_plane_ransac(xyz, params, rng)
+    plane, inl = fit_plane_ransac(xyz, params, rng, context=cloud.xyz)
     count = int(inl.sum())
     if count < params.min_inlier_fraction * len(xyz):
         what = "brown points" if used_brown else "points"
@@ -177,7 +228,9 @@ def level_ground(
         )
     vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
     side = float(vp @ plane[:3] + plane[3])
-    if abs(side) < params.distance_threshold_m:
+    if params.up_hint is not None:
+        side = float(plane[:3] @ np.asarray(params.up_hint, dtype=np.float64))
+    elif abs(side) < params.distance_threshold_m:
         off = cloud.xyz @ plane[:3] + plane[3]
         off = off[np.abs(off) > params.distance_threshold_m]
         side = float(np.sum(np.sign(off)))

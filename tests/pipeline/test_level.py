@@ -29,7 +29,8 @@ def test_tilted_cloud_is_levelled(world: PointCloud, tilt_deg: float, use_colour
     t[:3, 3] = [0.2, -0.1, 0.4]
     camera = t[:3, :3] @ [0.5, 0.0, 0.3] + t[:3, 3]  # the camera is above the ground
     cloud = world.transformed(t) if use_colour else PointCloud(world.transformed(t).xyz)
-    res = level_ground(cloud, viewpoint=camera)
+    # A world-frame cloud: no camera-frame up hint; the camera position says which side is up.
+    res = level_ground(cloud, LevelParams(up_hint=None), viewpoint=camera)
     assert res.used_brown is use_colour
     out = res.cloud.xyz
     assert _tilt_deg(out[ground]) < 0.5
@@ -59,7 +60,10 @@ def test_no_plane_is_refused() -> None:
     ball = rng.normal(size=(3000, 3))
     ball /= np.linalg.norm(ball, axis=1, keepdims=True)
     with pytest.raises(StalkbotError, match="no ground plane"):
-        level_ground(PointCloud(ball))
+        level_ground(PointCloud(ball), LevelParams(up_hint=None, min_inlier_fraction=0.1))
+    wall = np.column_stack([rng.uniform(-1, 1, 3000), rng.uniform(-1, 1, 3000), np.ones(3000)])
+    with pytest.raises(StalkbotError, match="within 34 deg of the up"):
+        level_ground(PointCloud(wall))  # a plane facing the camera is not ground
     with pytest.raises(StalkbotError, match="only 2 points"):
         level_ground(PointCloud(np.zeros((2, 3))))
 
