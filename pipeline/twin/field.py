@@ -188,7 +188,7 @@ STALK_RGB = np.array([0.60, 0.70, 0.40])
 LEAF_RGB = np.array([0.20, 0.36, 0.13])
 DEAD_RGB = np.array([0.50, 0.37, 0.22])
 VINE_RGB = np.array([0.26, 0.42, 0.16])
-SOIL_RGB = np.array([0.42, 0.30, 0.20])
+SOIL_RGB = np.array([0.55, 0.40, 0.27])
 
 
 def _jitter(rng: np.random.Generator, rgb: F64, amount: float) -> F64:

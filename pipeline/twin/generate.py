@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,7 @@ class VariationParams(BaseModel):
     vine_probability: tuple[float, float] = (0.0, 0.1)
     flash_gain: tuple[float, float] = (0.8, 1.25)
     ambient: tuple[float, float] = (0.02, 0.08)
+    sky: tuple[float, float] = (0.1, 0.4)
 
     @model_validator(mode="after")
     def _ordered(self) -> VariationParams:
@@ -103,7 +105,11 @@ def apply_variation(params: TwinParams, rng: np.random.Generator) -> TwinParams:
         }
     )
     render = params.render.model_copy(
-        update={"flash_gain": rng.uniform(*v.flash_gain), "ambient": rng.uniform(*v.ambient)}
+        update={
+            "flash_gain": rng.uniform(*v.flash_gain),
+            "ambient": rng.uniform(*v.ambient),
+            "sky": rng.uniform(*v.sky),
+        }
     )
     return params.model_copy(
         update={
@@ -257,8 +263,11 @@ def _generate_into(
         scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)))
         light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
         args = (prof.distance_m, prof.max_range_m, params.render)
-        left = render_view(scene, K, w, h, pose, light, *args)
-        right = render_view(scene, K, w, h, pose @ _translate(B), light, *args)
+        # numpy releases the GIL on big arrays, so the two views render side by side.
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            job = pool.submit(render_view, scene, K, w, h, pose @ _translate(B), light, *args)
+            left = render_view(scene, K, w, h, pose, light, *args)
+            right = job.result()
         truth_view = render_view(scene, Kc, w // k, h // k, pose, light, *args, shade=False)
         left_img = sensor(left.rgb, params.render, r_sensor, prof.grayscale)
         right_img = sensor(right.rgb, params.render, r_sensor, prof.grayscale)

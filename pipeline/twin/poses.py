@@ -35,7 +35,7 @@ class OdometryParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    scale_error_sd: float = Field(0.015, ge=0.0, le=0.2, description="fraction of distance")
+    scale_error_sd: float = Field(0.01, ge=0.0, le=0.2, description="fraction of distance")
     step_noise_sd: float = Field(0.005, ge=0.0, le=0.2, description="fraction of each step")
     yaw_drift_sd_rad_per_m: float = Field(0.01, ge=0.0, le=0.5)
     yaw_noise_sd_rad_per_sqrt_m: float = Field(0.002, ge=0.0, le=0.5)

@@ -3,7 +3,9 @@
 One ray per pixel centre (OpenCV pinhole, pixel centres at integer coordinates) gives, per
 pixel, the hit triangle, the z-depth along the optical axis (the truth depth) and the label.
 The image is Lambertian shading from the flash beside the lenses with 1/d^2 fall-off (the
-flash dominates, as in thesis 6.1.1 and 7.2; a little ambient light remains), times the
+flash dominates, as in thesis 6.1.1 and 7.2), plus daylight from above that reaches into the
+row (strongest on upward-facing surfaces, so the ground stays brown rather than black) and a
+little uniform ambient light, times the
 triangle's albedo tint and its procedural texture (:mod:`pipeline.twin.texture`). Normals are
 interpolated from the vertices so tubes look round. :func:`sensor` then adds optical blur,
 sensor noise and 8-bit quantisation. Everything is vectorised over pixels, in row chunks to
@@ -43,6 +45,13 @@ class RenderParams(BaseModel):
         "at the nominal distance, as a fraction of full scale",
     )
     ambient: float = Field(0.04, ge=0.0, le=1.0)
+    sky: float = Field(
+        0.25,
+        ge=0.0,
+        le=1.0,
+        description="daylight on an upward-facing surface; half of it "
+        "on a vertical one, none on a downward-facing one",
+    )
     background: float = Field(0.015, ge=0.0, le=1.0, description="grey level of empty sky")
     noise_sd: float = Field(1.5, ge=0.0, description="sensor noise, 8-bit levels")
     blur_sigma_px: float = Field(0.5, ge=0.0, le=5.0)
@@ -158,7 +167,13 @@ def render_view(
             view_cos = np.abs(np.einsum("ij,ij->i", n, d)) / dlen
             footprint = th * dlen / (fx * np.maximum(view_cos, 0.2))
             tex = texture(mesh.materials[tr], st, footprint)
-            shade_c = params.ambient + params.flash_gain * cos * (nominal_distance_m / dist) ** 2
+            # The side of the surface the camera sees: flip normals facing away from the ray.
+            up = np.where(np.einsum("ij,ij->i", n, d) > 0, -n[:, 2], n[:, 2])
+            shade_c = (
+                params.ambient
+                + params.sky * (0.5 + 0.5 * up)
+                + params.flash_gain * cos * (nominal_distance_m / dist) ** 2
+            )
             out[idx] = mesh.tints[tr] * (tex * shade_c)[:, None]
         rgb[sl] = out
         lab[sl] = lab_c

@@ -63,27 +63,27 @@ def band_noise(
 
 def _stalk(s: F32, t: F32, fp: F32) -> F32:
     # Fine longitudinal striations (long along the stalk, narrow across) and mottling.
-    stri = band_noise(s, t, ((0.08, 0.0015), (0.03, 0.0008), (0.2, 0.004)), fp, 11)
-    mottle = band_noise(s, t, ((0.02, 0.006), (0.006, 0.003)), fp, 23)
+    stri = band_noise(s, t, ((0.08, 0.0015), (0.03, 0.0008)), fp, 11)
+    mottle = band_noise(s, t, ((0.012, 0.005),), fp, 23)
     return 1.0 + 0.22 * stri + 0.14 * mottle
 
 
 def _leaf(s: F32, t: F32, fp: F32) -> F32:
     # Parallel veins along the blade, a lighter midrib, blotches.
     veins = band_noise(s, t, ((0.1, 0.0012), (0.05, 0.0025)), fp, 31)
-    blotch = band_noise(s, t, ((0.015, 0.008), (0.005, 0.004)), fp, 37)
+    blotch = band_noise(s, t, ((0.01, 0.006),), fp, 37)
     midrib = 0.3 * np.exp(-0.5 * (t / 0.0015) ** 2)
     return 1.0 + 0.15 * veins + 0.18 * blotch + midrib
 
 
 def _dead(s: F32, t: F32, fp: F32) -> F32:
     streak = band_noise(s, t, ((0.05, 0.002), (0.01, 0.003)), fp, 41)
-    spots = band_noise(s, t, ((0.006, 0.006), (0.02, 0.015)), fp, 43)
+    spots = band_noise(s, t, ((0.006, 0.006),), fp, 43)
     return 1.0 + 0.25 * streak + 0.25 * spots
 
 
 def _soil(s: F32, t: F32, fp: F32) -> F32:
-    clods = band_noise(s, t, ((0.08, 0.08), (0.025, 0.025)), fp, 51)
+    clods = band_noise(s, t, ((0.05, 0.05),), fp, 51)
     speckle = band_noise(s, t, ((0.006, 0.006), (0.003, 0.003), (0.0015, 0.0015)), fp, 53)
     return 1.0 + 0.25 * clods + 0.35 * speckle
 
