@@ -106,3 +106,34 @@ def estop_stop(config: RobotConfig, at_s: float = 0.9) -> dict[str, float]:
         "joint_speed_at_estop_rad_s": float(speed0.max()),
         "period_s": robot.period_s,
     }
+
+
+def estop_sweep(config: RobotConfig, n: int = 12) -> list[tuple[float, float]]:
+    """Simulated-time e-stops spread over the align and approach moves: for each, the fastest
+    joint's speed at the e-stop (rad/s) and the time until every joint is below 1 % of its
+    velocity limit (s). The physics (torque-speed line, inertia) sets these, not the loop."""
+    out = []
+    target = TARGETS_M[0]
+    limit = 0.01 * np.asarray(config.arm.velocity_limit_rad_s)
+    for k in range(n):
+        robot, sim = make_sim_robot(config, [upright_stalk(target)])
+        hold, stage, align, approach = plan_approach(config, robot.read_state(), target)
+        robot.activate()
+        for seg in (hold, stage):
+            robot.follow(seg)
+        at = (k + 0.5) / n * (align.duration_s + approach.duration_s)
+        t0 = robot.clock.now()
+        while (t := robot.clock.now() - t0) < at:
+            seg, ts = (align, t) if t < align.duration_s else (approach, t - align.duration_s)
+            robot.q_ref, robot.qd_ref = seg.sample(min(ts, seg.duration_s))
+            robot.tick()
+        speed = float(np.abs(sim.qd[1:]).max())
+        t_e = robot.clock.now()
+        robot.estop("benchmark")
+        while robot.clock.now() - t_e < 1.0:
+            robot.clock.advance(0.0005)
+            fb = sim.joints.feedback(0.01)
+            if fb is not None and (np.abs(fb.velocity_rad_s) < limit).all():
+                break
+        out.append((speed, robot.clock.now() - t_e))
+    return out

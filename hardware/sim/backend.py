@@ -38,7 +38,7 @@ class SimParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     physics_rate_hz: float = Field(default=2000.0, gt=0.0)
-    velocity_loop_gain_nm_s: tuple[float, float] = (30.0, 10.0)
+    velocity_loop_gain_nm_s: tuple[float, float] = (40.0, 20.0)
     joint_friction_nm_s: float = Field(default=0.02, ge=0.0)
     stage_time_constant_s: float = Field(default=0.01, gt=0.0)
     plunger_time_constant_s: float = Field(default=0.005, gt=0.0)

@@ -114,3 +114,11 @@ def bench_arm(
         f"{lat * 1e3:.3f} ms (period {cfg.period_s * 1e3:.1f} ms); joints below 1 % of their "
         f"limit after {slow * 1e3:.0f} ms"
     )
+    sweep = bench.estop_sweep(cfg)
+    stops = [t for _, t in sweep]
+    worst = max(sweep, key=lambda st: st[1])
+    print(
+        f"e-stop sweep ({len(sweep)} e-stops over align + approach, simulated time): joints "
+        f"below 1 % after median {statistics.median(stops) * 1e3:.0f} ms, worst "
+        f"{worst[1] * 1e3:.0f} ms (from {worst[0]:.2f} rad/s)"
+    )
