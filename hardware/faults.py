@@ -21,6 +21,7 @@ SUPERVISOR_FAULTS: tuple[str, ...] = (
     "effort_limit",
     "needle_overforce",
     "heartbeat_timeout",
+    "gripper_timeout",
 )
 
 

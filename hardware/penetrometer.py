@@ -107,13 +107,19 @@ def _close(run: _Run, cancel: CancelToken | None) -> Outcome | None:
     r, cfg = run.robot, run.robot.config
     g, pp = cfg.gripper, cfg.penetrometer
     idx = run.phase("close")
-    t_start, still_since = r.clock.now(), None
+    t_start = r.clock.now()
+    still_since: float | None = None
     shut = g.open_gap_m / g.gap_per_travel
     outcome: Outcome | None = None
     while True:
         check(cancel)
         r.plunger_velocity_m_s = pp.close_speed_m_s
         if not r.tick():
+            outcome = "fault"
+            break
+        now = r.clock.now()
+        if run.timed_out(t_start):
+            r.supervisor.fault("gripper_timeout", "the gripper did not close in time")
             outcome = "fault"
             break
         fb = r.backend.plunger.feedback(cfg.supervisor.feedback_timeout_s)
@@ -128,19 +134,14 @@ def _close(run: _Run, cancel: CancelToken | None) -> Outcome | None:
         if fb.position_m >= shut - 2 * g.encoder_resolution_m:
             outcome, run.reason = "missed", "the fingers closed on nothing"
             break
+        # Blocked before the fingers shut with the circuit open: the v-block cannot slide.
         moving = abs(fb.velocity_m_s) >= pp.plunger_stall_speed_m_s
-        now = r.clock.now()
-        still_since = (
-            None
-            if moving or now - t_start < pp.plunger_stall_time_s
-            else (still_since if still_since is not None else now)
-        )
+        if moving or now - t_start < pp.plunger_stall_time_s:
+            still_since = None
+        elif still_since is None:
+            still_since = now
         if still_since is not None and now - still_since >= pp.plunger_stall_time_s:
             r.supervisor.fault("vblock_stuck", "plunger blocked on a stalk, v-block circuit open")
-            outcome = "fault"
-            break
-        if run.timed_out(t_start):
-            r.supervisor.fault("vblock_stuck", "gripper did not close within the timeout")
             outcome = "fault"
             break
     r.plunger_velocity_m_s = 0.0

@@ -18,6 +18,7 @@ import numpy as np
 
 from hardware.clock import Clock
 from hardware.config import X5_MOTORS, RobotConfig
+from hardware.faults import SUPERVISOR_FAULTS
 from pipeline.errors import StalkbotError
 
 
@@ -118,6 +119,8 @@ class Supervisor:
 
     def fault(self, name: str, detail: str = "") -> None:
         """Enter the fault state (an e-stop stays an e-stop; a first fault is kept)."""
+        if name not in SUPERVISOR_FAULTS:
+            raise ValueError(f"unknown fault name {name!r}; known: {SUPERVISOR_FAULTS}")
         with self._lock:
             if self._state in (State.ACTIVE, State.INACTIVE):
                 self._go(State.FAULT, name, detail)

@@ -53,13 +53,15 @@ def trapezoid(
 
 @dataclass
 class Segment:
-    """One named part of the plan, sampled as joint references ``q``, ``qd`` (3,) at time t."""
+    """One named part of the plan, sampled as joint references ``q``, ``qd`` (3,) at time t.
+    ``path_limits``: speed and acceleration of the path parameter s in [0, 1] (1/s, 1/s^2);
+    ``line``: the Cartesian end points of a straight-line segment (else a joint move)."""
 
     name: str
     duration_s: float
     q0: np.ndarray
     q1: np.ndarray
-    _s_v: tuple[float, float] = (1.0, 1.0)
+    path_limits: tuple[float, float] = (1.0, 1.0)
     line: tuple[np.ndarray, np.ndarray] | None = None
     config: RobotConfig | None = field(default=None, repr=False)
     elbow: kin.Elbow = "auto"
@@ -67,7 +69,7 @@ class Segment:
     def sample(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """References at times ``t`` from the segment's start: (..., 3) positions, velocities."""
         t = np.asarray(t, dtype=np.float64)
-        v_s, a_s = self._s_v
+        v_s, a_s = self.path_limits
         s, sd, _ = trapezoid(1.0, v_s, a_s, np.atleast_1d(t))
         if self.line is None:
             d = self.q1 - self.q0
@@ -123,13 +125,13 @@ def line_move(
     seg = Segment(name, 0.0, q0, q1, (v_s, a_s), (np.asarray(p0), np.asarray(p1)), config, elbow)
     v_lim = np.asarray(config.velocity_limits()) * frac
     for _ in range(20):  # slow the line until the joints keep up
-        _, _, total = trapezoid(1.0, seg._s_v[0], seg._s_v[1], np.zeros(1))
+        _, _, total = trapezoid(1.0, seg.path_limits[0], seg.path_limits[1], np.zeros(1))
         _, qd = seg.sample(np.linspace(0.0, total, 64))
         ratio = float(np.max(np.abs(qd) / v_lim))
         seg.duration_s = total
         if ratio <= 1.0:
             break
-        seg._s_v = (seg._s_v[0] / ratio, seg._s_v[1] / ratio**2)
+        seg.path_limits = (seg.path_limits[0] / ratio, seg.path_limits[1] / ratio**2)
     return seg
 
 
