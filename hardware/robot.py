@@ -4,6 +4,10 @@
 load cell, lets the supervisor check them, runs the controllers on the current reference (or
 commands zero velocity when motion is not allowed) and sleeps until the next period on its
 clock. :meth:`Robot.estop` may be called from any thread and commands zero velocity at once.
+
+The operator heartbeat: with ``auto_heartbeat`` (scripts, the CLI, tests) the loop itself is
+the operator; a console passes ``auto_heartbeat=False`` and calls :meth:`Robot.heartbeat` from
+its client's keep-alive, so motion stops when the browser goes silent.
 """
 
 from __future__ import annotations

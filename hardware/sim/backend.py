@@ -7,8 +7,13 @@ velocity loop, limited by the torque-speed line of Appendix A, drives the arm's 
 masses and rods, Coriolis included). Stage: velocity servo limited to 1.6 m/s and 8 m/s^2.
 Plunger: ball screw with a force-speed line (0.1 m/s free, 250 N stall); the fingers close on
 the stalk the tool holds, the v-block circuit closes at its diameter, then the needle meets the
-rind (:func:`hardware.sim.models.rind_force`). Faults from :data:`INJECTABLE_FAULTS` can be
-injected at a time.
+rind (:func:`hardware.sim.models.rind_force`).
+
+Injected faults (``fault=``, from ``SimParams.fault_at_s``): ``encoder_dropout`` (joint 2 reads
+NaN), ``comm_timeout`` (feedback freezes and commands are lost for ``outage_s``; the modules'
+command lifetime stops them), ``motor_stall`` (joint 2 jams), ``loadcell_saturation`` (the
+amplifier reads full scale once the needle bears load) and ``vblock_stuck`` (the v-block cannot
+slide, from the start, so the fingers jam on the stalk with the circuit open).
 """
 
 from __future__ import annotations
