@@ -178,9 +178,17 @@ def generate_dataset(
         raise StalkbotError(f"{out}: cannot create the dataset there ({exc.strerror})") from exc
     try:
         _generate_into(
-            tmp, PROFILES[profile], seed, frames, row_length_m, scale, stereo,
-            params or TwinParams(), progress, cancel,
-        )  # fmt: skip
+            tmp,
+            PROFILES[profile],
+            seed,
+            frames,
+            row_length_m,
+            scale,
+            stereo,
+            params or TwinParams(),
+            progress,
+            cancel,
+        )
         if out.exists():
             out.rmdir()
         tmp.rename(out)
@@ -268,15 +276,21 @@ def _generate_into(
             job = pool.submit(render_view, scene, K, w, h, pose @ _translate(B), light, *args)
             left = render_view(scene, K, w, h, pose, light, *args)
             right = job.result()
-        truth_view = render_view(scene, Kc, w // k, h // k, pose, light, *args, shade=False)
         left_img = sensor(left.rgb, params.render, r_sensor, prof.grayscale)
         right_img = sensor(right.rgb, params.render, r_sensor, prof.grayscale)
         left_small = shrink(left_img, k)
+        # The truth cloud samples one left-view pixel per k x k block (exact hits; colour from
+        # the shrunk left image, the block's average), at the matched images' focal length.
+        hc, wc = left_small.shape[:2]
+        o = k // 2
+        K_sub = K.copy()
+        K_sub[:2] /= k
+        K_sub[0, 2], K_sub[1, 2] = (K[0, 2] - o) / k, (K[1, 2] - o) / k
         cloud, cloud_labels = noisy_cloud(
-            truth_view.depth,
-            truth_view.labels,
+            left.depth[o::k, o::k][:hc, :wc],
+            left.labels[o::k, o::k][:hc, :wc],
             left_small,
-            Kc,
+            K_sub,
             B,
             (0.05, prof.max_range_m),
             params.noise,

@@ -102,6 +102,40 @@ def _interp(corners: F32, uv: F32) -> F32:
     return a + uv[:, :1] * (corners[:, 1] - a) + uv[:, 1:2] * (corners[:, 2] - a)
 
 
+def _shade(
+    scene: Scene,
+    tr: NDArray[np.int64],
+    t: F32,
+    uv: F32,
+    d: F32,
+    origin: F32,
+    light: F32,
+    fx: float,
+    nominal_distance_m: float,
+    params: RenderParams,
+) -> F32:
+    """Linear RGB of hits on triangles ``tr`` at ray parameters ``t`` along directions ``d``."""
+    attr = _interp(scene.corners[tr], uv)
+    n = attr[:, :3]
+    n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
+    to_light = light - origin - t[:, None] * d
+    dist = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
+    cos = np.abs(np.einsum("ij,ij->i", n, to_light)) / np.maximum(dist, 1e-9)
+    n_dot_d = np.einsum("ij,ij->i", n, d)
+    dlen = np.sqrt(np.einsum("ij,ij->i", d, d))
+    # Pixel footprint on the surface, for band-limiting the texture.
+    footprint = t * dlen / (fx * np.maximum(np.abs(n_dot_d) / dlen, 0.2))
+    tex = texture(scene.mesh.materials[tr], attr[:, 3:], footprint)
+    # The side of the surface the camera sees: flip normals facing away from the ray.
+    up = np.where(n_dot_d > 0, -n[:, 2], n[:, 2])
+    light_level = (
+        params.ambient
+        + params.sky * (0.5 + 0.5 * up)
+        + params.flash_gain * cos * (nominal_distance_m / dist) ** 2
+    )
+    return scene.mesh.tints[tr] * (tex * light_level)[:, None]
+
+
 def render_view(
     scene: Scene,
     K: F64,
@@ -112,23 +146,17 @@ def render_view(
     nominal_distance_m: float,
     max_range_m: float,
     params: RenderParams,
-    *,
-    shade: bool = True,
 ) -> View:
-    """Render one pinhole view: shaded colour, truth z-depth and labels per pixel.
-
-    With ``shade=False`` only depth and labels are computed (the colour stays background).
-    """
+    """Render one pinhole view: shaded colour, truth z-depth and labels per pixel."""
     R = np.asarray(T_world_camera, dtype=np.float64)[:3, :3]
-    origin = np.asarray(T_world_camera, dtype=np.float64)[:3, 3]
+    origin = np.asarray(T_world_camera, dtype=np.float32)[:3, 3]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    rgb = np.empty((height * width, 3), np.float32)
-    depth = np.empty(height * width, np.float32)
-    lab = np.empty(height * width, np.int32)
+    rgb = np.full((height * width, 3), params.background, np.float32)
+    depth = np.full(height * width, np.nan, np.float32)
+    lab = np.zeros(height * width, np.int32)
     rows_per_chunk = max(1, _CHUNK_RAYS // width)
     us = ((np.arange(width) - cx) / fx).astype(np.float32)
     light = np.asarray(light_world, dtype=np.float32)
-    mesh = scene.mesh
     for r0 in range(0, height, rows_per_chunk):
         r1 = min(height, r0 + rows_per_chunk)
         vs = ((np.arange(r0, r1) - cy) / fy).astype(np.float32)
@@ -139,45 +167,17 @@ def render_view(
         for k in range(3):
             rays[..., 3 + k] = R[k, 0] * us[None, :] + (R[k, 1] * vs + R[k, 2])[:, None]
         rays = rays.reshape(-1, 6)
-        dirs = rays[:, 3:]
         t, tri, uv = scene.cast(rays)
-        hit = (tri >= 0) & (t <= max_range_m)
-        sl = slice(r0 * width, r1 * width)
-        out = np.full((len(t), 3), params.background, np.float32)
-        lab_c = np.zeros(len(t), np.int32)
-        dep_c = np.full(len(t), np.nan, np.float32)
-        idx = np.nonzero(hit)[0]
-        if len(idx):
-            tr = tri[idx]
-            th = t[idx]
-            lab_c[idx] = mesh.labels[tr]
-            dep_c[idx] = th
-        if len(idx) and shade:
-            d = dirs[idx]
-            uvh = uv[idx]
-            attr = _interp(scene.corners[tr], uvh)
-            n = attr[:, :3]
-            n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
-            st = attr[:, 3:]
-            to_light = light - origin.astype(np.float32) - th[:, None] * d
-            dist = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
-            cos = np.abs(np.einsum("ij,ij->i", n, to_light)) / np.maximum(dist, 1e-9)
-            # Pixel footprint on the surface, for band-limiting the texture.
-            dlen = np.sqrt(np.einsum("ij,ij->i", d, d))
-            view_cos = np.abs(np.einsum("ij,ij->i", n, d)) / dlen
-            footprint = th * dlen / (fx * np.maximum(view_cos, 0.2))
-            tex = texture(mesh.materials[tr], st, footprint)
-            # The side of the surface the camera sees: flip normals facing away from the ray.
-            up = np.where(np.einsum("ij,ij->i", n, d) > 0, -n[:, 2], n[:, 2])
-            shade_c = (
-                params.ambient
-                + params.sky * (0.5 + 0.5 * up)
-                + params.flash_gain * cos * (nominal_distance_m / dist) ** 2
-            )
-            out[idx] = mesh.tints[tr] * (tex * shade_c)[:, None]
-        rgb[sl] = out
-        lab[sl] = lab_c
-        depth[sl] = dep_c
+        idx = np.nonzero((tri >= 0) & (t <= max_range_m))[0]
+        if not len(idx):
+            continue
+        tr, th = tri[idx], t[idx]
+        out = r0 * width + idx
+        lab[out] = scene.mesh.labels[tr]
+        depth[out] = th
+        rgb[out] = _shade(
+            scene, tr, th, uv[idx], rays[idx, 3:], origin, light, fx, nominal_distance_m, params
+        )
     return View(
         rgb.reshape(height, width, 3), depth.reshape(height, width), lab.reshape(height, width)
     )
@@ -196,7 +196,7 @@ def sensor(
         if img.ndim == 2:
             img = img[:, :, None]
     if params.noise_sd > 0:
-        img = img + rng.normal(0.0, params.noise_sd, img.shape).astype(np.float32)
+        img = img + np.float32(params.noise_sd) * rng.standard_normal(img.shape, dtype=np.float32)
     out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     return out[:, :, 0] if grayscale else out
 

@@ -57,8 +57,17 @@ def test_manifest_and_frames_round_trip(flash: Path) -> None:
     ds = load_dataset(flash)
     raw = json.loads((flash / "manifest.json").read_text())
     assert raw["format_version"] == 1 and raw["profile"] == "flash" and raw["seed"] == 3
-    assert set(raw["frames"][0]) >= {"left", "right", "cloud", "pose", "odometry", "labels",
-                                     "depth", "label_image", "stereo_cloud"}  # fmt: skip
+    assert set(raw["frames"][0]) >= {
+        "left",
+        "right",
+        "cloud",
+        "pose",
+        "odometry",
+        "labels",
+        "depth",
+        "label_image",
+        "stereo_cloud",
+    }
     assert ds.manifest.model_dump(mode="json") == type(ds.manifest).model_validate_json(
         ds.manifest.model_dump_json()
     ).model_dump(mode="json")
@@ -202,9 +211,13 @@ def test_cancel_leaves_nothing_behind(tmp_path: Path) -> None:
 
 
 def test_bad_arguments(tmp_path: Path) -> None:
-    for kw, msg in (({"profile": "kinect"}, "unknown profile"), ({"seed": -1}, "seed"),
-                    ({"frames": 0}, "frames"), ({"scale": 0.0}, "scale"),
-                    ({"scale": 1.5}, "scale")):  # fmt: skip
+    for kw, msg in (
+        ({"profile": "kinect"}, "unknown profile"),
+        ({"seed": -1}, "seed"),
+        ({"frames": 0}, "frames"),
+        ({"scale": 0.0}, "scale"),
+        ({"scale": 1.5}, "scale"),
+    ):
         args = {"profile": "s7", "seed": 1, "frames": 1, "scale": 0.1, **kw}
         with pytest.raises(StalkbotError, match=msg):
             generate_dataset(tmp_path / "out", **args)  # type: ignore[arg-type]

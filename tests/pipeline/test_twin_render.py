@@ -23,10 +23,18 @@ CAM_Z = 0.3
 
 def one_stalk_field() -> Field:
     stalk = StalkSpec(
-        id=7, plant=0, row=0, base=np.array([*STALK_XY, 0.0]), axis=np.array([0.0, 0.0, 1.0]),
-        height_m=1.0, radius_base_m=RADIUS, taper=1.0, nodes_m=np.array([]),
-        rind_strength_n=76.0, tint=np.array([0.6, 0.7, 0.4]),
-    )  # fmt: skip
+        id=7,
+        plant=0,
+        row=0,
+        base=np.array([*STALK_XY, 0.0]),
+        axis=np.array([0.0, 0.0, 1.0]),
+        height_m=1.0,
+        radius_base_m=RADIUS,
+        taper=1.0,
+        nodes_m=np.array([]),
+        rind_strength_n=76.0,
+        tint=np.array([0.6, 0.7, 0.4]),
+    )
     return Field([stalk], [], [], Ground(), (-0.5, 0.5), (-0.3, 1.5))
 
 
@@ -105,8 +113,9 @@ def test_noise_grows_with_depth_squared() -> None:
     lab = np.full((h, w), labels.GROUND, np.int32)
     colour = np.zeros((h, w, 3), np.uint8)
     params = NoiseParams(sigma_disparity_px=0.5, outlier_fraction=0.0)
-    cloud, _ = noisy_cloud(depth, lab, colour, K, prof.baseline_m, (0.05, 3.0), params,
-                           np.random.default_rng(1))  # fmt: skip
+    cloud, _ = noisy_cloud(
+        depth, lab, colour, K, prof.baseline_m, (0.05, 3.0), params, np.random.default_rng(1)
+    )
     near = cloud.xyz[cloud.xyz[:, 2] < 0.75, 2]
     far = cloud.xyz[cloud.xyz[:, 2] >= 0.75, 2]
     s_near, s_far = near.std(), far.std()
@@ -119,9 +128,16 @@ def test_outliers_are_labelled_background() -> None:
     K = np.array([[300.0, 0, 49.5], [0, 300.0, 49.5], [0, 0, 1]])
     depth = np.full((100, 100), 0.5, np.float32)
     lab = np.full((100, 100), labels.stalk_label(1), np.int32)
-    cloud, out_lab = noisy_cloud(depth, lab, np.zeros((100, 100), np.uint8), K, 0.1,
-                                 (0.05, 3.0), NoiseParams(outlier_fraction=0.1),
-                                 np.random.default_rng(2))  # fmt: skip
+    cloud, out_lab = noisy_cloud(
+        depth,
+        lab,
+        np.zeros((100, 100), np.uint8),
+        K,
+        0.1,
+        (0.05, 3.0),
+        NoiseParams(outlier_fraction=0.1),
+        np.random.default_rng(2),
+    )
     bg = out_lab == labels.BACKGROUND
     assert 0.05 < bg.mean() < 0.15
     assert np.abs(cloud.xyz[~bg, 2] - 0.5).max() < 0.01

@@ -11,8 +11,7 @@ STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
 
 
 def run(*args: object) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*STALKBOT, *map(str, args)], capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
+    return subprocess.run([*STALKBOT, *map(str, args)], capture_output=True, text=True, timeout=300)
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess[str], needle: str) -> None:
@@ -26,8 +25,9 @@ def assert_one_line_error(proc: subprocess.CompletedProcess[str], needle: str) -
 @pytest.mark.slow
 def test_generate_and_info(tmp_path: Path) -> None:
     out = tmp_path / "ds"
-    proc = run("twin", "generate", out, "--profile", "duo3d", "--seed", 4, "--frames", 2,
-               "--scale", 0.25)  # fmt: skip
+    proc = run(
+        "twin", "generate", out, "--profile", "duo3d", "--seed", 4, "--frames", 2, "--scale", 0.25
+    )
     assert proc.returncode == 0, proc.stderr
     assert "2 frames" in proc.stdout and "stalks" in proc.stdout and " s" in proc.stdout
     assert (out / "manifest.json").is_file() and (out / "frames" / "0001_stereo.ply").is_file()
@@ -66,8 +66,9 @@ def test_non_empty_or_unwritable_out(tmp_path: Path) -> None:
     afile = tmp_path / "afile"
     afile.write_text("x")
     assert_one_line_error(run("twin", "generate", afile / "sub", "--scale", "0.1"), "parent")
-    assert_one_line_error(run("twin", "generate", "/proc/stalkbot-twin", "--scale", "0.1"),
-                          "/proc/stalkbot-twin")  # fmt: skip
+    assert_one_line_error(
+        run("twin", "generate", "/proc/stalkbot-twin", "--scale", "0.1"), "/proc/stalkbot-twin"
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "full"]
 
 
