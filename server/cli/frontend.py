@@ -1,10 +1,13 @@
 """Front-end commands: ``calibrate``, ``stereo disparity``, ``stereo cloud``, ``stitch``,
-``level`` (thin wrappers over ``pipeline``)."""
+``level`` (thin wrappers over ``pipeline``), and the ``bench frontend`` benchmark."""
 
 from __future__ import annotations
 
 import glob
 import json
+import tempfile
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -23,7 +26,7 @@ from pipeline.errors import StalkbotError
 from pipeline.level import LevelParams, level_ground
 from pipeline.stereo import SgbmParams, compute_disparity, disparity_to_cloud, read_image
 from pipeline.stitch import StitchParams, read_poses, stitch_clouds, write_poses
-from server.cli.app import app, fail, stereo_app
+from server.cli.app import app, bench_app, fail, stereo_app
 
 
 def _board(text: str) -> tuple[int, int]:
@@ -177,3 +180,126 @@ def level(
             f.write(json.dumps(res.transform, indent=1).encode())
     src = "brown" if res.used_brown else "all (too few brown)"
     print(f"ground plane from {src} points: {res.inliers} inliers; wrote {out}")
+
+
+def _median_time(fn: Callable[[], object], runs: int) -> tuple[float, object]:
+    times, out = [], None
+    for _ in range(runs):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)), out
+
+
+def _aloe_figures(runs: int) -> list[tuple[str, float, str]]:
+    aloe = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "stereo_aloe"
+    if not (aloe / "aloeGT.png").is_file():
+        return [("aloe pair", float("nan"), f"skipped: {aloe} not found")]
+    import cv2
+
+    left, right = read_image(aloe / "aloeL.jpg"), read_image(aloe / "aloeR.jpg")
+    gt = cv2.imread(str(aloe / "aloeGT.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    rows = []
+    # The 1282x858 top of the pair is the issue's 1.1 MP case.
+    l11, r11 = left[:858], right[:858]
+    for name, params in (
+        ("default (3way, LR check)", SgbmParams()),
+        ("downsample 2", SgbmParams(downsample=2)),
+        ("plain HH 256/5", SgbmParams(mode="hh", pad_left=False, lr_check=False)),
+    ):
+        t, _ = _median_time(lambda p=params: compute_disparity(l11, r11, p), runs)
+        disp = compute_disparity(left, right, params)
+        known = gt > 0
+        valid = known & np.isfinite(disp)
+        err = np.abs(disp[valid] - gt[valid])
+        rows.append((
+            f"SGBM {name}, 1.1 MP", t,
+            f"aloe coverage {100 * valid.sum() / known.sum():.1f} %, >2 px "
+            f"{100 * (err > 2).mean():.1f} %, median error {np.median(err):.2f} px",
+        ))  # fmt: skip
+    return rows
+
+
+def run_frontend_bench(runs: int, seed: int) -> None:
+    """The ``bench frontend`` body: twin data in a temporary directory, medians per stage."""
+    from pipeline.filters import estimate_normals, remove_statistical_outliers
+    from pipeline.twin import generate_dataset
+    from pipeline.twin.cameras import PROFILES
+    from pipeline.twin.generate import stereo_matcher_params
+
+    rows = _aloe_figures(runs)
+    rng = np.random.default_rng(seed)
+    with tempfile.TemporaryDirectory(prefix="stalkbot-bench-") as tmp:
+        flash = generate_dataset(
+            Path(tmp) / "flash", "flash", seed, frames=1, scale=0.35, stereo=False
+        )
+        frame = flash.frames[0]
+        left, right = frame.left_image(), frame.right_image()
+        # The twin's search range for this camera, with our default matcher settings.
+        rng_d = stereo_matcher_params(PROFILES["flash"], float(flash.calibration.K[0, 0]))
+        params = SgbmParams(
+            min_disparity=rng_d.min_disparity, num_disparities=rng_d.num_disparities
+        )
+        t, disp = _median_time(lambda: compute_disparity(left, right, params), runs)
+        mp = left.shape[0] * left.shape[1] / 1e6
+        rows.append((f"SGBM default, twin flash {mp:.2f} MP", t,
+                     f"{100 * np.isfinite(disp).mean():.0f} % valid"))  # type: ignore[arg-type]  # fmt: skip
+        cloud = frame.cloud()
+        sub = cloud.select(np.sort(rng.choice(len(cloud), min(300_000, len(cloud)), False)))
+
+        def sor_normals() -> int:
+            kept, _ = remove_statistical_outliers(sub)
+            return len(estimate_normals(kept))
+
+        t, kept = _median_time(sor_normals, runs)
+        rows.append(("SOR (k 20, 1 std) + normals", t, f"{len(sub)} -> {kept} points"))
+        t, res = _median_time(lambda: level_ground(cloud), runs)
+        rows.append(("levelling (flash frame)", t, _tilt_note(res, frame)))  # type: ignore[arg-type]
+
+        s7 = generate_dataset(Path(tmp) / "s7", "s7", seed, frames=5, scale=0.5, stereo=False)
+        clouds = [f.cloud() for f in s7.frames]
+        clouds = [c.select(np.sort(rng.choice(len(c), min(200_000, len(c)), False)))
+                  for c in clouds]  # fmt: skip
+        odo = np.array([f.odometry for f in s7.frames])
+        truth = np.array([f.pose for f in s7.frames])
+        stitch_clouds(clouds[:2], odo[:2])  # warm-up: Open3D's first call pays set-up costs
+        for name, o in (("with odometry", odo), ("from identity", None)):
+            t, res = _median_time(lambda o=o: stitch_clouds(clouds, o), runs)
+            rows.append((f"stitch 5 x {len(clouds[0]) // 1000}k, {name}", t,
+                         _pose_note(res.pose_arrays(), truth)))  # type: ignore[attr-defined]  # fmt: skip
+    width = max(len(r[0]) for r in rows)
+    print(f"{'stage':<{width}}  median s  notes   ({runs} runs each)")
+    for name, t, note in rows:
+        print(f"{name:<{width}}  {t:8.3f}  {note}")
+
+
+def _tilt_note(res: object, frame: object) -> str:
+    from pipeline.twin.labels import GROUND
+
+    labels = frame.labels()  # type: ignore[attr-defined]
+    ground = res.cloud.xyz[labels == GROUND]  # type: ignore[attr-defined]
+    if len(ground) < 3:
+        return "no ground points to check"
+    normal = np.linalg.svd(ground - ground.mean(axis=0), full_matrices=False)[2][2]
+    tilt = np.degrees(np.arccos(abs(normal[2])))
+    return f"residual tilt of the twin's ground {tilt:.2f} deg"
+
+
+def _pose_note(est: np.ndarray, truth: np.ndarray) -> str:
+    worst_t, worst_r = 0.0, 0.0
+    for i in range(1, len(truth)):
+        d = np.linalg.inv(np.linalg.inv(truth[i - 1]) @ truth[i]) @ (
+            np.linalg.inv(est[i - 1]) @ est[i]
+        )
+        worst_t = max(worst_t, float(np.linalg.norm(d[:3, 3])))
+        worst_r = max(worst_r, float(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+    return f"worst pair error {1000 * worst_t:.1f} mm, {np.degrees(worst_r):.2f} deg"
+
+
+@bench_app.command("frontend")
+def bench_frontend(
+    runs: Annotated[int, typer.Option(min=1, help="runs per stage (median reported)")] = 5,
+    seed: Annotated[int, typer.Option(help="twin seed")] = 0,
+) -> None:
+    """Time each front-end stage on twin data (and the real aloe pair); print medians."""
+    run_frontend_bench(runs, seed)
