@@ -207,6 +207,9 @@ class PenetrometerParams(_Model):
     """The gripping and needle routine (sections 4.5-4.6)."""
 
     close_speed_m_s: float = Field(default=0.10, gt=0.0)
+    min_stalk_diameter_m: float = Field(
+        default=0.008, gt=0.0, description="thinner than this is a leaf, not a stalk"
+    )
     needle_speed_m_s: float = Field(default=0.010, gt=0.0)
     open_speed_m_s: float = Field(default=0.10, gt=0.0)
     puncture_drop_fraction: float = Field(default=0.3, gt=0.0, lt=1.0)

@@ -130,6 +130,9 @@ def _close(run: _Run, cancel: CancelToken | None) -> Outcome | None:
             p = fb.position_m - 0.5 * max(fb.velocity_m_s, 0.0) * r.period_s - g.switch_travel_m
             run.contact_p = p
             run.diameter = g.open_gap_m - g.gap_per_travel * p
+            if run.diameter < pp.min_stalk_diameter_m:
+                outcome = "missed"
+                run.reason = f"gripped something {run.diameter * 1000:.1f} mm thick: not a stalk"
             break
         if fb.position_m >= shut - 2 * g.encoder_resolution_m:
             outcome, run.reason = "missed", "the fingers closed on nothing"

@@ -31,7 +31,7 @@ from hardware.config import X5_MOTORS, RobotConfig
 from hardware.faults import check_fault_name
 from hardware.interfaces import AxisFeedback, ForceSamples, JointFeedback
 from hardware.sim.models import ArmDynamics, clip_torque, rind_force
-from hardware.sim.stalks import StalkGeometry
+from hardware.sim.stalks import LeafGeometry, StalkGeometry
 
 COMMAND_HISTORY = 5000
 """Joint commands kept for inspection (20 s at 250 Hz)."""
@@ -66,6 +66,7 @@ class SimRobot:
         clock: Clock,
         stalks: list[StalkGeometry] | None = None,
         *,
+        leaves: list[LeafGeometry] | None = None,
         seed: int | np.random.Generator | None = 0,
         params: SimParams | None = None,
         fault: str | None = None,
@@ -95,7 +96,9 @@ class SimRobot:
         self.p_target = 0.0
         self.p_cmd_t = self.t
         self.needle_force = 0.0
+        self.leaves = list(leaves or [])
         self.stalk: int | None = None  # the stalk between the fingers
+        self.leaf: int | None = None  # or the leaf
         self.last_gripped: int | None = None
         self.contact_p = math.nan
         self.strength = math.nan
@@ -179,24 +182,48 @@ class SimRobot:
                 best, best_off = i, off
         return best
 
+    def _captured_leaf(self) -> int | None:
+        """A leaf blade through the open fingers at the tool, if any."""
+        cfg = self.config
+        tool = kin.forward(cfg.arm, cfg.stage, self.q)
+        slack = cfg.gripper.open_gap_m / 2.0 - cfg.gripper.capture_margin_m
+        near = [(leaf.distance_m(tool), i) for i, leaf in enumerate(self.leaves)]
+        near = [(d, i) for d, i in near if d <= slack]
+        return min(near)[1] if near else None
+
+    @property
+    def gripping(self) -> bool:
+        return self.stalk is not None or self.leaf is not None
+
+    def _grip(self) -> None:
+        """The fingers start closing: find what they will close on (a stalk before a leaf)."""
+        g, p = self.config.gripper, self.params
+        self.stalk = self._captured_stalk()
+        self.leaf = None if self.stalk is not None else self._captured_leaf()
+        if self.stalk is not None:
+            self.last_gripped = self.stalk
+            s = self.stalks[self.stalk]
+            d = 2.0 * s.radius_m + p.diameter_noise_sd_m * self.rng.standard_normal()
+            mean_strength = s.rind_strength_n
+        elif self.leaf is not None:
+            leaf = self.leaves[self.leaf]
+            d, mean_strength = 2.0 * leaf.thickness_m, leaf.strength_n  # folded in two
+        else:
+            return
+        self.contact_p = (g.open_gap_m - d) / g.gap_per_travel
+        cv = p.rind_strength_cv * self.rng.standard_normal()
+        self.strength = mean_strength * max(0.2, 1.0 + cv)
+        self.broken = False
+
     def _step_plunger(self, dt: float) -> None:
         g, p = self.config.gripper, self.params
         live = self.t - self.p_cmd_t <= p.command_lifetime_s
         v_goal = _clip(self.p_target if live else 0.0, g.max_speed_m_s)
-        if self.stalk is None and v_goal > 0.0 and self.p < 1e-3:
-            self.stalk = self._captured_stalk()
-            if self.stalk is not None:
-                self.last_gripped = self.stalk
-                s = self.stalks[self.stalk]
-                d = 2.0 * s.radius_m + p.diameter_noise_sd_m * self.rng.standard_normal()
-                self.contact_p = (g.open_gap_m - d) / g.gap_per_travel
-                cv = p.rind_strength_cv * self.rng.standard_normal()
-                self.strength = s.rind_strength_n * max(0.2, 1.0 + cv)
-                self.broken = False
+        if not self.gripping and v_goal > 0.0 and self.p < 1e-3:
+            self._grip()
         limit = g.open_gap_m / g.gap_per_travel  # fingers shut on nothing
         force = 0.0
-        if self.stalk is not None:
-            s = self.stalks[self.stalk]
+        if self.gripping:
             if self.fault == "vblock_stuck":
                 limit = self.contact_p  # the v-block cannot slide: the fingers jam
             else:
@@ -216,8 +243,8 @@ class SimRobot:
             self.p, self.pd = limit, min(self.pd, 0.0)
         if self.p <= 0.0:
             self.p, self.pd = 0.0, max(self.pd, 0.0)
-        if self.stalk is not None and self.pd < 0.0 and self.p < self.contact_p - 1e-4:
-            self.stalk, self.contact_p, self.broken = None, math.nan, False
+        if self.gripping and self.pd < 0.0 and self.p < self.contact_p - 1e-4:
+            self.stalk, self.leaf, self.contact_p, self.broken = None, None, math.nan, False
         self._sample_loadcell()
 
     def _noise(self) -> float:
@@ -237,7 +264,7 @@ class SimRobot:
     @property
     def vblock_closed(self) -> bool:
         g = self.config.gripper
-        if self.stalk is None or self.fault == "vblock_stuck":
+        if not self.gripping or self.fault == "vblock_stuck":
             return False
         return self.p >= self.contact_p + g.switch_travel_m
 

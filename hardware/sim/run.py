@@ -11,7 +11,7 @@ from hardware.faults import check_fault_name
 from hardware.penetrometer import Reading, run_routine
 from hardware.robot import Robot
 from hardware.sim.backend import SimParams, SimRobot
-from hardware.sim.stalks import StalkGeometry, upright_stalk
+from hardware.sim.stalks import LeafGeometry, StalkGeometry, upright_stalk
 from pipeline.errors import StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback
 
@@ -20,6 +20,7 @@ def make_sim_robot(
     config: RobotConfig | None = None,
     stalks: list[StalkGeometry] | None = None,
     *,
+    leaves: list[LeafGeometry] | None = None,
     seed: int | np.random.Generator | None = 0,
     fault: str | None = None,
     realtime: bool = False,
@@ -31,7 +32,7 @@ def make_sim_robot(
     if fault is not None:
         check_fault_name(fault)
     clock = RealClock() if realtime else SimClock()
-    sim = SimRobot(cfg, clock, stalks, seed=seed, fault=fault, params=params)
+    sim = SimRobot(cfg, clock, stalks, leaves=leaves, seed=seed, fault=fault, params=params)
     return Robot(sim, cfg, clock, log=log), sim
 
 
@@ -39,6 +40,7 @@ def simulate_reading(
     target: np.ndarray,
     *,
     stalks: list[StalkGeometry] | None = None,
+    leaves: list[LeafGeometry] | None = None,
     diameter_m: float | None = None,
     rind_strength_n: float | None = None,
     config: RobotConfig | None = None,
@@ -67,6 +69,8 @@ def simulate_reading(
             "--stalk-diameter/--rind-strength describe a placed stalk; "
             "they cannot be combined with stalks from a twin field"
         )
-    robot, sim = make_sim_robot(config, stalks, seed=seed, fault=fault, realtime=realtime)
+    robot, sim = make_sim_robot(
+        config, stalks, leaves=leaves, seed=seed, fault=fault, realtime=realtime
+    )
     reading = run_routine(robot, t, progress=progress, cancel=cancel)
     return reading.model_copy(update={"stalk": sim.last_gripped})

@@ -45,6 +45,30 @@ class StalkGeometry:
         return (b + f * (t - b))[:2]
 
 
+@dataclass(frozen=True)
+class LeafGeometry:
+    """A leaf blade as a polyline of points (m, robot frame): thin (``thickness_m``) and weak
+    (``strength_n``, what the needle needs to pierce it), so gripping one is not a reading."""
+
+    points: tuple[tuple[float, float, float], ...]
+    thickness_m: float = 0.0015
+    strength_n: float = 4.0
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+            raise StalkbotError("a leaf needs at least two finite (x, y, z) points")
+
+    def distance_m(self, p: np.ndarray) -> float:
+        """Shortest distance from point ``p`` to the blade's centre line."""
+        pts = np.asarray(self.points, dtype=np.float64)
+        a, b = pts[:-1], pts[1:]
+        ab = b - a
+        f = np.clip(np.einsum("ij,ij->i", np.asarray(p) - a, ab) / np.einsum("ij,ij->i", ab, ab),
+                    0.0, 1.0)  # fmt: skip
+        return float(np.min(np.linalg.norm(a + f[:, None] * ab - p, axis=1)))
+
+
 def upright_stalk(
     at: np.ndarray,
     diameter_m: float = DEFAULT_DIAMETER_M,

@@ -7,7 +7,7 @@ from hardware.config import X5_MOTORS, RobotConfig
 from hardware.faults import INJECTABLE_FAULTS
 from hardware.sim.models import clip_torque, manual_readings, rind_force
 from hardware.sim.run import make_sim_robot, simulate_reading
-from hardware.sim.stalks import upright_stalk
+from hardware.sim.stalks import LeafGeometry, upright_stalk
 from hardware.supervisor import State
 from pipeline.errors import StalkbotError
 
@@ -70,6 +70,18 @@ def test_poorly_aimed_grasp_misses() -> None:
     assert r.outcome == "missed" and "nothing" in r.reason
     assert r.peak_force_n is None and r.stalk is None
     assert np.abs(r.final_state["velocities"]).max() < 0.05
+
+
+def test_gripping_a_leaf_is_not_a_reading() -> None:
+    x, y, z = TARGET
+    leaf = LeafGeometry(((x - 0.3, y, z + 0.05), (x, y, z), (x + 0.3, y + 0.05, z - 0.1)))
+    stalk = upright_stalk(TARGET + np.array([0.06, 0.0, 0.0]))  # the stalk is off the mark
+    r = simulate_reading(TARGET, stalks=[stalk], leaves=[leaf])
+    assert r.outcome == "missed" and "not a stalk" in r.reason
+    assert r.diameter_m < 0.005 and r.peak_force_n is None and r.stalk is None
+    # aimed at the stalk, the leaf nearby does not matter
+    r = simulate_reading(TARGET, stalks=[upright_stalk(TARGET)], leaves=[leaf])
+    assert r.outcome == "measured" and r.stalk == 0
 
 
 @pytest.mark.parametrize("fault", INJECTABLE_FAULTS)
