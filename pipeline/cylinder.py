@@ -7,8 +7,9 @@ Stages (each timed in the result):
 2. **ransac**, ``repeats`` times with fresh random draws: two-point hypotheses (Algorithm 1),
    rejected before scoring by axis angle from ``up`` and by radius limits, screened on a random
    subset of points; the best few are verified on a larger subset.
-3. **refine**: each repeat's winner is refitted by least squares on its inliers (unbiased
-   radius, :func:`pipeline.cylinder_fit.refine`).
+3. **refine**: each repeat's winner is refitted by least squares on its inliers: geometric
+   distance to the axis minus r, soft-L1 loss, so the radius is neither the biased algebraic
+   one nor inflated by clutter inside the inlier band (:func:`pipeline.cylinder_fit.refine`).
 4. **vote** (Figure 5.3): every axis is intersected with the manipulation plane (normal
    ``up``, at ``plane_height_m`` along it); the axis with most other crossings within
    ``vote_radius_m`` is the target. Crossings are grouped into distinct stalks.
@@ -38,7 +39,6 @@ from pipeline.cylinder_fit import (
     PairSampler,
     ScoringCloud,
     count_inliers,
-    distance_to_axis,
     inlier_mask,
     normal_arc,
     refine,
@@ -59,8 +59,10 @@ class CylinderParams(BaseModel):
     r_tol 10 mm (``inlier_distance_m``); r_2D 5 mm (``vote_radius_m``); 30 repeats (5.2 text).
     The table's radius limits (20 and 30 mm, labels swapped) are diameters of the stalks
     tested (SPEC section 3 A), i.e. radius 10-15 mm: :meth:`thesis` keeps exactly those. The
-    default range is wider, 6-18 mm, so young and thin stalks (12 mm diameter) and thick bases
-    are not rejected; the angle and normal tests keep leaves out.
+    default range is wider, 6-18 mm: the thesis's stalks were >25 mm in diameter, but young
+    stalks, tillers and corn are thinner and bases thicker (the twin's stalks span 9.6-16.5 mm
+    radius, which 10-15 mm would partly reject); the angle, normal and arc tests keep leaves
+    out.
 
     Beyond the table (all can be switched off; :meth:`thesis` does): the second point of a pair
     is drawn from the first's ``pair_cell_m`` voxel instead of anywhere; pairs whose normals
@@ -69,7 +71,9 @@ class CylinderParams(BaseModel):
     ``inlier_normal_angle_rad`` of the surface normal (a separate angle threshold, not PCL's
     weighted mix of metres and radians); the inliers' normals must turn through at least
     ``min_arc_rad`` around the axis (a stalk seen from one side shows about 2 rad of arc, a
-    flat leaf or wall none); early termination at ``probability``.
+    flat leaf or wall none); early termination at ``probability``; the refit's soft-L1 loss
+    (``refine_robust_scale_m``; None: plain squares). The refit itself is not in the thesis
+    (PCL's ``setOptimizeCoefficients`` is its counterpart) but is always done.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -126,6 +130,7 @@ class CylinderParams(BaseModel):
             check_second_point=False,
             probability=None,
             min_arc_rad=0.0,
+            refine_robust_scale_m=None,
         )
 
 
@@ -455,7 +460,6 @@ __all__ = [
     "RepeatFit",
     "cluster",
     "detect_cylinders",
-    "distance_to_axis",
     "preprocess",
     "ransac_once",
     "vote",

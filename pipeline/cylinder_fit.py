@@ -130,13 +130,6 @@ def two_point_hypotheses(
     return Hypotheses(center, axis, radius), valid
 
 
-def distance_to_axis(points: F64, cyl: Cylinder) -> F64:
-    """Distance of each point to the cylinder's axis line, metres."""
-    q = points - cyl.center
-    along = q @ cyl.axis
-    return np.sqrt(np.maximum((q * q).sum(axis=1) - along * along, 0.0))
-
-
 @dataclass(frozen=True)
 class ScoringCloud:
     """Points and normals with the per-point terms of the scoring formulas precomputed."""
