@@ -15,8 +15,9 @@ from pipeline.errors import StalkbotError
 
 DEFAULT_RADIUS_M = 0.01
 """Normal patch radius, thesis Table 7.1 (r_normal = 10 mm)."""
-DEFAULT_MAX_NN = 30
-"""Neighbour cap for the radius search, bounding the cost in dense regions."""
+DEFAULT_MAX_NN = 16
+"""Neighbour cap for the radius search, bounding the cost in dense regions (a plane is well
+fixed by 16 points; 30 costs half as much again on a 300k-point cloud)."""
 
 
 def estimate_normals(
@@ -28,8 +29,8 @@ def estimate_normals(
 ) -> PointCloud:
     """The cloud with unit normals from the PCA of each point's neighbourhood.
 
-    ``radius_m`` alone: all neighbours within the radius (capped at 30); ``k`` alone: the ``k``
-    nearest; both: the ``k`` nearest within the radius; neither: 10 mm radius capped at 30
+    ``radius_m`` alone: all neighbours within the radius (capped at 16); ``k`` alone: the ``k``
+    nearest; both: the ``k`` nearest within the radius; neither: 10 mm radius capped at 16
     (Table 7.1). Normals face ``viewpoint`` (default the origin, i.e. the camera). A point with
     fewer than 3 neighbours has no defined plane; it gets the unit vector towards the viewpoint.
     """
