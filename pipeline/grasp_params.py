@@ -172,10 +172,21 @@ class GraspParams(BaseModel):
 
     @classmethod
     def tuned(cls) -> GraspParams:
-        """Table 7.1 with the changes measured on the twin's s7 scenes to raise coverage.
+        """Table 7.1 with the changes measured on twin s7 scenes (tuning seeds 1-10).
 
-        Slices cover the whole pruned height instead of the lowest 0.7 m, and centroids are
-        refined three times (mean shift) so a centroid beside a stalk settles on it.
+        - Stitching: one point-to-plane ICP stage on 6 mm voxels with 2 cm correspondences.
+          The thesis's 3 cm / 0.15 m stage slides between neighbouring stalks (5-12 cm apart)
+          and ended 5-13 cm off on the twin; odometry is already within 1-4 cm.
+        - Before stitching, each frame loses points deeper than 0.7 m (beyond the arm's 0.62 m
+          reach from a stage below the camera) and fails the colour test; after stitching the
+          cloud is thinned to 3 mm voxels, which gives the thesis's ~40k points.
+        - noise_factor 800 / hotspot_factor 400: at 3 mm voxels a stalk section in a 0.2 m
+          slice holds well under 1 % of the cloud, so beta = N / 100 seeded few stalks.
+        - brightness_factor 0.7: stalks in the shade of leaves are darker than the mean
+          colour; the full test dropped more centroids on stalks than off them.
+        - min_red_green_ratio 0.7: twin stalks have R/G >= 0.77, leaves mostly ~0.6; bright
+          leaves near the flash passed every other test. Check on real images before relying
+          on it.
         """
         return cls(
             stitch=StitchParams(
@@ -185,6 +196,10 @@ class GraspParams(BaseModel):
             frame_max_depth_m=0.7,
             color_before_stitch=True,
             voxel_m=0.003,
+            noise_factor=800.0,
+            hotspot_factor=400.0,
+            brightness_factor=0.7,
+            min_red_green_ratio=0.7,
         )
 
 

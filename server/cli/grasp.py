@@ -39,8 +39,9 @@ from pipeline.grasp import (
     preset,
 )
 from pipeline.grasp_params import PRESETS, Reachability
-from pipeline.results import DetectionResult, read_json
+from pipeline.results import read_json
 from pipeline.stitch import read_poses
+from pipeline.twin.labels import STALK_BASE
 from server.cli.app import bench_app, detect_app, fail
 
 MAST_CAMERA_IN_ROBOT = np.array(
@@ -146,7 +147,7 @@ def detect_grasp(
     ] = None,
     preset_name: Annotated[
         str, typer.Option("--preset", help=f"parameter set: {' or '.join(PRESETS)}")
-    ] = "thesis",
+    ] = "tuned",
     params_file: Annotated[
         Path | None, typer.Option("--params", help="GraspParams JSON (overrides --preset)")
     ] = None,
@@ -187,73 +188,123 @@ def detect_grasp(
     typer.echo(summary if result.reason is None else f"{summary}: {result.reason}")
 
 
+def reachable_visible_stalks(
+    xyz: np.ndarray, labels: np.ndarray, reachable: Reachability, min_points: int
+) -> set[int]:
+    """Truth ids of the stalks with at least ``min_points`` labelled points the arm reaches."""
+    stalk = labels >= STALK_BASE
+    ok = stalk & reachable(xyz) if stalk.any() else stalk
+    ids, counts = np.unique(labels[ok] - STALK_BASE, return_counts=True)
+    return {int(i) for i in ids[counts >= min_points]}
+
+
 @bench_app.command("grasp")
 def bench_grasp(
     scenes: Annotated[int, typer.Option(help="twin s7 datasets to run", min=1)] = 30,
     seed: Annotated[int, typer.Option(help="seed of the first scene")] = 1000,
-    frames: Annotated[int, typer.Option(help="frames per dataset", min=1)] = 5,
+    frames: Annotated[int, typer.Option(help="frames per dataset", min=2)] = 5,
     scale: Annotated[float, typer.Option(help="twin image scale (1 = full S7 resolution)")] = 0.5,
     preset_name: Annotated[
         str, typer.Option("--preset", help=f"parameter set: {' or '.join(PRESETS)}")
-    ] = "thesis",
+    ] = "tuned",
     params_file: Annotated[
         Path | None, typer.Option("--params", help="GraspParams JSON (overrides --preset)")
     ] = None,
     data_dir: Annotated[
-        Path | None, typer.Option(help="keep the generated datasets here (default: a temp dir)")
+        Path | None, typer.Option(help="keep/reuse the generated datasets here (default: temp)")
     ] = None,
     json_out: Annotated[
         Path | None, typer.Option("--json", help="also write the figures as JSON")
     ] = None,
 ) -> None:
-    """Precision, coverage and per-stage median times of pipeline C on twin s7 scenes."""
+    """Precision, coverage and per-stage median times of pipeline C on twin s7 scenes.
+
+    Each scene: 5 frames (truth-depth clouds with the twin's stereo noise, no SGBM), stitched
+    from their drifting odometry, grasp points with the arm's IK reach (robot at the last
+    frame, :data:`MAST_CAMERA_IN_ROBOT`). Precision: share of grasp points within a true
+    stalk's radius + 15 mm of its axis. Coverage: share of the reachable, visible stalks (at
+    least the truth's ``min_visible_points`` labelled points inside the arm's reach, true
+    poses) with a correct grasp point. Times are wall-clock medians (and CPU seconds).
+    """
     from pipeline.evaluate import score_grasp_points
     from pipeline.twin import generate_dataset, load_dataset
 
     params = load_params(preset_name, params_file, None, None, None)
-    rows = []
+    reach = arm_reachability(None)
+    rows: list[dict[str, float]] = []
+    timings: list[dict[str, float]] = []
     with tempfile.TemporaryDirectory(prefix="stalkbot-bench-grasp-") as tmp:
         root = data_dir or Path(tmp)
+        root.mkdir(parents=True, exist_ok=True)
         for k in range(scenes):
             s = seed + k
-            path = root / f"s7-{s}"
+            path = root / f"s7-{s}-f{frames}-x{scale:g}"
             if not (path / "manifest.json").exists():
-                generate_dataset(path, "s7", s, frames=frames, scale=scale)
+                generate_dataset(path, "s7", s, frames=frames, scale=scale, stereo=False)
             ds = load_dataset(path)
             clouds = [f.cloud() for f in ds.frames]
-            odo = np.stack([f.odometry for f in ds.frames])
-            result = detect_grasp_points_in_frames(clouds, odo, params)
-            truth = ds.truth.transformed(np.linalg.inv(ds.frames[0].pose), frame="camera0")
-            ev = score_grasp_points(result.grasp_points, truth)
-            rows.append((s, sum(len(c) for c in clouds), result, ev))
-            typer.echo(
-                f"seed {s}: {len(result.grasp_points)} points, {ev.wrong} wrong, coverage "
-                f"{ev.coverage:.2f}, {result.timings_s['total']:.2f} s"
+            odo = np.stack([f.odometry for f in ds.frames])  # type: ignore[arg-type]
+            cpu0 = time.process_time()
+            result = detect_grasp_points_in_frames(
+                clouds, odo, params, reachable=reach, reach_frame=-1
             )
-    print_bench(rows, json_out)
-
-
-def print_bench(rows: list[tuple[int, int, DetectionResult, object]], json_out: Path | None):
-    correct = sum(ev.correct for *_, ev in rows)  # type: ignore[attr-defined]
-    wrong = sum(ev.wrong for *_, ev in rows)  # type: ignore[attr-defined]
-    covered = sum(len(ev.covered_truth_ids) for *_, ev in rows)  # type: ignore[attr-defined]
-    required = sum(
-        round(len(ev.covered_truth_ids) / ev.coverage) if ev.coverage else 0  # type: ignore[attr-defined]
-        for *_, ev in rows
-    )
-    stages = sorted({k for _, _, r, _ in rows for k in r.timings_s})
-    medians = {k: statistics.median(r.timings_s.get(k, 0.0) for _, _, r, _ in rows) for k in stages}
-    figures = {
-        "scenes": len(rows),
-        "median_points_per_dataset": statistics.median(n for _, n, _, _ in rows),
-        "grasp_points": correct + wrong,
-        "wrong": wrong,
-        "precision": correct / (correct + wrong) if correct + wrong else 1.0,
-        "covered_stalks": covered,
-        "required_stalks": required,
-        "coverage": covered / required if required else 1.0,
-        "median_times_s": medians,
-    }
-    typer.echo(json.dumps(figures, indent=2))
+            cpu = time.process_time() - cpu0
+            cam0 = np.linalg.inv(ds.frames[0].pose)
+            truth = ds.truth.transformed(cam0, frame="camera0")
+            ev = score_grasp_points(result.grasp_points, truth)
+            # Which stalks the arm could grip: labelled points placed by the true poses, in
+            # the robot's (last) camera frame.
+            last = np.linalg.inv(ds.frames[-1].pose)
+            xyz = np.concatenate(
+                [c.transformed(last @ f.pose).xyz for c, f in zip(clouds, ds.frames, strict=True)]
+            )
+            labels = np.concatenate([f.labels() for f in ds.frames])
+            required = reachable_visible_stalks(xyz, labels, reach, truth.min_visible_points)
+            covered = {i for i in ev.per_point_truth_ids if i is not None} & required
+            rows.append(
+                {
+                    "seed": s,
+                    "points": sum(len(c) for c in clouds),
+                    "grasp_points": len(ev.per_point_truth_ids),
+                    "wrong": ev.wrong,
+                    "required": len(required),
+                    "covered": len(covered),
+                    "cpu_s": cpu,
+                }
+            )
+            timings.append(result.timings_s)
+            typer.echo(
+                f"seed {s}: {len(result.grasp_points)} grasp points, {ev.wrong} wrong, "
+                f"{len(covered)}/{len(required)} reachable stalks covered, "
+                f"{result.timings_s['total']:.2f} s wall, {cpu:.2f} s CPU"
+                + ("" if result.model_extra.get("stitching") == "icp" else " (odometry only)")
+            )
+    figures = summarize(rows, timings)
+    figures["preset"] = preset_name if params_file is None else str(params_file)
+    text = json.dumps(figures, indent=2)
+    typer.echo(text)
     if json_out is not None:
-        json_out.write_text(json.dumps(figures, indent=2))
+        json_out.write_text(text + "\n")
+
+
+def summarize(rows: list[dict[str, float]], timings: list[dict[str, float]]) -> dict[str, object]:
+    """Totals, precision, coverage and median times over the benchmark's scenes."""
+    total = sum(r["grasp_points"] for r in rows)
+    wrong = sum(r["wrong"] for r in rows)
+    required = sum(r["required"] for r in rows)
+    covered = sum(r["covered"] for r in rows)
+    stages = list(dict.fromkeys(k for t in timings for k in t))
+    return {
+        "scenes": len(rows),
+        "median_points_per_scene": statistics.median(r["points"] for r in rows),
+        "grasp_points": total,
+        "wrong": wrong,
+        "precision": (total - wrong) / total if total else 1.0,
+        "reachable_visible_stalks": required,
+        "covered_stalks": covered,
+        "coverage": covered / required if required else 1.0,
+        "median_wall_s": {
+            k: round(statistics.median(t.get(k, 0.0) for t in timings), 4) for k in stages
+        },
+        "median_cpu_s": round(statistics.median(r["cpu_s"] for r in rows), 4),
+    }
