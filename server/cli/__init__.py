@@ -6,7 +6,6 @@ from server.cli import demo as _demo  # noqa: F401
 from server.cli import evaluate as _evaluate  # noqa: F401
 from server.cli import frontend as _frontend  # noqa: F401
 from server.cli import grasp as _grasp  # noqa: F401
-from server.cli import grasp as _grasp  # noqa: F401
 from server.cli import stalks as _stalks  # noqa: F401
 from server.cli import twin as _twin  # noqa: F401
 from server.cli.app import app, main
