@@ -9,6 +9,9 @@ mean taken over the points' ``|n_z|`` (averaging signed normals would cancel on 
 Bins below the noise threshold ``alpha`` are zeroed; bins above the seed threshold ``beta`` seed
 an 8-connected region growing over the non-zero bins (connected components that contain a
 seed); each region's value-weighted centroid is put back in 3-D at the layer's mid height.
+Optionally (``split_distance_m`` > 0, not in the thesis) a region holding several density peaks
+-- stalks that touch, tillers of one plant -- is split into one part per peak
+(:func:`split_regions`).
 
 Thresholds and density. The thesis's alpha = 40 and beta = 80 are weighted point counts per
 cm^2 for its cameras and range; they do not carry over to another density. ``threshold_mode``
@@ -68,6 +71,13 @@ class SliceParams(BaseModel):
     beta_strips: float = Field(default=0.6, ge=0.0, description="seed threshold, strips")
     noise_factor: float = Field(default=200.0, gt=0.0, description="Table 7.1 noise_factor")
     hotspot_factor: float = Field(default=100.0, gt=0.0, description="Table 7.1 hotspot_factor")
+    split_distance_m: float = Field(
+        default=0.0, ge=0.0, description="split regions at peaks this far apart, m (0: off)"
+    )
+    split_sigma_m: float = Field(default=0.01, ge=0.0, description="peak smoothing, m")
+    centroid: Literal["mean", "peak"] = Field(
+        default="mean", description="region centre: value-weighted mean (thesis) or densest spot"
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> SliceParams:
@@ -167,8 +177,11 @@ def region_centroids(histogram: NDArray[np.float64], alpha: float, beta: float) 
     # Renumber the seeded components 1..K, everything else 0.
     renumber = np.zeros(n + 1, dtype=np.int32)
     renumber[seeded] = np.arange(1, int(seeded.sum()) + 1, dtype=np.int32)
-    labels = renumber[labels]
-    k = int(seeded.sum())
+    return _region_stats(h, renumber[labels], int(seeded.sum()))
+
+
+def _region_stats(h: NDArray[np.float64], labels: NDArray[np.int32], k: int) -> Regions:
+    """Weights, sizes and value-weighted centroids of regions 1..k of ``labels``."""
     flat = labels.ravel()
     w = h.ravel()
     ii, jj = np.indices(h.shape)
@@ -178,6 +191,69 @@ def region_centroids(histogram: NDArray[np.float64], alpha: float, beta: float) 
     n_bins = np.bincount(flat, minlength=k + 1)[1:]
     safe = np.where(weight > 0, weight, 1.0)
     return Regions(labels, np.column_stack([ci / safe, cj / safe]), weight, n_bins)
+
+
+def split_regions(
+    histogram: NDArray[np.float64], regions: Regions, min_distance_bins: int, sigma_bins: float
+) -> Regions:
+    """Split regions holding several density peaks (touching stalks, tillers) into one part
+    per peak: each bin goes to the nearest peak of its region.
+
+    Peaks are the local maxima of the histogram smoothed by a Gaussian of ``sigma_bins``, at
+    least ``min_distance_bins`` apart (a maximum filter of that half-width). Not in the thesis.
+    """
+    lab = regions.labels
+    k = len(regions.weight)
+    if k == 0 or min_distance_bins < 1:
+        return regions
+    h = np.asarray(histogram, dtype=np.float64)
+    sm = ndimage.gaussian_filter(h, sigma_bins) if sigma_bins > 0 else h
+    peak = (sm == ndimage.maximum_filter(sm, size=2 * min_distance_bins + 1)) & (lab > 0)
+    # A plateau of equal maxima is one peak: its connected pieces, by their centres.
+    plab, npk = ndimage.label(peak, structure=_EIGHT_CONNECTED)
+    if npk == 0:
+        return regions
+    pk = np.array(ndimage.center_of_mass(peak, plab, np.arange(1, npk + 1))).reshape(-1, 2)
+    owner = lab[np.round(pk[:, 0]).astype(int), np.round(pk[:, 1]).astype(int)]
+    counts = np.bincount(owner, minlength=k + 1)
+    multi = np.flatnonzero(counts > 1)
+    multi = multi[multi > 0]
+    if not len(multi):
+        return regions
+    new = lab.copy()
+    next_label = k + 1
+    for r in multi:
+        bins = np.argwhere(lab == r)
+        peaks = pk[owner == r]
+        d = ((bins[:, None, :] - peaks[None, :, :]) ** 2).sum(axis=2)
+        part = np.argmin(d, axis=1)
+        # Part 0 keeps the region's number, the others get new ones.
+        ids = np.concatenate([[r], np.arange(next_label, next_label + len(peaks) - 1)])
+        new[bins[:, 0], bins[:, 1]] = ids[part]
+        next_label += len(peaks) - 1
+    return _region_stats(h, new.astype(np.int32), next_label - 1)
+
+
+def peak_centres(histogram: NDArray[np.float64], regions: Regions, sigma_bins: float) -> Regions:
+    """``regions`` with each centroid moved to its region's densest spot: the maximum of the
+    histogram smoothed by ``sigma_bins``, refined to the value-weighted mean of the 3 x 3 bins
+    around it (within the region). A region's mean is pulled towards the leaves it touches;
+    its peak stays on the stalk. Not in the thesis."""
+    k = len(regions.weight)
+    if k == 0:
+        return regions
+    h = np.asarray(histogram, dtype=np.float64)
+    lab = regions.labels
+    sm = ndimage.gaussian_filter(h, sigma_bins) if sigma_bins > 0 else h
+    pos = np.array(ndimage.maximum_position(sm, lab, np.arange(1, k + 1)), dtype=np.int64)
+    off = np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)])
+    ij = pos[:, None, :] + off[None]  # (k, 9, 2)
+    ij[..., 0] = np.clip(ij[..., 0], 0, h.shape[0] - 1)
+    ij[..., 1] = np.clip(ij[..., 1], 0, h.shape[1] - 1)
+    w = h[ij[..., 0], ij[..., 1]] * (lab[ij[..., 0], ij[..., 1]] == np.arange(1, k + 1)[:, None])
+    tot = w.sum(axis=1, keepdims=True)
+    centre = np.where(tot > 0, (w[..., None] * ij).sum(axis=1) / np.where(tot > 0, tot, 1), pos)
+    return Regions(lab, centre.astype(np.float64), regions.weight, regions.n_bins)
 
 
 def _no_regions(shape: tuple[int, ...]) -> Regions:
@@ -266,6 +342,12 @@ def slice_histograms(
         hist = np.bincount(flat, weights=w_any[sel], minlength=shape[0] * shape[1])
         hist = hist.reshape(shape)
         regions = region_centroids(hist, alpha, beta)
+        if p.split_distance_m > 0:
+            regions = split_regions(
+                hist, regions, round(p.split_distance_m / p.bin_m), p.split_sigma_m / p.bin_m
+            )
+        if p.centroid == "peak":
+            regions = peak_centres(hist, regions, p.split_sigma_m / p.bin_m)
         ci = regions.centroids_ij
         cxy = origin + (ci + 0.5) * p.bin_m
         mid = 0.5 * (lo + hi)

@@ -19,7 +19,7 @@ from pydantic import BaseModel, Field, model_validator
 from scipy.spatial import cKDTree
 
 from pipeline.cloud import PointCloud
-from pipeline.cylinder_fit import Cylinder, inlier_mask, refine
+from pipeline.cylinder_fit import Cylinder, refine
 
 
 class CylinderCheckParams(BaseModel):
@@ -119,9 +119,7 @@ def fit_stalk_cylinder(
     # Two rounds: fit to every near point, then to the inliers of the first fit only (leaves
     # and neighbours near the stalk pull the first fit; they fall out of its inlier band).
     for _ in range(2):
-        mask = inlier_mask(
-            pts, None, cyl, tol_m=max(p.surface_tol_m, 0.5 * cyl.radius), cos_normal=0.0
-        )
+        mask = surface_inliers(pts, None, cyl, max(p.surface_tol_m, 0.5 * cyl.radius), 0.0)
         if mask.sum() < 6:
             return None
         cyl = refine(pts[mask], cyl, max_points=p.max_points, rng=rng)
@@ -133,13 +131,31 @@ def fit_stalk_cylinder(
     off = mid - cyl.center
     if np.linalg.norm(off - (off @ cyl.axis) * cyl.axis) > p.max_shift_m:
         return None
-    inl = inlier_mask(pts, nrm, cyl, tol_m=p.surface_tol_m, cos_normal=p.cos_normal)
+    inl = surface_inliers(pts, nrm, cyl, p.surface_tol_m, p.cos_normal)
     count = int(inl.sum())
     if count < p.min_inliers or count < p.min_inlier_fraction * len(near):
         return None
     if nrm is not None and normal_alignment(nrm[inl], cyl.axis) > p.max_normal_alignment:
         return None
     return StalkFit(cyl, count, len(near))
+
+
+def surface_inliers(
+    points: NDArray[np.float64],
+    normals: NDArray[np.float64] | None,
+    cyl: Cylinder,
+    tol_m: float,
+    cos_normal: float,
+) -> NDArray[np.bool_]:
+    """Points within ``tol_m`` of the cylinder's surface (and, with ``normals`` and
+    ``cos_normal`` > 0, whose normal is within acos(cos_normal) of the radial direction)."""
+    q = points - cyl.center
+    radial = q - (q @ cyl.axis)[:, None] * cyl.axis
+    dist = np.linalg.norm(radial, axis=1)
+    ok = np.abs(dist - cyl.radius) <= tol_m
+    if normals is not None and cos_normal > 0.0:
+        ok &= np.abs((normals * radial).sum(axis=1)) >= cos_normal * dist
+    return ok
 
 
 def normal_alignment(normals: NDArray[np.float64], axis: NDArray[np.float64]) -> float:

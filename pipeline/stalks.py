@@ -14,11 +14,18 @@ leaves open: C counts as one of the inliers, and a centroid that already belongs
 stalk is not used again as a base (otherwise the slice-0 and slice-1 centroids of one stalk
 would each report it).
 
-Improvements (all off in :meth:`StalkParams.published`, on in :meth:`StalkParams.improved`,
-the set the CLI uses by default):
+Parameter sets: ``thesis`` (Table 6.1 as printed, alpha/beta absolute point counts), ``published``
+(the same method, alpha/beta scaled with the cloud's size, :meth:`StalkParams.published`) and
+``default`` (:meth:`StalkParams.improved`, what the CLI uses), which adds these improvements:
 
+- the cloud is thinned to ``voxel_m`` first (speed; and an even density for the histograms);
 - density-independent thresholds (``threshold_mode="density"`` in :mod:`pipeline.slices`);
-- the line is refitted to its inlier centroids (least squares) instead of the first pair;
+- regions holding several density peaks (touching stalks, tillers) are split, and a region's
+  centre is its densest spot rather than its mean (which leaves pull off the stalk);
+- lines are scored MSAC-style (each inlier centroid counts 1 - (d / rho)^2), so the line
+  through the centres wins over one that merely passes near as many of them;
+- the line is refitted to its inlier centroids (least squares, trimmed to ``refit_inlier_m``)
+  instead of the first pair; trimmed centroids stay free for a neighbouring stalk;
 - centroids get the mean height of their region's points instead of the slice's mid height;
 - near-duplicate stalks (axes within ``dedupe_m`` at two heights) are merged, keeping the one
   with more inliers;
@@ -38,7 +45,8 @@ from pydantic import BaseModel, Field
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
-from pipeline.level import LevelParams, level_ground, rotation_between
+from pipeline.filters import voxel_downsample
+from pipeline.level import LevelParams, fit_plane_ransac, level_ground, rotation_between
 from pipeline.normals import estimate_normals
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import DetectionResult, Stalk
@@ -55,11 +63,16 @@ class StalkParams(BaseModel):
     inlier_m: float = Field(default=0.025, gt=0.0, description="Table 6.1 rho, metres")
     min_inliers: int = Field(default=4, ge=2, description="Table 6.1 inliers_min")
     normal_radius_m: float = Field(default=0.02, gt=0.0, description="normal patch radius, m")
-    normal_max_nn: int = Field(default=30, ge=3, description="neighbour cap for normals")
-    normal_voxel_m: float = Field(
+    normal_max_nn: int = Field(default=12, ge=3, description="neighbour cap for normals")
+    voxel_m: float = Field(
         default=0.0, ge=0.0, description="voxel size the cloud is thinned to first, m (0: none)"
     )
     refit_line: bool = Field(default=False, description="least-squares line through inliers")
+    one_per_slice: bool = Field(default=False, description="a line takes one centroid a slice")
+    msac: bool = Field(default=False, description="score lines by sum of 1 - (d/rho)^2")
+    refit_inlier_m: float = Field(
+        default=0.0, ge=0.0, description="trim the refit to centroids this near, m (0: off)"
+    )
     region_height: bool = Field(default=False, description="centroid z = region points' mean")
     dedupe_m: float = Field(default=0.0, ge=0.0, description="merge axes closer than this, m")
     cylinder: CylinderCheckParams | None = Field(
@@ -69,29 +82,62 @@ class StalkParams(BaseModel):
     max_ground_tilt_rad: float = Field(
         default=0.6, gt=0.0, le=3.15, description="ground normal vs the given up, at most"
     )
+    ground_cell_m: float = Field(
+        default=0.05, gt=0.0, description="cell of the lowest-points ground fallback, m"
+    )
     fallback_ground_percentile: float = Field(
-        default=1.0, ge=0.0, le=50.0, description="no-ground fallback: this height is z = 0"
+        default=1.0, ge=0.0, le=50.0, description="last fallback: this height is z = 0"
     )
 
     @staticmethod
-    def published() -> StalkParams:
-        """The thesis's method and values (Table 6.1), for comparison with its figures."""
+    def thesis() -> StalkParams:
+        """Table 6.1 literally: alpha = 40 and beta = 80 points, whatever the cloud's density."""
         return StalkParams()
+
+    @staticmethod
+    def published() -> StalkParams:
+        """The published method with alpha and beta carried over to the cloud's size.
+
+        As chapter 7 does (alpha = N / noise_factor, beta = N / hotspot_factor), with factors
+        that give Table 6.1's 40 and 80 for a chapter-6 stitched cloud: about 500,000 points
+        (chapter 7 calls its 1 M point S7 clouds "approximately twice as large").
+        """
+        n_thesis = 500_000
+        return StalkParams(
+            slices=SliceParams(
+                threshold_mode="cloud_size",
+                noise_factor=n_thesis / 40,
+                hotspot_factor=n_thesis / 80,
+            )
+        )
 
     @staticmethod
     def improved() -> StalkParams:
         """Our default: the published method plus the improvements in the module docstring."""
         return StalkParams(
-            slices=SliceParams(threshold_mode="density"),
-            normal_voxel_m=0.004,
+            slices=SliceParams(
+                threshold_mode="density",
+                alpha_strips=0.15,
+                beta_strips=0.3,
+                split_distance_m=0.02,
+                centroid="peak",
+            ),
+            voxel_m=0.004,
+            msac=True,
             refit_line=True,
+            refit_inlier_m=0.01,
             region_height=True,
             dedupe_m=0.03,
             cylinder=CylinderCheckParams(),
         )
 
 
-PARAMETER_SETS = {"published": StalkParams.published, "default": StalkParams.improved}
+PARAMETER_SETS = {
+    "thesis": StalkParams.thesis,
+    "published": StalkParams.published,
+    "default": StalkParams.improved,
+}
+"""Named parameter sets (the CLI's ``--set``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,6 +179,39 @@ def _fit_line(points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray
     return mean, d if d[2] >= 0 else -d
 
 
+def _refit(
+    c: NDArray[np.float64], members: NDArray[np.int64], p: StalkParams
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Least-squares line through ``members``; with ``refit_inlier_m`` > 0, twice more through
+    only the members that close to the last fit (a leaf's or a neighbour's centroid within
+    ``inlier_m`` tilts the line; dropped, it stays free for another stalk)."""
+    point, direction = _fit_line(c[members])
+    if p.refit_inlier_m <= 0:
+        return point, direction, members
+    for _ in range(2):
+        d = _line_distances(c[members], point, direction[None])[0]
+        keep = members[d <= p.refit_inlier_m]
+        if len(keep) < 3 or len(keep) == len(members):
+            break
+        members = keep
+        point, direction = _fit_line(c[members])
+    return point, direction, members
+
+
+def _closest_per_slice(
+    dist: NDArray[np.float64], inl: NDArray[np.bool_], slice_of: NDArray[np.int64]
+) -> NDArray[np.bool_]:
+    """``inl`` keeping, per line (row) and slice, only the inlier closest to the line."""
+    big = np.where(inl, dist, np.inf)
+    keep = np.zeros_like(inl)
+    rows = np.arange(len(big))
+    for sl in np.unique(slice_of):
+        cols = np.flatnonzero(slice_of == sl)
+        j = cols[np.argmin(big[:, cols], axis=1)]
+        keep[rows, j] = np.isfinite(big[rows, j])
+    return keep
+
+
 def find_stalk_lines(
     centroids: ArrayLike, slice_index: ArrayLike, params: StalkParams | None = None
 ) -> list[StalkLine]:
@@ -162,16 +241,25 @@ def find_stalk_lines(
         dirs = rel[cand] / np.linalg.norm(rel[cand], axis=1, keepdims=True)
         dist = _line_distances(c[group], c[b], dirs)  # (candidates, group)
         inl = dist <= p.inlier_m
+        if p.one_per_slice:
+            inl = _closest_per_slice(dist, inl, s[group])
         count = inl.sum(axis=1)
         ssd = np.where(inl, dist**2, 0.0).sum(axis=1)
-        best = int(np.lexsort((ssd, -count))[0])
+        if p.msac:
+            # Each inlier scores 1 - (d / rho)^2: a line through the centres beats one that
+            # merely passes within rho of as many of them.
+            best = int(np.argmax(count - ssd / p.inlier_m**2))
+        else:
+            best = int(np.lexsort((ssd, -count))[0])
         if count[best] < p.min_inliers:
             continue
         members = group[inl[best]]
         members = members[np.argsort(c[members, 2], kind="stable")]
         point, direction, best_ssd = c[b], dirs[best], float(ssd[best])
         if p.refit_line:
-            point, direction = _fit_line(c[members])
+            point, direction, members = _refit(c, members, p)
+            if len(members) < p.min_inliers:
+                continue
             best_ssd = float((_line_distances(c[members], point, direction[None])[0] ** 2).sum())
         used[members] = True
         lines.append(StalkLine(point, direction, members, best_ssd))
@@ -290,6 +378,10 @@ def detect_stalks(
     timings: dict[str, float] = {}
     report(progress, 0.0, "levelling")
     t0 = time.perf_counter()
+    if p.voxel_m > 0 and len(cloud):
+        cloud = voxel_downsample(cloud, p.voxel_m)[0]
+    timings["voxel"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     t_level = np.eye(4) if levelled else level_transform(cloud, p, up=up)
     work = cloud.transformed(t_level)
     timings["level"] = time.perf_counter() - t0
@@ -321,10 +413,12 @@ def level_transform(
 
     The ground is the RANSAC plane of :func:`pipeline.level.level_ground` (brown points, camera
     at the origin above it). With ``up`` (the input's rough vertical) given, a plane more than
-    ``max_ground_tilt_rad`` from it is not the ground (a wall of leaves). Fallback when no
-    ground is found and ``up`` is given: ``up`` is the vertical and the height of the lowest
-    points (the ``fallback_ground_percentile`` percentile) is z = 0. Without ``up`` that is an
-    error asking for it.
+    ``max_ground_tilt_rad`` from it is not the ground (dead leaves, a wall of leaves), and then,
+    or when no ground is found, the fallbacks are: (1) a RANSAC plane through the lowest point
+    along ``up`` of every ``ground_cell_m`` cell (the ground is what lies lowest wherever it
+    shows), if it is within ``max_ground_tilt_rad`` of ``up``; (2) ``up`` itself as the
+    vertical with the ``fallback_ground_percentile`` height at z = 0 (a cloud of plants only).
+    Without ``up`` a failed ground is an error asking for it.
     """
     p = params or StalkParams()
     u = None
@@ -335,7 +429,7 @@ def level_transform(
         u = u / np.linalg.norm(u)
     try:
         t = level_ground(cloud, p.level).transform_array()
-        if u is None or np.arccos(np.clip(t[2, :3] @ u, -1, 1)) <= p.max_ground_tilt_rad:
+        if u is None or _angle(t[2, :3], u) <= p.max_ground_tilt_rad:
             return t
     except StalkbotError as exc:
         if u is None:
@@ -343,24 +437,58 @@ def level_transform(
                 f"{exc}; give the cloud's vertical (--up x,y,z) to use the lowest points as "
                 "the ground instead"
             ) from exc
+    assert u is not None
     t = np.eye(4)
     t[:3, :3] = rotation_between(u, [0.0, 0.0, 1.0])
+    lows = _lowest_per_cell(cloud.xyz @ t[:3, :3].T, p.ground_cell_m)
+    plane = _lowest_plane(lows, p)
+    if plane is not None:
+        t[:3, :3] = rotation_between(plane[:3], [0.0, 0.0, 1.0]) @ t[:3, :3]
+        t[2, 3] = plane[3]
+        return t
     z = cloud.xyz @ t[2, :3]
     t[2, 3] = -float(np.percentile(z, p.fallback_ground_percentile)) if len(z) else 0.0
     return t
 
 
+def _angle(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
+    return float(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0)))
+
+
+def _lowest_per_cell(xyz: NDArray[np.float64], cell_m: float) -> NDArray[np.float64]:
+    """The lowest point (by z) of every ``cell_m`` x-y cell."""
+    if not len(xyz):
+        return xyz
+    ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell_m).astype(np.int64)
+    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
+    order = np.lexsort((xyz[:, 2], key))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    return xyz[order[first]]
+
+
+def _lowest_plane(lows: NDArray[np.float64], p: StalkParams) -> NDArray[np.float64] | None:
+    """Plane (unit normal up, offset) of the ground through the cells' lowest points, or None
+    if there is no plane holding ``level.min_inlier_fraction`` of them near the vertical."""
+    if len(lows) < 3:
+        return None
+    plane, inl = fit_plane_ransac(lows, p.level, np.random.default_rng(p.level.seed))
+    if plane[2] < 0:
+        plane = -plane
+    if inl.mean() < p.level.min_inlier_fraction or _angle(plane[:3], np.array([0, 0, 1.0])) > (
+        p.max_ground_tilt_rad
+    ):
+        return None
+    return plane
+
+
 def _with_normals(cloud: PointCloud, p: StalkParams) -> PointCloud:
-    """The part of the cloud the slices cover, thinned if asked, with fresh normals."""
+    """The part of the levelled cloud the slices cover, with fresh normals."""
     top = p.slices.slice_bounds(p.slices.n_slices - 1)[1]
     z = cloud.xyz[:, 2]
     # Normals need neighbours just outside the slices too; keep a margin of one patch.
     band = (z >= p.slices.base_z_m - p.normal_radius_m) & (z < top + p.normal_radius_m)
-    work = cloud.select(band)
-    if p.normal_voxel_m > 0 and len(work):
-        pcd = work.to_open3d().voxel_down_sample(p.normal_voxel_m)
-        work = PointCloud.from_open3d(pcd)
-    return estimate_normals(work, radius_m=p.normal_radius_m, k=p.normal_max_nn)
+    return estimate_normals(cloud.select(band), radius_m=p.normal_radius_m, k=p.normal_max_nn)
 
 
 def _stalk_transformed(s: Stalk, t: NDArray[np.float64]) -> Stalk:
