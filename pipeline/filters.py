@@ -124,7 +124,7 @@ def pass_through(
             raise StalkbotError(f"pass-through axis must be 0, 1 or 2, got {axis}")
         coord = cloud.xyz[:, int(axis)]
     else:
-        coord = cloud.xyz @ _unit(axis, "pass-through axis")
+        coord = np.einsum("ij,j->i", cloud.xyz, _unit(axis, "pass-through axis"))
     return _result(cloud, _kept((coord >= lo) & (coord <= hi)))
 
 
@@ -154,7 +154,7 @@ def crop_cylinder(
         raise StalkbotError(f"cylinder limits must have z_lo <= z_hi, got {z_lo} > {z_hi}")
     u = _unit(axis, "cylinder axis")
     rel = cloud.xyz - np.asarray(center, dtype=np.float64).reshape(1, 3)
-    h = rel @ u
+    h = np.einsum("ij,j->i", rel, u)
     r2 = (rel * rel).sum(axis=1) - h * h
     keep = (h >= z_lo) & (h <= z_hi) & (r2 <= radius_m * radius_m)
     return _result(cloud, _kept(keep))

@@ -27,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
+from pipeline.stitch import transform_cloud
 
 
 class LevelParams(BaseModel):
@@ -157,16 +158,19 @@ def fit_plane_ransac(
     best, best_score = 0, -np.inf
     for start in range(0, len(normals), 64):
         nrm, off = normals[start : start + 64], d[start : start + 64]
-        score = (np.abs(sample @ nrm.T + off) <= params.distance_threshold_m).mean(axis=0)
+        # einsum, not @: OpenBLAS's threaded skinny products crawl on busy cores.
+        score = np.abs(np.einsum("ij,kj->ik", sample, nrm) + off)
+        score = (score <= params.distance_threshold_m).mean(axis=0)
         if below_sample is not None:
-            under = (below_sample @ nrm.T + off < -params.below_margin_m).mean(axis=0)
+            under = np.einsum("ij,kj->ik", below_sample, nrm) + off
+            under = (under < -params.below_margin_m).mean(axis=0)
             score = score - params.below_weight * under
         i = int(np.argmax(score))
         if score[i] > best_score:
             best, best_score = start + i, float(score[i])
     plane = np.append(normals[best], d[best])
     for _ in range(2):  # least-squares refit on the inliers of the full set
-        inl = np.abs(xyz @ plane[:3] + plane[3]) <= params.distance_threshold_m
+        inl = np.abs(_dot(xyz, plane[:3]) + plane[3]) <= params.distance_threshold_m
         if inl.sum() < 3:
             break
         pts = xyz[inl]
@@ -174,8 +178,12 @@ def fit_plane_ransac(
         normal = np.linalg.svd(pts - centre, full_matrices=False)[2][2]
         normal = normal if normal @ plane[:3] >= 0 else -normal
         plane = np.append(normal, -normal @ centre)
-    inl = np.abs(xyz @ plane[:3] + plane[3]) <= params.distance_threshold_m
+    inl = np.abs(_dot(xyz, plane[:3]) + plane[3]) <= params.distance_threshold_m
     return plane, inl
+
+
+def _dot(xyz: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.einsum("ij,j->i", xyz, v)
 
 
 def rotation_between(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
@@ -231,7 +239,7 @@ def level_ground(
     if params.up_hint is not None:
         side = float(plane[:3] @ np.asarray(params.up_hint, dtype=np.float64))
     elif abs(side) < params.distance_threshold_m:
-        off = cloud.xyz @ plane[:3] + plane[3]
+        off = _dot(cloud.xyz, plane[:3]) + plane[3]
         off = off[np.abs(off) > params.distance_threshold_m]
         side = float(np.sum(np.sign(off)))
     if side < 0:
@@ -242,7 +250,7 @@ def level_ground(
     # A point p on the plane has n.p = -d, so after rotation its z is -d: shift by +d.
     t[2, 3] = plane[3]
     return LevelResult(
-        cloud=cloud.transformed(t),
+        cloud=transform_cloud(cloud, t),
         transform=t.tolist(),
         plane=plane.tolist(),
         inliers=count,

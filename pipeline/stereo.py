@@ -312,7 +312,7 @@ def disparity_to_cloud(
         )
     ys, xs = np.nonzero(np.isfinite(disp) & (disp > 0))
     d = disp[ys, xs]
-    hom = np.column_stack([xs, ys, d, np.ones_like(d)]) @ q.T
+    hom = np.einsum("ij,kj->ik", np.column_stack([xs, ys, d, np.ones_like(d)]), q)
     with np.errstate(divide="ignore", invalid="ignore"):
         xyz = hom[:, :3] / hom[:, 3:4]
     keep = np.isfinite(xyz).all(axis=1) & (xyz[:, 2] > 0)

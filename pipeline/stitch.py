@@ -110,6 +110,15 @@ class StitchResult(BaseModel):
         return np.asarray(self.poses, dtype=np.float64)
 
 
+def transform_cloud(cloud: PointCloud, t: NDArray[np.float64]) -> PointCloud:
+    """``cloud.transformed(t)`` via einsum: OpenBLAS's threaded N x 3 @ 3 x 3 product is ten
+    times slower than this when the cores are busy."""
+    r = t[:3, :3]
+    xyz = np.einsum("ij,kj->ik", cloud.xyz, r) + t[:3, 3]
+    normals = None if cloud.normals is None else np.einsum("ij,kj->ik", cloud.normals, r)
+    return PointCloud(xyz, cloud.rgb, normals)
+
+
 def check_rigid(t: ArrayLike, name: str = "pose", tol: float = 1e-4) -> NDArray[np.float64]:
     """``t`` as a 4x4 float array, or a clear error if it is not a rigid transform."""
     m = np.asarray(t, dtype=np.float64)
@@ -315,6 +324,8 @@ def stitch_clouds(
         chain.append(chain[-1] @ t)
         prev = cur
     check(cancel)
-    merged = PointCloud.concatenate([c.transformed(t) for c, t in zip(clouds, chain, strict=True)])
+    merged = PointCloud.concatenate(
+        [transform_cloud(c, t) for c, t in zip(clouds, chain, strict=True)]
+    )
     report(progress, 1.0, "stitched")
     return StitchResult(cloud=merged, poses=[(first @ t).tolist() for t in chain], pairs=pairs)
