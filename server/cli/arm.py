@@ -84,7 +84,8 @@ def simulate(
 def bench_arm(
     ik_batch: Annotated[int, typer.Option(help="targets per IK batch")] = 1_000_000,
     loop_s: Annotated[float, typer.Option(help="real-time control loop run, s")] = 3.0,
-    estop_runs: Annotated[int, typer.Option(help="e-stop trials (median)")] = 3,
+    estop_runs: Annotated[int, typer.Option(help="real-time e-stop trials (median)")] = 3,
+    estop_sweep: Annotated[int, typer.Option(help="simulated e-stops over the move")] = 12,
 ) -> None:
     """Print IK solves/s, real-time loop period error, time to target and e-stop stopping."""
     from hardware import bench
@@ -114,7 +115,7 @@ def bench_arm(
         f"{lat * 1e3:.3f} ms (period {cfg.period_s * 1e3:.1f} ms); joints below 1 % of their "
         f"limit after {slow * 1e3:.0f} ms"
     )
-    sweep = bench.estop_sweep(cfg)
+    sweep = bench.estop_sweep(cfg, max(1, estop_sweep))
     stops = [t for _, t in sweep]
     worst = max(sweep, key=lambda st: st[1])
     print(

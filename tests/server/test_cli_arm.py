@@ -106,7 +106,8 @@ def test_simulate_on_a_twin_field(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_bench_arm_prints_the_figures() -> None:
-    p = run("bench", "arm", "--ik-batch", "20000", "--loop-s", "0.5", "--estop-runs", "1")
+    p = run("bench", "arm", "--ik-batch", "20000", "--loop-s", "0.5", "--estop-runs", "1",
+            "--estop-sweep", "2")  # fmt: skip
     assert p.returncode == 0, p.stderr
-    for words in ("M solves/s", "period error p50", "time to target", "e-stop"):
+    for words in ("M solves/s", "period error p50", "time to target", "e-stop", "sweep"):
         assert words in p.stdout
