@@ -11,16 +11,16 @@ from pipeline.cloud import PointCloud
 from pipeline.errors import Cancelled, InputFileError, StalkbotError
 from pipeline.evaluate import Truth, distance_to_segments
 from pipeline.progress import CancelToken
-from pipeline.stereo import compute_disparity
+from pipeline.stereo import SgbmParams
 from pipeline.twin import (
-    PROFILES,
     FieldParams,
     TwinParams,
     generate_dataset,
     load_dataset,
     stalk_id_from_label,
 )
-from pipeline.twin.generate import apply_variation, stereo_matcher_params
+from pipeline.twin.generate import apply_variation
+from pipeline.twin.quality import matcher_for, stereo_depth_error
 
 
 @pytest.fixture(scope="module")
@@ -127,21 +127,11 @@ def test_stalk_points_lie_on_their_stalks(flash: Path) -> None:
 @pytest.mark.slow
 def test_sgbm_depth_within_2_percent_on_stalk_pixels(flash: Path) -> None:
     ds = load_dataset(flash)
-    f = ds.frames[0]
-    K = ds.calibration.K
-    params = stereo_matcher_params(PROFILES["flash"], float(K[0, 0]))
-    disp = compute_disparity(f.left_image(), f.right_image(), params)
-    truth = f.depth()
-    fb = K[0, 0] * ds.calibration.baseline_m
-    # Stalk pixels the right camera can see at all (a strip as wide as the disparity at the
-    # left edge has no partner).
-    u = np.arange(truth.shape[1])[None, :]
-    stalk = (stalk_id_from_label(f.label_image()) >= 0) & (u >= fb / truth + 2)
-    z = fb / disp
-    ok = stalk & np.isfinite(z) & np.isfinite(truth)
-    assert ok.sum() > 0.5 * stalk.sum()
-    rel = np.abs(z[ok] - truth[ok]) / truth[ok]
-    assert np.median(rel) < 0.02
+    assert isinstance(matcher_for(ds), SgbmParams)
+    err = stereo_depth_error(ds, 0)
+    assert err.pixels > 5000
+    assert err.valid_fraction > 0.5
+    assert err.median_rel < 0.02
 
 
 def test_variation_changes_parameters_by_seed() -> None:
@@ -224,3 +214,17 @@ def test_bad_arguments(tmp_path: Path) -> None:
     with pytest.raises(StalkbotError, match="too short"):
         generate_dataset(tmp_path / "out", "s7", 1, frames=50, row_length_m=1.0, scale=0.1)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_long_row_traversal(tmp_path: Path) -> None:
+    ds = generate_dataset(
+        tmp_path / "row", "s7", 2, frames=12, row_length_m=4.0, scale=0.05, stereo=False
+    )
+    xs = np.array([f.pose[0, 3] for f in ds.frames])
+    assert np.allclose(np.diff(xs), 0.1, atol=0.015)  # the mast shakes a few mm
+    bases = np.array([s.base for s in ds.truth.stalks])
+    assert bases[:, 0].min() < 0.2 and bases[:, 0].max() > 3.8
+    assert {s.model_dump()["row"] for s in ds.truth.stalks} == {0, 1}
+    odo = np.array([f.odometry[:3, 3] for f in ds.frames])
+    true = np.array([f.pose[:3, 3] for f in ds.frames])
+    assert 0 < np.linalg.norm(odo[-1] - true[-1]) < 0.05

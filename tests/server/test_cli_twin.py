@@ -1,6 +1,7 @@
 """``stalkbot twin`` end to end through the executable: a small dataset, its summary, and a
 one-line error with exit code 1 (and no output directory) for every kind of bad input."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -77,3 +78,12 @@ def test_info_on_corrupt_manifest(tmp_path: Path) -> None:
     (tmp_path / "manifest.json").write_text('{"format_version": 1}')
     assert_one_line_error(run("twin", "info", tmp_path), "manifest.json: not a dataset manifest")
     assert_one_line_error(run("twin", "info", tmp_path / "missing"), "no such dataset")
+
+
+@pytest.mark.slow
+def test_bench_twin_prints_figures() -> None:
+    proc = run("bench", "twin", "--profile", "s7", "--scale", 0.1, "--frames", 1, "--runs", 1)
+    assert proc.returncode == 0, proc.stderr
+    figures = json.loads(proc.stdout)
+    assert figures["image"] == "205x109" and figures["wall_s_median"] > 0
+    assert 0 <= figures["stereo_median_rel_depth_error_on_stalks"] < 0.2
