@@ -13,6 +13,7 @@ from pipeline.grasp import (
     ReachCylinder,
     ReachSphere,
     detect_grasp_points,
+    detect_grasp_points_in_frames,
     group_into_stalks,
     level_basis,
     mean_brightness,
@@ -235,3 +236,60 @@ def test_bad_inputs_are_user_errors() -> None:
         detect_grasp_points(cloud, up=(0, 0, 0))
     with pytest.raises(StalkbotError, match="rgb"):
         detect_grasp_points(PointCloud(cloud.xyz), up=UP_CAM)
+
+
+# --- twin s7 scenes ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def s7(tmp_path_factory: pytest.TempPathFactory):  # -> pipeline.twin.TwinDataset
+    from pipeline.twin import generate_dataset
+
+    # A small mast-camera dataset (3 frames at quarter resolution) keeps the test quick.
+    out = tmp_path_factory.mktemp("twin") / "s7"
+    return generate_dataset(out, "s7", 5, frames=3, scale=0.25, stereo=False)
+
+
+@pytest.mark.slow
+def test_twin_colour_and_normal_pruning_remove_what_they_should(s7) -> None:
+    frame = s7.frames[0]
+    cloud, labels = frame.cloud(), frame.labels()
+    pr = prune(cloud, GraspParams(), up=up_from_pose(frame.odometry))
+    stalk, leaf = labels >= 1000, labels == 2
+
+    def share(mask: np.ndarray, kept: np.ndarray) -> float:
+        return np.isin(np.flatnonzero(mask), kept).mean()
+
+    # Colour (Table 7.1's RGB >= (70, 80, 40)): most leaf points go, most stalk points stay.
+    assert share(leaf, pr.color_kept) < 0.1
+    assert share(stalk, pr.color_kept) > 0.5
+    # Normals (|n . up| <= 0.2): of what colour kept, leaves go, stalk surfaces stay.
+    leaf_c = np.intersect1d(np.flatnonzero(leaf), pr.color_kept)
+    stalk_c = np.intersect1d(np.flatnonzero(stalk), pr.color_kept)
+    assert np.isin(leaf_c, pr.kept).mean() < 0.2
+    assert np.isin(stalk_c, pr.kept).mean() > 0.6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["thesis", "tuned"])
+def test_twin_grasp_points_lie_on_true_stalks(s7, name: str) -> None:
+    from pipeline.evaluate import score_grasp_points
+
+    clouds = [f.cloud() for f in s7.frames]
+    odometry = np.stack([f.odometry for f in s7.frames])
+    # Reach: 0.4 m around a point 0.35 m in front of the last camera (the row).
+    params = preset(name).model_copy(
+        update={"reach": ReachSphere(center_m=(0.0, 0.0, 0.35), radius_m=0.4)}
+    )
+    res = detect_grasp_points_in_frames(clouds, odometry, params, reach_frame=-1)
+    truth = s7.truth.transformed(np.linalg.inv(s7.frames[0].pose), frame="camera0")
+    ev = score_grasp_points(res.grasp_points, truth)
+    assert len(res.grasp_points) >= 2
+    assert ev.precision >= 0.95, ev
+    assert all(g.reachable for g in res.grasp_points)
+    assert all(0 <= g.stalk < len(res.stalks) for g in res.grasp_points)
+    # All reachable here, so nearest the last camera (the arm's mast) first; the stitching's
+    # pose of that camera differs from the true one by millimetres.
+    cam = (np.linalg.inv(s7.frames[0].pose) @ s7.frames[-1].pose)[:3, 3]
+    d = np.linalg.norm(np.array([g.position for g in res.grasp_points]) - cam, axis=1)
+    assert np.all(np.diff(d) >= -0.01)
