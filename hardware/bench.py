@@ -6,10 +6,12 @@ from __future__ import annotations
 import statistics
 import threading
 import time
+from contextlib import nullcontext
 
 import numpy as np
 
 from hardware import kinematics as kin
+from hardware.clock import realtime_priority
 from hardware.config import RobotConfig
 from hardware.penetrometer import run_routine
 from hardware.sim.run import make_sim_robot
@@ -32,24 +34,28 @@ def ik_rate(config: RobotConfig, n: int = 1_000_000, runs: int = 5, seed: int = 
     return statistics.median(rates)
 
 
-def loop_periods(config: RobotConfig, duration_s: float = 3.0) -> dict[str, float]:
+def loop_periods(
+    config: RobotConfig, duration_s: float = 3.0, rt_priority: int | None = None
+) -> dict[str, float]:
     """Run the routine's approach in real time on the simulation. Period error: |actual period
     - nominal|; lateness: wake-up time - scheduled time (a late period is followed by a short
     one, as the loop keeps its schedule)."""
     robot, _ = make_sim_robot(config, [upright_stalk(TARGETS_M[0])], realtime=True, log=True)
     segs = plan_approach(config, robot.read_state(), TARGETS_M[0])
-    robot.activate()
-    t_end = robot.clock.now() + duration_s
-    for seg in segs:
-        if robot.clock.now() >= t_end:
-            break
-        robot.follow(seg)
-    robot.hold(max(0.0, t_end - robot.clock.now()))
-    robot.stop()
+    with realtime_priority(rt_priority) if rt_priority is not None else nullcontext(False) as rt:
+        robot.activate()
+        t_end = robot.clock.now() + duration_s
+        for seg in segs:
+            if robot.clock.now() >= t_end:
+                break
+            robot.follow(seg)
+        robot.hold(max(0.0, t_end - robot.clock.now()))
+        robot.stop()
     periods = np.diff(np.asarray(robot.log.t_s))
     err = np.abs(periods - robot.period_s)
     late = np.asarray(robot.log.late_s)
     return {
+        "realtime_priority": float(rt),
         "late_p50_s": float(np.percentile(late, 50)),
         "late_p99_s": float(np.percentile(late, 99)),
         "ticks": float(periods.size + 1),

@@ -7,8 +7,11 @@ physics up to ``now()`` whenever it is read or commanded, so both clocks drive i
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 import time
+from collections.abc import Iterator
 from typing import Protocol
 
 
@@ -62,3 +65,20 @@ class RealClock:
             time.sleep(remaining - self._spin_s)
         while self.now() < t_s:
             pass
+
+
+@contextlib.contextmanager
+def realtime_priority(priority: int = 10) -> Iterator[bool]:
+    """Run the calling thread under SCHED_FIFO at ``priority`` inside the block, if the OS
+    allows it (Linux, root or CAP_SYS_NICE); yields whether it did. The control loop of the
+    real machine should run this way so other processes cannot delay its periods."""
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])

@@ -86,6 +86,9 @@ def bench_arm(
     loop_s: Annotated[float, typer.Option(help="real-time control loop run, s")] = 3.0,
     estop_runs: Annotated[int, typer.Option(help="real-time e-stop trials (median)")] = 3,
     estop_sweep: Annotated[int, typer.Option(help="simulated e-stops over the move")] = 12,
+    rt_priority: Annotated[
+        int | None, typer.Option(help="also run the loop under SCHED_FIFO at this priority")
+    ] = None,
 ) -> None:
     """Print IK solves/s, real-time loop period error, time to target and e-stop stopping."""
     from hardware import bench
@@ -93,13 +96,21 @@ def bench_arm(
     cfg = RobotConfig()
     rate = bench.ik_rate(cfg, ik_batch)
     print(f"IK (batched, {ik_batch} targets, median of 5): {rate / 1e6:.2f} M solves/s")
-    lp = bench.loop_periods(cfg, loop_s)
-    print(
-        f"control loop at {cfg.gains.rate_hz:.0f} Hz, real time, {int(lp['ticks'])} periods: "
-        f"period error p50 {lp['error_p50_s'] * 1e3:.3f} ms, p99 {lp['error_p99_s'] * 1e3:.3f} ms,"
-        f" max {lp['error_max_s'] * 1e3:.3f} ms; wake-up lateness p50 "
-        f"{lp['late_p50_s'] * 1e3:.3f} ms, p99 {lp['late_p99_s'] * 1e3:.3f} ms"
-    )
+    for prio in (None, rt_priority) if rt_priority is not None else (None,):
+        lp = bench.loop_periods(cfg, loop_s, prio)
+        how = (
+            "normal priority"
+            if prio is None
+            else (
+                f"SCHED_FIFO {prio}" if lp["realtime_priority"] else "SCHED_FIFO refused by the OS"
+            )
+        )
+        print(
+            f"control loop at {cfg.gains.rate_hz:.0f} Hz, real time, {how}, {int(lp['ticks'])} "
+            f"periods: period error p50 {lp['error_p50_s'] * 1e3:.3f} ms, p99 "
+            f"{lp['error_p99_s'] * 1e3:.3f} ms, max {lp['error_max_s'] * 1e3:.3f} ms; wake-up "
+            f"lateness p50 {lp['late_p50_s'] * 1e3:.3f} ms, p99 {lp['late_p99_s'] * 1e3:.3f} ms"
+        )
     times = bench.time_to_target(cfg)
     print(
         "time to target (after the imaging hold): "
