@@ -16,6 +16,7 @@ import numpy as np
 
 from hardware import kinematics as kin
 from hardware.config import RobotConfig
+from pipeline.errors import StalkbotError
 
 
 def trapezoid(
@@ -159,7 +160,13 @@ def plan_approach(config: RobotConfig, q_start: np.ndarray, target: np.ndarray) 
     q_target = kin.solve(arm, stage, t)  # refuses bad targets (NaN, out of reach) first
     elbow: kin.Elbow = "left" if t[1] >= 0 else "right"
     p_pre = pre_approach(config, t, elbow)
-    q_pre = kin.solve(arm, stage, p_pre, elbow)
+    try:
+        q_pre = kin.solve(arm, stage, p_pre, elbow)
+    except kin.Unreachable as exc:
+        raise StalkbotError(
+            f"target ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m is reachable but its straight-line "
+            f"approach is not: the start of the line {exc.reason}; try a target further out"
+        ) from exc
     q_start = np.asarray(q_start, dtype=np.float64)
     q_stage = np.array([q_target[0], q_start[1], q_start[2]])
     return [

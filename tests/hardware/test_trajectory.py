@@ -8,6 +8,7 @@ import pytest
 from hardware import kinematics as kin
 from hardware.config import RobotConfig
 from hardware.trajectory import plan_approach, plan_return, trapezoid
+from pipeline.errors import StalkbotError
 
 CFG = RobotConfig()
 HOME = np.array([CFG.stage.home_z_m, *CFG.arm.home_rad])
@@ -84,3 +85,9 @@ def test_trapezoid_profile() -> None:
     assert np.isclose(total, 2.5) and np.isclose(s[-1], 2.0) and v.max() <= 1.0 + 1e-12
     s, v, total = trapezoid(0.1, 1.0, 2.0, t)  # triangular: never reaches v_max
     assert np.isclose(s[-1], 0.1) and v.max() < 1.0 and np.isclose(total, 2 * np.sqrt(0.05))
+
+
+def test_target_whose_approach_line_is_unreachable_is_explained() -> None:
+    r = CFG.arm.min_reach_m + 0.002  # reachable, but the line in would start inside min reach
+    with pytest.raises(StalkbotError, match="straight-line approach"):
+        plan_approach(CFG, HOME, np.array([-r, 0.0, 0.6]))
