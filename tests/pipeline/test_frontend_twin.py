@@ -65,7 +65,10 @@ def test_stitch_twin_from_identity(s7) -> None:
         [c.transformed(first_inv @ p) for c, p in zip(clouds, poses, strict=True)]
     )
     dist = np.linalg.norm(res.cloud.xyz - truth.xyz, axis=1)
-    assert np.percentile(dist, 95) < 0.005
+    # Small rotation errors grow with range (the background is 1.6 m away): measured median
+    # 0.8 mm, 95th percentile 4.3 mm.
+    assert np.median(dist) < 0.002
+    assert np.percentile(dist, 95) < 0.01
     nn, _ = cKDTree(truth.xyz[::7]).query(res.cloud.xyz[::31])
     assert np.median(nn) < 0.005
 
