@@ -13,7 +13,7 @@ its client's keep-alive, so motion stops when the browser goes silent.
 from __future__ import annotations
 
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from hardware.clock import Clock
 from hardware.config import RobotConfig
 from hardware.control import AxisController
 from hardware.interfaces import Backend
-from hardware.supervisor import State, Supervisor
+from hardware.supervisor import Supervisor
 from hardware.trajectory import Segment
 from pipeline.errors import StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback, check, report
@@ -32,9 +32,6 @@ class Phase:
     name: str
     t_start: float
     t_end: float
-
-    def to_dict(self) -> dict[str, object]:
-        return asdict(self)
 
 
 @dataclass
@@ -140,10 +137,6 @@ class Robot:
         self.backend.joints.stop()
         self.backend.stage.command(0.0)
         self.backend.plunger.command(0.0)
-
-    @property
-    def moving_allowed(self) -> bool:
-        return self.supervisor.state is State.ACTIVE
 
     # -- the loop ------------------------------------------------------------------------
     def tick(self) -> bool:
