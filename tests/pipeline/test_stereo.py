@@ -138,3 +138,14 @@ def test_read_image_errors(tmp_path: Path) -> None:
 def test_params_round_trip() -> None:
     for p in (SgbmParams(downsample=4), BmParams()):
         assert type(p).model_validate_json(p.model_dump_json()) == p
+
+
+def test_fill_bridges_small_gaps_inside_surfaces_only() -> None:
+    from pipeline.stereo import _fill_rows
+
+    row = np.array([[10, np.nan, np.nan, 11, np.nan, 30, np.nan, np.nan, np.nan, np.nan, 30.5]],
+                   dtype=np.float32)  # fmt: skip
+    out = _fill_rows(row, max_px=3, max_jump=1.0)
+    np.testing.assert_allclose(out[0, 1:3], [10 + 1 / 3, 10 + 2 / 3], rtol=1e-6)
+    assert np.isnan(out[0, 4])  # 11 -> 30 is a depth jump
+    assert np.isnan(out[0, 6:10]).all()  # a 4-pixel gap is wider than max_px
