@@ -217,9 +217,8 @@ def run_routine(
     q_target = kin.solve(cfg.arm, cfg.stage, t)
     back = plan_return(cfg, q_target, t)
     run = _Run(robot, t)
+    first_phase, first_event = len(robot.phases), len(robot.supervisor.events)
     robot.activate()
-    outcome: Outcome = "measured"
-    time_to_target = None
     try:
         outcome, time_to_target = _sequence(run, approach, back, progress, cancel)
     except Cancelled:
@@ -246,9 +245,9 @@ def run_routine(
         arm_pose=[float(v) for v in q_target],
         phases=[
             {"name": p.name, "t_start": p.t_start - run.t0, "t_end": p.t_end - run.t0}
-            for p in robot.phases
+            for p in robot.phases[first_phase:]
         ],
-        events=[{**e.to_dict(), "t_s": e.t_s - run.t0} for e in sup.events],
+        events=[{**e.to_dict(), "t_s": e.t_s - run.t0} for e in sup.events[first_event:]],
         final_state=robot.final_state(),
     )
 
@@ -262,7 +261,7 @@ def _sequence(
 ) -> tuple[Outcome, float | None]:
     r, g = run.robot, run.robot.config.gripper
     steps = len(approach) + len(back) + 4
-    time_to_target = None
+    t_move = r.clock.now()
 
     def part(i: int) -> ProgressCallback:
         return lambda f, m: report(progress, (i + f) / steps, m)

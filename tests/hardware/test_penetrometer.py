@@ -87,3 +87,12 @@ def test_simulated_automated_readings_are_equivalent_to_manual_ones() -> None:
         manual.append(manual_readings(float(s), 6, rng))
     result = compare_readings(auto, manual, TostParams(margin_fraction=0.15))
     assert result.equivalent, result
+
+
+def test_two_routines_on_one_robot_report_their_own_phases_and_events() -> None:
+    robot, _ = make_sim_robot(RobotConfig(), [upright_stalk(TARGET)])
+    first = run_routine(robot, TARGET)
+    second = run_routine(robot, TARGET)
+    assert [p["name"] for p in second.phases] == PHASES
+    assert [e["name"] for e in second.events] == ["activate", "deactivate"]
+    assert second.phases[0]["t_start"] == 0.0 and first.outcome == second.outcome == "measured"
