@@ -44,7 +44,9 @@ class FieldParams(BaseModel):
     """Everything that shapes the field. Defaults: issue 2 and thesis 3.1 / 5.3 / 6.1.
 
     Rows 0.76 m apart, a plant every 5-12 cm, stalk lean up to 0.17 rad (the cylinder
-    pipeline's vertical limit, Table 5.1), nodes every 10-20 cm.
+    pipeline's vertical limit, Table 5.1), nodes every 10-20 cm (issue 2). Rind strength
+    (76 N mean, 10 N sd) and the leaf, vine and ground shapes have no thesis values; they are
+    chosen to resemble the thesis's field images (Figure 6.7: a near-vertical leaf).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -73,10 +75,16 @@ class FieldParams(BaseModel):
     leaf_droop_min_rad_per_m: float = Field(1.5, ge=0.0)
     leaf_droop_max_rad_per_m: float = Field(4.5, ge=0.0)
     leaf_twist_max_rad: float = Field(1.5, ge=0.0)
+    leaf_elevation_min_rad: float = Field(0.5, ge=-1.5, le=1.57, description="at the node")
+    leaf_elevation_max_rad: float = Field(1.15, ge=-1.5, le=1.57)
+    vertical_leaf_elevation_min_rad: float = Field(1.35, ge=0.0, le=1.57)
+    vertical_leaf_elevation_max_rad: float = Field(1.52, ge=0.0, le=1.57)
     vertical_leaf_probability: float = Field(0.12, ge=0.0, le=1.0, description="per plant")
     dead_leaf_max_height_m: float = Field(0.35, ge=0.0)
     dead_leaf_probability: float = Field(0.6, ge=0.0, le=1.0, description="per low node")
     vine_probability: float = Field(0.05, ge=0.0, le=1.0, description="per stalk")
+    vine_height_min_m: float = Field(0.4, gt=0.0)
+    vine_height_max_m: float = Field(1.0, gt=0.0)
     ground_roughness_m: float = Field(0.015, ge=0.0, le=0.2)
     ground_tilt_max_rad: float = Field(0.04, ge=0.0, le=0.3)
     ridge_height_m: float = Field(0.02, ge=0.0, le=0.2)
@@ -93,6 +101,9 @@ class FieldParams(BaseModel):
             ("leaf_length_min_m", "leaf_length_max_m"),
             ("leaf_width_min_m", "leaf_width_max_m"),
             ("leaf_droop_min_rad_per_m", "leaf_droop_max_rad_per_m"),
+            ("leaf_elevation_min_rad", "leaf_elevation_max_rad"),
+            ("vertical_leaf_elevation_min_rad", "vertical_leaf_elevation_max_rad"),
+            ("vine_height_min_m", "vine_height_max_m"),
         ):
             a, b = getattr(self, lo), getattr(self, hi)
             if a is not None and b is not None and a > b:
@@ -319,7 +330,7 @@ def generate_field(
                 stalks.append(spec)
                 leaves += _stalk_leaves(params, rng, ground, spec, max_height_m, leaf_scale)
                 if rng.random() < params.vine_probability:
-                    vines.append(_vine(rng, spec, params.node_bulge))
+                    vines.append(_vine(rng, spec, params))
             if rng.random() < params.vertical_leaf_probability:
                 s0 = stalks[-1]
                 h = rng.uniform(0.02, 0.12)
@@ -332,7 +343,10 @@ def generate_field(
                         rng.uniform(0, 2 * np.pi),
                         rng.uniform(0.3, 0.6),
                         rng.uniform(0.03, 0.06),
-                        rng.uniform(1.35, 1.52),
+                        rng.uniform(
+                            params.vertical_leaf_elevation_min_rad,
+                            params.vertical_leaf_elevation_max_rad,
+                        ),
                         rng.uniform(0.2, 0.8),
                         rng.uniform(0.0, 0.4),
                         labels.LEAF,
@@ -393,7 +407,7 @@ def _stalk_leaves(
                     az,
                     length,
                     width,
-                    rng.uniform(0.5, 1.15),
+                    rng.uniform(params.leaf_elevation_min_rad, params.leaf_elevation_max_rad),
                     droop,
                     twist,
                     labels.LEAF,
@@ -403,8 +417,8 @@ def _stalk_leaves(
     return out
 
 
-def _vine(rng: np.random.Generator, s: StalkSpec, bulge: float) -> VineSpec:
-    top = rng.uniform(0.4, 1.0)
+def _vine(rng: np.random.Generator, s: StalkSpec, params: FieldParams) -> VineSpec:
+    top = rng.uniform(params.vine_height_min_m, params.vine_height_max_m)
     pitch = rng.uniform(0.1, 0.2)
     radius = rng.uniform(0.0015, 0.0025)
     h = np.arange(-0.02, top, 0.01)
@@ -414,7 +428,7 @@ def _vine(rng: np.random.Generator, s: StalkSpec, bulge: float) -> VineSpec:
     u /= np.linalg.norm(u)
     v = np.cross(s.axis, u)
     # Clear the node swellings so the vine never sinks into the stalk.
-    r = s.radius_at(h) * (1.0 + bulge) + radius
+    r = s.radius_at(h) * (1.0 + params.node_bulge) + radius
     centers = (
         s.base
         + h[:, None] * s.axis
