@@ -30,7 +30,8 @@ def test_simulate_writes_the_reading(tmp_path: Path) -> None:
     assert r["peak_force_n"] == pytest.approx(76.3, rel=0.25)  # and 76 N rind
     assert [ph["name"] for ph in r["phases"]][:4] == ["hold", "stage", "align", "approach"]
     assert all(set(ph) == {"name", "t_start", "t_end"} for ph in r["phases"])
-    assert r["events"][0]["name"] == "configure" and "t_s" in r["events"][0]
+    assert [e["name"] for e in r["events"]] == ["activate", "deactivate"]
+    assert set(r["events"][0]) == {"t_s", "name", "from_state", "to_state", "detail"}
     assert len(r["final_state"]["positions"]) == len(r["final_state"]["velocities"]) == 3
 
 
