@@ -38,10 +38,10 @@ from pipeline.cylinder_fit import (
     Hypotheses,
     PairSampler,
     ScoringCloud,
-    count_inliers,
     inlier_mask,
     normal_arc,
     refine,
+    score_hypotheses,
     two_point_hypotheses,
 )
 from pipeline.errors import StalkbotError
@@ -71,7 +71,9 @@ class CylinderParams(BaseModel):
     ``inlier_normal_angle_rad`` of the surface normal (a separate angle threshold, not PCL's
     weighted mix of metres and radians); the inliers' normals must turn through at least
     ``min_arc_rad`` around the axis (a stalk seen from one side shows about 2 rad of arc, a
-    flat leaf or wall none); early termination at ``probability``; the refit's soft-L1 loss
+    flat leaf or wall none); MSAC scoring (``msac``: an inlier at distance d from the surface
+    counts 1 - (d / r_tol)^2, so touching tillers do not win as one fat cylinder); early
+    termination at ``probability``; the refit's soft-L1 loss
     (``refine_robust_scale_m``; None: plain squares). The refit itself is not in the thesis
     (PCL's ``setOptimizeCoefficients`` is its counterpart) but is always done.
     """
@@ -85,12 +87,13 @@ class CylinderParams(BaseModel):
     radius_max_m: float = Field(0.018, gt=0.0)
     inlier_distance_m: float = Field(0.010, gt=0.0, description="r_tol (Table 5.1)")
     vote_radius_m: float = Field(0.005, gt=0.0, description="r_2D (Table 5.1)")
-    inlier_normal_angle_rad: float | None = Field(0.5, gt=0.0, le=math.pi / 2)
+    inlier_normal_angle_rad: float | None = Field(0.35, gt=0.0, le=math.pi / 2)
     min_pair_normal_angle_rad: float = Field(0.1, ge=0.0, lt=math.pi / 2)
     pair_cell_m: float | None = Field(0.03, gt=0.0, description="second point from this cell")
     check_second_point: bool = True
     probability: float | None = Field(0.999, gt=0.0, lt=1.0)
     min_inliers: int = Field(30, ge=3)
+    msac: bool = Field(True, description="score 1 - (d/r_tol)^2 per inlier, not 1 (Alg. 1)")
     min_arc_rad: float = Field(0.5, ge=0.0, le=math.pi, description="inlier normals' spread")
     screen_points: int = Field(512, ge=16, description="random subset scoring every hypothesis")
     verify_top: int = Field(8, ge=1, description="best screened hypotheses re-scored")
@@ -131,6 +134,7 @@ class CylinderParams(BaseModel):
             probability=None,
             min_arc_rad=0.0,
             refine_robust_scale_m=None,
+            msac=False,
         )
 
 
@@ -235,14 +239,14 @@ def ransac_once(
     screen = rng.choice(n, size=min(n, p.screen_points), replace=False)
     subset = cloud.take(screen)
     best = Hypotheses(np.empty((0, 3)), np.empty((0, 3)), np.empty(0))
-    best_counts = np.empty(0, dtype=np.int64)
+    best_counts = np.empty(0)
     draws, needed = 0, p.max_iterations
     while draws < needed:
         size = min(p.batch_size, needed - draws)
         hyp = _draw_batch(xyz, normals, pairs, up, size, p, rng)
         draws += size
         if len(hyp):
-            counts = count_inliers(subset, hyp, tol_m=tol, cos_normal=cos_n)
+            counts = score_hypotheses(subset, hyp, tol_m=tol, cos_normal=cos_n, msac=p.msac)
             pool = Hypotheses(
                 np.concatenate([best.center, hyp.center]),
                 np.concatenate([best.axis, hyp.axis]),
@@ -260,10 +264,10 @@ def ransac_once(
     if len(best) == 0:
         return None
     if n <= p.verify_points:
-        counts = count_inliers(cloud, best, tol_m=tol, cos_normal=cos_n)
+        counts = score_hypotheses(cloud, best, tol_m=tol, cos_normal=cos_n, msac=p.msac)
     else:
         idx = rng.integers(n, size=p.verify_points)  # repeats are harmless, and cheaper
-        counts = count_inliers(cloud.take(idx), best, tol_m=tol, cos_normal=cos_n)
+        counts = score_hypotheses(cloud.take(idx), best, tol_m=tol, cos_normal=cos_n, msac=p.msac)
     for i in np.argsort(-counts, kind="stable"):
         winner = best.cylinder(int(i))
         mask = inlier_mask(cloud, winner, tol_m=tol, cos_normal=cos_n)

@@ -152,8 +152,8 @@ class ScoringCloud:
 
 def _inlier_table(
     cloud: ScoringCloud, hyp: Hypotheses, tol_m: float, cos_normal: float
-) -> NDArray[np.bool_]:
-    """(M points x H hypotheses) inlier flags; see :func:`count_inliers` for the rule."""
+) -> tuple[NDArray[np.bool_], F64]:
+    """(M points x H hypotheses) inlier flags and squared distances to the axes."""
     h = len(hyp)
     ca = np.hstack([hyp.center, hyp.axis]).reshape(h, 2, 3).transpose(2, 1, 0).reshape(3, 2 * h)
     prod = (cloud.xyz @ ca).reshape(-1, 2, h)  # p.c and p.a for every pair, one BLAS call
@@ -168,31 +168,37 @@ def _inlier_table(
         nprod = (cloud.normals @ ca).reshape(-1, 2, h)
         nr = cloud.pn[:, None] - nprod[:, 0] - along * nprod[:, 1]
         ok &= nr * nr >= (cos_normal * cos_normal) * d2
-    return ok
+    return ok, d2
 
 
-def count_inliers(
-    cloud: ScoringCloud, hyp: Hypotheses, *, tol_m: float, cos_normal: float
-) -> NDArray[np.int64]:
-    """Inlier counts of every hypothesis on ``cloud`` (H hypotheses x M points at once).
+def score_hypotheses(
+    cloud: ScoringCloud, hyp: Hypotheses, *, tol_m: float, cos_normal: float, msac: bool
+) -> F64:
+    """Score of every hypothesis on ``cloud`` (H hypotheses x M points at once).
 
     A point is an inlier when its distance to the cylinder surface is at most ``tol_m`` and,
     if ``cos_normal > 0``, its normal is within acos(cos_normal) of the cylinder's radial
-    direction there (the two thresholds are separate, not a weighted sum as in PCL). Squared
-    distances are expanded, |q|^2 - (q.a)^2 with q = p - c, into matrix products so BLAS does
-    the work.
+    direction there (the two thresholds are separate, not a weighted sum as in PCL). The score
+    is the inlier count (thesis Algorithm 1), or with ``msac`` each inlier counts
+    1 - (distance / tol)^2 (MSAC), so a cylinder the points hug beats one that holds as many
+    points loosely, e.g. one bridging two stalks that touch. Squared distances are expanded,
+    |q|^2 - (q.a)^2 with q = p - c, into matrix products so BLAS does the work.
     """
     if len(hyp) == 0:
-        return np.zeros(0, dtype=np.int64)
-    return _inlier_table(cloud, hyp, tol_m, cos_normal).sum(axis=0)
+        return np.zeros(0)
+    ok, d2 = _inlier_table(cloud, hyp, tol_m, cos_normal)
+    if not msac:
+        return ok.sum(axis=0).astype(np.float64)
+    res = np.sqrt(np.maximum(d2, 0.0)) - hyp.radius[None, :]
+    return np.where(ok, 1.0 - (res * res) / (tol_m * tol_m), 0.0).sum(axis=0)
 
 
 def inlier_mask(
     cloud: ScoringCloud, cyl: Cylinder, *, tol_m: float, cos_normal: float
 ) -> NDArray[np.bool_]:
-    """Which points are inliers of one cylinder (same rule as :func:`count_inliers`)."""
+    """Which points are inliers of one cylinder (the rule of :func:`score_hypotheses`)."""
     hyp = Hypotheses(cyl.center[None, :], cyl.axis[None, :], np.array([cyl.radius]))
-    return _inlier_table(cloud, hyp, tol_m, cos_normal)[:, 0]
+    return _inlier_table(cloud, hyp, tol_m, cos_normal)[0][:, 0]
 
 
 def normal_arc(normals: F64, axis: F64) -> float:

@@ -54,7 +54,7 @@ def test_tree_trunk_radius_at_breast_height(shared_data: Path) -> None:
     ).result
     assert res.target is not None, res.reason
     fit = res.stalks[res.target]
-    # Measured: 0.264 m against the model's 0.247 m (+7 %); the scan's points in this slice
+    # Measured: 0.267 m against the model's 0.247 m (+8 %); the scan's points in this slice
     # lie a median 0.266 m from the model's own axis, so the fit follows the points.
     assert abs(fit.radius - model_radius) / model_radius < 0.10
 

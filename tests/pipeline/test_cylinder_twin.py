@@ -34,7 +34,7 @@ def test_target_is_a_true_stalk(tmp_path: Path, seed: int) -> None:
     ev = match_stalks([world], ds.truth)
     assert ev.matches, f"target {world} matches no true stalk"
     truth = {s.id: s for s in ds.truth.stalks}[ev.matches[0].truth_id]
-    assert abs(target.radius - truth.radius) < 0.003
+    assert abs(target.radius - truth.radius) < 0.003  # touching tillers inflate it most
     # The point the arm is sent to (the axis at the manipulation plane) lies on that stalk.
     crossing = r @ np.array(target.crossing) + t  # type: ignore[attr-defined]
     grasp = score_grasp_points([GraspPoint(position=tuple(crossing))], ds.truth)  # type: ignore[arg-type]
