@@ -347,6 +347,13 @@ def detect_cylinders(
     ``up`` is the vertical in the cloud's frame; ``plane_height_m`` is the manipulation plane's
     height along ``up`` (default: the median height of the filtered cloud). An input with no
     acceptable cylinder gives a result with no stalks, ``target`` None and a ``reason``.
+
+    Each result stalk is one cluster of repeats: base and top are its representative axis
+    clipped to that fit's inliers, ``score`` its votes (other crossings within r_2D), plus the
+    extra fields ``repeats`` (fits in the cluster), ``inliers`` and ``crossing`` (the axis at
+    the manipulation plane: where the arm goes). Stalk 0, the target, holds the most-voted
+    crossing. The result also records ``plane_height_m``, ``up``, ``points`` (after filtering)
+    and ``draws`` (pairs drawn by the repeats that found a cylinder).
     """
     p = params or CylinderParams()
     upv = _unit(up)
@@ -392,8 +399,7 @@ def detect_cylinders(
             continue
         t = time.perf_counter()
         cyl, mask, draws = found
-        if _valid(cyl, upv, p):
-            cyl, mask = _refine_fit(scoring, cyl, mask, upv, p, rng)
+        cyl, mask = _refine_fit(scoring, cyl, mask, upv, p, rng)
         timings["refine"] += time.perf_counter() - t
         if mask.sum() < p.min_inliers:
             continue
