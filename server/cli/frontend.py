@@ -182,19 +182,22 @@ def level(
     print(f"ground plane from {src} points: {res.inliers} inliers; wrote {out}")
 
 
-def _median_time(fn: Callable[[], object], runs: int) -> tuple[float, object]:
-    times, out = [], None
+def _median_time(fn: Callable[[], object], runs: int) -> tuple[tuple[float, float], object]:
+    """Median wall-clock and process CPU seconds of ``runs`` calls, and the last result. CPU
+    time is the fairer figure when other jobs share the cores (wall time then inflates)."""
+    wall, cpu, out = [], [], None
     for _ in range(runs):
-        start = time.perf_counter()
+        w, c = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times)), out
+        wall.append(time.perf_counter() - w)
+        cpu.append(time.process_time() - c)
+    return (float(np.median(wall)), float(np.median(cpu))), out
 
 
-def _aloe_figures(runs: int) -> list[tuple[str, float, str]]:
+def _aloe_figures(runs: int) -> list[tuple[str, tuple[float, float], str]]:
     aloe = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "stereo_aloe"
     if not (aloe / "aloeGT.png").is_file():
-        return [("aloe pair", float("nan"), f"skipped: {aloe} not found")]
+        return [("aloe pair", (float("nan"), float("nan")), f"skipped: {aloe} not found")]
     import cv2
 
     left, right = read_image(aloe / "aloeL.jpg"), read_image(aloe / "aloeR.jpg")
@@ -268,9 +271,9 @@ def run_frontend_bench(runs: int, seed: int) -> None:
             rows.append((f"stitch 5 x {len(clouds[0]) // 1000}k, {name}", t,
                          _pose_note(res.pose_arrays(), truth)))  # type: ignore[attr-defined]  # fmt: skip
     width = max(len(r[0]) for r in rows)
-    print(f"{'stage':<{width}}  median s  notes   ({runs} runs each)")
-    for name, t, note in rows:
-        print(f"{name:<{width}}  {t:8.3f}  {note}")
+    print(f"{'stage':<{width}}  wall s   CPU s  notes   (medians of {runs} runs)")
+    for name, (wall, cpu), note in rows:
+        print(f"{name:<{width}}  {wall:6.3f}  {cpu:6.3f}  {note}")
 
 
 def _tilt_note(res: object, frame: object) -> str:
