@@ -47,7 +47,7 @@ from pipeline.cylinder_fit import (
 from pipeline.errors import StalkbotError
 from pipeline.filters import estimate_normals, pass_through, remove_dark
 from pipeline.progress import CancelToken, ProgressCallback, check, report
-from pipeline.results import DetectionResult, Stalk
+from pipeline.results import DetectionResult, GraspPoint, Stalk
 
 F64 = NDArray[np.float64]
 
@@ -352,8 +352,9 @@ def detect_cylinders(
     clipped to that fit's inliers, ``score`` its votes (other crossings within r_2D), plus the
     extra fields ``repeats`` (fits in the cluster), ``inliers`` and ``crossing`` (the axis at
     the manipulation plane: where the arm goes). Stalk 0, the target, holds the most-voted
-    crossing. The result also records ``plane_height_m``, ``up``, ``points`` (after filtering)
-    and ``draws`` (pairs drawn by the repeats that found a cylinder).
+    crossing, which is also the result's one grasp point. The result also records
+    ``plane_height_m``, ``up``, ``points`` (after filtering) and ``draws`` (pairs drawn by the
+    repeats that found a cylinder).
     """
     p = params or CylinderParams()
     upv = _unit(up)
@@ -452,6 +453,8 @@ def detect_cylinders(
     result = DetectionResult(
         pipeline="cylinder",
         stalks=stalks,
+        # Where the arm is sent (5.2): the target's axis at the manipulation plane.
+        grasp_points=[GraspPoint(position=stalks[0].crossing, stalk=0)],  # type: ignore[attr-defined]
         target=0,
         timings_s=timings,
         params=p.model_dump(mode="json"),

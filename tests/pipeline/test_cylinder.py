@@ -142,6 +142,8 @@ def test_partial_arc_with_noise_and_outliers(
     res = det.result
     assert res.target == 0 and res.reason is None
     s = res.stalks[0]
+    assert res.grasp_points[0].stalk == 0
+    assert res.grasp_points[0].position == s.crossing  # type: ignore[attr-defined]
     assert target_axis_error(s, np.array(axis)) < 0.02
     assert abs(s.radius - radius) < 0.001
     assert s.score >= 20  # most of the 30 repeats agree
