@@ -12,14 +12,15 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from pipeline.cloud import atomic_write, write_cloud
+from pipeline.cloud import PointCloud, atomic_write, write_cloud
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk
 from pipeline.progress import CancelToken, ProgressCallback, check, report
@@ -39,7 +40,7 @@ from pipeline.twin.dataset import (
 from pipeline.twin.field import FieldParams, generate_field, mesh_field
 from pipeline.twin.noise import NoiseParams, noisy_cloud
 from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
-from pipeline.twin.render import RenderParams, Scene, render_view, sensor, shrink
+from pipeline.twin.render import RenderParams, Scene, View, render_view, sensor, shrink
 
 F64 = NDArray[np.float64]
 DEPTH_SCALE_M = 1e-4
@@ -264,66 +265,47 @@ def _generate_into(
     (root / "frames").mkdir()
     entries: list[FrameModel] = []
     counts: list[dict[int, int]] = []
-    for i, (pose, odo_pose) in enumerate(zip(poses, odo, strict=True)):
-        check(cancel)
-        report(progress, 0.05 + 0.9 * i / n_frames, f"frame {i + 1} of {n_frames}")
-        cx = pose[0, 3]
-        scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)))
-        light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
-        args = (prof.distance_m, prof.max_range_m, params.render)
-        # numpy releases the GIL on big arrays, so the two views render side by side.
-        with ThreadPoolExecutor(max_workers=2) as pool:
+    writer = partial(_write_frame, root, k, matcher, q_matrix(Kc, B), prof.max_range_m)
+    # Two workers: one renders the right view beside the main thread's left view, the other
+    # writes (and stereo-matches) the previous frame meanwhile; numpy, Open3D and OpenCV
+    # release the GIL. Randomness stays on the main thread, in frame order, so files do not
+    # depend on timing.
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        pending: Future[None] | None = None
+        for i, (pose, odo_pose) in enumerate(zip(poses, odo, strict=True)):
+            check(cancel)
+            report(progress, 0.05 + 0.9 * i / n_frames, f"frame {i + 1} of {n_frames}")
+            cx = pose[0, 3]
+            scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)))
+            light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
+            args = (prof.distance_m, prof.max_range_m, params.render)
             job = pool.submit(render_view, scene, K, w, h, pose @ _translate(B), light, *args)
             left = render_view(scene, K, w, h, pose, light, *args)
             right = job.result()
-        left_img = sensor(left.rgb, params.render, r_sensor, prof.grayscale)
-        right_img = sensor(right.rgb, params.render, r_sensor, prof.grayscale)
-        left_small = shrink(left_img, k)
-        # The truth cloud samples one left-view pixel per k x k block (exact hits; colour from
-        # the shrunk left image, the block's average), at the matched images' focal length.
-        hc, wc = left_small.shape[:2]
-        o = k // 2
-        K_sub = K.copy()
-        K_sub[:2] /= k
-        K_sub[0, 2], K_sub[1, 2] = (K[0, 2] - o) / k, (K[1, 2] - o) / k
-        cloud, cloud_labels = noisy_cloud(
-            left.depth[o::k, o::k][:hc, :wc],
-            left.labels[o::k, o::k][:hc, :wc],
-            left_small,
-            K_sub,
-            B,
-            (0.05, prof.max_range_m),
-            params.noise,
-            r_noise,
-        )
-        counts.append(_count(cloud_labels))
-        stem = f"frames/{i:04d}"
-        e = FrameModel(
-            index=i,
-            left=f"{stem}_left.png",
-            right=f"{stem}_right.png",
-            cloud=f"{stem}_cloud.ply",
-            pose=pose.tolist(),
-            odometry=odo_pose.tolist(),
-            labels=f"{stem}_labels.npy",
-            depth=f"{stem}_depth.png",
-            label_image=f"{stem}_label.png",
-            stereo_cloud=f"{stem}_stereo.ply" if stereo else None,
-        )
-        write_image(root / e.left, left_img)
-        write_image(root / e.right, right_img)
-        write_image(root / e.depth, _depth_png(left.depth))  # type: ignore[operator]
-        write_image(root / e.label_image, _label_png(left.labels))  # type: ignore[operator]
-        write_cloud(cloud, root / e.cloud)
-        with atomic_write(root / e.labels) as f:  # type: ignore[operator]
-            np.save(f, cloud_labels, allow_pickle=False)
-        if stereo:
+            left_img = sensor(left.rgb, params.render, r_sensor, prof.grayscale)
+            right_img = sensor(right.rgb, params.render, r_sensor, prof.grayscale)
+            cloud, cloud_labels = _truth_cloud(left, left_img, K, k, B, prof, params, r_noise)
+            counts.append(_count(cloud_labels))
+            stem = f"frames/{i:04d}"
+            e = FrameModel(
+                index=i,
+                left=f"{stem}_left.png",
+                right=f"{stem}_right.png",
+                cloud=f"{stem}_cloud.ply",
+                pose=pose.tolist(),
+                odometry=odo_pose.tolist(),
+                labels=f"{stem}_labels.npy",
+                depth=f"{stem}_depth.png",
+                label_image=f"{stem}_label.png",
+                stereo_cloud=f"{stem}_stereo.ply" if stereo else None,
+            )
+            entries.append(e)
+            if pending is not None:
+                pending.result()  # at most one frame waits to be written
             check(cancel)
-            right_small = shrink(right_img, k)
-            disp = compute_disparity(left_small, right_small, matcher)
-            sc = disparity_to_cloud(disp, left_small, q_matrix(Kc, B), max_depth_m=prof.max_range_m)
-            write_cloud(sc, root / e.stereo_cloud)  # type: ignore[operator]
-        entries.append(e)
+            pending = pool.submit(writer, e, left_img, right_img, left, cloud, cloud_labels)
+        if pending is not None:
+            pending.result()
 
     heights = prof.view_heights(prof.distance_m)
     ground_z = float(field.ground.height(x_start, prof.distance_m))
@@ -378,6 +360,64 @@ def _generate_into(
     )
     with atomic_write(root / MANIFEST, "w") as f:
         f.write(manifest.model_dump_json(indent=1))  # type: ignore[arg-type]
+
+
+def _truth_cloud(
+    left: View,
+    left_img: NDArray[np.uint8],
+    K: F64,
+    k: int,
+    B: float,
+    prof: CameraProfile,
+    params: TwinParams,
+    rng: np.random.Generator,
+) -> tuple[PointCloud, NDArray[np.int32]]:
+    """The noisy truth cloud: one left-view pixel per k x k block (exact hits; colour from the
+    shrunk left image, the block's average), at the matched images' focal length."""
+    left_small = shrink(left_img, k)
+    hc, wc = left_small.shape[:2]
+    o = k // 2
+    K_sub = K.copy()
+    K_sub[:2] /= k
+    K_sub[0, 2], K_sub[1, 2] = (K[0, 2] - o) / k, (K[1, 2] - o) / k
+    return noisy_cloud(
+        left.depth[o::k, o::k][:hc, :wc],
+        left.labels[o::k, o::k][:hc, :wc],
+        left_small,
+        K_sub,
+        B,
+        (0.05, prof.max_range_m),
+        params.noise,
+        rng,
+    )
+
+
+def _write_frame(
+    root: Path,
+    k: int,
+    matcher: SgbmParams | BmParams,
+    Qc: F64,
+    max_range_m: float,
+    e: FrameModel,
+    left_img: NDArray[np.uint8],
+    right_img: NDArray[np.uint8],
+    left: View,
+    cloud: PointCloud,
+    cloud_labels: NDArray[np.int32],
+) -> None:
+    """Write one frame's files; with a stereo path in ``e``, match the shrunk pair too."""
+    write_image(root / e.left, left_img)
+    write_image(root / e.right, right_img)
+    write_image(root / e.depth, _depth_png(left.depth))  # type: ignore[operator]
+    write_image(root / e.label_image, _label_png(left.labels))  # type: ignore[operator]
+    write_cloud(cloud, root / e.cloud)
+    with atomic_write(root / e.labels) as f:  # type: ignore[operator]
+        np.save(f, cloud_labels, allow_pickle=False)
+    if e.stereo_cloud is not None:
+        left_small, right_small = shrink(left_img, k), shrink(right_img, k)
+        disp = compute_disparity(left_small, right_small, matcher)
+        sc = disparity_to_cloud(disp, left_small, Qc, max_depth_m=max_range_m)
+        write_cloud(sc, root / e.stereo_cloud)
 
 
 def _count(cloud_labels: NDArray[np.int32]) -> dict[int, int]:

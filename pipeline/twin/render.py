@@ -28,7 +28,7 @@ from pipeline.twin.texture import texture
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
-_CHUNK_RAYS = 1 << 20
+_CHUNK_RAYS = 1 << 17  # small chunks stay in cache and off the kernel's page-fault path
 _INVALID = np.uint32(0xFFFFFFFF)
 
 
