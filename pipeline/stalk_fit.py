@@ -29,7 +29,7 @@ class CylinderCheckParams(BaseModel):
     thinner young stalks of chapter 6.
     """
 
-    search_m: float = Field(default=0.035, gt=0.0, description="points this near the line, m")
+    search_m: float = Field(default=0.025, gt=0.0, description="points this near the line, m")
     min_radius_m: float = Field(default=0.004, gt=0.0, description="smallest stalk radius, m")
     max_radius_m: float = Field(default=0.03, gt=0.0, description="largest stalk radius, m")
     surface_tol_m: float = Field(default=0.004, gt=0.0, description="inlier band, m")

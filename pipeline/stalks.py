@@ -100,7 +100,9 @@ class StalkParams(BaseModel):
 
         As chapter 7 does (alpha = N / noise_factor, beta = N / hotspot_factor), with factors
         that give Table 6.1's 40 and 80 for a chapter-6 stitched cloud: about 500,000 points
-        (chapter 7 calls its 1 M point S7 clouds "approximately twice as large").
+        (chapter 7 calls its 1 M point S7 clouds "approximately twice as large"). The cloud is
+        first thinned to 4 mm voxels, as the default set does (the thesis thinned its images
+        4x instead); on the twin's 5-frame clouds that leaves about the thesis's 500,000.
         """
         n_thesis = 500_000
         return StalkParams(
@@ -108,7 +110,8 @@ class StalkParams(BaseModel):
                 threshold_mode="cloud_size",
                 noise_factor=n_thesis / 40,
                 hotspot_factor=n_thesis / 80,
-            )
+            ),
+            voxel_m=0.004,
         )
 
     @staticmethod
@@ -121,13 +124,15 @@ class StalkParams(BaseModel):
                 beta_strips=0.3,
                 split_distance_m=0.02,
                 centroid="peak",
+                n_slices=8,
             ),
+            base_slices=3,
             voxel_m=0.004,
             msac=True,
             refit_line=True,
             refit_inlier_m=0.01,
             region_height=True,
-            dedupe_m=0.03,
+            dedupe_m=0.015,
             cylinder=CylinderCheckParams(),
         )
 

@@ -14,6 +14,8 @@ that is an error). ``--set published`` runs the thesis's method and values (Tabl
 from __future__ import annotations
 
 import json
+import statistics
+import tempfile
 import time
 from pathlib import Path
 from typing import Annotated
@@ -21,10 +23,18 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 
-from pipeline.cloud import parse_vector, read_cloud
+from pipeline.cloud import atomic_write, parse_vector, read_cloud
+from pipeline.evaluate import Scores
 from pipeline.results import first_validation_error, read_json
+from pipeline.stalk_bench import (
+    evaluate_discrete,
+    evaluate_row,
+    median_timings,
+    row_dataset,
+    scene_dataset,
+)
 from pipeline.stalks import PARAMETER_SETS, StalkParams, detect_stalks
-from server.cli.app import detect_app, fail
+from server.cli.app import bench_app, detect_app, fail
 
 
 def load_stalk_params(set_name: str, params_file: Path | None) -> StalkParams:
@@ -68,3 +78,97 @@ def detect_stalks_command(
     total = sum(result.timings_s.values())
     summary = {"stalks": len(result.stalks), "points": len(pc), "time_s": round(total, 3)}
     print(json.dumps({**summary, "json": str(json_out)}))
+
+
+@bench_app.command("stalks")
+def bench_stalks_command(
+    scenes: Annotated[int, typer.Option(help="twin flash scenes (5-frame stitched clouds)")] = 20,
+    first_seed: Annotated[
+        int, typer.Option(help="seed of the first scene (tuning used 0-19; 100+ is held out)")
+    ] = 100,
+    row_length: Annotated[
+        float, typer.Option(help="length of the twin row for continuous scoring, m (0: skip)")
+    ] = 20.0,
+    row_seed: Annotated[int, typer.Option(help="seed of the twin row")] = 200,
+    row_scale: Annotated[
+        float, typer.Option(help="image scale of the row's frames (smaller: faster to make)")
+    ] = 0.25,
+    sets: Annotated[str, typer.Option(help="comma-separated parameter sets")] = "published,default",
+    stitch: Annotated[str, typer.Option(help="icp (from odometry) or poses (true)")] = "icp",
+    rows: Annotated[str, typer.Option(help="imaged: far-row stalks optional; all")] = "imaged",
+    window: Annotated[int, typer.Option(help="frames per stitched cloud along the row")] = 5,
+    stride: Annotated[int, typer.Option(help="frames between row clouds")] = 2,
+    cache: Annotated[
+        Path | None, typer.Option(help="keep generated twin datasets here and reuse them")
+    ] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="also write figures")] = None,
+) -> None:
+    """Discrete and continuous precision/recall/F1 of pipeline B on the twin, stage times."""
+    names = [s.strip() for s in sets.split(",") if s.strip()]
+    for n in names:
+        if n not in PARAMETER_SETS:
+            fail(f"unknown parameter set {n!r}; choose from {', '.join(PARAMETER_SETS)}")
+    if stitch not in ("icp", "poses"):
+        fail(f"--stitch must be icp or poses, got {stitch!r}")
+    if rows not in ("imaged", "all"):
+        fail(f"--rows must be imaged or all, got {rows!r}")
+    if scenes < 0 or window < 1 or stride < 1:
+        fail("--scenes must be >= 0, --window and --stride >= 1")
+    with tempfile.TemporaryDirectory(prefix="stalkbot-bench-") as tmp:
+        root = cache if cache is not None else Path(tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        figures = _bench(root, names, scenes, first_seed, row_length, row_seed, row_scale,
+                         stitch, rows, window, stride)  # fmt: skip
+    if json_out is not None:
+        with atomic_write(json_out, "w") as f:
+            f.write(json.dumps(figures, indent=2))  # type: ignore[arg-type]
+
+
+def _bench(
+    root: Path,
+    names: list[str],
+    scenes: int,
+    first_seed: int,
+    row_length: float,
+    row_seed: int,
+    row_scale: float,
+    stitch: str,
+    rows: str,
+    window: int,
+    stride: int,
+) -> dict[str, object]:
+    figures: dict[str, object] = {}
+    datasets = [scene_dataset(root, first_seed + i) for i in range(scenes)]
+    row = row_dataset(root, row_seed, row_length, scale=row_scale) if row_length > 0 else None
+    for name in names:
+        p = PARAMETER_SETS[name]()
+        out: dict[str, object] = {}
+        if datasets:
+            d = evaluate_discrete(datasets, p, stitch, rows)  # type: ignore[arg-type]
+            times = d.median_timings()
+            out["discrete"] = {**d.scores.model_dump(), "scenes": len(datasets),
+                               "median_points": statistics.median(d.points),
+                               "median_times_s": times}  # fmt: skip
+            print(f"{name:9s} discrete   {_fmt(d.scores)}  scenes {len(datasets)}, median "
+                  f"{statistics.median(d.points):,.0f} points")  # fmt: skip
+            print(f"{'':9s} times (median s): " + ", ".join(f"{k} {v:.2f}" for k, v in
+                                                            times.items()))  # fmt: skip
+        if row is not None:
+            c = evaluate_row(row, p, window=window, stride=stride, stitching=stitch,  # type: ignore[arg-type]
+                             rows=rows)  # type: ignore[arg-type]  # fmt: skip
+            m = c.stalk_map
+            out["continuous"] = {**c.scores.model_dump(), "clouds": c.clouds,
+                                 "detections": c.detections, "row_length_m": row_length,
+                                 "stalk_map": m.model_dump(exclude={"stalks"}),
+                                 "median_times_s": median_timings(c.timings_s)}  # fmt: skip
+            diam = "n/a" if m.mean_diameter_m is None else f"{1000 * m.mean_diameter_m:.1f} mm"
+            print(f"{name:9s} continuous {_fmt(c.scores)}  {c.clouds} clouds over "
+                  f"{row_length:g} m; map: {m.count} stalks, {m.per_metre:.1f}/m, mean "
+                  f"diameter {diam}")  # fmt: skip
+        figures[name] = out
+    return figures
+
+
+def _fmt(s: Scores) -> str:
+    return (f"P {s.precision:.3f} R {s.recall:.3f} F1 {s.f1:.3f} "
+            f"(tp {s.tp}, fp {s.fp}, fn {s.fn})")  # fmt: skip

@@ -1,0 +1,206 @@
+"""Benchmark of pipeline B on the digital twin: discrete and continuous scores (thesis 6.2).
+
+Discrete (6.2.1): each twin flash scene is 5 frames; their clouds are stitched into one (ICP
+from odometry, :func:`pipeline.stitch.stitch_clouds`, or placed by the true poses), pipeline B
+runs on it, and its stalks, mapped to the world with the first frame's true pose, are matched
+to the scene's truth (:func:`pipeline.evaluate.match_stalks`). Counts add up over scenes.
+
+Continuous (6.2.2): along a twin row of many frames, a stitched cloud is made from every
+``window`` consecutive frames, every ``stride`` frames (the thesis: 378 clouds from 916 images,
+about 2.4 new frames per cloud). Every cloud's stalks go to the world frame and are tracked
+(:mod:`pipeline.tracking`); the tracks are scored once against the row's truth, and make the
+row's stalk map.
+
+Which stalks count. The twin's truth lists the stalks of both rows it grows: row 0, the row the
+camera images from 0.5 m, and row 1, 0.76 m behind it, which the twin calls background clutter
+but whose stalks often show with thousands of points. The robot counts and grasps the row it
+drives along, so by default (``rows="imaged"``) far-row stalks are optional: finding one is not
+a false positive, missing one not a false negative. ``rows="all"`` scores every row.
+
+Datasets are generated on first use into a cache directory and reused after.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.cloud import PointCloud
+from pipeline.errors import StalkbotError
+from pipeline.evaluate import Scores, Truth, match_stalks
+from pipeline.progress import CancelToken, ProgressCallback, check, report
+from pipeline.results import Stalk
+from pipeline.stalks import StalkParams, detect_stalks
+from pipeline.stitch import stitch_clouds
+from pipeline.tracking import StalkMap, TrackParams, stalk_map, track_stalks, tracked_stalks
+from pipeline.twin.cameras import PROFILES
+from pipeline.twin.dataset import TwinDataset, TwinFrame, load_dataset
+from pipeline.twin.generate import generate_dataset
+
+Stitching = Literal["icp", "poses"]
+Rows = Literal["imaged", "all"]
+
+
+def scored_truth(truth: Truth, rows: Rows = "imaged") -> Truth:
+    """``truth`` with the stalks outside the imaged row made optional (module docstring)."""
+    if rows == "all":
+        return truth
+    stalks = [
+        s if getattr(s, "row", 0) == 0 else s.model_copy(update={"visible_points": 0})
+        for s in truth.stalks
+    ]
+    return truth.model_copy(update={"stalks": stalks})
+
+
+def scene_dataset(
+    cache: Path, seed: int, *, frames: int = 5, row_length_m: float | None = None,
+    scale: float = 0.5,
+) -> TwinDataset:  # fmt: skip
+    """The twin flash dataset for these settings, generated into ``cache`` if not there yet."""
+    row = "" if row_length_m is None else f"_row{row_length_m:g}m"
+    out = Path(cache) / f"flash_seed{seed}_frames{frames}{row}_scale{scale:g}"
+    if (out / "manifest.json").is_file():
+        return load_dataset(out)
+    return generate_dataset(out, "flash", seed, frames=frames, row_length_m=row_length_m,
+                            scale=scale, stereo=False)  # fmt: skip
+
+
+def row_dataset(cache: Path, seed: int, length_m: float, *, scale: float = 0.5) -> TwinDataset:
+    """A twin flash row ``length_m`` long with as many frames (one every ``step_m``) as fit."""
+    prof = PROFILES["flash"]
+    margin = 2.0 * (prof.view_half_width(prof.distance_m) + 0.05)
+    frames = math.floor((length_m - margin) / prof.step_m + 1e-9) + 1
+    if frames < 5:
+        raise StalkbotError(f"a row of {length_m} m is too short; give at least 1.3 m")
+    return scene_dataset(cache, seed, frames=frames, row_length_m=length_m, scale=scale)
+
+
+def stitched_cloud(
+    frames: Sequence[TwinFrame], stitching: Stitching = "icp"
+) -> tuple[PointCloud, NDArray[np.float64], float]:
+    """The frames' clouds stitched into the first camera's frame, that frame's true world pose,
+    and the time stitching took (s)."""
+    clouds = [f.cloud() for f in frames]
+    t0 = time.perf_counter()
+    if stitching == "icp":
+        odo = [f.odometry if f.odometry is not None else f.pose for f in frames]
+        cloud = stitch_clouds(clouds, odometry=np.stack(odo)).cloud
+    else:
+        inv0 = np.linalg.inv(frames[0].pose)
+        cloud = PointCloud.concatenate([c.transformed(inv0 @ f.pose) for c, f in
+                                        zip(clouds, frames, strict=True)])  # fmt: skip
+    return cloud, frames[0].pose, time.perf_counter() - t0
+
+
+def to_world(stalks: Sequence[Stalk], pose: NDArray[np.float64]) -> list[Stalk]:
+    """``stalks`` mapped by the rigid 4x4 ``pose``."""
+
+    def m(v: tuple[float, float, float]) -> tuple[float, float, float]:
+        q = pose[:3, :3] @ np.asarray(v) + pose[:3, 3]
+        return (float(q[0]), float(q[1]), float(q[2]))
+
+    return [s.model_copy(update={"base": m(s.base), "top": m(s.top)}) for s in stalks]
+
+
+@dataclass
+class CloudRun:
+    """One stitched cloud through pipeline B: world-frame stalks, points and stage times."""
+
+    stalks: list[Stalk]
+    points: int
+    timings_s: dict[str, float]
+
+
+def run_cloud(frames: Sequence[TwinFrame], params: StalkParams, stitching: Stitching) -> CloudRun:
+    """Stitch ``frames``, detect (the camera's -y is the rough vertical), map to the world."""
+    cloud, pose, stitch_s = stitched_cloud(frames, stitching)
+    res = detect_stalks(cloud, params, up=(0.0, -1.0, 0.0))
+    timings = {"stitch": stitch_s, **res.timings_s}
+    timings["detect"] = sum(v for k, v in res.timings_s.items())
+    return CloudRun(to_world(res.stalks, pose), len(cloud), timings)
+
+
+@dataclass
+class DiscreteResult:
+    scores: Scores
+    per_scene: list[Scores]
+    points: list[int]
+    timings_s: list[dict[str, float]] = field(default_factory=list)
+
+    def median_timings(self) -> dict[str, float]:
+        return median_timings(self.timings_s)
+
+
+def median_timings(runs: Sequence[dict[str, float]]) -> dict[str, float]:
+    """Per-stage median over runs (stages missing from a run are left out of its median)."""
+    keys = dict.fromkeys(k for r in runs for k in r)
+    return {k: statistics.median(r[k] for r in runs if k in r) for k in keys}
+
+
+def evaluate_discrete(
+    datasets: Sequence[TwinDataset],
+    params: StalkParams,
+    stitching: Stitching = "icp",
+    rows: Rows = "imaged",
+    *,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> DiscreteResult:
+    """Pipeline B on each dataset's stitched cloud, scored against its truth (6.2.1)."""
+    per, pts, times = [], [], []
+    for i, ds in enumerate(datasets):
+        check(cancel)
+        report(progress, i / max(1, len(datasets)), f"scene {i + 1} of {len(datasets)}")
+        run = run_cloud(ds.frames, params, stitching)
+        per.append(match_stalks(run.stalks, scored_truth(ds.truth, rows)).scores)
+        pts.append(run.points)
+        times.append(run.timings_s)
+    total = sum(per[1:], per[0]) if per else Scores.from_counts(0, 0, 0)
+    return DiscreteResult(total, per, pts, times)
+
+
+@dataclass
+class ContinuousResult:
+    scores: Scores
+    clouds: int
+    detections: int
+    stalk_map: StalkMap
+    timings_s: list[dict[str, float]]
+
+
+def evaluate_row(
+    dataset: TwinDataset,
+    params: StalkParams,
+    *,
+    window: int = 5,
+    stride: int = 2,
+    stitching: Stitching = "icp",
+    rows: Rows = "imaged",
+    track: TrackParams | None = None,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> ContinuousResult:
+    """Stalks tracked along a row of frames and scored once against its truth (6.2.2)."""
+    frames = dataset.frames
+    starts = list(range(0, max(1, len(frames) - window + 1), stride))
+    per_cloud, times = [], []
+    for k, s in enumerate(starts):
+        check(cancel)
+        report(progress, k / len(starts), f"cloud {k + 1} of {len(starts)}")
+        run = run_cloud(frames[s : s + window], params, stitching)
+        per_cloud.append(run.stalks)
+        times.append(run.timings_s)
+    tp = track or TrackParams()
+    tracks = track_stalks(per_cloud, tp)
+    scores = match_stalks(tracked_stalks(tracks, tp), scored_truth(dataset.truth, rows)).scores
+    xs = [f.pose[0, 3] for f in frames]
+    smap = stalk_map(tracks, extent_m=(min(xs), max(xs)), params=tp)
+    return ContinuousResult(scores, len(starts), sum(map(len, per_cloud)), smap, times)
