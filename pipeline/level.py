@@ -13,10 +13,11 @@ side holding most of the off-plane points (the plants). The transform is the sma
 rotation taking the ground normal to +z followed by a shift putting the plane at z = 0, so the
 heading of the input frame is kept.
 
-Limits: the method assumes a roughly planar ground that is a good share of the brown points.
-On twin frames with the default rough, ridged soil (which the twin renders almost black) and
-many brown dead leaves, the plane found can be several degrees off; on planar ground it is
-within a fraction of a degree.
+Limits: the method assumes a roughly planar ground. On twin flash frames with the default
+rough, ridged soil (rendered almost black, and outnumbered by brown dead leaves) the plane found
+is 0.5-1.9 degrees off the soil's least-squares plane, which is itself only defined to about
+1.5 degrees there (RANSAC on the soil points alone differs that much); on planar soil it is a
+few hundredths of a degree.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
+from pipeline.filters import voxel_downsample
+from pipeline.normals import estimate_normals
 from pipeline.stitch import transform_cloud
 
 
@@ -42,6 +45,12 @@ class LevelParams(BaseModel):
     leaves room). With a hint, a plane also loses ``below_weight`` times the share of all points
     more than ``below_margin_m`` under it, so a slanted sheet of dead leaves (brown, and in
     the twin more of them than soil) does not win over the ground beneath it.
+
+    The points used are thinned to one per ``voxel_m`` cube and given normals over
+    ``normal_radius_m``; an inlier must also have its normal within ``max_normal_angle_rad`` of
+    the plane's (as PCL's normal-plane model; None: distance only). That keeps dead leaves
+    that a candidate plane merely cuts through from counting: on twin flash frames with rough,
+    ridged soil the residual tilt drops from 6-12 to 0.5-1.9 degrees.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -61,6 +70,9 @@ class LevelParams(BaseModel):
     max_tilt_rad: float = Field(0.6, gt=0.0, le=np.pi / 2)
     below_weight: float = Field(1.0, ge=0.0)
     below_margin_m: float = Field(0.05, gt=0.0)
+    voxel_m: float = Field(0.01, gt=0.0)
+    normal_radius_m: float = Field(0.03, gt=0.0)
+    max_normal_angle_rad: float | None = Field(0.45, gt=0.0, le=np.pi / 2)
     seed: int = 0
 
     @model_validator(mode="after")
@@ -75,7 +87,8 @@ class LevelParams(BaseModel):
 
 
 class LevelResult(BaseModel):
-    """The levelled cloud, the 4x4 transform applied (T_level_input), and the plane found."""
+    """The levelled cloud, the 4x4 transform applied (T_level_input), the plane found, and
+    its inlier count among the thinned points used for the fit."""
 
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
@@ -118,37 +131,45 @@ def fit_plane_ransac(
     params: LevelParams,
     rng: np.random.Generator,
     context: NDArray[np.float64] | None = None,
+    normals: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """RANSAC plane (unit normal n, offset d with n.p + d = 0) and the inlier mask over ``xyz``.
 
     With ``params.up_hint`` the normal points to the hint's side, and a hypothesis loses
     ``below_weight`` times the share of ``context`` points (default ``xyz``) lying more than
-    ``below_margin_m`` under it: nothing should be under the ground.
+    ``below_margin_m`` under it: nothing should be under the ground. With per-point
+    ``normals``, inliers must also agree in orientation (``max_normal_angle_rad``).
     """
     n = len(xyz)
     if n < 3:
         raise StalkbotError(f"no ground plane: only {n} points to fit")
-    sample = xyz if n <= params.sample_points else xyz[rng.choice(n, params.sample_points, False)]
+    cos_min = (
+        None if normals is None or params.max_normal_angle_rad is None
+        else float(np.cos(params.max_normal_angle_rad))
+    )  # fmt: skip
+    pick = np.arange(n) if n <= params.sample_points else rng.choice(n, params.sample_points, False)
+    sample = xyz[pick]
+    sample_n = None if cos_min is None else normals[pick]  # type: ignore[index]
     tri = sample[rng.integers(0, len(sample), size=(params.iterations, 3))]
-    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    norm = np.linalg.norm(normals, axis=1)
+    hyp = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(hyp, axis=1)
     ok = norm > 1e-12
     if not ok.any():
         raise StalkbotError("no ground plane: the points are collinear or coincide")
-    normals = normals[ok] / norm[ok, None]
-    d = -(normals * tri[ok, 0]).sum(axis=1)
+    hyp = hyp[ok] / norm[ok, None]
+    d = -(hyp * tri[ok, 0]).sum(axis=1)
     below_sample = None
     if params.up_hint is not None:
         hint = np.asarray(params.up_hint, dtype=np.float64)
-        cos = normals @ (hint / np.linalg.norm(hint))
-        normals, d = normals * np.sign(cos)[:, None], d * np.sign(cos)
+        cos = hyp @ (hint / np.linalg.norm(hint))
+        hyp, d = hyp * np.sign(cos)[:, None], d * np.sign(cos)
         upright = np.abs(cos) >= np.cos(params.max_tilt_rad)
         if not upright.any():
             raise StalkbotError(
                 f"no ground plane within {np.degrees(params.max_tilt_rad):.0f} deg of the up "
                 f"direction {params.up_hint}; is the cloud in the camera frame?"
             )
-        normals, d = normals[upright], d[upright]
+        hyp, d = hyp[upright], d[upright]
         ctx = xyz if context is None else context
         below_sample = (
             ctx if len(ctx) <= params.sample_points
@@ -156,11 +177,13 @@ def fit_plane_ransac(
         )  # fmt: skip
     # Score hypotheses in chunks so memory stays bounded (hypotheses x sample distances).
     best, best_score = 0, -np.inf
-    for start in range(0, len(normals), 64):
-        nrm, off = normals[start : start + 64], d[start : start + 64]
+    for start in range(0, len(hyp), 64):
+        nrm, off = hyp[start : start + 64], d[start : start + 64]
         # einsum, not @: OpenBLAS's threaded skinny products crawl on busy cores.
-        score = np.abs(np.einsum("ij,kj->ik", sample, nrm) + off)
-        score = (score <= params.distance_threshold_m).mean(axis=0)
+        score = np.abs(np.einsum("ij,kj->ik", sample, nrm) + off) <= params.distance_threshold_m
+        if sample_n is not None:
+            score &= np.abs(np.einsum("ij,kj->ik", sample_n, nrm)) >= cos_min
+        score = score.mean(axis=0)
         if below_sample is not None:
             under = np.einsum("ij,kj->ik", below_sample, nrm) + off
             under = (under < -params.below_margin_m).mean(axis=0)
@@ -168,9 +191,16 @@ def fit_plane_ransac(
         i = int(np.argmax(score))
         if score[i] > best_score:
             best, best_score = start + i, float(score[i])
-    plane = np.append(normals[best], d[best])
+    plane = np.append(hyp[best], d[best])
+
+    def inliers(pl: NDArray[np.float64]) -> NDArray[np.bool_]:
+        inl = np.abs(_dot(xyz, pl[:3]) + pl[3]) <= params.distance_threshold_m
+        if cos_min is not None:
+            inl &= np.abs(_dot(normals, pl[:3])) >= cos_min  # type: ignore[arg-type]
+        return inl
+
     for _ in range(2):  # least-squares refit on the inliers of the full set
-        inl = np.abs(_dot(xyz, plane[:3]) + plane[3]) <= params.distance_threshold_m
+        inl = inliers(plane)
         if inl.sum() < 3:
             break
         pts = xyz[inl]
@@ -178,8 +208,7 @@ def fit_plane_ransac(
         normal = np.linalg.svd(pts - centre, full_matrices=False)[2][2]
         normal = normal if normal @ plane[:3] >= 0 else -normal
         plane = np.append(normal, -normal @ centre)
-    inl = np.abs(_dot(xyz, plane[:3]) + plane[3]) <= params.distance_threshold_m
-    return plane, inl
+    return plane, inliers(plane)
 
 
 def _dot(xyz: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -225,7 +254,12 @@ def level_ground(
         brown = brown_mask(cloud.rgb, params)
         if int(brown.sum()) >= params.min_brown_points:
             xyz, used_brown = cloud.xyz[brown], True
-    plane, inl = fit_plane_ransac(xyz, params, rng, context=cloud.xyz)
+    fit = voxel_downsample(PointCloud(xyz), params.voxel_m)[0]
+    normals = None
+    if params.max_normal_angle_rad is not None:
+        normals = estimate_normals(fit, radius_m=params.normal_radius_m).normals
+    xyz = fit.xyz
+    plane, inl = fit_plane_ransac(xyz, params, rng, context=cloud.xyz, normals=normals)
     count = int(inl.sum())
     if count < params.min_inlier_fraction * len(xyz):
         what = "brown points" if used_brown else "points"

@@ -21,7 +21,7 @@ from pipeline.calibration import (
     load_calibration,
     rectify_pair,
 )
-from pipeline.cloud import atomic_write, read_cloud, write_cloud
+from pipeline.cloud import atomic_write, parse_vector, read_cloud, write_cloud
 from pipeline.errors import StalkbotError
 from pipeline.level import LevelParams, level_ground
 from pipeline.stereo import SgbmParams, compute_disparity, disparity_to_cloud, read_image
@@ -171,9 +171,19 @@ def level(
     transform_out: Annotated[
         Path | None, typer.Option(help="write the 4x4 row-major transform applied here")
     ] = None,
+    up: Annotated[
+        str,
+        typer.Option(
+            help="roughly which way is up in the input: x,y,z (default 0,-1,0, a "
+            "camera frame; 0,0,1 for a world frame) or 'any'"
+        ),
+    ] = "0,-1,0",
 ) -> None:
     """Find the ground by RANSAC on brown points and rotate it to z = 0."""
-    res = level_ground(read_cloud(cloud_in), LevelParams())
+    hint = None if up.strip().lower() == "any" else tuple(parse_vector(up, "--up"))
+    if hint is not None and not np.linalg.norm(hint) > 0:
+        fail(f"--up must be a non-zero vector or 'any', got {up!r}")
+    res = level_ground(read_cloud(cloud_in), LevelParams(up_hint=hint))
     write_cloud(res.cloud, out)
     if transform_out is not None:
         with atomic_write(transform_out) as f:

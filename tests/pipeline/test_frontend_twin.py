@@ -73,23 +73,29 @@ def test_stitch_twin_from_identity(s7) -> None:
     assert np.median(nn) < 0.005
 
 
-@pytest.fixture(scope="module")
-def flash(tmp_path_factory: pytest.TempPathFactory):
-    # Planar (but tilted) soil: the thesis's method assumes a ground plane; see pipeline.level.
-    params = TwinParams(field=FieldParams(ground_roughness_m=0.0, ridge_height_m=0.0))
+@pytest.fixture(scope="module", params=["planar", "rough"])
+def flash(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
+    # Planar (but tilted) soil, as the thesis's method assumes, and the twin's default rough,
+    # ridged soil, whose own best-fit plane is only defined to about a degree.
+    params = TwinParams()
+    if request.param == "planar":
+        params = TwinParams(field=FieldParams(ground_roughness_m=0.0, ridge_height_m=0.0))
     ds = generate_dataset(tmp_path_factory.mktemp("twin") / "flash", "flash", 1, frames=2,
                           scale=0.25, stereo=False, params=params)  # fmt: skip
-    return [(f.cloud(), f.labels()) for f in ds.frames]
+    return request.param, [(f.cloud(), f.labels()) for f in ds.frames]
 
 
 @pytest.mark.parametrize("extra_deg", [0.0, 8.0])
 def test_level_tilted_twin_frames(flash, extra_deg: float) -> None:
+    soil, frames = flash
     tilt = np.eye(4)
     tilt[:3, :3] = Rotation.from_euler("xz", [extra_deg, -extra_deg / 2], degrees=True).as_matrix()
-    for cloud, labels in flash:
+    for cloud, labels in frames:
         res = level_ground(cloud.transformed(tilt))
         ground = res.cloud.xyz[labels == GROUND]
         normal = np.linalg.svd(ground - ground.mean(axis=0), full_matrices=False)[2][2]
-        assert np.degrees(np.arccos(abs(normal[2]))) < 0.5
+        # Rough soil has no single plane: RANSAC and least squares on its truth points alone
+        # differ by 1.2-1.7 deg. Measured: planar 0.02-0.03 deg, rough 0.5-1.9 deg.
+        assert np.degrees(np.arccos(abs(normal[2]))) < (0.5 if soil == "planar" else 2.5)
         assert abs(np.median(ground[:, 2])) < 0.01
         assert np.median(res.cloud.xyz[labels >= 1000, 2]) > 0.1  # stalks stand up

@@ -144,7 +144,7 @@ def test_level(tmp_path: Path) -> None:
     tilt[:3, :3] = cv2.Rodrigues(np.array([0.2, -0.1, 0.3]))[0]
     src = write_cloud(world.transformed(tilt), tmp_path / "in.ply")
     out, t_out = tmp_path / "out.ply", tmp_path / "t.json"
-    run("level", src, "--out", out, "--transform-out", t_out)
+    run("level", src, "--out", out, "--transform-out", t_out, "--up", "0,0,1")
     levelled = read_cloud(out)
     ground = levelled.xyz[(levelled.rgb == world.rgb[0]).all(axis=1)]
     assert abs(np.median(ground[:, 2])) < 0.01
@@ -152,3 +152,4 @@ def test_level(tmp_path: Path) -> None:
     assert t.shape == (4, 4)
     flat = write_cloud(PointCloud(rng.normal(size=(500, 3))), tmp_path / "blob.ply")
     assert "no ground plane" in run("level", flat, "--out", out, ok=False).stderr
+    assert "--up must be" in run("level", src, "--out", out, "--up", "0,0,0", ok=False).stderr
