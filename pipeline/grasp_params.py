@@ -117,9 +117,6 @@ class GraspParams(BaseModel):
     frame_max_depth_m: float | None = Field(
         default=None, gt=0.0, description="before stitching, drop points deeper than this"
     )
-    color_before_stitch: bool = Field(
-        default=False, description="apply the colour test to each frame before stitching"
-    )
     voxel_m: float | None = Field(
         default=None, gt=0.0, description="after stitching, one point per cube this size"
     )
@@ -174,15 +171,17 @@ class GraspParams(BaseModel):
     def tuned(cls) -> GraspParams:
         """Table 7.1 with the changes measured on twin s7 scenes (tuning seeds 1-10).
 
-        - Stitching: one point-to-plane ICP stage on 6 mm voxels with 2 cm correspondences.
-          The thesis's 3 cm / 0.15 m stage slides between neighbouring stalks (5-12 cm apart)
-          and ended 5-13 cm off on the twin; odometry is already within 1-4 cm.
+        - Stitching: one point-to-plane ICP stage on 6 mm voxels with 2 cm correspondences and
+          a 1 cm Tukey kernel, per pair, keeping the odometry for a pair ICP moves more than
+          5 cm / 0.05 rad. The thesis's 3 cm / 0.15 m stage slides between neighbouring stalks
+          (5-12 cm apart) and ended 5-13 cm off on the twin, whose odometry is 1-4 cm off; the
+          tuned stage gives a median pair error of 0.6 mm (tuning seeds).
         - Before stitching, each frame loses points deeper than 0.7 m (beyond the arm's 0.62 m
-          reach from a stage below the camera) and fails the colour test; after stitching the
-          cloud is thinned to 3 mm voxels, which gives the thesis's ~40k points.
+          reach from a stage below the camera); after stitching the bright points are thinned
+          to 3 mm voxels, which gives the thesis's ~40k points.
         - noise_factor 800 / hotspot_factor 400: at 3 mm voxels a stalk section in a 0.2 m
           slice holds well under 1 % of the cloud, so beta = N / 100 seeded few stalks.
-        - brightness_factor 0.7: stalks in the shade of leaves are darker than the mean
+        - brightness_factor 0.5: stalks in the shade of leaves are darker than the mean
           colour; the full test dropped more centroids on stalks than off them.
         - min_red_green_ratio 0.7: twin stalks have R/G >= 0.77, leaves mostly ~0.6; bright
           leaves near the flash passed every other test. Check on real images before relying
@@ -190,15 +189,20 @@ class GraspParams(BaseModel):
         """
         return cls(
             stitch=StitchParams(
-                stages=[IcpStage(voxel_m=0.006, max_correspondence_m=0.02, max_iterations=20)],
+                stages=[
+                    IcpStage(
+                        voxel_m=0.006, max_correspondence_m=0.02, max_iterations=20, tukey_m=0.01
+                    )
+                ],
                 max_rmse_m=0.02,
+                max_odometry_correction_m=0.05,
+                max_odometry_correction_rad=0.05,
             ),
             frame_max_depth_m=0.7,
-            color_before_stitch=True,
             voxel_m=0.003,
             noise_factor=800.0,
             hotspot_factor=400.0,
-            brightness_factor=0.7,
+            brightness_factor=0.5,
             min_red_green_ratio=0.7,
         )
 
