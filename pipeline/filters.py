@@ -38,15 +38,16 @@ class FilterParams(BaseModel):
 
     Defaults: dark pixels are RGB all below (15, 15, 15) (thesis 6.1.2); statistical outlier
     removal drops points whose mean distance to their K neighbours is more than 1 standard
-    deviation above the mean (6.1.2; the thesis does not state K, 20 is our choice: it costs
-    little and is stable on stereo clouds); 3 cm voxels (6.1.2); stalk colour threshold
+    deviation above the mean (6.1.2; the thesis does not state K: on twin flash frames K = 10
+    removes 74 % of the injected outliers and keeps 94 % of the rest, slightly better than 20
+    or 50 and cheapest); 3 cm voxels (6.1.2); stalk colour threshold
     RGB >= (70, 80, 40) (Table 7.1); 10 mm normal radius (Table 7.1).
     """
 
     model_config = ConfigDict(extra="forbid")
 
     dark_min_rgb: Rgb = (15, 15, 15)
-    sor_k: int = Field(20, ge=1, le=1000)
+    sor_k: int = Field(10, ge=1, le=1000)
     sor_std_ratio: float = Field(1.0, gt=0.0)
     voxel_m: float = Field(0.03, gt=0.0)
     color_min_rgb: Rgb = (70, 80, 40)
@@ -161,7 +162,7 @@ def crop_cylinder(
 
 
 def remove_statistical_outliers(
-    cloud: PointCloud, k: int = 20, std_ratio: float = 1.0
+    cloud: PointCloud, k: int = 10, std_ratio: float = 1.0
 ) -> tuple[PointCloud, NDArray[np.intp]]:
     """PCL-style statistical outlier removal (thesis 6.1.2).
 

@@ -265,7 +265,7 @@ def run_frontend_bench(runs: int, seed: int) -> None:
             return len(estimate_normals(kept))
 
         t, kept = _median_time(sor_normals, runs)
-        rows.append(("SOR (k 20, 1 std) + normals", t, f"{len(sub)} -> {kept} points"))
+        rows.append(("SOR (k 10, 1 std) + normals (10 mm)", t, f"{len(sub)} -> {kept} points"))
         t, res = _median_time(lambda: level_ground(cloud), runs)
         rows.append(("levelling (flash frame)", t, _tilt_note(res, frame)))  # type: ignore[arg-type]
 
