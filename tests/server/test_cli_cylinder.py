@@ -10,15 +10,26 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from pipeline.cloud import PointCloud, write_cloud
 from pipeline.results import DetectionResult
+from server.cli import app
 
 STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
+RUNNER = CliRunner()
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
+    """The real command in a subprocess: exit codes and the one-line error messages."""
     return subprocess.run([*STALKBOT, *args], capture_output=True, text=True, timeout=300)
+
+
+def run_ok(*args: str) -> str:
+    """A command that must succeed, in-process (no interpreter start-up per call)."""
+    result = RUNNER.invoke(app, list(args))
+    assert result.exit_code == 0, (result.output, result.exception)
+    return result.output
 
 
 @pytest.fixture(scope="module")
@@ -38,10 +49,9 @@ def stalk_ply(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_detect_writes_the_result_json(stalk_ply: Path, tmp_path: Path) -> None:
     out = tmp_path / "res.json"
-    r = run(
-        "detect", "cylinder", str(stalk_ply), "--json", str(out), "--up", "0,-1,0", "--seed", "1"
-    )
-    assert r.returncode == 0, r.stderr
+    cam = ("--up", "0,-1,0", "--seed", "1")
+    printed = run_ok("detect", "cylinder", str(stalk_ply), "--json", str(out), *cam)
+    assert "target 0" in printed
     res = DetectionResult.read(out)
     assert res.pipeline == "cylinder" and res.target == 0
     s = res.stalks[0]
@@ -51,20 +61,9 @@ def test_detect_writes_the_result_json(stalk_ply: Path, tmp_path: Path) -> None:
     assert res.params["max_iterations"] == 10_000 and res.params["repeats"] == 30
     # --plane-height moves the crossing along the axis: here 0.05 m above the camera.
     out2 = tmp_path / "res2.json"
-    r = run(
-        "detect",
-        "cylinder",
-        str(stalk_ply),
-        "--json",
-        str(out2),
-        "--up",
-        "0,-1,0",
-        "--plane-height",
-        "0.05",
-        "--seed",
-        "1",
+    run_ok(
+        "detect", "cylinder", str(stalk_ply), "--json", str(out2), *cam, "--plane-height", "0.05"
     )
-    assert r.returncode == 0, r.stderr
     crossing = json.loads(out2.read_text())["stalks"][0]["crossing"]
     assert abs(crossing[1] - (-0.05)) < 1e-6
 
@@ -73,34 +72,11 @@ def test_params_file_and_thesis_set(stalk_ply: Path, tmp_path: Path) -> None:
     params = tmp_path / "p.json"
     params.write_text(json.dumps({"repeats": 5, "radius_min_m": 0.008}))
     out = tmp_path / "res.json"
-    r = run(
-        "detect",
-        "cylinder",
-        str(stalk_ply),
-        "--json",
-        str(out),
-        "--up",
-        "0,-1,0",
-        "--params",
-        str(params),
-    )
-    assert r.returncode == 0, r.stderr
+    cam = ("--up", "0,-1,0", "--seed", "2")
+    run_ok("detect", "cylinder", str(stalk_ply), "--json", str(out), *cam, "--params", str(params))
     res = json.loads(out.read_text())
     assert res["params"]["repeats"] == 5 and res["params"]["radius_min_m"] == 0.008
-    r = run(
-        "detect",
-        "cylinder",
-        str(stalk_ply),
-        "--json",
-        str(out),
-        "--up",
-        "0,-1,0",
-        "--params",
-        "thesis",
-        "--seed",
-        "2",
-    )
-    assert r.returncode == 0, r.stderr
+    run_ok("detect", "cylinder", str(stalk_ply), "--json", str(out), *cam, "--params", "thesis")
     res = json.loads(out.read_text())
     assert res["params"]["radius_max_m"] == 0.015 and res["params"]["probability"] is None
     assert res["target"] == 0
