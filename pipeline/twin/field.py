@@ -19,7 +19,7 @@ can see.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import replace
 from typing import Literal
 
 import numpy as np
@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.twin import labels
 from pipeline.twin.mesh import FieldMesh, Material, MeshBuilder, heightfield, strip, tube
+from pipeline.twin.specs import FieldGeometry, Ground, LeafSpec, StalkSpec, VineSpec
 
 F64 = NDArray[np.float64]
 Stage = Literal["young", "mature"]
@@ -46,7 +47,9 @@ class FieldParams(BaseModel):
     Rows 0.76 m apart, a plant every 5-12 cm, stalk lean up to 0.17 rad (the cylinder
     pipeline's vertical limit, Table 5.1), nodes every 10-20 cm (issue 2). Rind strength
     (76 N mean, 10 N sd) and the leaf, vine and ground shapes have no thesis values; they are
-    chosen to resemble the thesis's field images (Figure 6.7: a near-vertical leaf).
+    chosen to resemble the thesis's field images (Figure 6.7: a near-vertical leaf) and so
+    that about 70 % of the brown points a flash frame sees are ground, the rest dead leaves
+    (6.1.2).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -80,14 +83,24 @@ class FieldParams(BaseModel):
     vertical_leaf_elevation_min_rad: float = Field(1.35, ge=0.0, le=1.57)
     vertical_leaf_elevation_max_rad: float = Field(1.52, ge=0.0, le=1.57)
     vertical_leaf_probability: float = Field(0.12, ge=0.0, le=1.0, description="per plant")
-    dead_leaf_max_height_m: float = Field(0.35, ge=0.0)
-    dead_leaf_probability: float = Field(0.6, ge=0.0, le=1.0, description="per low node")
+    dead_leaf_max_height_m: float = Field(0.25, ge=0.0)
+    dead_leaf_probability: float = Field(0.35, ge=0.0, le=1.0, description="per low node")
+    dead_leaf_size: float = Field(
+        0.5, gt=0.0, le=2.0, description="length and width of a dead leaf / a green one's"
+    )
     vine_probability: float = Field(0.05, ge=0.0, le=1.0, description="per stalk")
     vine_height_min_m: float = Field(0.4, gt=0.0)
     vine_height_max_m: float = Field(1.0, gt=0.0)
     ground_roughness_m: float = Field(0.015, ge=0.0, le=0.2)
     ground_tilt_max_rad: float = Field(0.04, ge=0.0, le=0.3)
     ridge_height_m: float = Field(0.02, ge=0.0, le=0.2)
+    robot_clearance_m: float = Field(
+        0.1,
+        ge=0.0,
+        le=1.0,
+        description="leaves are pushed out of this band beside the "
+        "cameras' line of travel (the robot's side brushes them away)",
+    )
     rind_strength_mean_n: float = Field(76.0, gt=0.0)
     rind_strength_sd_n: float = Field(10.0, ge=0.0)
     stalk_sides: int = Field(24, ge=6, le=256, description="tessellation around a stalk")
@@ -113,86 +126,6 @@ class FieldParams(BaseModel):
     def diameter_range_m(self) -> tuple[float, float]:
         lo, hi = STAGE_DIAMETER_M[self.stage]
         return (self.diameter_min_m or lo, self.diameter_max_m or hi)
-
-
-@dataclass(frozen=True)
-class StalkSpec:
-    """One stalk: a straight axis from ``base`` along unit ``axis`` for ``height_m``."""
-
-    id: int
-    plant: int
-    row: int
-    base: F64
-    axis: F64
-    height_m: float
-    radius_base_m: float
-    taper: float
-    nodes_m: F64  # distances of the nodes along the axis from the base
-    rind_strength_n: float
-    tint: F64
-
-    def radius_at(self, s_m: float | F64) -> F64:
-        """Radius (m) at distance ``s_m`` along the axis, nodes excluded."""
-        s = np.clip(np.asarray(s_m, dtype=np.float64), 0.0, self.height_m)
-        return self.radius_base_m * (1.0 - (1.0 - self.taper) * s / self.height_m)
-
-    @property
-    def top(self) -> F64:
-        return self.base + self.height_m * self.axis
-
-
-@dataclass(frozen=True)
-class LeafSpec:
-    """A blade as a centre line with across-vectors, widths and the V-fold of the midrib."""
-
-    label: int
-    centers: F64
-    sides: F64
-    widths: F64
-    fold_m: F64
-    tint: F64
-
-
-@dataclass(frozen=True)
-class VineSpec:
-    centers: F64
-    radius_m: float
-    tint: F64
-
-
-@dataclass(frozen=True)
-class Ground:
-    """z(x, y) = tilt + ridges along the rows + a sum of smooth bumps."""
-
-    tilt_x: float = 0.0
-    tilt_y: float = 0.0
-    origin: tuple[float, float] = (0.0, 0.0)
-    rows_y: tuple[float, ...] = ()
-    ridge_height_m: float = 0.0
-    ridge_width_m: float = 0.15
-    bumps: F64 = field(default_factory=lambda: np.zeros((0, 4)))  # (amp, kx, ky, phase)
-
-    def height(self, x: F64 | float, y: F64 | float) -> F64:
-        x = np.asarray(x, dtype=np.float64)
-        y = np.asarray(y, dtype=np.float64)
-        z = self.tilt_x * (x - self.origin[0]) + self.tilt_y * (y - self.origin[1])
-        for ry in self.rows_y:
-            z = z + self.ridge_height_m * np.exp(-0.5 * ((y - ry) / self.ridge_width_m) ** 2)
-        for amp, kx, ky, ph in self.bumps:
-            z = z + amp * np.sin(kx * x + ky * y + ph)
-        return z
-
-
-@dataclass(frozen=True)
-class Field:
-    """All objects of a field; the truth is ``stalks``."""
-
-    stalks: list[StalkSpec]
-    leaves: list[LeafSpec]
-    vines: list[VineSpec]
-    ground: Ground
-    x_range_m: tuple[float, float]
-    y_range_m: tuple[float, float]
 
 
 STALK_RGB = np.array([0.60, 0.70, 0.40])
@@ -271,7 +204,7 @@ def generate_field(
     x_range_m: tuple[float, float],
     row_y_m: float,
     max_height_m: float,
-) -> Field:
+) -> FieldGeometry:
     """Draw a field over ``x_range_m`` with row 0 at ``row_y_m``.
 
     Leaves are only grown on nodes up to ``max_height_m`` above the ground plus a margin
@@ -355,7 +288,13 @@ def generate_field(
                 )
             plant += 1
             x += rng.uniform(params.plant_spacing_min_m, params.plant_spacing_max_m)
-    return Field(stalks, leaves, vines, ground, x_range_m, y_range)
+    # The row runs at row_y_m from the cameras' line y = 0; the robot pushes leaves aside.
+    pushed = []
+    for leaf in leaves:
+        c = leaf.centers.copy()
+        c[:, 1] = np.maximum(c[:, 1], params.robot_clearance_m)
+        pushed.append(replace(leaf, centers=c))
+    return FieldGeometry(stalks, pushed, vines, ground, x_range_m, y_range)
 
 
 def _stalk_leaves(
@@ -389,8 +328,8 @@ def _stalk_leaves(
                     ground,
                     attach,
                     az,
-                    length * 0.8,
-                    width * 0.7,
+                    length * params.dead_leaf_size,
+                    width * params.dead_leaf_size,
                     rng.uniform(-0.2, 0.5),
                     droop * 1.8,
                     twist * 1.5,
@@ -452,7 +391,7 @@ def _stalk_stations(s: StalkSpec, bulge: float, top_s: float) -> tuple[F64, F64]
 
 
 def mesh_field(
-    f: Field,
+    f: FieldGeometry,
     params: FieldParams,
     max_height_m: float,
     ground_step_m: float = 0.03,

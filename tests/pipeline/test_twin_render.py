@@ -5,7 +5,7 @@ import pytest
 
 from pipeline.twin import labels
 from pipeline.twin.cameras import PROFILES, q_matrix, shrink_intrinsics
-from pipeline.twin.field import Field, FieldParams, Ground, StalkSpec, mesh_field
+from pipeline.twin.field import FieldParams, mesh_field
 from pipeline.twin.noise import NoiseParams, depth_sigma_m, noisy_cloud
 from pipeline.twin.poses import (
     MotionParams,
@@ -15,13 +15,14 @@ from pipeline.twin.poses import (
     trajectory,
 )
 from pipeline.twin.render import RenderParams, Scene, render_view, sensor
+from pipeline.twin.specs import FieldGeometry, Ground, StalkSpec
 
 STALK_XY = (0.02, 0.40)
 RADIUS = 0.015
 CAM_Z = 0.3
 
 
-def one_stalk_field() -> Field:
+def one_stalk_field() -> FieldGeometry:
     stalk = StalkSpec(
         id=7,
         plant=0,
@@ -35,7 +36,7 @@ def one_stalk_field() -> Field:
         rind_strength_n=76.0,
         tint=np.array([0.6, 0.7, 0.4]),
     )
-    return Field([stalk], [], [], Ground(), (-0.5, 0.5), (-0.3, 1.5))
+    return FieldGeometry([stalk], [], [], Ground(), (-0.5, 0.5), (-0.3, 1.5))
 
 
 @pytest.fixture(scope="module")

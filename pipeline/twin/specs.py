@@ -1,0 +1,93 @@
+"""Plain data of a twin field: stalks, leaves, vines, the ground (world frame, metres).
+
+:mod:`pipeline.twin.field` draws these from a seed and meshes them; tests build them by hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StalkSpec:
+    """One stalk: a straight axis from ``base`` along unit ``axis`` for ``height_m``."""
+
+    id: int
+    plant: int
+    row: int
+    base: F64
+    axis: F64
+    height_m: float
+    radius_base_m: float
+    taper: float
+    nodes_m: F64  # distances of the nodes along the axis from the base
+    rind_strength_n: float
+    tint: F64
+
+    def radius_at(self, s_m: float | F64) -> F64:
+        """Radius (m) at distance ``s_m`` along the axis, nodes excluded."""
+        s = np.clip(np.asarray(s_m, dtype=np.float64), 0.0, self.height_m)
+        return self.radius_base_m * (1.0 - (1.0 - self.taper) * s / self.height_m)
+
+    @property
+    def top(self) -> F64:
+        return self.base + self.height_m * self.axis
+
+
+@dataclass(frozen=True)
+class LeafSpec:
+    """A blade as a centre line with across-vectors, widths and the V-fold of the midrib."""
+
+    label: int
+    centers: F64
+    sides: F64
+    widths: F64
+    fold_m: F64
+    tint: F64
+
+
+@dataclass(frozen=True)
+class VineSpec:
+    centers: F64
+    radius_m: float
+    tint: F64
+
+
+@dataclass(frozen=True)
+class Ground:
+    """z(x, y) = tilt + ridges along the rows + a sum of smooth bumps."""
+
+    tilt_x: float = 0.0
+    tilt_y: float = 0.0
+    origin: tuple[float, float] = (0.0, 0.0)
+    rows_y: tuple[float, ...] = ()
+    ridge_height_m: float = 0.0
+    ridge_width_m: float = 0.15
+    bumps: F64 = field(default_factory=lambda: np.zeros((0, 4)))  # (amp, kx, ky, phase)
+
+    def height(self, x: F64 | float, y: F64 | float) -> F64:
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        z = self.tilt_x * (x - self.origin[0]) + self.tilt_y * (y - self.origin[1])
+        for ry in self.rows_y:
+            z = z + self.ridge_height_m * np.exp(-0.5 * ((y - ry) / self.ridge_width_m) ** 2)
+        for amp, kx, ky, ph in self.bumps:
+            z = z + amp * np.sin(kx * x + ky * y + ph)
+        return z
+
+
+@dataclass(frozen=True)
+class FieldGeometry:
+    """All objects of a field; the truth is ``stalks``."""
+
+    stalks: list[StalkSpec]
+    leaves: list[LeafSpec]
+    vines: list[VineSpec]
+    ground: Ground
+    x_range_m: tuple[float, float]
+    y_range_m: tuple[float, float]
