@@ -45,7 +45,7 @@ class StitchParams(BaseModel):
     """ICP stitching settings.
 
     The first stage is the thesis's (6.1.2): 3 cm voxels, 0.15 m maximum correspondence
-    distance. The rest is ours (the thesis reports no stitching accuracy): a finer 1 cm stage
+    distance. The rest is ours (the thesis reports no stitching accuracy): a finer 1.5 cm stage
     to reach millimetres, and a Tukey robust kernel in both, because near leaves seen from two
     positions overlap only in part and pull plain least squares centimetres off.
     ``normal_radius_factor`` times the voxel is the radius for the point-to-plane normals (at
@@ -67,7 +67,7 @@ class StitchParams(BaseModel):
     stages: list[IcpStage] = Field(
         default_factory=lambda: [
             IcpStage(voxel_m=0.03, max_correspondence_m=0.15, tukey_m=0.05),
-            IcpStage(voxel_m=0.01, max_correspondence_m=0.03, tukey_m=0.01),
+            IcpStage(voxel_m=0.015, max_correspondence_m=0.03, tukey_m=0.01),
         ]
     )
     normal_radius_factor: float = Field(2.0, gt=1.0)
