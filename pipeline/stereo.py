@@ -46,9 +46,15 @@ class SgbmParams(BaseModel):
     the thesis's 9 MP setup. ``p1``/``p2`` default to OpenCV's recommended
     8*channels*block^2 and 32*channels*block^2.
 
+    ``pad_left``: pad the pair on the left by the search range so the leftmost columns, which
+    OpenCV leaves unmatched, are searched too (on the Aloe pair coverage 69 -> 86 %).
     ``lr_check``: also match right-to-left and drop left pixels whose disparity disagrees with the
-    right view by more than ``lr_max_diff_px``. ``fill_max_px``: afterwards fill holes of at most
-    that width along a row when both ends agree within ``fill_max_jump_px`` (0 disables).
+    right view by more than ``lr_max_diff_px`` (errors > 2 px 2.6 -> 1.6 %, at twice the time).
+    ``fill_max_px``: afterwards fill holes of at most that width along a row when both ends
+    agree within ``fill_max_jump_px`` (0, the default, disables). Mode 3WAY is the default: on
+    the Aloe pair it is as accurate as HH and about five times faster. Measured on the Aloe pair
+    (full resolution, against its ground truth): defaults 83 % coverage, 1.6 % of valid pixels
+    off by more than 2 px; ``downsample=2`` 83 % / 2.9 % in a fifth of the time.
     """
 
     model_config = ConfigDict(extra="forbid")
