@@ -168,8 +168,16 @@ def generate_dataset(
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> TwinDataset:
-    """Generate a twin dataset in ``out`` (which must not exist or be empty); see the module
-    docstring of :mod:`pipeline.twin.dataset` for the format."""
+    """Generate a twin dataset in ``out`` (which must not exist or be empty) and load it.
+
+    ``profile`` is a key of :data:`pipeline.twin.cameras.PROFILES`; ``frames`` stereo frames
+    are taken every 0.1 m along the row; ``row_length_m`` (default: just what the frames see)
+    makes a longer row for traversals; ``scale`` in (0, 1] multiplies the camera's full
+    resolution; ``stereo`` adds OpenCV stereo clouds; ``params`` overrides any setting (with
+    its ``variation`` the field and lighting are re-drawn per seed). The format is that of
+    :mod:`pipeline.twin.dataset`. Bad arguments raise :class:`StalkbotError` before anything
+    is written; :class:`Cancelled` (or any failure) leaves no ``out`` behind.
+    """
     out = Path(out)
     _check_args(out, profile, seed, frames, scale)
     parent = out.resolve().parent
