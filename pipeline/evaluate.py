@@ -28,18 +28,14 @@ true stalk's radius + 15 mm of the true axis segment (3-D distance).
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
-from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from pipeline.cloud import atomic_write
-from pipeline.errors import InputFileError
-from pipeline.results import GraspPoint, Stalk, Vec3, first_validation_error, read_json
+from pipeline.results import GraspPoint, JsonFile, Stalk, Vec3
 
 TRUTH_FORMAT_VERSION = 1
 
@@ -56,8 +52,10 @@ class TruthStalk(BaseModel):
     visible_points: int = Field(default=0, ge=0)
 
 
-class Truth(BaseModel):
+class Truth(JsonFile):
     """The true stalks of a scene, in one frame (see the module docstring for the format)."""
+
+    file_kind: ClassVar[str] = "truth file"
 
     model_config = ConfigDict(extra="allow")
 
@@ -74,20 +72,6 @@ class Truth(BaseModel):
         if v > TRUTH_FORMAT_VERSION:
             raise ValueError(f"format_version {v} is newer than this stalkbot understands")
         return v
-
-    def write(self, path: str | os.PathLike[str]) -> Path:
-        p = Path(path)
-        with atomic_write(p, "w") as f:
-            f.write(self.model_dump_json(indent=2))  # type: ignore[arg-type]
-        return p
-
-    @staticmethod
-    def read(path: str | os.PathLike[str]) -> Truth:
-        p = Path(path)
-        try:
-            return Truth.model_validate(read_json(p))
-        except ValidationError as exc:
-            raise InputFileError(p, f"not a truth file: {first_validation_error(exc)}") from exc
 
     def transformed(self, transform: ArrayLike, frame: str) -> Truth:
         """The same truth with every point mapped by a rigid 4x4 ``transform`` into ``frame``."""

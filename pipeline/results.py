@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -18,6 +18,30 @@ from pipeline.errors import InputFileError
 
 Vec3 = tuple[float, float, float]
 PipelineName = Literal["cylinder", "stalks", "grasp"]
+
+
+class JsonFile(BaseModel):
+    """A model stored as one JSON file: atomic :meth:`write`, strict :meth:`read`."""
+
+    file_kind: ClassVar[str] = "JSON file of this kind"
+
+    def write(self, path: str | os.PathLike[str]) -> Path:
+        """Write the model as indented JSON, atomically."""
+        p = Path(path)
+        with atomic_write(p, "w") as f:
+            f.write(self.model_dump_json(indent=2))  # type: ignore[arg-type]
+        return p
+
+    @classmethod
+    def read(cls, path: str | os.PathLike[str]) -> Self:
+        """Read and validate; every failure is an :class:`InputFileError` naming the file."""
+        p = Path(path)
+        try:
+            return cls.model_validate(read_json(p))
+        except ValidationError as exc:
+            raise InputFileError(
+                p, f"not a {cls.file_kind}: {first_validation_error(exc)}"
+            ) from exc
 
 
 class Stalk(BaseModel):
@@ -42,8 +66,10 @@ class GraspPoint(BaseModel):
     reachable: bool | None = None
 
 
-class DetectionResult(BaseModel):
+class DetectionResult(JsonFile):
     """The result JSON of SPEC section 3."""
+
+    file_kind: ClassVar[str] = "detection result"
 
     model_config = ConfigDict(extra="allow")
 
@@ -56,24 +82,6 @@ class DetectionResult(BaseModel):
     reason: str | None = Field(
         default=None, description="why the result is empty, when it is (e.g. all points pruned)"
     )
-
-    def write(self, path: str | os.PathLike[str]) -> Path:
-        """Write the result as JSON, atomically."""
-        p = Path(path)
-        with atomic_write(p, "w") as f:
-            f.write(self.model_dump_json(indent=2))  # type: ignore[arg-type]
-        return p
-
-    @staticmethod
-    def read(path: str | os.PathLike[str]) -> DetectionResult:
-        p = Path(path)
-        data = read_json(p)
-        try:
-            return DetectionResult.model_validate(data)
-        except ValidationError as exc:
-            raise InputFileError(
-                p, f"not a detection result: {first_validation_error(exc)}"
-            ) from exc
 
 
 def read_json(path: Path) -> Any:
