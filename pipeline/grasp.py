@@ -26,6 +26,7 @@ stitched frames).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 
@@ -46,6 +47,7 @@ from pipeline.grasp_params import (
 from pipeline.grasp_steps import (
     Pruned,
     Refined,
+    apply_rigid,
     group_into_stalks,
     level_basis,
     mean_brightness,
@@ -68,6 +70,7 @@ __all__ = [
     "ReachSphere",
     "Reachability",
     "Refined",
+    "apply_rigid",
     "detect_grasp_points",
     "detect_grasp_points_in_frames",
     "group_into_stalks",
@@ -196,8 +199,9 @@ def prune_frame(frame: PointCloud, params: GraspParams) -> tuple[PointCloud, Poi
     """A frame cut before stitching: (points for the ICP, points for detection).
 
     Both lose what lies deeper than ``frame_max_depth_m`` along the optical axis. The ICP copy
-    keeps every colour (leaves and soil hold the frames together) and is thinned to the finest
-    ICP stage's voxel, which is all the ICP samples anyway. The detection copy keeps the
+    keeps every colour (leaves and soil hold the frames together) and, with
+    ``icp_max_points``, is thinned by a regular stride to at most that many points (the ICP
+    samples a voxel grid from them anyway). The detection copy keeps the
     points passing the colour tests: per-point tests, so running them before stitching changes
     nothing but the time.
     """
@@ -209,9 +213,10 @@ def prune_frame(frame: PointCloud, params: GraspParams) -> tuple[PointCloud, Poi
     bright = near & (frame.rgb >= np.asarray(params.color_min_rgb, dtype=np.uint8)).all(axis=1)
     if params.min_red_green_ratio is not None:
         bright &= red_green_mask(frame.rgb, params.min_red_green_ratio)
-    finest = min(stage.voxel_m for stage in params.stitch.stages)
-    icp = voxel_downsample(frame.select(near), finest)[0]
-    return icp, frame.select(bright)
+    icp_index = np.flatnonzero(near)
+    if params.icp_max_points is not None and len(icp_index) > params.icp_max_points:
+        icp_index = icp_index[:: math.ceil(len(icp_index) / params.icp_max_points)]
+    return frame.select(icp_index), frame.select(bright)
 
 
 def stitch_frames(
@@ -293,7 +298,7 @@ def detect_grasp_points_in_frames(
     report(progress, 0.1, "stitching")
     chain, notes = stitch_frames([c[0] for c in cut], odo, p, cancel=cancel)
     stitched = PointCloud.concatenate(
-        [c[1].transformed(t) for c, t in zip(cut, chain, strict=True)]
+        [PointCloud(apply_rigid(c[1].xyz, t), c[1].rgb) for c, t in zip(cut, chain, strict=True)]
     )
     t2 = time.perf_counter()
     merged = stitched if p.voxel_m is None else voxel_downsample(stitched, p.voxel_m)[0]
@@ -309,7 +314,7 @@ def detect_grasp_points_in_frames(
         inner = reachable
 
         def reach0(xyz: NDArray[np.float64]) -> NDArray[np.bool_]:
-            return inner(xyz @ t_k0[:3, :3].T + t_k0[:3, 3])
+            return inner(apply_rigid(xyz, t_k0))
 
     origin_k = np.zeros(3) if arm_origin is None else np.asarray(arm_origin, dtype=np.float64)
     origin0 = t_0k[:3, :3] @ origin_k.reshape(3) + t_0k[:3, 3]

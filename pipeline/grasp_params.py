@@ -117,6 +117,9 @@ class GraspParams(BaseModel):
     frame_max_depth_m: float | None = Field(
         default=None, gt=0.0, description="before stitching, drop points deeper than this"
     )
+    icp_max_points: int | None = Field(
+        default=None, ge=100, description="thin each frame's ICP copy to at most this many"
+    )
     voxel_m: float | None = Field(
         default=None, gt=0.0, description="after stitching, one point per cube this size"
     )
@@ -175,7 +178,8 @@ class GraspParams(BaseModel):
           a 1 cm Tukey kernel, per pair, keeping the odometry for a pair ICP moves more than
           5 cm / 0.05 rad. The thesis's 3 cm / 0.15 m stage slides between neighbouring stalks
           (5-12 cm apart) and ended 5-13 cm off on the twin, whose odometry is 1-4 cm off; the
-          tuned stage gives a median pair error of 0.6 mm (tuning seeds).
+          tuned stage gives a median pair error of 0.6 mm (tuning seeds). Each frame's ICP copy
+          is thinned to 40k points (by stride) first: the 6 mm grid needs no more.
         - Before stitching, each frame loses points deeper than 0.7 m (beyond the arm's 0.62 m
           reach from a stage below the camera); after stitching the bright points are thinned
           to 3 mm voxels, which gives the thesis's ~40k points.
@@ -199,6 +203,7 @@ class GraspParams(BaseModel):
                 max_odometry_correction_rad=0.05,
             ),
             frame_max_depth_m=0.7,
+            icp_max_points=40_000,
             voxel_m=0.003,
             noise_factor=800.0,
             hotspot_factor=400.0,

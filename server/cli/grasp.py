@@ -34,6 +34,7 @@ from pipeline.grasp import (
     GraspParams,
     ReachCylinder,
     ReachSphere,
+    apply_rigid,
     detect_grasp_points,
     detect_grasp_points_in_frames,
     preset,
@@ -64,10 +65,9 @@ def arm_reachability(robot_config: Path | None) -> Reachability:
             config = RobotConfig.model_validate(read_json(robot_config))
         except ValueError as exc:
             fail(f"{robot_config}: not a robot configuration ({str(exc).splitlines()[-1]})")
-    rot, shift = MAST_CAMERA_IN_ROBOT[:3, :3], MAST_CAMERA_IN_ROBOT[:3, 3]
 
     def reachable(xyz: np.ndarray) -> np.ndarray:
-        return inverse(config.arm, config.stage, xyz @ rot.T + shift).ok
+        return inverse(config.arm, config.stage, apply_rigid(xyz, MAST_CAMERA_IN_ROBOT)).ok
 
     return reachable
 
