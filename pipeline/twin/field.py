@@ -95,7 +95,7 @@ class FieldParams(BaseModel):
     ground_tilt_max_rad: float = Field(0.04, ge=0.0, le=0.3)
     ridge_height_m: float = Field(0.02, ge=0.0, le=0.2)
     robot_clearance_m: float = Field(
-        0.1,
+        0.2,
         ge=0.0,
         le=1.0,
         description="leaves are pushed out of this band beside the "
@@ -292,7 +292,8 @@ def generate_field(
     pushed = []
     for leaf in leaves:
         c = leaf.centers.copy()
-        c[:, 1] = np.maximum(c[:, 1], params.robot_clearance_m)
+        edge = 0.5 * leaf.widths * np.abs(leaf.sides[:, 1])
+        c[:, 1] = np.maximum(c[:, 1], params.robot_clearance_m + edge)
         pushed.append(replace(leaf, centers=c))
     return FieldGeometry(stalks, pushed, vines, ground, x_range_m, y_range)
 

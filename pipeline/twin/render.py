@@ -2,14 +2,13 @@
 
 One ray per pixel centre (OpenCV pinhole, pixel centres at integer coordinates) gives, per
 pixel, the hit triangle, the z-depth along the optical axis (the truth depth) and the label.
-The image is Lambertian shading from the flash beside the lenses with 1/d^2 fall-off (the
-flash dominates, as in thesis 6.1.1 and 7.2), plus daylight from above that reaches into the
-row (strongest on upward-facing surfaces, so the ground stays brown rather than black) and a
-little uniform ambient light, times the
-triangle's albedo tint and its procedural texture (:mod:`pipeline.twin.texture`). Normals are
-interpolated from the vertices so tubes look round. :func:`sensor` then adds optical blur,
-sensor noise and 8-bit quantisation. Everything is vectorised over pixels, in row chunks to
-bound memory.
+The image is Lambertian shading from the flash beside the lenses, with 1/d^2 fall-off and a
+beam that dims off-axis (the flash dominates, as in thesis 6.1.1 and 7.2), plus daylight from
+above that reaches into the row (strongest on upward-facing surfaces, so the ground stays
+brown rather than black) and a little uniform ambient light, times the triangle's albedo tint
+and its procedural texture (:mod:`pipeline.twin.texture`). Normals are interpolated from the
+vertices so tubes look round. :func:`sensor` then adds optical blur, sensor noise and 8-bit
+quantisation. Everything is vectorised over pixels, in row chunks to bound memory.
 """
 
 from __future__ import annotations
@@ -53,7 +52,11 @@ class RenderParams(BaseModel):
         "on a vertical one, none on a downward-facing one",
     )
     background: float = Field(0.015, ge=0.0, le=1.0, description="grey level of empty sky")
+    flash_beam_power: float = Field(
+        2.0, ge=0.0, le=8.0, description="flash brightness falls as cos^p of the off-axis angle"
+    )
     noise_sd: float = Field(1.5, ge=0.0, description="sensor noise, 8-bit levels")
+    knee: float = Field(0.8, gt=0.0, lt=1.0, description="highlights roll off above this level")
     blur_sigma_px: float = Field(0.5, ge=0.0, le=5.0)
 
 
@@ -131,7 +134,11 @@ def _shade(
     light_level = (
         params.ambient
         + params.sky * (0.5 + 0.5 * up)
-        + params.flash_gain * cos * (nominal_distance_m / dist) ** 2
+        + params.flash_gain
+        * cos
+        * (nominal_distance_m / dist) ** 2
+        # |d| = 1 / cos(off-axis angle), as d has unit z in the camera frame.
+        * dlen ** (-params.flash_beam_power)
     )
     return scene.mesh.tints[tr] * (tex * light_level)[:, None]
 
@@ -186,11 +193,17 @@ def render_view(
 def sensor(
     rgb: F32, params: RenderParams, rng: np.random.Generator, grayscale: bool
 ) -> NDArray[np.uint8]:
-    """Blur, noise and quantise a linear view to an 8-bit RGB (H, W, 3) or grey (H, W) image."""
-    img = rgb
+    """Roll off highlights, blur, add noise and quantise a linear view to an 8-bit RGB
+    (H, W, 3) or grey (H, W) image."""
     if grayscale:
-        img = (rgb @ np.array([0.299, 0.587, 0.114], np.float32))[:, :, None]
-    img = img * 255.0
+        img = (0.299 * rgb[:, :, 0] + 0.587 * rgb[:, :, 1] + 0.114 * rgb[:, :, 2])[:, :, None]
+    else:
+        img = rgb.copy()
+    # Leaves close to the flash would clip to flat white; a soft knee keeps some texture.
+    k = np.float32(params.knee)
+    over = img > k
+    img[over] = k + (1 - k) * (1 - np.exp(-(img[over] - k) / (1 - k)))
+    img *= 255.0
     if params.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), params.blur_sigma_px)
         if img.ndim == 2:
