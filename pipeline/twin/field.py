@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.twin import labels
 from pipeline.twin.mesh import FieldMesh, Material, MeshBuilder, heightfield, strip, tube
-from pipeline.twin.specs import FieldGeometry, Ground, LeafSpec, StalkSpec, VineSpec
+from pipeline.twin.specs import FieldGeometry, Ground, LeafSpec, SheathSpec, StalkSpec, VineSpec
 
 F64 = NDArray[np.float64]
 Stage = Literal["young", "mature"]
@@ -88,6 +88,8 @@ class FieldParams(BaseModel):
     dead_leaf_size: float = Field(
         0.5, gt=0.0, le=2.0, description="length and width of a dead leaf / a green one's"
     )
+    sheath_probability: float = Field(0.5, ge=0.0, le=1.0, description="per green leaf")
+    weeds_per_m2: float = Field(15.0, ge=0.0, le=500.0, description="grass blades on the soil")
     vine_probability: float = Field(0.05, ge=0.0, le=1.0, description="per stalk")
     vine_height_min_m: float = Field(0.4, gt=0.0)
     vine_height_max_m: float = Field(1.0, gt=0.0)
@@ -219,6 +221,7 @@ def generate_field(
     stalks: list[StalkSpec] = []
     leaves: list[LeafSpec] = []
     vines: list[VineSpec] = []
+    sheaths: list[SheathSpec] = []
     plant = 0
     for row, ry in enumerate(rows_y):
         x = x_range_m[0] + rng.uniform(0.0, params.plant_spacing_max_m)
@@ -261,7 +264,11 @@ def generate_field(
                     tint=_jitter(rng, STALK_RGB, 0.06),
                 )
                 stalks.append(spec)
-                leaves += _stalk_leaves(params, rng, ground, spec, max_height_m, leaf_scale)
+                new_leaves, new_sheaths = _stalk_leaves(
+                    params, rng, ground, spec, max_height_m, leaf_scale
+                )
+                leaves += new_leaves
+                sheaths += new_sheaths
                 if rng.random() < params.vine_probability:
                     vines.append(_vine(rng, spec, params))
             if rng.random() < params.vertical_leaf_probability:
@@ -288,6 +295,7 @@ def generate_field(
                 )
             plant += 1
             x += rng.uniform(params.plant_spacing_min_m, params.plant_spacing_max_m)
+    leaves += _weeds(params, rng, ground, x_range_m, (params.robot_clearance_m, y_range[1]))
     # The row runs at row_y_m from the cameras' line y = 0; the robot pushes leaves aside.
     pushed = []
     for leaf in leaves:
@@ -295,7 +303,7 @@ def generate_field(
         edge = 0.5 * leaf.widths * np.abs(leaf.sides[:, 1])
         c[:, 1] = np.maximum(c[:, 1], params.robot_clearance_m + edge)
         pushed.append(replace(leaf, centers=c))
-    return FieldGeometry(stalks, pushed, vines, ground, x_range_m, y_range)
+    return FieldGeometry(stalks, pushed, vines, ground, x_range_m, y_range, sheaths)
 
 
 def _stalk_leaves(
@@ -305,10 +313,11 @@ def _stalk_leaves(
     s: StalkSpec,
     max_height_m: float,
     scale: float,
-) -> list[LeafSpec]:
+) -> tuple[list[LeafSpec], list[SheathSpec]]:
     out = []
+    sheaths = []
     az = rng.uniform(0.0, 2.0 * np.pi)
-    for node in s.nodes_m:
+    for node_i, node in enumerate(s.nodes_m):
         if node * s.axis[2] > max_height_m + 0.6:
             break
         az += np.pi + rng.normal(0.0, 0.8)  # roughly alternating, scattered azimuths
@@ -354,6 +363,48 @@ def _stalk_leaves(
                     _jitter(rng, LEAF_RGB, 0.1),
                 )
             )
+            if rng.random() < params.sheath_probability:
+                sheaths.append(_sheath(rng, s, params, node_i))
+    return out, sheaths
+
+
+def _sheath(rng: np.random.Generator, s: StalkSpec, params: FieldParams, i: int) -> SheathSpec:
+    """The sheath of the leaf at node ``i``: from the node most of the way to the next."""
+    node = s.nodes_m[i]
+    gap = s.nodes_m[i + 1] - node if i + 1 < len(s.nodes_m) else params.node_spacing_min_m
+    h = node + np.linspace(-0.004, rng.uniform(0.5, 0.85) * gap, 4)
+    # Clear the node swelling, and hug the stalk more tightly towards the sheath's top.
+    r = s.radius_at(h) * (1.0 + params.node_bulge * np.linspace(1.0, 0.3, 4)) + 0.0012
+    return SheathSpec(s.base + h[:, None] * s.axis, r, _jitter(rng, LEAF_RGB * 1.5, 0.1))
+
+
+def _weeds(
+    params: FieldParams,
+    rng: np.random.Generator,
+    ground: Ground,
+    x: tuple[float, float],
+    y: tuple[float, float],
+) -> list[LeafSpec]:
+    """Short grass blades scattered on the soil."""
+    n = rng.poisson(params.weeds_per_m2 * (x[1] - x[0]) * (y[1] - y[0]))
+    out = []
+    for wx, wy in zip(rng.uniform(*x, n), rng.uniform(*y, n), strict=True):
+        base = np.array([wx, wy, float(ground.height(wx, wy)) - 0.005])
+        out.append(
+            _leaf(
+                rng,
+                ground,
+                base,
+                rng.uniform(0, 2 * np.pi),
+                rng.uniform(0.05, 0.2),
+                rng.uniform(0.004, 0.012),
+                rng.uniform(0.8, 1.5),
+                rng.uniform(2.0, 6.0),
+                rng.uniform(-0.5, 0.5),
+                labels.LEAF,
+                _jitter(rng, LEAF_RGB * 1.2, 0.15),
+            )
+        )
     return out
 
 
@@ -413,6 +464,9 @@ def mesh_field(
         v, n, st, t = strip(leaf.centers, leaf.sides, leaf.widths, leaf.fold_m)
         mat = Material.DEAD_LEAF if leaf.label == labels.DEAD_LEAF else Material.LEAF
         mb.add(v, n, st, t, leaf.label, mat, leaf.tint)
+    for sh in f.sheaths:
+        v, n, st, t = tube(sh.centers, sh.radii, 16)
+        mb.add(v, n, st, t, labels.LEAF, Material.LEAF, sh.tint)
     for vine in f.vines:
         v, n, st, t = tube(vine.centers, np.full(len(vine.centers), vine.radius_m), 6)
         mb.add(v, n, st, t, labels.VINE, Material.VINE, vine.tint)

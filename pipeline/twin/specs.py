@@ -82,6 +82,15 @@ class Ground:
 
 
 @dataclass(frozen=True)
+class SheathSpec:
+    """A leaf sheath: a short tube wrapping the stalk above a node (labelled leaf)."""
+
+    centers: F64
+    radii: F64
+    tint: F64
+
+
+@dataclass(frozen=True)
 class FieldGeometry:
     """All objects of a field; the truth is ``stalks``."""
 
@@ -91,3 +100,4 @@ class FieldGeometry:
     ground: Ground
     x_range_m: tuple[float, float]
     y_range_m: tuple[float, float]
+    sheaths: list[SheathSpec] = field(default_factory=list)
