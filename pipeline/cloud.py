@@ -106,8 +106,11 @@ class PointCloud:
         t = np.asarray(transform, dtype=np.float64)
         if t.shape != (4, 4):
             raise ValueError(f"transform must be 4x4, got {t.shape}")
-        xyz = self.xyz @ t[:3, :3].T + t[:3, 3]
-        normals = None if self.normals is None else self.normals @ t[:3, :3].T
+        # einsum, not ``@``: a (N, 3) x (3, 3) matmul goes through multithreaded BLAS, which
+        # was ~10x slower than this plain loop on a busy 2-core machine.
+        r = t[:3, :3]
+        xyz = np.einsum("ij,nj->ni", r, self.xyz) + t[:3, 3]
+        normals = None if self.normals is None else np.einsum("ij,nj->ni", r, self.normals)
         return PointCloud(xyz, self.rgb, normals)
 
     @staticmethod
