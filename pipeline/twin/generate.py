@@ -41,6 +41,7 @@ from pipeline.twin.field import FieldParams, generate_field, mesh_field
 from pipeline.twin.noise import NoiseParams, noisy_cloud
 from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
 from pipeline.twin.render import RenderParams, Scene, View, render_view, sensor, shrink
+from pipeline.twin.specs import FieldGeometry
 
 F64 = NDArray[np.float64]
 DEPTH_SCALE_M = 1e-4
@@ -315,31 +316,7 @@ def _generate_into(
         if pending is not None:
             pending.result()
 
-    heights = prof.view_heights(prof.distance_m)
-    ground_z = float(field.ground.height(x_start, prof.distance_m))
-    window = (max(0.0, heights[0]) + ground_z, heights[1] + ground_z)
-    mid = 0.5 * (window[0] + window[1])
-    stalks = []
-    for s in field.stalks:
-        per_frame = [c.get(s.id, 0) for c in counts]
-        along = (mid - s.base[2]) / max(s.axis[2], 0.1)
-        stalks.append(
-            TruthStalk(
-                id=s.id,
-                base=tuple(s.base.tolist()),
-                top=tuple(s.top.tolist()),
-                radius=float(s.radius_at(along)),
-                visible_points=int(sum(per_frame)),
-                plant=s.plant,
-                row=s.row,
-                height_m=s.height_m,
-                rind_strength_n=s.rind_strength_n,
-                visible_points_per_frame=per_frame,
-            )
-        )
-    truth = Truth(
-        frame="world", window_m=window, min_visible_points=MIN_VISIBLE_POINTS, stalks=stalks
-    )
+    truth = _truth(field, counts, prof, x_start)
     truth.write(root / "truth.json")
     manifest = Manifest(
         format_version=FORMAT_VERSION,
@@ -368,6 +345,38 @@ def _generate_into(
     )
     with atomic_write(root / MANIFEST, "w") as f:
         f.write(manifest.model_dump_json(indent=1))  # type: ignore[arg-type]
+
+
+def _truth(
+    field: FieldGeometry, counts: list[dict[int, int]], prof: CameraProfile, x_start: float
+) -> Truth:
+    """Every stalk of the field with its visible points per frame; the window is the span of
+    heights the camera sees at the imaged row."""
+    heights = prof.view_heights(prof.distance_m)
+    ground_z = float(field.ground.height(x_start, prof.distance_m))
+    window = (max(0.0, heights[0]) + ground_z, heights[1] + ground_z)
+    mid = 0.5 * (window[0] + window[1])
+    stalks = []
+    for s in field.stalks:
+        per_frame = [c.get(s.id, 0) for c in counts]
+        along = (mid - s.base[2]) / max(s.axis[2], 0.1)
+        stalks.append(
+            TruthStalk(
+                id=s.id,
+                base=tuple(s.base.tolist()),
+                top=tuple(s.top.tolist()),
+                radius=float(s.radius_at(along)),
+                visible_points=int(sum(per_frame)),
+                plant=s.plant,
+                row=s.row,
+                height_m=s.height_m,
+                rind_strength_n=s.rind_strength_n,
+                visible_points_per_frame=per_frame,
+            )
+        )
+    return Truth(
+        frame="world", window_m=window, min_visible_points=MIN_VISIBLE_POINTS, stalks=stalks
+    )
 
 
 def _truth_cloud(
