@@ -416,8 +416,8 @@ def level_transform(
 ) -> NDArray[np.float64]:
     """T_level_input: the 4x4 transform putting the ground at z = 0 with +z up.
 
-    The ground is the RANSAC plane of :func:`pipeline.level.level_ground` (brown points, camera
-    at the origin above it). With ``up`` (the input's rough vertical) given, a plane more than
+    The ground is the RANSAC plane of :func:`pipeline.level.level_ground` (brown points; its
+    up hint is ``up`` if given, else the camera's -y). With ``up`` given, a plane more than
     ``max_ground_tilt_rad`` from it is not the ground (dead leaves, a wall of leaves), and then,
     or when no ground is found, the fallbacks are: (1) a RANSAC plane through the lowest point
     along ``up`` of every ``ground_cell_m`` cell (the ground is what lies lowest wherever it
@@ -432,8 +432,9 @@ def level_transform(
         if not np.linalg.norm(u) > 0:
             raise StalkbotError("the up vector must not be zero")
         u = u / np.linalg.norm(u)
+    level = p.level if u is None else p.level.model_copy(update={"up_hint": tuple(u)})
     try:
-        t = level_ground(cloud, p.level).transform_array()
+        t = level_ground(cloud, level).transform_array()
         if u is None or _angle(t[2, :3], u) <= p.max_ground_tilt_rad:
             return t
     except StalkbotError as exc:
@@ -477,7 +478,11 @@ def _lowest_plane(lows: NDArray[np.float64], p: StalkParams) -> NDArray[np.float
     if there is no plane holding ``level.min_inlier_fraction`` of them near the vertical."""
     if len(lows) < 3:
         return None
-    plane, inl = fit_plane_ransac(lows, p.level, np.random.default_rng(p.level.seed))
+    level = p.level.model_copy(update={"up_hint": (0.0, 0.0, 1.0)})
+    try:
+        plane, inl = fit_plane_ransac(lows, level, np.random.default_rng(p.level.seed))
+    except StalkbotError:
+        return None
     if plane[2] < 0:
         plane = -plane
     if inl.mean() < p.level.min_inlier_fraction or _angle(plane[:3], np.array([0, 0, 1.0])) > (

@@ -86,6 +86,9 @@ def bench_stalks_command(
     first_seed: Annotated[
         int, typer.Option(help="seed of the first scene (tuning used 0-19; 100+ is held out)")
     ] = 100,
+    scale: Annotated[
+        float, typer.Option(help="image scale of the scenes' frames (0.5: ~550k points a frame)")
+    ] = 0.5,
     row_length: Annotated[
         float, typer.Option(help="length of the twin row for continuous scoring, m (0: skip)")
     ] = 20.0,
@@ -117,8 +120,8 @@ def bench_stalks_command(
     with tempfile.TemporaryDirectory(prefix="stalkbot-bench-") as tmp:
         root = cache if cache is not None else Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        figures = _bench(root, names, scenes, first_seed, row_length, row_seed, row_scale,
-                         stitch, rows, window, stride)  # fmt: skip
+        figures = _bench(root, names, scenes, first_seed, scale, row_length, row_seed,
+                         row_scale, stitch, rows, window, stride)  # fmt: skip
     if json_out is not None:
         with atomic_write(json_out, "w") as f:
             f.write(json.dumps(figures, indent=2))  # type: ignore[arg-type]
@@ -129,6 +132,7 @@ def _bench(
     names: list[str],
     scenes: int,
     first_seed: int,
+    scale: float,
     row_length: float,
     row_seed: int,
     row_scale: float,
@@ -138,7 +142,7 @@ def _bench(
     stride: int,
 ) -> dict[str, object]:
     figures: dict[str, object] = {}
-    datasets = [scene_dataset(root, first_seed + i) for i in range(scenes)]
+    datasets = [scene_dataset(root, first_seed + i, scale=scale) for i in range(scenes)]
     row = row_dataset(root, row_seed, row_length, scale=row_scale) if row_length > 0 else None
     for name in names:
         p = PARAMETER_SETS[name]()

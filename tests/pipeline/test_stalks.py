@@ -125,9 +125,11 @@ def test_ground_only_gives_no_stalks() -> None:
 def test_no_ground_fallback_and_error() -> None:
     rng = np.random.default_rng(4)
     stalks_only = scene(VERTICAL, rng, ground=False)
-    # No brown points and no ground plane: with --up the lowest points become the ground.
+    # No brown points and no ground plane: with --up the lowest points become the ground
+    # (here the stalks' feet, at z = 0).
     t = level_transform(stalks_only, up=(0, 0, 1))
-    assert t[2, 3] == pytest.approx(-np.percentile(stalks_only.xyz[:, 2], 1.0))
+    np.testing.assert_allclose(t[:3, :3], np.eye(3), atol=0.02)
+    assert abs(t[2, 3]) < 0.01
     res = detect_stalks(stalks_only, StalkParams.improved(), up=(0, 0, 1))
     assert match_stalks(res.stalks, truth_of(VERTICAL)).scores.tp == 3
     blob = PointCloud(rng.normal(0, 0.3, (5000, 3)))
@@ -159,3 +161,47 @@ def test_parameter_sets_round_trip() -> None:
         assert StalkParams.model_validate_json(p.model_dump_json()) == p
     assert StalkParams.published().slices.alpha == 40.0
     assert StalkParams.published().cone_angle_rad == 0.2
+
+
+@pytest.mark.slow
+def test_real_maize_stems(shared_data) -> None:
+    """Label3DMaize S2: single real maize shoots scanned by hand (millimetres, roughly y-up,
+    stem = label 1, no ground). Only the V12 shoots have stems long enough for the method
+    (4 centroids 0.1 m apart need ~0.4 m of stem); the V3-V9 stems are 5-25 cm. With +y as
+    the vertical (within 0.2 rad, SOURCE.md), no ground is found, the lowest points become the
+    ground, and the default set finds the stem of v-12-2 (1.0 m) with a plausible diameter and
+    nothing else in any shoot."""
+    folder = shared_data / "maize_label3dmaize" / "S2" / "3-Fine"
+    files = sorted(folder.glob("*.txt"))
+    if not files:
+        pytest.skip(f"no Label3DMaize S2 files in {folder}")
+    p = StalkParams.improved().model_copy(update={"max_ground_tilt_rad": 0.2})
+    found, wrong = [], 0
+    for f in files:
+        a = np.loadtxt(f)
+        xyz, stem = a[:, :3] / 1000.0, a[:, 3] == 1
+        mean = xyz[stem].mean(axis=0)
+        axis = np.linalg.svd(xyz[stem] - mean)[2][0]
+        axis = axis if axis[1] > 0 else -axis
+        s = (xyz[stem] - mean) @ axis
+        truth = Truth(
+            up=(0.0, 1.0, 0.0),
+            stalks=[
+                TruthStalk(
+                    id=0,
+                    base=tuple(mean + s.min() * axis),
+                    top=tuple(mean + s.max() * axis),
+                    radius=0.01,
+                    visible_points=int(stem.sum()),
+                )
+            ],
+        )
+        res = detect_stalks(PointCloud(xyz), p, up=(0.0, 1.0, 0.0))
+        ev = match_stalks(res.stalks, truth)
+        wrong += ev.scores.fp
+        if ev.scores.tp:
+            found.append((f.stem, res.stalks[ev.matches[0].detection].radius))
+    print(f"maize S2: stems found in {len(found)} of {len(files)} shoots: {found}")
+    assert wrong == 0
+    assert [name for name, _ in found] == ["v-12-2-l-r"]
+    assert 0.005 < found[0][1] < 0.02  # metres: a V12 stem is 1-3 cm across

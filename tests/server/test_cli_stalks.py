@@ -10,6 +10,8 @@ import pytest
 
 from pipeline.cloud import PointCloud, write_cloud
 from pipeline.results import DetectionResult
+from pipeline.stalk_bench import evaluate_row, scene_dataset
+from pipeline.stalks import StalkParams
 
 VERTICAL = [(0.0, 0.0), (0.15, 0.02), (0.4, -0.03)]
 
@@ -102,3 +104,37 @@ def test_detect_stalks_user_errors(tmp_path: Path) -> None:
         proc = run(*args)
         assert proc.returncode == 1, (args, proc.stderr)
         assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_bench_stalks_on_a_twin_scene(tmp_path: Path) -> None:
+    """One small twin flash scene (generated, 5 frames stitched by ICP) through both sets."""
+    out = tmp_path / "bench.json"
+    cache = str(tmp_path / "twin")
+    proc = run("bench", "stalks", "--scenes", "1", "--first-seed", "7", "--scale", "0.25",
+               "--row-length", "0", "--cache", cache, "--json", str(out))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "published discrete" in proc.stdout and "default   discrete" in proc.stdout
+    figures = json.loads(out.read_text())
+    pub, dflt = figures["published"]["discrete"], figures["default"]["discrete"]
+    # The thesis's behaviour: precision well above recall (0.95 / 0.51 there).
+    assert pub["precision"] >= 0.7 and pub["precision"] > pub["recall"]
+    assert dflt["precision"] >= 0.85 and dflt["tp"] >= 8
+    assert {"stitch", "level", "normals", "slices", "lines"} <= set(dflt["median_times_s"])
+    # The cached scene is reused, and continuous scoring runs on a short stretch of it.
+    ds = scene_dataset(tmp_path / "twin", 7, scale=0.25)
+    c = evaluate_row(ds, StalkParams.improved(), window=3, stride=1, stitching="poses")
+    assert c.clouds == 3 and c.detections >= c.stalk_map.count > 0
+    assert c.scores.precision >= 0.85
+    assert c.stalk_map.mean_diameter_m is not None and 0.01 < c.stalk_map.mean_diameter_m < 0.05
+
+
+def test_bench_stalks_user_errors() -> None:
+    for args, needle in [
+        (["--sets", "nope"], "unknown parameter set"),
+        (["--stitch", "glue"], "--stitch"),
+        (["--rows", "some"], "--rows"),
+        (["--window", "0"], "--window"),
+    ]:
+        proc = run("bench", "stalks", "--scenes", "0", "--row-length", "0", *args)
+        assert proc.returncode == 1 and needle in proc.stderr, (args, proc.stderr)
