@@ -7,7 +7,8 @@ camera's frames, stitched from ``--odometry`` (a JSON list of 4x4 ``T_world_came
 result is in the first frame's camera frame and ``up`` defaults to world +z seen from the first
 odometry pose.
 
-Reach. ``--reach-center x,y,z --reach-radius R`` (cloud frame, metres) prunes to a ball;
+Reach. ``--reach-center x,y,z --reach-radius R`` (metres, in the cloud's frame; with
+``--frames`` in the last frame's camera frame, where the robot stopped) prunes to a ball;
 adding ``--reach-height LO,HI`` makes it an upright cylinder around ``up`` through the centre,
 between those heights above it. ``--arm-ik`` instead uses the hardware's inverse kinematics
 (:mod:`hardware.kinematics`, link lengths and stage stroke from ``--robot-config`` or the

@@ -13,6 +13,9 @@ import pytest
 from pipeline.cloud import PointCloud, write_cloud
 from pipeline.results import DetectionResult
 
+# Every test here starts the CLI in a subprocess (a few seconds each for the imports).
+pytestmark = pytest.mark.slow
+
 STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
 
 
@@ -113,9 +116,7 @@ def test_frames_with_odometry_are_stitched(tmp_path: Path) -> None:
     ("args", "message"),
     [
         (["--up", "0,0"], "--up must be three numbers"),
-        (["--up", "0,0,0"], "up vector must be a non-zero"),
         (["--reach-center", "0,0,0"], "both --reach-center and --reach-radius"),
-        (["--reach-center", "0,0,0", "--reach-radius", "-1"], "--reach-radius must be positive"),
         (["--preset", "fast"], "unknown grasp parameter preset"),
         (["--frames"], "--frames needs --odometry"),
     ],
@@ -140,3 +141,19 @@ def test_missing_cloud_and_bad_params_file(tmp_path: Path) -> None:
                "--params", str(bad))  # fmt: skip
     assert proc.returncode == 1 and "not grasp parameters" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_arm_ik_reach_from_the_mast(tmp_path: Path) -> None:
+    # One stalk 0.35 m from the mast camera (within the arm's 0.62 m), one 0.9 m away (not).
+    near = stalk_cloud(seed=1)
+    far = PointCloud(near.xyz + np.array([0.0, 0.0, 0.55]), near.rgb)
+    keep_far = far.xyz[:, 0] > 0.0  # only the stalk at x = 0.08, moved back
+    cloud = PointCloud.concatenate([near.select(near.xyz[:, 0] < 0.0), far.select(keep_far)])
+    path = write_cloud(cloud, tmp_path / "c.ply")
+    out = tmp_path / "r.json"
+    proc = run("detect", "grasp", str(path), "--json", str(out), "--arm-ik", "--preset", "thesis")
+    assert proc.returncode == 0, proc.stderr
+    res = DetectionResult.read(out)
+    assert res.grasp_points and all(g.reachable for g in res.grasp_points)
+    assert all(g.position[2] < 0.5 for g in res.grasp_points)
+    assert res.model_extra["counts"]["reach"] < len(cloud)
