@@ -7,8 +7,8 @@ model (:mod:`.noise`), OpenCV stereo reconstructions, true poses and drifting od
 (:mod:`.poses`), all written in the dataset format of :mod:`.dataset`.
 
 Per-point and per-pixel labels are int32: 0 background, 1 ground, 2 leaf, 3 dead (brown,
-necrotic) leaf, 4 vine, and 1000 + id for the stalk with truth id ``id``
-(:func:`stalk_id_from_label` gives -1 where a label is not a stalk).
+necrotic) leaf, 4 vine, and 1000 + id for the stalk with truth id ``id``, leaf sheaths that
+wrap it included; :func:`stalk_id_from_label` gives -1 where a label is not a stalk.
 """
 
 from pipeline.twin.cameras import PROFILES, CameraProfile

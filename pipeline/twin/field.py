@@ -88,7 +88,7 @@ class FieldParams(BaseModel):
     dead_leaf_size: float = Field(
         0.5, gt=0.0, le=2.0, description="length and width of a dead leaf / a green one's"
     )
-    sheath_probability: float = Field(0.5, ge=0.0, le=1.0, description="per green leaf")
+    sheath_probability: float = Field(0.3, ge=0.0, le=1.0, description="per green leaf")
     weeds_per_m2: float = Field(15.0, ge=0.0, le=500.0, description="grass blades on the soil")
     vine_probability: float = Field(0.05, ge=0.0, le=1.0, description="per stalk")
     vine_height_min_m: float = Field(0.4, gt=0.0)
@@ -375,7 +375,7 @@ def _sheath(rng: np.random.Generator, s: StalkSpec, params: FieldParams, i: int)
     h = node + np.linspace(-0.004, rng.uniform(0.5, 0.85) * gap, 4)
     # Clear the node swelling, and hug the stalk more tightly towards the sheath's top.
     r = s.radius_at(h) * (1.0 + params.node_bulge * np.linspace(1.0, 0.3, 4)) + 0.0012
-    return SheathSpec(s.base + h[:, None] * s.axis, r, _jitter(rng, LEAF_RGB * 1.5, 0.1))
+    return SheathSpec(s.id, s.base + h[:, None] * s.axis, r, _jitter(rng, LEAF_RGB * 1.5, 0.1))
 
 
 def _weeds(
@@ -466,7 +466,7 @@ def mesh_field(
         mb.add(v, n, st, t, leaf.label, mat, leaf.tint)
     for sh in f.sheaths:
         v, n, st, t = tube(sh.centers, sh.radii, 16)
-        mb.add(v, n, st, t, labels.LEAF, Material.LEAF, sh.tint)
+        mb.add(v, n, st, t, labels.stalk_label(sh.stalk), Material.LEAF, sh.tint)
     for vine in f.vines:
         v, n, st, t = tube(vine.centers, np.full(len(vine.centers), vine.radius_m), 6)
         mb.add(v, n, st, t, labels.VINE, Material.VINE, vine.tint)

@@ -8,7 +8,7 @@ code    meaning
 2       green leaf blade
 3       dead (brown, necrotic) leaf
 4       vine
-1000+i  stalk with truth id ``i``
+1000+i  stalk with truth id ``i`` (leaf sheaths wrapping it included)
 ======  ==========================================
 """
 

@@ -83,8 +83,11 @@ class Ground:
 
 @dataclass(frozen=True)
 class SheathSpec:
-    """A leaf sheath: a short tube wrapping the stalk above a node (labelled leaf)."""
+    """A leaf sheath: a short tube wrapping stalk ``stalk`` above a node. It is labelled as that
+    stalk (its points lie on the stalk's cylinder, and a grip or needle there meets the stalk)
+    but coloured like a leaf."""
 
+    stalk: int
     centers: F64
     radii: F64
     tint: F64
