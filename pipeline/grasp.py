@@ -280,7 +280,8 @@ def detect_grasp_points_in_frames(
     the camera frame of frame ``reach_frame`` (0, the first, by default; -1 is the last, where
     the robot stopped to grasp), placed by the stitching; ``arm_origin`` defaults to that
     camera. ``up`` defaults to the world's +z seen from the first odometry pose
-    (:func:`up_from_pose`).
+    (:func:`up_from_pose`). The result's ``stitch_notes`` lists the frames placed by odometry
+    alone because ICP refused them (empty when ICP placed every frame).
     """
     p = params or GraspParams()
     t0 = time.perf_counter()
@@ -338,4 +339,4 @@ def detect_grasp_points_in_frames(
         **res.timings_s,
         "total": time.perf_counter() - t0,
     }
-    return res.model_copy(update={"timings_s": timings, "stitching": notes or "icp"})
+    return res.model_copy(update={"timings_s": timings, "stitch_notes": notes})

@@ -250,6 +250,7 @@ def bench_grasp(
                 clouds, odo, params, reachable=reach, reach_frame=-1
             )
             cpu = time.process_time() - cpu0
+            notes = result.model_extra.get("stitch_notes") or []
             cam0 = np.linalg.inv(ds.frames[0].pose)
             truth = ds.truth.transformed(cam0, frame="camera0")
             ev = score_grasp_points(result.grasp_points, truth)
@@ -278,7 +279,7 @@ def bench_grasp(
                 f"seed {s}: {len(result.grasp_points)} grasp points, {ev.wrong} wrong, "
                 f"{len(covered)}/{len(required)} reachable stalks covered, "
                 f"{result.timings_s['total']:.2f} s wall, {cpu:.2f} s CPU"
-                + ("" if result.model_extra.get("stitching") == "icp" else " (odometry only)")
+                + (f", {len(notes)} of {frames - 1} pairs by odometry only" if notes else "")
             )
     figures = summarize(rows, timings)
     figures["preset"] = preset_name if params_file is None else str(params_file)

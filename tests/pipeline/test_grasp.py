@@ -293,3 +293,31 @@ def test_twin_grasp_points_lie_on_true_stalks(s7, name: str) -> None:
     cam = (np.linalg.inv(s7.frames[0].pose) @ s7.frames[-1].pose)[:3, 3]
     d = np.linalg.norm(np.array([g.position for g in res.grasp_points]) - cam, axis=1)
     assert np.all(np.diff(d) >= -0.01)
+
+
+def frames_of(cloud: PointCloud, n: int = 3) -> tuple[list[PointCloud], np.ndarray]:
+    """``cloud`` seen from a camera moving 5 cm to its right per frame (exact odometry)."""
+    poses = np.stack([np.eye(4)] * n)
+    poses[:, 0, 3] = 0.05 * np.arange(n)
+    return [cloud.transformed(np.linalg.inv(t)) for t in poses], poses
+
+
+def test_frames_reach_is_in_the_reach_frame_and_refused_pairs_fall_back() -> None:
+    cloud, _, xs = scene()
+    frames, poses = frames_of(cloud)
+    # A sphere around the third stalk, given in the last camera's frame (x shifted by 0.1 m).
+    sphere = ReachSphere(center_m=(xs[2] - 0.1, 0.0, 0.35), radius_m=0.05)
+    params = GraspParams(reach=sphere, frame_max_depth_m=0.7, voxel_m=0.002)
+    res = detect_grasp_points_in_frames(frames, poses, params, up=UP_CAM, reach_frame=-1)
+    assert res.grasp_points and res.model_extra["stitch_notes"] == []
+    assert all(abs(g.position[0] - xs[2]) < 0.012 for g in res.grasp_points)
+    # A frame with almost nothing in it cannot be registered: it is placed by odometry.
+    frames[1] = frames[1].select(np.arange(2))
+    res = detect_grasp_points_in_frames(frames, poses, params, up=UP_CAM, reach_frame=-1)
+    notes = res.model_extra["stitch_notes"]
+    assert len(notes) == 2 and all("odometry only" in n for n in notes)
+    assert all(abs(g.position[0] - xs[2]) < 0.012 for g in res.grasp_points)
+    with pytest.raises(StalkbotError, match="odometry"):
+        detect_grasp_points_in_frames(frames, poses[:2], params, up=UP_CAM)
+    with pytest.raises(StalkbotError, match="reach_frame"):
+        detect_grasp_points_in_frames(frames, poses, params, up=UP_CAM, reach_frame=3)
