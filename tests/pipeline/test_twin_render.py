@@ -5,7 +5,8 @@ import pytest
 
 from pipeline.twin import labels
 from pipeline.twin.cameras import PROFILES, q_matrix, shrink_intrinsics
-from pipeline.twin.field import FieldParams, mesh_field
+from pipeline.twin.field import FieldParams, generate_field, mesh_field
+from pipeline.twin.mesh import Material
 from pipeline.twin.noise import NoiseParams, depth_sigma_m, noisy_cloud
 from pipeline.twin.poses import (
     MotionParams,
@@ -166,3 +167,37 @@ def test_q_matrix_reprojects_depth() -> None:
     xyz = hom[:3] / hom[3]
     assert xyz[2] == pytest.approx(1000 * 0.12 / 240)
     assert xyz[0] == pytest.approx(100 / 1000 * xyz[2])
+
+
+def test_field_has_what_the_issue_asks_for() -> None:
+    params = FieldParams(vine_probability=0.3, sheath_probability=1.0)
+    f = generate_field(params, np.random.default_rng(4), (0.0, 4.0), 0.5, 1.5)
+    stalks = f.stalks
+    rows = {s.row: s.base[1] for s in stalks}
+    assert set(rows) == {0, 1}
+    ys0 = np.array([s.base[1] for s in stalks if s.row == 0])
+    ys1 = np.array([s.base[1] for s in stalks if s.row == 1])
+    assert np.median(ys1) - np.median(ys0) == pytest.approx(0.76, abs=0.02)
+    plants = np.bincount([s.plant for s in stalks])
+    assert plants.max() in (2, 3) and (plants >= 2).any()  # tillers
+    row0 = sorted({s.plant: s.base[0] for s in stalks if s.row == 0}.values())
+    assert 0.05 <= np.median(np.diff(row0)) <= 0.12
+    lean = np.array([np.arccos(s.axis[2]) for s in stalks])
+    assert lean.max() <= 0.17 + 1e-9 and lean.max() > 0.05
+    diam = np.array([2 * s.radius_base_m for s in stalks])
+    assert diam.min() >= 0.020 and diam.max() <= 0.035
+    gaps = np.concatenate([np.diff(s.nodes_m) for s in stalks])
+    assert gaps.min() >= 0.10 and gaps.max() <= 0.20
+    dead = [leaf for leaf in f.leaves if leaf.label == labels.DEAD_LEAF]
+    assert dead and max(leaf.centers[0, 2] for leaf in dead) < 0.3
+    steep = [
+        leaf
+        for leaf in f.leaves
+        if leaf.centers[0, 2] < 0.15 and leaf.centers[-1, 2] - leaf.centers[0, 2] > 0.25
+    ]
+    assert steep  # near-vertical leaves close to the ground (thesis Figure 6.7)
+    assert f.vines and f.sheaths
+    mesh = mesh_field(f, params, 1.5)
+    sheath = (mesh.materials == Material.LEAF) & (mesh.labels >= labels.STALK_BASE)
+    assert sheath.any()  # sheaths are coloured as leaves, labelled as their stalk
+    assert {labels.GROUND, labels.LEAF, labels.DEAD_LEAF, labels.VINE} <= set(mesh.labels.tolist())
