@@ -123,9 +123,6 @@ class GraspParams(BaseModel):
     voxel_m: float | None = Field(
         default=None, gt=0.0, description="after stitching, one point per cube this size"
     )
-    slices_cover_cloud: bool = Field(
-        default=False, description="use as many slices as cover the pruned cloud's height"
-    )
     refine_iterations: int = Field(default=1, ge=1, le=20, description="mean-of-neighbour steps")
     min_neighbors: int = Field(default=1, ge=1, description="neighbours a centroid needs")
     group_link_m: float = Field(default=0.025, gt=0.0, description="Table 6.1 rho, m")

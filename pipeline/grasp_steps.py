@@ -175,9 +175,6 @@ def slice_centroids(
     z = levelled.xyz[:, 2]
     z0 = float(z.min())
     n_slices = p.n_slices
-    if p.slices_cover_cloud:
-        span = float(z.max()) - z0
-        n_slices = max(1, min(100, math.ceil(max(0.0, span - p.thickness_m) / p.step_m) + 1))
     sp = SliceParams(
         n_slices=n_slices,
         step_m=p.step_m,
