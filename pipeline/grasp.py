@@ -339,4 +339,13 @@ def detect_grasp_points_in_frames(
         **res.timings_s,
         "total": time.perf_counter() - t0,
     }
-    return res.model_copy(update={"timings_s": timings, "stitch_notes": notes})
+    total, bright = sum(len(f) for f in frames), sum(len(c[1]) for c in cut)
+    counts = {"frames_input": total, "frames_bright": bright, **res.model_extra["counts"]}
+    update = {"timings_s": timings, "stitch_notes": notes, "counts": counts}
+    if bright == 0:
+        depth = "" if p.frame_max_depth_m is None else f" within {p.frame_max_depth_m} m"
+        update["reason"] = (
+            f"none of the {total} points of the {n} frames{depth} passes the colour test "
+            f"(RGB >= {tuple(p.color_min_rgb)})"
+        )
+    return res.model_copy(update=update)

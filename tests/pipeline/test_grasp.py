@@ -325,5 +325,9 @@ def test_frames_reach_is_in_the_reach_frame_and_refused_pairs_fall_back() -> Non
     assert all(abs(g.position[0] - xs[2]) < 0.012 for g in res.grasp_points)
     with pytest.raises(StalkbotError, match="odometry"):
         detect_grasp_points_in_frames(frames, poses[:2], params, up=UP_CAM)
+    # Frames with nothing bright: an empty result that says so.
+    dark = [f.with_rgb(np.zeros((len(f), 3), np.uint8)) for f in frames]
+    res = detect_grasp_points_in_frames(dark, poses, params, up=UP_CAM)
+    assert res.grasp_points == [] and "passes the colour test" in (res.reason or "")
     with pytest.raises(StalkbotError, match="reach_frame"):
         detect_grasp_points_in_frames(frames, poses, params, up=UP_CAM, reach_frame=3)
