@@ -7,6 +7,7 @@ import statistics
 import threading
 import time
 from contextlib import nullcontext
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,6 +18,7 @@ from hardware.penetrometer import run_routine
 from hardware.sim.run import make_sim_robot
 from hardware.sim.stalks import upright_stalk
 from hardware.trajectory import plan_approach
+from pipeline.errors import StalkbotError
 
 TARGETS_M = np.array([[0.10, 0.38, 0.60], [-0.15, 0.40, 1.10], [0.20, -0.38, 0.35]])
 """Stalks in the next row on either side (rows 0.76 m apart, robot centred)."""
@@ -58,6 +60,8 @@ def loop_periods(
         "realtime_priority": float(rt),
         "late_p50_s": float(np.percentile(late, 50)),
         "late_p99_s": float(np.percentile(late, 99)),
+        "late_max_s": float(late.max()),
+        "missed": float(robot.missed_periods),
         "ticks": float(periods.size + 1),
         "period_mean_s": float(periods.mean()),
         "error_p50_s": float(np.percentile(err, 50)),
@@ -66,10 +70,31 @@ def loop_periods(
     }
 
 
-def time_to_target(config: RobotConfig) -> list[float]:
-    """Simulated time from the end of the imaging hold to arrival at each of TARGETS_M."""
+def workspace_targets(config: RobotConfig, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` random targets (n, 3) spread uniformly over the reachable workspace (area of the
+    annulus the arm reaches, the stage's stroke), each with a plannable approach."""
+    rng = np.random.default_rng(seed)
+    arm, st = config.arm, config.stage
+    r_lo = arm.min_reach_m + config.trajectory.approach_distance_m
+    out: list[np.ndarray] = []
+    home = np.array([st.home_z_m, *arm.home_rad])
+    while len(out) < n:
+        r = np.sqrt(rng.uniform(r_lo**2, arm.max_reach_m**2))
+        phi = rng.uniform(-np.pi, np.pi)
+        t = np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(st.min_z_m, st.max_z_m)])
+        try:
+            plan_approach(config, home, t)
+        except StalkbotError:
+            continue
+        out.append(t)
+    return np.array(out)
+
+
+def time_to_target(config: RobotConfig, targets: np.ndarray = TARGETS_M) -> list[float]:
+    """Simulated time from the end of the imaging hold to arrival at each target (a stalk
+    standing there, the full routine run)."""
     out = []
-    for target in TARGETS_M:
+    for target in targets:
         robot, _ = make_sim_robot(config, [upright_stalk(target)])
         reading = run_routine(robot, target)
         out.append(float(reading.time_to_target_s or np.nan))
@@ -114,32 +139,56 @@ def estop_stop(config: RobotConfig, at_s: float = 0.9) -> dict[str, float]:
     }
 
 
-def estop_sweep(config: RobotConfig, n: int = 12) -> list[tuple[float, float]]:
-    """Simulated-time e-stops spread over the align and approach moves: for each, the fastest
-    joint's speed at the e-stop (rad/s) and the time until every joint is below 1 % of its
-    velocity limit (s). The physics (torque-speed line, inertia) sets these, not the loop."""
+@dataclass(frozen=True)
+class EstopTrial:
+    """One simulated e-stop: when (s after the imaging hold), the fastest arm joint's speed
+    then (rad/s), the time until both arm joints are below 1 % of their velocity limits, the
+    time until the stage is below 1 % of its speed limit, and the zero-command latency (s)."""
+
+    at_s: float
+    joint_speed_rad_s: float
+    joints_stop_s: float
+    stage_stop_s: float
+    zero_command_s: float
+
+
+def estop_sweep(
+    config: RobotConfig, n: int = 12, targets: np.ndarray = TARGETS_M, dt_s: float = 0.0005
+) -> list[EstopTrial]:
+    """Simulated-time e-stops at ``n`` moments spread over the whole approach (stage, align,
+    line in) to each target. The drives' braking (peak torque, inertia) sets the stopping
+    times; the loop only has to command zero, which :meth:`Robot.estop` does at once."""
     out = []
-    target = TARGETS_M[0]
-    limit = 0.01 * np.asarray(config.arm.velocity_limit_rad_s)
-    for k in range(n):
-        robot, sim = make_sim_robot(config, [upright_stalk(target)])
-        hold, stage, align, approach = plan_approach(config, robot.read_state(), target)
-        robot.activate()
-        for seg in (hold, stage):
-            robot.follow(seg)
-        at = (k + 0.5) / n * (align.duration_s + approach.duration_s)
-        t0 = robot.clock.now()
-        while (t := robot.clock.now() - t0) < at:
-            seg, ts = (align, t) if t < align.duration_s else (approach, t - align.duration_s)
-            robot.q_ref, robot.qd_ref = seg.sample(min(ts, seg.duration_s))
-            robot.tick()
-        speed = float(np.abs(sim.qd[1:]).max())
-        t_e = robot.clock.now()
-        robot.estop("benchmark")
-        while robot.clock.now() - t_e < 1.0:
-            robot.clock.advance(0.0005)
-            fb = sim.joints.feedback(0.01)
-            if fb is not None and (np.abs(fb.velocity_rad_s) < limit).all():
-                break
-        out.append((speed, robot.clock.now() - t_e))
+    j_lim = 0.01 * np.asarray(config.arm.velocity_limit_rad_s)
+    s_lim = 0.01 * config.stage.max_speed_m_s
+    for target in targets:
+        robot, _ = make_sim_robot(config, [upright_stalk(target)])
+        segs = plan_approach(config, robot.read_state(), target)[1:]
+        moving = sum(seg.duration_s for seg in segs)
+        for k in range(n):
+            robot, sim = make_sim_robot(config, [upright_stalk(target)])
+            robot.activate()
+            at = (k + 0.5) / n * moving
+            t0 = robot.clock.now()
+            while (t := robot.clock.now() - t0) < at:
+                for seg in segs:
+                    if t < seg.duration_s or seg is segs[-1]:
+                        break
+                    t -= seg.duration_s
+                robot.q_ref, robot.qd_ref = seg.sample(min(t, seg.duration_s))
+                robot.tick()
+            speed = float(np.abs(sim.qd[1:]).max())
+            t_e = robot.clock.now()
+            robot.estop("benchmark")
+            zero = next((tc for tc, v in sim.commands if tc >= t_e and not v.any()), np.inf)
+            t_joints = t_stage = np.inf
+            while robot.clock.now() - t_e < 1.0 and not np.isfinite(max(t_joints, t_stage)):
+                robot.clock.advance(dt_s)
+                jf, sf = sim.joints.feedback(0.01), sim.stage.feedback(0.01)
+                now = robot.clock.now() - t_e
+                if np.isinf(t_joints) and (np.abs(jf.velocity_rad_s) < j_lim).all():
+                    t_joints = now
+                if np.isinf(t_stage) and abs(sf.velocity_m_s) < s_lim:
+                    t_stage = now
+            out.append(EstopTrial(at, speed, t_joints, t_stage, zero - t_e))
     return out

@@ -22,26 +22,48 @@ class _Model(BaseModel):
 
 class MotorSpec(_Model):
     """A HEBI X5 module (Table 4.4): continuous torque and no-load speed of Appendix A's linear
-    model tau = tau_m - (tau_m / w_m) w."""
+    model tau = tau_m - (tau_m / w_m) w, and the peak torque of HEBI's X-Series datasheet
+    (X5-1 2.5 N m, X5-4 7 N m, X5-9 13 N m; docs.hebi.us, X-Series actuators). Motion is
+    planned and supervised within the continuous torque; the peak is what the drive can put
+    out for a short time, i.e. when it brakes to a stop on an e-stop or M-stop."""
 
     name: str
     continuous_torque_nm: float = Field(gt=0.0)
+    peak_torque_nm: float = Field(gt=0.0)
     no_load_speed_rad_s: float = Field(gt=0.0)
     mass_kg: float = Field(gt=0.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> MotorSpec:
+        if self.peak_torque_nm < self.continuous_torque_nm:
+            raise ValueError("peak_torque_nm must be >= continuous_torque_nm")
+        return self
 
 
 X5_MOTORS: dict[str, MotorSpec] = {
     "X5-1": MotorSpec(
-        name="X5-1", continuous_torque_nm=1.3, no_load_speed_rad_s=90 * RPM, mass_kg=0.315
+        name="X5-1",
+        continuous_torque_nm=1.3,
+        peak_torque_nm=2.5,
+        no_load_speed_rad_s=90 * RPM,
+        mass_kg=0.315,
     ),
     "X5-4": MotorSpec(
-        name="X5-4", continuous_torque_nm=4.0, no_load_speed_rad_s=32 * RPM, mass_kg=0.335
+        name="X5-4",
+        continuous_torque_nm=4.0,
+        peak_torque_nm=7.0,
+        no_load_speed_rad_s=32 * RPM,
+        mass_kg=0.335,
     ),
     "X5-9": MotorSpec(
-        name="X5-9", continuous_torque_nm=9.0, no_load_speed_rad_s=14 * RPM, mass_kg=0.36
+        name="X5-9",
+        continuous_torque_nm=9.0,
+        peak_torque_nm=13.0,
+        no_load_speed_rad_s=14 * RPM,
+        mass_kg=0.36,
     ),
 }
-"""Table 4.4, HEBI rows (rpm converted to rad/s)."""
+"""Table 4.4, HEBI rows (rpm converted to rad/s); peak torques from HEBI's datasheet."""
 
 MotorName = Literal["X5-1", "X5-4", "X5-9"]
 
@@ -124,12 +146,27 @@ class StageParams(_Model):
 
 class TrajectoryParams(_Model):
     """Figure 4.4's routine: hold, stage to height, align link 2 with the target, straight line
-    in and out, home. Limits are fractions of the hardware limits to keep headroom."""
+    in and out, home. Limits are fractions of the hardware limits to keep headroom.
+
+    The alignment rotation overlaps the stage move where that is safe: the arm may turn while
+    the stage travels as long as every point of it (elbow, tool, plus the gripper's half
+    width) stays inside the robot's own corridor, ``corridor_half_width_m`` either side of the
+    stage (section 3.1: a 0.56 m wide base with 0.10 m to the rows either side, so nothing
+    grows there); it leaves the corridor, towards the row, only once the stage is within
+    ``overlap_height_tolerance_m`` of the target height, i.e. among the leaves the camera saw.
+
+    ``estop_stop_s`` caps the joints' planned speeds so that a drive braking at its peak
+    torque stops its joint's worst-case inertia within that time (the e-stop target is 100
+    ms; the rest is left for the velocity loop's final approach and one control period)."""
 
     hold_s: float = Field(default=0.2, ge=0.0, description="(a) hold while imaging")
+    corridor_half_width_m: float = Field(default=0.28, gt=0.0)
+    gripper_half_width_m: float = Field(default=0.04, ge=0.0)
+    overlap_height_tolerance_m: float = Field(default=0.02, ge=0.0)
+    estop_stop_s: float = Field(default=0.08, gt=0.0)
     approach_distance_m: float = Field(default=0.10, gt=0.0, description="length of line (c)")
-    line_speed_m_s: float = Field(default=0.35, gt=0.0)
-    line_accel_m_s2: float = Field(default=2.0, gt=0.0)
+    line_speed_m_s: float = Field(default=0.5, gt=0.0)
+    line_accel_m_s2: float = Field(default=3.0, gt=0.0)
     limit_fraction: float = Field(default=0.9, gt=0.0, le=1.0)
     settle_tolerance_rad: float = Field(default=0.01, gt=0.0)
     settle_tolerance_m: float = Field(default=0.002, gt=0.0)

@@ -12,6 +12,7 @@ its client's keep-alive, so motion stops when the browser goes silent.
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
 
@@ -75,6 +76,7 @@ class Robot:
         self.log = TickLog() if log else None
         self._lock = threading.RLock()
         self._next_t = clock.now()
+        self.missed_periods = 0
 
     # -- state ---------------------------------------------------------------------------
     def _read(self) -> float:
@@ -170,9 +172,15 @@ class Robot:
                 self.log.q.append(self.q.copy())
                 self.log.qd.append(self.qd.copy())
                 self.log.v_cmd.append(self.v_cmd.copy())
+        # Absolute deadlines on a fixed grid, so the rate never drifts. A period that ran late
+        # is followed at once by the next (short) one; deadlines missed by more than a whole
+        # period are skipped, not made up in a burst.
         self._next_t += self.period_s
-        if self._next_t < self.clock.now() - self.period_s:
-            self._next_t = self.clock.now()  # overran: skip, do not burst to catch up
+        behind = self.clock.now() - self._next_t
+        if behind > self.period_s:
+            skip = math.floor(behind / self.period_s)
+            self._next_t += skip * self.period_s
+            self.missed_periods += skip
         self.clock.sleep_until(self._next_t)
         return allowed
 
@@ -193,7 +201,8 @@ class Robot:
         progress: ProgressCallback | None = None,
         cancel: CancelToken | None = None,
     ) -> bool:
-        """Track ``segment``, then settle on its end; False if motion was stopped."""
+        """Track ``segment``, then settle on its end (unless the next segment carries on from
+        it mid-motion); False if motion was stopped."""
         t0 = self.clock.now()
         start = len(self.phases)
         self.phases.append(Phase(segment.name, t0, t0))
@@ -205,7 +214,7 @@ class Robot:
             if not self.tick():
                 ok = False
                 break
-        if ok:
+        if ok and segment.settle:
             ok = self._settle(segment.q1, cancel)
         self.phases[start].t_end = self.clock.now()
         return ok

@@ -44,6 +44,9 @@ class SimParams(BaseModel):
 
     physics_rate_hz: float = Field(default=2000.0, gt=0.0)
     velocity_loop_gain_nm_s: tuple[float, float] = (40.0, 20.0)
+    brake_gain_nm_s: tuple[float, float] = Field(
+        default=(40.0, 20.0), description="module velocity loop while stopping (e-stop)"
+    )
     joint_friction_nm_s: float = Field(default=0.02, ge=0.0)
     stage_time_constant_s: float = Field(default=0.01, gt=0.0)
     plunger_time_constant_s: float = Field(default=0.005, gt=0.0)
@@ -81,6 +84,7 @@ class SimRobot:
         self._dyn = ArmDynamics(config.arm)
         motors = [X5_MOTORS[m] for m in config.arm.motors]
         self._tau_m = [m.continuous_torque_nm for m in motors]
+        self._tau_peak = [m.peak_torque_nm for m in motors]
         self._w_m = [m.no_load_speed_rad_s for m in motors]
         self._dt = 1.0 / self.params.physics_rate_hz
         self.t = clock.now()
@@ -90,6 +94,7 @@ class SimRobot:
         self.effort = np.zeros(3)
         self.v_target = np.zeros(3)
         self.cmd_t = self.t
+        self.braking = False  # zero velocity at the drives' peak torque (e-stop, stop())
         self.commands: deque[tuple[float, np.ndarray]] = deque(maxlen=COMMAND_HISTORY)
         self.p = 0.0  # plunger position, m (0 = open)
         self.pd = 0.0
@@ -150,8 +155,12 @@ class SimRobot:
         # Joints: module velocity loops limited by the torque-speed line, arm inertia.
         w1, w2 = float(self.qd[1]), float(self.qd[2])
         k1, k2 = p.velocity_loop_gain_nm_s
-        tau1 = clip_torque(k1 * (v1 - w1), w1, self._tau_m[0], self._w_m[0])
-        tau2 = clip_torque(k2 * (v2 - w2), w2, self._tau_m[1], self._w_m[1])
+        # A stopping drive brakes as hard as it can: its peak torque (and its stiffest loop).
+        brake = (self._tau_peak[0], self._tau_peak[1]) if self.braking else (None, None)
+        if self.braking:
+            k1, k2 = p.brake_gain_nm_s
+        tau1 = clip_torque(k1 * (v1 - w1), w1, self._tau_m[0], self._w_m[0], brake[0])
+        tau2 = clip_torque(k2 * (v2 - w2), w2, self._tau_m[1], self._w_m[1], brake[1])
         (m11, m12), (_, m22) = self._dyn.mass_matrix(float(self.q[2]))
         c1, c2 = self._dyn.coriolis(float(self.q[2]), w1, w2)
         r1 = tau1 - c1 - p.joint_friction_nm_s * w1
@@ -301,18 +310,22 @@ class _Joints:
             return self.read()
 
     def command(self, velocity_rad_s: np.ndarray, position_rad: np.ndarray | None = None) -> None:
+        self._send(np.asarray(velocity_rad_s, dtype=np.float64), braking=False)
+
+    def stop(self) -> None:
+        """Zero velocity at the drives' peak braking torque (the e-stop path)."""
+        self._send(np.zeros(2), braking=True)
+
+    def _send(self, velocity_rad_s: np.ndarray, braking: bool) -> None:
         s = self._sim
         with s._lock:
             s.sync()
             if s.fault_active("comm_timeout"):
                 return  # lost on the wire
             s.v_target[1:] = velocity_rad_s
+            s.braking = braking
             s.cmd_t = s.t
-            v = np.asarray(velocity_rad_s, dtype=np.float64).copy()
-            s.commands.append((s.clock.now(), v))
-
-    def stop(self) -> None:
-        self.command(np.zeros(2))
+            s.commands.append((s.clock.now(), velocity_rad_s.copy()))
 
 
 class _Stage:

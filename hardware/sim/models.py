@@ -14,11 +14,20 @@ import numpy as np
 from hardware.config import X5_MOTORS, ArmParams
 
 
-def clip_torque(tau: float, w: float, tau_m: float, w_m: float) -> float:
+def clip_torque(
+    tau: float, w: float, tau_m: float, w_m: float, tau_brake: float | None = None
+) -> float:
     """Clip a torque demand at speed ``w`` to Appendix A's line tau = tau_m - (tau_m / w_m) w
-    (and its mirror for negative torque), capped at the continuous torque when braking."""
+    (and its mirror for negative torque). Torque against the motion (braking) is not limited
+    by the back EMF; it is capped at ``tau_brake`` (default: the continuous torque ``tau_m``;
+    the drive's peak torque when it stops on an e-stop)."""
+    cap = tau_m if tau_brake is None else tau_brake
     hi = tau_m * min(1.0, max(0.0, 1.0 - w / w_m))
     lo = -tau_m * min(1.0, max(0.0, 1.0 + w / w_m))
+    if w > 0.0:
+        lo = -cap
+    elif w < 0.0:
+        hi = cap
     return lo if tau < lo else (hi if tau > hi else tau)
 
 

@@ -84,8 +84,11 @@ def simulate(
 def bench_arm(
     ik_batch: Annotated[int, typer.Option(help="targets per IK batch")] = 1_000_000,
     loop_s: Annotated[float, typer.Option(help="real-time control loop run, s")] = 3.0,
+    targets: Annotated[int, typer.Option(help="random workspace targets timed")] = 30,
     estop_runs: Annotated[int, typer.Option(help="real-time e-stop trials (median)")] = 3,
-    estop_sweep: Annotated[int, typer.Option(help="simulated e-stops over the move")] = 12,
+    estop_sweep: Annotated[int, typer.Option(help="simulated e-stops per target")] = 12,
+    estop_targets: Annotated[int, typer.Option(help="workspace targets of the sweep")] = 5,
+    seed: Annotated[int, typer.Option(help="seed of the random targets")] = 0,
     rt_priority: Annotated[
         int | None, typer.Option(help="also run the loop under SCHED_FIFO at this priority")
     ] = None,
@@ -109,28 +112,55 @@ def bench_arm(
             f"control loop at {cfg.gains.rate_hz:.0f} Hz, real time, {how}, {int(lp['ticks'])} "
             f"periods: period error p50 {lp['error_p50_s'] * 1e3:.3f} ms, p99 "
             f"{lp['error_p99_s'] * 1e3:.3f} ms, max {lp['error_max_s'] * 1e3:.3f} ms; wake-up "
-            f"lateness p50 {lp['late_p50_s'] * 1e3:.3f} ms, p99 {lp['late_p99_s'] * 1e3:.3f} ms"
+            f"lateness p50 {lp['late_p50_s'] * 1e3:.3f} ms, p99 {lp['late_p99_s'] * 1e3:.3f} ms, "
+            f"max {lp['late_max_s'] * 1e3:.3f} ms; missed periods {int(lp['missed'])}"
         )
     times = bench.time_to_target(cfg)
     print(
-        "time to target (after the imaging hold): "
+        "time to target (after the imaging hold), thesis targets: "
         + ", ".join(f"{t:.2f} s" for t in times)
-        + f" (median {statistics.median(times):.2f} s)"
     )
+    if targets > 0:
+        ws = bench.workspace_targets(cfg, targets, seed)
+        t_ws = np.asarray(bench.time_to_target(cfg, ws))
+        row = np.abs(ws[:, 1]) >= 0.30
+        print(
+            f"time to target over {targets} random workspace targets: median "
+            f"{np.median(t_ws):.2f} s, p90 {np.percentile(t_ws, 90):.2f} s, worst "
+            f"{t_ws.max():.2f} s at {_xyz(ws[np.argmax(t_ws)])}"
+            + (
+                f"; the {int(row.sum())} in the rows (|y| >= 0.30 m): median "
+                f"{np.median(t_ws[row]):.2f} s, worst {t_ws[row].max():.2f} s"
+                if row.any()
+                else ""
+            )
+        )
     runs = [bench.estop_stop(cfg) for _ in range(max(1, estop_runs))]
     lat = statistics.median(r["zero_command_latency_s"] for r in runs)
     slow = statistics.median(r["time_to_1pct_s"] for r in runs)
     v0 = statistics.median(r["joint_speed_at_estop_rad_s"] for r in runs)
     print(
-        f"e-stop (median of {len(runs)}, at {v0:.2f} rad/s): zero velocity commanded after "
-        f"{lat * 1e3:.3f} ms (period {cfg.period_s * 1e3:.1f} ms); joints below 1 % of their "
-        f"limit after {slow * 1e3:.0f} ms"
+        f"e-stop, real time (median of {len(runs)}, at {v0:.2f} rad/s): zero velocity commanded "
+        f"after {lat * 1e3:.3f} ms (period {cfg.period_s * 1e3:.1f} ms); joints below 1 % of "
+        f"their limit after {slow * 1e3:.0f} ms"
     )
-    sweep = bench.estop_sweep(cfg, max(1, estop_sweep))
-    stops = [t for _, t in sweep]
-    worst = max(sweep, key=lambda st: st[1])
+    sweep_targets = np.vstack(
+        [bench.TARGETS_M, bench.workspace_targets(cfg, estop_targets, seed + 1)]
+    )
+    sweep = bench.estop_sweep(cfg, max(1, estop_sweep), sweep_targets)
+    stops = np.array([tr.joints_stop_s for tr in sweep])
+    worst = sweep[int(np.argmax(stops))]
+    stage = np.array([tr.stage_stop_s for tr in sweep])
+    zero = max(tr.zero_command_s for tr in sweep)
     print(
-        f"e-stop sweep ({len(sweep)} e-stops over align + approach, simulated time): joints "
-        f"below 1 % after median {statistics.median(stops) * 1e3:.0f} ms, worst "
-        f"{worst[1] * 1e3:.0f} ms (from {worst[0]:.2f} rad/s)"
+        f"e-stop sweep ({len(sweep)} e-stops over the approach to {len(sweep_targets)} targets, "
+        f"simulated time): zero velocity commanded within {zero * 1e3:.1f} ms; arm joints below "
+        f"1 % of their limit after median {np.median(stops) * 1e3:.0f} ms, worst "
+        f"{worst.joints_stop_s * 1e3:.0f} ms (from {worst.joint_speed_rad_s:.2f} rad/s); stage "
+        f"below 1 % after median {np.median(stage) * 1e3:.0f} ms, worst {stage.max() * 1e3:.0f} "
+        "ms (8 m/s^2, Appendix D)"
     )
+
+
+def _xyz(p: np.ndarray) -> str:
+    return "(" + ", ".join(f"{v:.2f}" for v in p) + ") m"
