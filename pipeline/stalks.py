@@ -44,14 +44,13 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, Field
 
 from pipeline.cloud import PointCloud
-from pipeline.errors import StalkbotError
 from pipeline.filters import voxel_downsample
-from pipeline.level import LevelParams, fit_plane_ransac, level_ground, rotation_between
 from pipeline.normals import estimate_normals
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import DetectionResult, Stalk
 from pipeline.slices import SliceParams, SliceResult, slice_histograms
 from pipeline.stalk_fit import CloudIndex, CylinderCheckParams, fit_stalk_cylinder
+from pipeline.stalk_level import GroundParams, level_transform
 
 
 class StalkParams(BaseModel):
@@ -78,16 +77,7 @@ class StalkParams(BaseModel):
     cylinder: CylinderCheckParams | None = Field(
         default=None, description="cylinder confirmation and sizing (None: off)"
     )
-    level: LevelParams = Field(default_factory=LevelParams)
-    max_ground_tilt_rad: float = Field(
-        default=0.6, gt=0.0, le=3.15, description="ground normal vs the given up, at most"
-    )
-    ground_cell_m: float = Field(
-        default=0.05, gt=0.0, description="cell of the lowest-points ground fallback, m"
-    )
-    fallback_ground_percentile: float = Field(
-        default=1.0, ge=0.0, le=50.0, description="last fallback: this height is z = 0"
-    )
+    ground: GroundParams = Field(default_factory=GroundParams)
 
     @staticmethod
     def thesis() -> StalkParams:
@@ -376,7 +366,8 @@ def detect_stalks(
 ) -> DetectionResult:
     """Pipeline B on a stitched cloud in any frame; stalks come back in that frame.
 
-    Unless ``levelled`` (the cloud already has ground z = 0, +z up), see :func:`level_transform`
+    Unless ``levelled`` (the cloud already has ground z = 0, +z up), see
+    :func:`pipeline.stalk_level.level_transform`
     for how the ground is found. Normals are (re)estimated on the levelled cloud.
     """
     p = params or StalkParams()
@@ -387,7 +378,7 @@ def detect_stalks(
         cloud = voxel_downsample(cloud, p.voxel_m)[0]
     timings["voxel"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    t_level = np.eye(4) if levelled else level_transform(cloud, p, up=up)
+    t_level = np.eye(4) if levelled else level_transform(cloud, p.ground, up=up)
     work = cloud.transformed(t_level)
     timings["level"] = time.perf_counter() - t0
     check(cancel)
@@ -409,87 +400,6 @@ def detect_stalks(
         params=p.model_dump(mode="json"),
         reason=None if stalks else "no line through the slice centroids made a stalk",
     )
-
-
-def level_transform(
-    cloud: PointCloud, params: StalkParams | None = None, *, up: ArrayLike | None = None
-) -> NDArray[np.float64]:
-    """T_level_input: the 4x4 transform putting the ground at z = 0 with +z up.
-
-    The ground is the RANSAC plane of :func:`pipeline.level.level_ground` (brown points; its
-    up hint is ``up`` if given, else the camera's -y). With ``up`` given, a plane more than
-    ``max_ground_tilt_rad`` from it is not the ground (dead leaves, a wall of leaves), and then,
-    or when no ground is found, the fallbacks are: (1) a RANSAC plane through the lowest point
-    along ``up`` of every ``ground_cell_m`` cell (the ground is what lies lowest wherever it
-    shows), if it is within ``max_ground_tilt_rad`` of ``up``; (2) ``up`` itself as the
-    vertical with the ``fallback_ground_percentile`` height at z = 0 (a cloud of plants only).
-    Without ``up`` a failed ground is an error asking for it.
-    """
-    p = params or StalkParams()
-    u = None
-    if up is not None:
-        u = np.asarray(up, dtype=np.float64).reshape(3)
-        if not np.linalg.norm(u) > 0:
-            raise StalkbotError("the up vector must not be zero")
-        u = u / np.linalg.norm(u)
-    level = p.level if u is None else p.level.model_copy(update={"up_hint": tuple(u)})
-    try:
-        t = level_ground(cloud, level).transform_array()
-        if u is None or _angle(t[2, :3], u) <= p.max_ground_tilt_rad:
-            return t
-    except StalkbotError as exc:
-        if u is None:
-            raise StalkbotError(
-                f"{exc}; give the cloud's vertical (--up x,y,z) to use the lowest points as "
-                "the ground instead"
-            ) from exc
-    assert u is not None
-    t = np.eye(4)
-    t[:3, :3] = rotation_between(u, [0.0, 0.0, 1.0])
-    lows = _lowest_per_cell(cloud.xyz @ t[:3, :3].T, p.ground_cell_m)
-    plane = _lowest_plane(lows, p)
-    if plane is not None:
-        t[:3, :3] = rotation_between(plane[:3], [0.0, 0.0, 1.0]) @ t[:3, :3]
-        t[2, 3] = plane[3]
-        return t
-    z = cloud.xyz @ t[2, :3]
-    t[2, 3] = -float(np.percentile(z, p.fallback_ground_percentile)) if len(z) else 0.0
-    return t
-
-
-def _angle(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
-    return float(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0)))
-
-
-def _lowest_per_cell(xyz: NDArray[np.float64], cell_m: float) -> NDArray[np.float64]:
-    """The lowest point (by z) of every ``cell_m`` x-y cell."""
-    if not len(xyz):
-        return xyz
-    ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell_m).astype(np.int64)
-    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
-    order = np.lexsort((xyz[:, 2], key))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = key[order[1:]] != key[order[:-1]]
-    return xyz[order[first]]
-
-
-def _lowest_plane(lows: NDArray[np.float64], p: StalkParams) -> NDArray[np.float64] | None:
-    """Plane (unit normal up, offset) of the ground through the cells' lowest points, or None
-    if there is no plane holding ``level.min_inlier_fraction`` of them near the vertical."""
-    if len(lows) < 3:
-        return None
-    level = p.level.model_copy(update={"up_hint": (0.0, 0.0, 1.0)})
-    try:
-        plane, inl = fit_plane_ransac(lows, level, np.random.default_rng(p.level.seed))
-    except StalkbotError:
-        return None
-    if plane[2] < 0:
-        plane = -plane
-    if inl.mean() < p.level.min_inlier_fraction or _angle(plane[:3], np.array([0, 0, 1.0])) > (
-        p.max_ground_tilt_rad
-    ):
-        return None
-    return plane
 
 
 def _with_normals(cloud: PointCloud, p: StalkParams) -> PointCloud:

@@ -6,12 +6,12 @@ import pytest
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk, match_stalks
+from pipeline.stalk_level import level_transform
 from pipeline.stalks import (
     PARAMETER_SETS,
     StalkParams,
     detect_stalks,
     find_stalk_lines,
-    level_transform,
 )
 
 BROWN = (120, 90, 50)
@@ -175,7 +175,8 @@ def test_real_maize_stems(shared_data) -> None:
     files = sorted(folder.glob("*.txt"))
     if not files:
         pytest.skip(f"no Label3DMaize S2 files in {folder}")
-    p = StalkParams.improved().model_copy(update={"max_ground_tilt_rad": 0.2})
+    p = StalkParams.improved()
+    p.ground.max_tilt_rad = 0.2
     found, wrong = [], 0
     for f in files:
         a = np.loadtxt(f)
