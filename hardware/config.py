@@ -210,7 +210,17 @@ class SupervisorParams(_Model):
 
 
 class GripperParams(_Model):
-    """Ball-screw plunger, fingers, v-block and needle (section 4.5, Table 4.5)."""
+    """Ball-screw plunger, fingers, v-block and needle (section 4.5, Table 4.5).
+
+    Capture range (section 4.5: "a v-block was designed to center the stalk relative to the
+    end-effector"): the closing fingers sweep a stalk into the V, so a stalk is gripped and
+    centred when its axis lies, in the gripper's frame, up to ``capture_depth_m`` in front of
+    the v-block centre (out along the approach; an assumption: the fingers' reach beyond the
+    V, the thesis gives no figure) or ``capture_margin_m`` behind it, and sideways within
+    ``open_gap_m / 2 - radius - capture_margin_m`` (between the open fingers). A grasp point on
+    the near surface of a 30 mm stalk (its axis 15 mm further out) is therefore captured; one
+    beside the stalk by more than the lateral slack is not.
+    """
 
     travel_m: float = Field(default=0.080, gt=0.0, description="Table 4.5: 80 mm")
     max_speed_m_s: float = Field(default=0.10, gt=0.0, description="80 mm in 0.8 s (< 1 s)")
@@ -223,6 +233,9 @@ class GripperParams(_Model):
     needle_diameter_m: float = Field(default=0.003, gt=0.0)
     encoder_resolution_m: float = Field(default=1e-5, gt=0.0)
     capture_margin_m: float = Field(default=0.004, ge=0.0, description="v-block centring slack")
+    capture_depth_m: float = Field(
+        default=0.025, ge=0.0, description="stalk axis this far in front of the v-block centre"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> GripperParams:

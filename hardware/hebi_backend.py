@@ -99,7 +99,9 @@ class HebiJointGroup:
         cmd.position_limit_max = [arm.theta1_max_rad, arm.theta2_max_rad]
         v = np.asarray(arm.velocity_limit_rad_s)
         cmd.velocity_limit_min, cmd.velocity_limit_max = list(-v), list(v)
-        tau = np.array([X5_MOTORS[m].continuous_torque_nm for m in arm.motors])
+        # The modules may use their peak torque (braking to a stop); the supervisor keeps
+        # planned motion within the continuous torque.
+        tau = np.array([X5_MOTORS[m].peak_torque_nm for m in arm.motors])
         cmd.effort_limit_min, cmd.effort_limit_max = list(-tau), list(tau)
         cmd.mstop_strategy = self.params.mstop_strategy
         if self.params.velocity_gains is not None:
@@ -142,7 +144,8 @@ class HebiJointGroup:
         self._group.send_command(cmd)
 
     def stop(self) -> None:
-        """Zero velocity, holding the last measured position (the e-stop path)."""
+        """Zero velocity, holding the last measured position (the e-stop path): the module's
+        own loops brake as hard as its effort limit (the peak torque) lets them."""
         with self._lock:
             latest = self._latest
         hold = latest.position_rad if latest is not None else None

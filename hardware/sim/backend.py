@@ -177,17 +177,24 @@ class SimRobot:
         self._step_plunger(dt)
 
     def _captured_stalk(self) -> int | None:
-        """The stalk between the open fingers at the tool, if any."""
-        cfg = self.config
+        """The stalk the closing fingers sweep into the v-block, if any (the capture range of
+        :class:`hardware.config.GripperParams`): the nearest one whose axis lies in the open
+        mouth, in the gripper's frame (u out along link 2, v sideways)."""
+        cfg, g = self.config, self.config.gripper
         tool = kin.forward(cfg.arm, cfg.stage, self.q)
+        u = tool[:2] - kin.elbow_position(cfg.arm, self.q)
+        u /= np.linalg.norm(u)
         best, best_off = None, math.inf
         for i, s in enumerate(self.stalks):
             xy = s.axis_xy_at(float(tool[2]))
             if xy is None:
                 continue
-            off = float(np.hypot(*(xy - tool[:2])))
-            slack = cfg.gripper.open_gap_m / 2.0 - s.radius_m - cfg.gripper.capture_margin_m
-            if off <= slack and off < best_off:
+            rel = xy - tool[:2]
+            along, side = float(rel @ u), abs(float(rel[0] * u[1] - rel[1] * u[0]))
+            slack = g.open_gap_m / 2.0 - s.radius_m - g.capture_margin_m
+            inside = -g.capture_margin_m <= along <= g.capture_depth_m and side <= slack
+            off = float(np.hypot(along, side))
+            if inside and off < best_off:
                 best, best_off = i, off
         return best
 

@@ -30,3 +30,22 @@ def test_realtime_priority_is_restored() -> None:
         if ok:
             assert os.sched_getscheduler(0) == os.SCHED_FIFO
     assert os.sched_getscheduler(0) == before
+
+
+def test_control_loop_keeps_its_deadline_grid_after_an_overrun() -> None:
+    import numpy as np
+
+    from hardware.config import RobotConfig
+    from hardware.sim.run import make_sim_robot
+
+    robot, _ = make_sim_robot(RobotConfig(), log=True)
+    robot.activate()
+    for k in range(20):
+        if k == 10:
+            robot.clock.advance(0.0123)  # a stall of about three periods: two deadlines missed
+        robot.tick()
+    t = np.asarray(robot.log.t_s)
+    phase = (t - t[0]) / robot.period_s
+    after = phase[12:]  # after the late period: back on the grid, no drift, no catch-up burst
+    assert np.allclose(after, np.round(after), atol=1e-9)
+    assert robot.missed_periods == 2 and np.all(np.diff(t[12:]) > 0.9 * robot.period_s)

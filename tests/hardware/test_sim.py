@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from hardware import kinematics as kin
 from hardware.config import X5_MOTORS, RobotConfig
 from hardware.faults import INJECTABLE_FAULTS
 from hardware.sim.models import clip_torque, manual_readings, rind_force
@@ -120,3 +121,57 @@ def test_manual_readings_scatter() -> None:
     m = manual_readings(76.0, 20000, np.random.default_rng(0))
     assert m.mean() == pytest.approx(76.0, rel=0.01)
     assert m.std() / m.mean() == pytest.approx(2.32 / 17.15, rel=0.05)
+
+
+def test_stopping_drives_brake_at_their_peak_torque() -> None:
+    m = X5_MOTORS["X5-4"]
+    tau, peak, w_m = m.continuous_torque_nm, m.peak_torque_nm, m.no_load_speed_rad_s
+    assert peak > tau
+    assert clip_torque(-100.0, w_m / 2, tau, w_m, peak) == -peak  # braking: the peak
+    assert clip_torque(100.0, w_m / 2, tau, w_m, peak) == tau / 2  # driving: Appendix A line
+    robot, sim = make_sim_robot(RobotConfig())
+    for _ in range(100):  # renewed within the modules' command lifetime
+        sim.joints.command(np.array([1.5, 0.0]))
+        robot.clock.advance(0.004)
+    assert sim.qd[1] > 1.0
+    sim.joints.stop()
+    robot.clock.advance(0.002)
+    sim.sync()
+    assert sim.braking and sim.effort[1] == pytest.approx(-peak)
+    sim.joints.command(np.array([0.5, 0.0]))  # a new motion command ends the braking
+    assert not sim.braking
+
+
+@pytest.mark.slow
+def test_estop_worst_case_stops_the_arm_within_100_ms_of_simulated_time() -> None:
+    from hardware import bench
+
+    cfg = RobotConfig()
+    targets = np.vstack([bench.TARGETS_M, bench.workspace_targets(cfg, 2, seed=3)])
+    trials = bench.estop_sweep(cfg, 8, targets)
+    assert len(trials) == 40
+    assert max(tr.zero_command_s for tr in trials) <= cfg.period_s  # within one period
+    assert max(tr.joints_stop_s for tr in trials) <= 0.100  # below 1 % of the limit
+    assert max(tr.joint_speed_rad_s for tr in trials) > 1.0  # e-stops while moving fast
+
+
+@pytest.mark.parametrize("diameter_mm", [12.0, 30.0])
+def test_vblock_centres_a_stalk_aimed_at_on_its_near_surface(diameter_mm: float) -> None:
+    cfg, r = RobotConfig(), diameter_mm / 2000
+    q = kin.solve(cfg.arm, cfg.stage, TARGET)
+    u = kin.forward(cfg.arm, cfg.stage, q)[:2] - kin.elbow_position(cfg.arm, q)
+    u /= np.linalg.norm(u)
+    # the grasp point on the surface facing the robot: the axis lies r further out
+    axis = TARGET + np.array([*(r * u), 0.0])
+    reading = simulate_reading(TARGET, stalks=[upright_stalk(axis, 2 * r)])
+    assert reading.outcome == "measured"
+    assert abs(reading.diameter_m - 2 * r) <= 0.001
+    # beside the stalk by more than the fingers' lateral slack: it closes on nothing
+    g = cfg.gripper
+    side = g.open_gap_m / 2 - r - g.capture_margin_m + 0.003
+    beside = TARGET + np.array([*(side * np.array([-u[1], u[0]])), 0.0])
+    reading = simulate_reading(TARGET, stalks=[upright_stalk(beside, 2 * r)])
+    assert reading.outcome == "missed"
+    # beyond the fingers' reach in front of the v-block: missed too
+    far = TARGET + np.array([*((g.capture_depth_m + 0.005) * u), 0.0])
+    assert simulate_reading(TARGET, stalks=[upright_stalk(far, 2 * r)]).outcome == "missed"
