@@ -29,6 +29,8 @@ Parameter sets: ``thesis`` (Table 6.1 as printed, alpha/beta absolute point coun
 - centroids get the mean height of their region's points instead of the slice's mid height;
 - near-duplicate stalks (axes within ``dedupe_m`` at two heights) are merged, keeping the one
   with more inliers;
+- 8 slices (up to 0.9 m) instead of 6, bases from the 3 lowest instead of 2 (a stalk hidden
+  behind dead leaves at the ground still starts low);
 - each stalk is checked and sized against the cloud with a cylinder fit
   (:func:`pipeline.stalk_fit.fit_stalk_cylinder`): a candidate whose nearby points do not
   wrap around a thin axis (a vertical leaf) is dropped, and the fitted radius is reported.
@@ -106,7 +108,10 @@ class StalkParams(BaseModel):
 
     @staticmethod
     def improved() -> StalkParams:
-        """Our default: the published method plus the improvements in the module docstring."""
+        """Our default: the published method plus the improvements in the module docstring.
+
+        Tuned on twin flash seeds 0-3 only (held out: 100 on, which ``bench stalks`` reports).
+        """
         return StalkParams(
             slices=SliceParams(
                 threshold_mode="density",
