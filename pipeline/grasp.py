@@ -211,6 +211,8 @@ def prune_frame(frame: PointCloud, params: GraspParams) -> tuple[PointCloud, Poi
     if params.frame_max_depth_m is not None:
         near = frame.xyz[:, 2] <= params.frame_max_depth_m
     bright = near & (frame.rgb >= np.asarray(params.color_min_rgb, dtype=np.uint8)).all(axis=1)
+    if params.color_max_rgb is not None:
+        bright &= (frame.rgb <= np.asarray(params.color_max_rgb, dtype=np.uint8)).all(axis=1)
     if params.min_red_green_ratio is not None:
         bright &= red_green_mask(frame.rgb, params.min_red_green_ratio)
     icp_index = np.flatnonzero(near)

@@ -98,6 +98,10 @@ class GraspParams(BaseModel):
     bin_m: float = Field(default=0.01, gt=0.0, le=0.5, description="histogram bin side (6.1.3)")
     max_normal_up: float = Field(default=0.2, ge=0.0, le=1.0, description="Table 7.1 z_max")
     color_min_rgb: Rgb = Field(default=(70, 80, 40), description="Table 7.1 color_min")
+    color_max_rgb: Rgb | None = Field(
+        default=None,
+        description="also drop points with a channel above this (clipped highlights; not thesis)",
+    )
     min_red_green_ratio: float | None = Field(
         default=None,
         ge=0.0,
@@ -146,15 +150,21 @@ class GraspParams(BaseModel):
         "total cloud ... even after color-based pruning')",
     )
 
-    @field_validator("color_min_rgb")
+    @field_validator("color_min_rgb", "color_max_rgb")
     @classmethod
-    def _rgb_range(cls, v: Rgb) -> Rgb:
-        if any(not 0 <= c <= 255 for c in v):
+    def _rgb_range(cls, v: Rgb | None) -> Rgb | None:
+        if v is not None and any(not 0 <= c <= 255 for c in v):
             raise ValueError(f"RGB values must be in 0..255, got {v}")
         return v
 
     @model_validator(mode="after")
     def _thresholds_ordered(self) -> GraspParams:
+        if self.color_max_rgb is not None and any(
+            hi < lo for lo, hi in zip(self.color_min_rgb, self.color_max_rgb, strict=True)
+        ):
+            raise ValueError(
+                f"color_max_rgb {self.color_max_rgb} is below color_min_rgb {self.color_min_rgb}"
+            )
         if self.hotspot_factor > self.noise_factor:
             raise ValueError(
                 f"hotspot_factor ({self.hotspot_factor}) must not exceed noise_factor "
@@ -187,6 +197,8 @@ class GraspParams(BaseModel):
         - min_red_green_ratio 0.7: twin stalks have R/G >= 0.77, leaves mostly ~0.6; bright
           leaves near the flash passed every other test. Check on real images before relying
           on it.
+        - color_max_rgb (245, 245, 245): what still got through was leaf highlights clipped
+          near white (G >= 245), whose hue says nothing; 1-2 % of stalk points go with them.
         """
         return cls(
             stitch=StitchParams(
@@ -206,6 +218,7 @@ class GraspParams(BaseModel):
             hotspot_factor=400.0,
             brightness_factor=0.5,
             min_red_green_ratio=0.7,
+            color_max_rgb=(245, 245, 245),
         )
 
 

@@ -135,7 +135,7 @@ def prune(
     counts["reach"] = len(kept)
     t1 = time.perf_counter()
     timings["prune_reach"] = t1 - t0
-    color_cloud, ckept = color_threshold(reach_cloud, p.color_min_rgb)
+    color_cloud, ckept = color_threshold(reach_cloud, p.color_min_rgb, p.color_max_rgb)
     if p.min_red_green_ratio is not None:
         yellowish = red_green_mask(color_cloud.rgb, p.min_red_green_ratio)  # type: ignore[arg-type]
         color_cloud, ckept = color_cloud.select(yellowish), ckept[yellowish]

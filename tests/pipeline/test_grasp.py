@@ -85,6 +85,8 @@ def test_params_validation() -> None:
         GraspParams(hotspot_factor=300, noise_factor=200)
     with pytest.raises(ValueError, match="RGB"):
         GraspParams(color_min_rgb=(70, 300, 40))
+    with pytest.raises(ValueError, match="color_max_rgb"):
+        GraspParams(color_max_rgb=(60, 255, 255))
     with pytest.raises(ValueError, match="z_min_m"):
         ReachCylinder(center_m=(0, 0, 0), radius_m=0.5, z_min_m=0.5, z_max_m=0.1)
     with pytest.raises(StalkbotError, match="preset"):
