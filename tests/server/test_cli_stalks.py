@@ -56,6 +56,7 @@ def tilted_scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.nda
     return path, pose
 
 
+@pytest.mark.slow
 def test_detect_stalks_writes_result_in_input_frame(tilted_scene, tmp_path: Path) -> None:
     path, pose = tilted_scene
     out = tmp_path / "r.json"
@@ -73,6 +74,7 @@ def test_detect_stalks_writes_result_in_input_frame(tilted_scene, tmp_path: Path
     assert (d < 0.02).all()
 
 
+@pytest.mark.slow
 def test_detect_stalks_published_set_and_params_file(tilted_scene, tmp_path: Path) -> None:
     path, pose = tilted_scene
     up = ",".join(str(v) for v in pose[:3, 2])
@@ -90,6 +92,7 @@ def test_detect_stalks_published_set_and_params_file(tilted_scene, tmp_path: Pat
     assert not (tmp_path / "b.json").exists()
 
 
+@pytest.mark.slow
 def test_detect_stalks_user_errors(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     blob = tmp_path / "blob.ply"
@@ -130,6 +133,7 @@ def test_bench_stalks_on_a_twin_scene(tmp_path: Path) -> None:
     assert c.stalk_map.mean_diameter_m is not None and 0.01 < c.stalk_map.mean_diameter_m < 0.05
 
 
+@pytest.mark.slow
 def test_bench_stalks_user_errors() -> None:
     for args, needle in [
         (["--sets", "nope"], "unknown parameter set"),
