@@ -41,17 +41,18 @@ def loop_periods(
 ) -> dict[str, float]:
     """Run the routine's approach in real time on the simulation. Period error: |actual period
     - nominal|; lateness: wake-up time - scheduled time (a late period is followed by a short
-    one, as the loop keeps its schedule)."""
+    one, as the loop keeps its deadline grid). ``faulted``: whether a stall longer than the
+    feedback timeout made the supervisor stop the robot meanwhile (as it should)."""
     robot, _ = make_sim_robot(config, [upright_stalk(TARGETS_M[0])], realtime=True, log=True)
     segs = plan_approach(config, robot.read_state(), TARGETS_M[0])
     with realtime_priority(rt_priority) if rt_priority is not None else nullcontext(False) as rt:
         robot.activate()
         t_end = robot.clock.now() + duration_s
         for seg in segs:
-            if robot.clock.now() >= t_end:
+            if robot.clock.now() >= t_end or not robot.follow(seg):
                 break
-            robot.follow(seg)
-        robot.hold(max(0.0, t_end - robot.clock.now()))
+        while robot.clock.now() < t_end:  # keeps its periods even if a stall faulted it
+            robot.tick()
         robot.stop()
     periods = np.diff(np.asarray(robot.log.t_s))
     err = np.abs(periods - robot.period_s)
@@ -67,12 +68,34 @@ def loop_periods(
         "error_p50_s": float(np.percentile(err, 50)),
         "error_p99_s": float(np.percentile(err, 99)),
         "error_max_s": float(err.max()),
+        "faulted": float(any(e.to_state == "fault" for e in robot.supervisor.events)),
     }
 
 
-def workspace_targets(config: RobotConfig, n: int, seed: int = 0) -> np.ndarray:
+def busy_loop_gaps(duration_s: float = 1.0, rt_priority: int | None = None) -> dict[str, float]:
+    """How long this machine takes the CPU away from a thread that never sleeps: the gaps
+    between consecutive clock reads of a busy loop (s). Gaps of many milliseconds mean no
+    user-space loop can hold its periods here, whatever it does."""
+    gaps = []
+    with realtime_priority(rt_priority) if rt_priority is not None else nullcontext(False):
+        prev = time.perf_counter()
+        t_end = prev + duration_s
+        while prev < t_end:
+            now = time.perf_counter()
+            if now - prev > 2e-4:
+                gaps.append(now - prev)
+            prev = now
+    g = np.asarray(gaps) if gaps else np.zeros(1)
+    return {"max_s": float(g.max()), "over_2ms": float(np.sum(g > 0.002))}
+
+
+def workspace_targets(
+    config: RobotConfig, n: int, seed: int = 0, *, stalks_only: bool = True
+) -> np.ndarray:
     """``n`` random targets (n, 3) spread uniformly over the reachable workspace (area of the
-    annulus the arm reaches, the stage's stroke), each with a plannable approach."""
+    annulus the arm reaches, the stage's stroke), each with a plannable approach. With
+    ``stalks_only`` they lie outside the robot's own corridor (|y| above
+    ``corridor_half_width_m``), where stalks can stand; else anywhere, above the robot too."""
     rng = np.random.default_rng(seed)
     arm, st = config.arm, config.stage
     r_lo = arm.min_reach_m + config.trajectory.approach_distance_m
@@ -82,6 +105,8 @@ def workspace_targets(config: RobotConfig, n: int, seed: int = 0) -> np.ndarray:
         r = np.sqrt(rng.uniform(r_lo**2, arm.max_reach_m**2))
         phi = rng.uniform(-np.pi, np.pi)
         t = np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(st.min_z_m, st.max_z_m)])
+        if stalks_only and abs(t[1]) <= config.trajectory.corridor_half_width_m:
+            continue
         try:
             plan_approach(config, home, t)
         except StalkbotError:

@@ -74,8 +74,10 @@ class ArmParams(_Model):
     Angles: theta1 about +z from the robot's +x axis, theta2 of link 2 relative to link 1 (0 =
     straight). Link lengths are assumptions meeting Table 4.2 (reach > 0.5 m without full
     extension); Appendix A selected the X5-4 for both joints. Home trails link 1 behind the
-    stage (theta1 = pi), clear of both rows. Masses: aluminium rods and a 0.6 kg gripper
-    (Table 4.5 allows up to 2 kg).
+    stage (theta1 = pi), clear of both rows. Masses: 0.15 kg aluminium tubes, the elbow's
+    X5-4 (0.335 kg, Table 4.4) at link 1's tip and a 0.6 kg end effector at link 2's (Table
+    4.5: under 2 kg; Figure 4.8's parts: EC16 motor and GP16S ball screw, acetal blocks,
+    v-block, fingers, needle, load cell, amplifier and the DUO3D camera weigh about that).
     """
 
     link1_length_m: float = Field(default=0.35, gt=0.0)

@@ -4,7 +4,9 @@ Physics runs in fixed substeps (2 kHz by default) and is integrated lazily up to
 ``now()`` whenever a backend interface is read or commanded, so a :class:`SimClock` runs it as
 fast as the CPU allows and a :class:`RealClock` in real time. Joints: each X5 module's onboard
 velocity loop, limited by the torque-speed line of Appendix A, drives the arm's inertia (point
-masses and rods, Coriolis included). Stage: velocity servo limited to 1.6 m/s and 8 m/s^2.
+masses and rods, Coriolis included); told to stop (``joints.stop()``, the e-stop path) the
+drives brake at their peak torque until a new motion command arrives. Stage: velocity servo
+limited to 1.6 m/s and 8 m/s^2.
 Plunger: ball screw with a force-speed line (0.1 m/s free, 250 N stall); the fingers close on
 the stalk the tool holds, the v-block circuit closes at its diameter, then the needle meets the
 rind (:func:`hardware.sim.models.rind_force`).

@@ -114,26 +114,31 @@ def bench_arm(
             f"{lp['error_p99_s'] * 1e3:.3f} ms, max {lp['error_max_s'] * 1e3:.3f} ms; wake-up "
             f"lateness p50 {lp['late_p50_s'] * 1e3:.3f} ms, p99 {lp['late_p99_s'] * 1e3:.3f} ms, "
             f"max {lp['late_max_s'] * 1e3:.3f} ms; missed periods {int(lp['missed'])}"
+            + ("; a stall faulted the supervisor" if lp["faulted"] else "")
+        )
+        gaps = bench.busy_loop_gaps(1.0, prio)
+        print(
+            f"  machine check ({how}): a busy loop lost the CPU for up to "
+            f"{gaps['max_s'] * 1e3:.1f} ms, {int(gaps['over_2ms'])} times over 2 ms in 1 s"
         )
     times = bench.time_to_target(cfg)
     print(
         "time to target (after the imaging hold), thesis targets: "
         + ", ".join(f"{t:.2f} s" for t in times)
     )
-    if targets > 0:
-        ws = bench.workspace_targets(cfg, targets, seed)
+    for stalks_only in (True, False) if targets > 0 else ():
+        ws = bench.workspace_targets(cfg, targets, seed, stalks_only=stalks_only)
         t_ws = np.asarray(bench.time_to_target(cfg, ws))
-        row = np.abs(ws[:, 1]) >= 0.30
+        where = (
+            f"where stalks stand (|y| > {cfg.trajectory.corridor_half_width_m:.2f} m, outside "
+            "the robot's corridor)"
+            if stalks_only
+            else "anywhere in reach (also above the robot's own corridor)"
+        )
         print(
-            f"time to target over {targets} random workspace targets: median "
+            f"time to target over {targets} random targets {where}: median "
             f"{np.median(t_ws):.2f} s, p90 {np.percentile(t_ws, 90):.2f} s, worst "
             f"{t_ws.max():.2f} s at {_xyz(ws[np.argmax(t_ws)])}"
-            + (
-                f"; the {int(row.sum())} in the rows (|y| >= 0.30 m): median "
-                f"{np.median(t_ws[row]):.2f} s, worst {t_ws[row].max():.2f} s"
-                if row.any()
-                else ""
-            )
         )
     runs = [bench.estop_stop(cfg) for _ in range(max(1, estop_runs))]
     lat = statistics.median(r["zero_command_latency_s"] for r in runs)

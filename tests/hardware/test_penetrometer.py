@@ -96,3 +96,14 @@ def test_two_routines_on_one_robot_report_their_own_phases_and_events() -> None:
     assert [p["name"] for p in second.phases] == PHASES
     assert [e["name"] for e in second.events] == ["activate", "deactivate"]
     assert second.phases[0]["t_start"] == 0.0 and first.outcome == second.outcome == "measured"
+
+
+@pytest.mark.slow
+def test_time_to_target_within_2_5_s_over_random_stalk_targets() -> None:
+    from hardware import bench
+
+    cfg = RobotConfig()
+    targets = bench.workspace_targets(cfg, 6, seed=11)
+    assert (np.abs(targets[:, 1]) > cfg.trajectory.corridor_half_width_m).all()
+    times = bench.time_to_target(cfg, targets)
+    assert max(times) <= 2.5, times
