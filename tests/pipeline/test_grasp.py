@@ -271,11 +271,15 @@ def test_twin_colour_and_normal_pruning_remove_what_they_should(s7) -> None:
     # near leaves brightly), most stalk points stay.
     assert share(leaf, pr.color_kept) < 0.35
     assert share(stalk, pr.color_kept) > 0.5
-    # Normals (|n . up| <= 0.2): of what colour kept, most stalk surface stays and a much
-    # larger share of the leaf points goes (near the camera twin leaves hang steeply).
-    leaf_c = np.intersect1d(np.flatnonzero(leaf), pr.color_kept)
-    stalk_c = np.intersect1d(np.flatnonzero(stalk), pr.color_kept)
-    leaf_kept, stalk_kept = np.isin(leaf_c, pr.kept).mean(), np.isin(stalk_c, pr.kept).mean()
+    # Normals (|n . up| <= 0.2), on their own (colour test off, near points only): most stalk
+    # surface stays, a much larger share of the leaf points goes.
+    near = cloud.xyz[:, 2] < 0.7
+    alone = prune(
+        cloud.select(near), GraspParams(color_min_rgb=(0, 0, 0)), up=up_from_pose(frame.odometry)
+    )
+    lab = labels[near]
+    leaf_kept = share(lab == 2, alone.kept)
+    stalk_kept = share(lab >= 1000, alone.kept)
     assert stalk_kept > 0.65
     assert leaf_kept < stalk_kept - 0.2
 
