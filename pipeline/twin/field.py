@@ -100,8 +100,8 @@ class FieldParams(BaseModel):
         0.2,
         ge=0.0,
         le=1.0,
-        description="leaves are pushed out of this band beside the "
-        "cameras' line of travel (the robot's side brushes them away)",
+        description="no leaf reaches into this band beside the cameras' line of travel "
+        "(the robot's side brushes them away)",
     )
     rind_strength_mean_n: float = Field(76.0, gt=0.0)
     rind_strength_sd_n: float = Field(10.0, ge=0.0)
@@ -130,8 +130,8 @@ class FieldParams(BaseModel):
         return (self.diameter_min_m or lo, self.diameter_max_m or hi)
 
 
-STALK_RGB = np.array([0.60, 0.70, 0.40])
-LEAF_RGB = np.array([0.20, 0.36, 0.13])
+STALK_RGB = np.array([0.62, 0.72, 0.45])
+LEAF_RGB = np.array([0.24, 0.42, 0.16])
 DEAD_RGB = np.array([0.50, 0.37, 0.22])
 VINE_RGB = np.array([0.26, 0.42, 0.16])
 SOIL_RGB = np.array([0.55, 0.40, 0.27])
@@ -212,6 +212,8 @@ def generate_field(
     Leaves are only grown on nodes up to ``max_height_m`` above the ground plus a margin
     (higher ones cannot droop into any view), so tall mature stalks stay cheap.
     """
+    # Sheaths and weeds draw from their own stream, so adding them never reshuffles the plants.
+    extra = rng.spawn(1)[0]
     rows_y = (row_y_m, row_y_m + params.row_spacing_m) if params.far_row else (row_y_m,)
     y_range = (-0.3, rows_y[-1] + 0.8)
     ground = make_ground(params, rows_y, (x_range_m[0], row_y_m), rng)
@@ -265,7 +267,7 @@ def generate_field(
                 )
                 stalks.append(spec)
                 new_leaves, new_sheaths = _stalk_leaves(
-                    params, rng, ground, spec, max_height_m, leaf_scale
+                    params, rng, extra, ground, spec, max_height_m, leaf_scale
                 )
                 leaves += new_leaves
                 sheaths += new_sheaths
@@ -295,20 +297,38 @@ def generate_field(
                 )
             plant += 1
             x += rng.uniform(params.plant_spacing_min_m, params.plant_spacing_max_m)
-    leaves += _weeds(params, rng, ground, x_range_m, (params.robot_clearance_m, y_range[1]))
-    # The row runs at row_y_m from the cameras' line y = 0; the robot pushes leaves aside.
+    leaves += _weeds(params, extra, ground, x_range_m, (params.robot_clearance_m, y_range[1]))
+    # The row runs at row_y_m from the cameras' line y = 0. Blades reaching into the robot's
+    # band end before it, with a pointed tip (flattening them against it would make bright
+    # vertical sheets no real row has).
     pushed = []
     for leaf in leaves:
-        c = leaf.centers.copy()
         edge = 0.5 * leaf.widths * np.abs(leaf.sides[:, 1])
-        c[:, 1] = np.maximum(c[:, 1], params.robot_clearance_m + edge)
-        pushed.append(replace(leaf, centers=c))
+        inside = leaf.centers[:, 1] < params.robot_clearance_m + edge
+        if not inside.any():
+            pushed.append(leaf)
+            continue
+        n = int(np.argmax(inside))
+        if n < 3:
+            continue
+        widths = leaf.widths[:n].copy()
+        widths[-1] = 0.0
+        pushed.append(
+            replace(
+                leaf,
+                centers=leaf.centers[:n],
+                sides=leaf.sides[:n],
+                widths=widths,
+                fold_m=leaf.fold_m[:n],
+            )
+        )
     return FieldGeometry(stalks, pushed, vines, ground, x_range_m, y_range, sheaths)
 
 
 def _stalk_leaves(
     params: FieldParams,
     rng: np.random.Generator,
+    extra: np.random.Generator,
     ground: Ground,
     s: StalkSpec,
     max_height_m: float,
@@ -363,8 +383,8 @@ def _stalk_leaves(
                     _jitter(rng, LEAF_RGB, 0.1),
                 )
             )
-            if rng.random() < params.sheath_probability:
-                sheaths.append(_sheath(rng, s, params, node_i))
+            if extra.random() < params.sheath_probability:
+                sheaths.append(_sheath(extra, s, params, node_i))
     return out, sheaths
 
 
