@@ -173,6 +173,7 @@ class ContinuousResult:
     clouds: int
     detections: int
     stalk_map: StalkMap
+    truth_map: dict[str, float]
     timings_s: list[dict[str, float]]
 
 
@@ -202,5 +203,25 @@ def evaluate_row(
     tracks = track_stalks(per_cloud, tp)
     scores = match_stalks(tracked_stalks(tracks, tp), scored_truth(dataset.truth, rows)).scores
     xs = [f.pose[0, 3] for f in frames]
-    smap = stalk_map(tracks, extent_m=(min(xs), max(xs)), params=tp)
-    return ContinuousResult(scores, len(starts), sum(map(len, per_cloud)), smap, times)
+    extent = (min(xs), max(xs))
+    smap = stalk_map(tracks, extent_m=extent, row_halfwidth_m=ROW_HALFWIDTH_M, params=tp)
+    return ContinuousResult(
+        scores, len(starts), sum(map(len, per_cloud)), smap, truth_map(dataset.truth, extent), times
+    )
+
+
+ROW_HALFWIDTH_M = 0.25
+"""Half-width of the imaged row for the stalk map: rows are 0.76 m apart (thesis 3.1)."""
+
+
+def truth_map(truth: Truth, extent_m: tuple[float, float]) -> dict[str, float]:
+    """The true count per metre and mean diameter of the imaged row's stalks (row 0) whose
+    base lies within ``extent_m`` along x, to compare with the tracked stalk map."""
+    lo, hi = extent_m
+    row0 = [s for s in truth.stalks if getattr(s, "row", 0) == 0 and lo <= s.base[0] <= hi]
+    length = hi - lo
+    return {
+        "count": float(len(row0)),
+        "per_metre": len(row0) / length if length > 0 else 0.0,
+        "mean_diameter_m": float(np.mean([2 * s.radius for s in row0])) if row0 else 0.0,
+    }

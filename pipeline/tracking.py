@@ -169,12 +169,15 @@ def stalk_map(
     *,
     row_direction: ArrayLike = (1.0, 0.0),
     extent_m: tuple[float, float] | None = None,
+    row_halfwidth_m: float | None = None,
     params: TrackParams | None = None,
 ) -> StalkMap:
     """Count per metre and diameters of tracked stalks along ``row_direction`` (x-y).
 
     ``extent_m`` is the covered stretch as positions along the row (default: from the first to
-    the last stalk).
+    the last stalk); stalks outside it are left out. With ``row_halfwidth_m``, only stalks
+    within that distance across the row of the median stalk are kept: the imaged row, not the
+    one behind it that the camera also sees (most stalks found are in the imaged row).
     """
     p = params or TrackParams()
     u = np.asarray(row_direction, dtype=np.float64)[:2]
@@ -192,9 +195,15 @@ def stalk_map(
                 observations=t.count,
             )
         )
+    if row_halfwidth_m is not None and rows:
+        across = np.array([(s.x_m, s.y_m) for s in rows]) @ np.array([-u[1], u[0]])
+        near = np.abs(across - np.median(across)) <= row_halfwidth_m
+        rows = [s for s, k in zip(rows, near, strict=True) if k]
     if extent_m is None:
         pos = [s.along_row_m for s in rows]
         extent_m = (min(pos), max(pos)) if pos else (0.0, 0.0)
+    lo, hi = extent_m
+    rows = [s for s in rows if lo <= s.along_row_m <= hi]
     length = max(0.0, extent_m[1] - extent_m[0])
     diam = [s.diameter_m for s in rows if s.diameter_m is not None]
     return StalkMap(

@@ -164,11 +164,14 @@ def _bench(
             out["continuous"] = {**c.scores.model_dump(), "clouds": c.clouds,
                                  "detections": c.detections, "row_length_m": row_length,
                                  "stalk_map": m.model_dump(exclude={"stalks"}),
+                                 "truth_map": c.truth_map,
                                  "median_times_s": median_timings(c.timings_s)}  # fmt: skip
             diam = "n/a" if m.mean_diameter_m is None else f"{1000 * m.mean_diameter_m:.1f} mm"
             print(f"{name:9s} continuous {_fmt(c.scores)}  {c.clouds} clouds over "
                   f"{row_length:g} m; map: {m.count} stalks, {m.per_metre:.1f}/m, mean "
-                  f"diameter {diam}")  # fmt: skip
+                  f"diameter {diam} (truth: {c.truth_map['count']:.0f}, "
+                  f"{c.truth_map['per_metre']:.1f}/m, "
+                  f"{1000 * c.truth_map['mean_diameter_m']:.1f} mm)")  # fmt: skip
         figures[name] = out
     return figures
 

@@ -82,3 +82,12 @@ def test_params_validation() -> None:
         TrackParams(low_m=0.5, high_m=0.2)
     p = TrackParams(merge_m=0.05)
     assert TrackParams.model_validate_json(p.model_dump_json()) == p
+
+
+def test_stalk_map_keeps_the_imaged_row_within_its_extent() -> None:
+    near = [stalk(x, 0.38) for x in np.arange(0.0, 2.0, 0.1)]
+    far = [stalk(x + 0.05, 1.14) for x in np.arange(0.0, 2.0, 0.3)]
+    tracks = track_stalks([near + far])
+    m = stalk_map(tracks, extent_m=(0.5, 1.5), row_halfwidth_m=0.25)
+    assert all(s.y_m == pytest.approx(0.38) for s in m.stalks)
+    assert m.count == 11 and m.per_metre == pytest.approx(11.0)
