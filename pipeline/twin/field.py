@@ -235,7 +235,8 @@ def generate_field(
             out_az = rng.uniform(0.0, 2.0 * np.pi)
             for k in range(n_stalks):
                 az = out_az + 2.0 * np.pi * k / n_stalks
-                off = params.tiller_spread_m * (k > 0 or n_stalks > 1)
+                # Tillers stand around the root base and lean outwards.
+                off = params.tiller_spread_m if n_stalks > 1 else 0.0
                 bx, by = x + off * np.cos(az), py + off * np.sin(az)
                 lean = min(abs(rng.normal(0.0, params.lean_max_rad / 2.0)), params.lean_max_rad)
                 lean_az = az if n_stalks > 1 else rng.uniform(0.0, 2.0 * np.pi)
