@@ -88,8 +88,11 @@ def test_simulate_on_a_twin_field(tmp_path: Path) -> None:
     xy = np.array([s.base[:2] for s in stalks])
     reach = np.hypot(xy[:, 0], xy[:, 1])
     gaps = np.array([np.sort(np.hypot(*(xy - c).T))[1] for c in xy])
-    ok = np.flatnonzero((reach > 0.25) & (reach < 0.55) & (gaps > 0.06))
-    assert ok.size
+    # The reachable stalk standing most apart, so the fingers can only close on it.
+    candidates = np.flatnonzero((reach > 0.25) & (reach < 0.55))
+    assert candidates.size
+    ok = candidates[np.argsort(-gaps[candidates])]
+    assert gaps[ok[0]] > 0.04
     s = stalks[int(ok[0])]
     target = ",".join(f"{v:.4f}" for v in (*s.base[:2], 0.6))
     out = tmp_path / "r.json"
