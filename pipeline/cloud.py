@@ -504,18 +504,31 @@ def write_cloud(cloud: PointCloud, path: str | os.PathLike[str], *, binary: bool
     return p
 
 
+FLOAT32_SAFE_M = 1000.0
+"""Clouds within this many metres of the origin are written with float32 coordinates (at most
+61 um rounding), which every PLY/PCD reader takes (PCL's PLY reader loads doubles as zeros);
+farther ones, such as long stitched rows in a world frame, are written as double."""
+
+
+def _coordinate_type(cloud: PointCloud) -> tuple[str, str]:
+    """(PLY type name, numpy type) for the coordinates of ``cloud``."""
+    if len(cloud) == 0 or float(np.abs(cloud.xyz).max()) < FLOAT32_SAFE_M:
+        return "float", "<f4"
+    return "double", "<f8"
+
+
 def _write_ply(cloud: PointCloud, f: BinaryIO, binary: bool) -> None:
-    # xyz as double: float32 loses 0.1 mm at 1 km offsets, and stitched rows can be long.
+    ply_type, np_type = _coordinate_type(cloud)
     lines = [
         "ply",
         f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
         "comment written by stalkbot; units: metres",
         f"element vertex {len(cloud)}",
-        "property double x",
-        "property double y",
-        "property double z",
+        f"property {ply_type} x",
+        f"property {ply_type} y",
+        f"property {ply_type} z",
     ]
-    fields: list[tuple[str, str]] = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    fields: list[tuple[str, str]] = [("x", np_type), ("y", np_type), ("z", np_type)]
     if cloud.rgb is not None:
         lines += ["property uchar red", "property uchar green", "property uchar blue"]
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
@@ -544,10 +557,12 @@ def _write_ascii_rows(f: BinaryIO, rec: NDArray[np.void]) -> None:
 
 
 def _write_pcd(cloud: PointCloud, f: BinaryIO, binary: bool) -> None:
+    _, np_type = _coordinate_type(cloud)
+    size = str(np.dtype(np_type).itemsize)
     names = ["x", "y", "z"]
-    sizes = ["8", "8", "8"]
+    sizes = [size, size, size]
     types = ["F", "F", "F"]
-    fields: list[tuple[str, str]] = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    fields: list[tuple[str, str]] = [("x", np_type), ("y", np_type), ("z", np_type)]
     if cloud.rgb is not None:
         names.append("rgb")
         sizes.append("4")

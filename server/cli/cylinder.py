@@ -17,7 +17,7 @@ import typer
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
-from pipeline.cloud import PointCloud, atomic_write, parse_vector, read_cloud
+from pipeline.cloud import PointCloud, atomic_write, parse_vector, read_cloud, write_cloud
 from pipeline.cylinder import CylinderParams, detect_cylinders
 from pipeline.evaluate import Truth, match_stalks, score_grasp_points
 from pipeline.results import GraspPoint, Stalk, first_validation_error, read_json
@@ -101,29 +101,10 @@ def _score_target(
     return {"hit": hit, "grasp_hit": grasp.correct == 1, "radius_error_m": err}
 
 
-def _write_float_ply(cloud: PointCloud, path: Path) -> None:
-    """Binary PLY with float x/y/z and uchar colour: what PCL's PointXYZRGB reader expects
-    (it does not match the double coordinates :func:`pipeline.cloud.write_cloud` writes)."""
-    fields = [
-        ("x", "<f4"),
-        ("y", "<f4"),
-        ("z", "<f4"),
-        ("red", "u1"),
-        ("green", "u1"),
-        ("blue", "u1"),
-    ]
-    rec = np.empty(len(cloud), dtype=fields)
-    rec["x"], rec["y"], rec["z"] = cloud.xyz.T
+def _write_peer_ply(cloud: PointCloud, path: Path) -> None:
+    """The cloud as the PCL peer reads it: float x/y/z with colour (white if it has none)."""
     rgb = cloud.rgb if cloud.rgb is not None else np.full((len(cloud), 3), 255, np.uint8)
-    rec["red"], rec["green"], rec["blue"] = rgb.T
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(cloud)}\n"
-        + "".join(f"property {'float' if t == '<f4' else 'uchar'} {n}\n" for n, t in fields)
-        + "end_header\n"
-    )
-    with atomic_write(path) as f:
-        f.write(header.encode("ascii") + rec.tobytes())
+    write_cloud(PointCloud(cloud.xyz, rgb), path)
 
 
 def _run_peer(
@@ -202,7 +183,7 @@ def bench_cylinder(
             }
             if peer is not None:
                 ply = work / f"scene{i}.ply"
-                _write_float_ply(cloud, ply)
+                _write_peer_ply(cloud, ply)
                 height = getattr(res, "plane_height_m", float(np.median(cloud.xyz @ up)))
                 t = time.perf_counter()
                 child = resource.getrusage(resource.RUSAGE_CHILDREN)

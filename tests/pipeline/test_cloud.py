@@ -94,8 +94,9 @@ def test_round_trip(tmp_path: Path, suffix: str, binary: bool, fields: tuple[boo
     path = write_cloud(c, tmp_path / f"cloud{suffix}", binary=binary)
     r = read_cloud(path)
     assert len(r) == len(c)
-    tol = 1e-9 if binary or suffix == ".npz" else 1e-6
-    assert np.allclose(r.xyz, c.xyz, atol=tol)
+    # float32 coordinates near the origin (FLOAT32_SAFE_M); NPZ keeps float64.
+    tol = 0.0 if suffix == ".npz" else 1e-5
+    assert np.allclose(r.xyz, c.xyz, atol=tol, rtol=0.0)
     assert (r.rgb is None) == (c.rgb is None)
     if c.rgb is not None:
         assert np.array_equal(r.rgb, c.rgb)  # type: ignore[arg-type]
@@ -129,6 +130,16 @@ def test_written_ply_is_read_by_open3d(tmp_path: Path) -> None:
     write_cloud(c, tmp_path / "x.ply")
     pcd = o3d.io.read_point_cloud(str(tmp_path / "x.ply"))
     assert np.allclose(np.asarray(pcd.points), c.xyz)
+
+
+def test_far_clouds_keep_double_precision(tmp_path: Path) -> None:
+    c = make_cloud(50)
+    far = PointCloud(c.xyz + np.array([250_000.0, 4_100_000.0, 300.0]))  # UTM-sized coordinates
+    for suffix in (".ply", ".pcd"):
+        r = read_cloud(write_cloud(far, tmp_path / f"far{suffix}"))
+        assert np.array_equal(r.xyz, far.xyz), suffix
+    assert b"property double x" in (tmp_path / "far.ply").read_bytes()[:300]
+    assert b"property float x" in write_cloud(c, tmp_path / "near.ply").read_bytes()[:300]
 
 
 def test_big_endian_ply_and_extra_elements(tmp_path: Path) -> None:
