@@ -30,9 +30,12 @@ def evaluate(
     det = DetectionResult.read(result)
     tru = Truth.read(truth)
     if pose is not None:
-        t = np.asarray(read_json(pose), dtype=np.float64)
-        if t.shape != (4, 4):
-            fail(f"{pose}: expected a 4x4 matrix, got shape {t.shape}")
+        try:
+            t = np.asarray(read_json(pose), dtype=np.float64)
+        except (TypeError, ValueError):
+            t = np.empty(0)
+        if t.shape != (4, 4) or not np.isfinite(t).all():
+            fail(f"{pose}: expected a 4x4 matrix of numbers (rows of 4), got {t.shape or 'none'}")
         tru = tru.transformed(np.linalg.inv(t), frame="result")
     params = MatchParams(max_angle_rad=max_angle, max_offset_m=max_offset)
     print(json.dumps(evaluate_result(det.stalks, det.grasp_points, tru, params), indent=2))
