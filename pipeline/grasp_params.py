@@ -179,7 +179,8 @@ class GraspParams(BaseModel):
 
     @classmethod
     def tuned(cls) -> GraspParams:
-        """Table 7.1 with the changes measured on twin s7 scenes (tuning seeds 1-10).
+        """Table 7.1 with the changes measured on twin s7 scenes (tuning seeds 1-22; the
+        benchmark's held-out seeds are 1000-1029).
 
         - Stitching: one point-to-plane ICP stage on 6 mm voxels with 2 cm correspondences and
           a 1 cm Tukey kernel, per pair, keeping the odometry for a pair ICP moves more than
