@@ -89,7 +89,9 @@ class FieldParams(BaseModel):
         0.5, gt=0.0, le=2.0, description="length and width of a dead leaf / a green one's"
     )
     sheath_probability: float = Field(0.3, ge=0.0, le=1.0, description="per green leaf")
-    weeds_per_m2: float = Field(15.0, ge=0.0, le=500.0, description="grass blades on the soil")
+    weeds_per_m2: float = Field(
+        0.0, ge=0.0, le=500.0, description="grass blades on the soil (e.g. 15 for a weedy plot)"
+    )
     vine_probability: float = Field(0.05, ge=0.0, le=1.0, description="per stalk")
     vine_height_min_m: float = Field(0.4, gt=0.0)
     vine_height_max_m: float = Field(1.0, gt=0.0)
