@@ -9,8 +9,8 @@ Truth format (``truth.json``, written by the twin and by labelling; metres, radi
 
 ``visible_points`` is how many points of the evaluated cloud lie on the stalk; truth stalks with
 fewer than ``min_visible_points`` are *optional*: the detector may find them (not a false
-positive) or miss them (not a false negative). Extra per-stalk fields (``plant``, ``row``, ``height_m``,
-``rind_strength_n``, ``visible_points_per_frame``) are kept.
+positive) or miss them (not a false negative). Extra per-stalk fields (``plant``, ``row``,
+``height_m``, ``rind_strength_n``, ``visible_points_per_frame``) are kept.
 
 Matching rule (:func:`match_stalks`): a detection and a truth stalk are a candidate pair when
 the angle between their axes is at most ``max_angle_rad`` (0.15 rad) and, at the two heights
