@@ -81,12 +81,20 @@ class Truth(JsonFile):
             q = t[:3, :3] @ np.asarray(p) + t[:3, 3]
             return (float(q[0]), float(q[1]), float(q[2]))
 
-        up = t[:3, :3] @ np.asarray(self.up)
+        up_dir = np.asarray(self.up, dtype=np.float64)
+        up_dir /= np.linalg.norm(up_dir)
+        up = t[:3, :3] @ up_dir
         stalks = [s.model_copy(update={"base": m(s.base), "top": m(s.top)}) for s in self.stalks]
+        window = None
+        if self.window_m is not None:
+            # Heights along up move with the translation's component along up.
+            shift = float(t[:3, 3] @ up)
+            window = (self.window_m[0] + shift, self.window_m[1] + shift)
         return self.model_copy(
             update={
                 "frame": frame,
                 "up": (float(up[0]), float(up[1]), float(up[2])),
+                "window_m": window,
                 "stalks": stalks,
             }
         )

@@ -145,6 +145,18 @@ def test_matching_in_a_rotated_frame() -> None:
     assert np.allclose(cam.up, [0, 0, 1] @ t[:3, :3].T)
     dets = [Stalk(base=s.base, top=s.top) for s in cam.stalks]
     assert match_stalks(dets, cam).scores.tp == 2
+    # The scene window moves with the frame: heights are measured from the new origin.
+    h = np.asarray(cam.up) @ np.asarray(cam.stalks[0].base)
+    assert cam.window_m is not None and cam.window_m[0] == pytest.approx(h)
+    # A detection leaning 0.1 rad about the window's middle matches in both frames alike.
+    lean = np.tan(0.1)
+    world_det = [Stalk(base=(-0.5 * lean, 0.5, 0.0), top=(0.5 * lean, 0.5, 1.0))]
+    cam_det = [
+        Stalk(base=tuple(t[:3, :3] @ np.asarray(d.base) + t[:3, 3]),  # type: ignore[arg-type]
+              top=tuple(t[:3, :3] @ np.asarray(d.top) + t[:3, 3]))  # type: ignore[arg-type]
+        for d in world_det
+    ]  # fmt: skip
+    assert match_stalks(world_det, truth).scores.tp == match_stalks(cam_det, cam).scores.tp == 1
 
 
 def test_grasp_points() -> None:
