@@ -51,6 +51,7 @@ from pipeline.grasp_steps import (
     group_into_stalks,
     level_basis,
     mean_brightness,
+    onto_axis,
     order_for_planner,
     prune,
     reach_mask,
@@ -76,6 +77,7 @@ __all__ = [
     "group_into_stalks",
     "level_basis",
     "mean_brightness",
+    "onto_axis",
     "order_for_planner",
     "preset",
     "prune",
@@ -139,6 +141,7 @@ def detect_grasp_points(
         reference_brightness=p.brightness_factor * mean_brightness(pr.stage(p.mean_color_of)),
     )
     pos, sl = ref.positions[ref.keep], slice_index[ref.keep]
+    pos = onto_axis(pos, pr.cloud, p, up=u)
     t2 = time.perf_counter()
     timings["refine"] = t2 - t1
     extra["counts"] = {**pr.counts, "centroids": len(centroids), "bright": len(pos)}

@@ -150,6 +150,17 @@ class GraspParams(BaseModel):
         "total cloud ... even after color-based pruning')",
     )
 
+    axis_radius_m: tuple[float, float] | None = Field(
+        default=None,
+        description="move each grasp point from the visible surface onto the stalk's axis: "
+        "the radius is fitted to the point's neighbours (p = c + r n across the stalk) and kept "
+        "in these bounds, metres; None keeps the surface point (the thesis's centroid). The "
+        "gripper centres on the axis, so a surface point is up to a radius off on thick stalks",
+    )
+    axis_default_radius_m: float = Field(
+        default=0.011, gt=0.0, le=0.05, description="radius used when the fit is unreliable, m"
+    )
+
     @field_validator("color_min_rgb", "color_max_rgb")
     @classmethod
     def _rgb_range(cls, v: Rgb | None) -> Rgb | None:
@@ -200,6 +211,7 @@ class GraspParams(BaseModel):
           on it.
         - color_max_rgb (245, 245, 245): what still got through was leaf highlights clipped
           near white (G >= 245), whose hue says nothing; 1-2 % of stalk points go with them.
+        - axis_radius_m (4, 25) mm: grasp points on the stalk's axis, where the gripper centres.
         """
         return cls(
             stitch=StitchParams(
@@ -220,6 +232,7 @@ class GraspParams(BaseModel):
             brightness_factor=0.5,
             min_red_green_ratio=0.7,
             color_max_rgb=(245, 245, 245),
+            axis_radius_m=(0.004, 0.025),
         )
 
 

@@ -248,6 +248,50 @@ def refine_centroids(
     return Refined(c, n, mean_b, cloud_b, keep)
 
 
+def onto_axis(
+    positions: ArrayLike,
+    cloud: PointCloud,
+    params: GraspParams,
+    *,
+    up: ArrayLike = (0.0, 0.0, 1.0),
+) -> NDArray[np.float64]:
+    """Move grasp points from a stalk's visible surface onto its axis (``params.axis_radius_m``).
+
+    Around each point, the neighbours within ``2 * neighbor_radius_m`` with their outward
+    normals n give, across the stalk (perpendicular to ``up``), p_i = c + r n_i: a linear least
+    squares in the axis point c and the radius r. A radius outside the bounds (a flat leaf, too
+    few points) falls back to ``axis_default_radius_m``. The height along ``up`` is kept.
+    """
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    if params.axis_radius_m is None or len(pos) == 0 or cloud.normals is None or not len(cloud):
+        return pos.copy()
+    r_lo, r_hi = params.axis_radius_m
+    basis = level_basis(unit_up(up))
+    flat_xyz = cloud.xyz @ basis[:2].T
+    flat_n = cloud.normals @ basis[:2].T
+    out = pos.copy()
+    for i, g in enumerate(cKDTree(cloud.xyz).query_ball_point(pos, 2 * params.neighbor_radius_m)):
+        n = flat_n[g]
+        length = np.linalg.norm(n, axis=1)
+        ok = length > 0.5  # normals pointing across the stalk, not up or down
+        if ok.sum() < 3:
+            continue
+        n = n[ok] / length[ok, None]
+        a = np.column_stack([np.ones(len(n)), np.zeros(len(n)), n[:, 0]])
+        b = np.column_stack([np.zeros(len(n)), np.ones(len(n)), n[:, 1]])
+        lhs = np.vstack([a, b])
+        rhs = np.concatenate([flat_xyz[g][ok, 0], flat_xyz[g][ok, 1]])
+        (cx, cy, r), *_ = np.linalg.lstsq(lhs, rhs, rcond=None)
+        mean_n = n.mean(axis=0)
+        mean_n /= max(float(np.linalg.norm(mean_n)), 1e-12)
+        if not r_lo <= r <= r_hi:
+            r = params.axis_default_radius_m
+            cx, cy = flat_xyz[g][ok].mean(axis=0) - r * mean_n
+        shift = np.array([cx, cy]) - pos[i] @ basis[:2].T
+        out[i] = pos[i] + shift @ basis[:2]
+    return out
+
+
 def group_into_stalks(
     points: ArrayLike,
     slice_index: ArrayLike,

@@ -339,3 +339,28 @@ def test_frames_reach_is_in_the_reach_frame_and_refused_pairs_fall_back() -> Non
     assert res.grasp_points == [] and "passes the colour test" in (res.reason or "")
     with pytest.raises(StalkbotError, match="reach_frame"):
         detect_grasp_points_in_frames(frames, poses, params, up=UP_CAM, reach_frame=3)
+
+
+def test_grasp_points_move_from_the_surface_onto_the_axis() -> None:
+    """The visible half of a 15 mm stalk: the surface point goes to the axis (gripper centre)."""
+    from pipeline.grasp_params import GraspParams
+    from pipeline.grasp_steps import onto_axis
+
+    rng = np.random.default_rng(5)
+    radius, axis_xy = 0.015, np.array([0.1, 0.4])
+    theta = rng.uniform(-np.pi / 2 - 1.2, -np.pi / 2 + 1.2, 3000)  # facing a camera at -y
+    z = rng.uniform(0.8, 1.0, 3000)
+    normals = np.column_stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)])
+    xyz = np.column_stack([axis_xy + radius * normals[:, :2], z])
+    xyz[:, :2] += rng.normal(0, 0.0005, (3000, 2))
+    cloud = PointCloud(xyz, normals=normals)
+    surface = np.array([[axis_xy[0], axis_xy[1] - radius, 0.9]])
+    tuned = GraspParams.tuned()
+    moved = onto_axis(surface, cloud, tuned)
+    assert np.linalg.norm(moved[0, :2] - axis_xy) < 0.002
+    assert moved[0, 2] == pytest.approx(0.9)
+    # The thesis's set keeps the surface centroid; a flat patch falls back to the default radius.
+    assert np.array_equal(onto_axis(surface, cloud, GraspParams.published()), surface)
+    flat = PointCloud(xyz * [1, 0, 1] + [0, 0.385, 0], normals=np.tile([0.0, -1.0, 0.0], (3000, 1)))
+    on_flat = onto_axis(surface, flat, tuned)
+    assert on_flat[0, 1] - surface[0, 1] == pytest.approx(tuned.axis_default_radius_m, abs=1e-3)
