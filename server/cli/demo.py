@@ -16,7 +16,6 @@ the twin's OpenCV stereo reconstructions are made too when ``--stereo`` is given
 
 from __future__ import annotations
 
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -30,21 +29,6 @@ from rich.table import Table
 from server.cli.app import app
 
 F64 = np.ndarray
-
-
-def _robot_pose_in_world(camera_pose: F64, mount_height_m: float) -> F64:
-    """T_world_robot under a camera: the camera's planar position and heading, on the ground.
-
-    The twin's cameras ride at the robot's origin, their x axis along the robot's +x
-    (pipeline/twin/poses.py), ``mount_height_m`` above the ground.
-    """
-    x_axis = camera_pose[:3, 0]
-    yaw = math.atan2(x_axis[1], x_axis[0])
-    c, s = math.cos(yaw), math.sin(yaw)
-    t = np.eye(4)
-    t[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-    t[:3, 3] = (camera_pose[0, 3], camera_pose[1, 3], camera_pose[2, 3] - mount_height_m)
-    return t
 
 
 def _up_in_camera(pose: F64) -> F64:
@@ -66,9 +50,12 @@ def demo(
     from pipeline.cylinder import detect_cylinders
     from pipeline.evaluate import match_stalks, score_grasp_points
     from pipeline.grasp import detect_grasp_points_in_frames
-    from pipeline.stalks import detect_stalks
+    from pipeline.grasp_params import GraspParams
+    from pipeline.stalk_bench import scored_truth
+    from pipeline.stalks import StalkParams, detect_stalks
     from pipeline.stitch import stitch_clouds
-    from pipeline.twin import PROFILES, generate_dataset
+    from pipeline.twin import generate_dataset
+    from server.cli.grasp import MAST_CAMERA_IN_ROBOT, arm_reachability
 
     console = Console()
     with tempfile.TemporaryDirectory(prefix="stalkbot-demo-") as tmp:
@@ -94,8 +81,13 @@ def demo(
         t0 = time.perf_counter()
         frames = [f.cloud() for f in flash.frames]
         stitched = stitch_clouds(frames, [f.odometry for f in flash.frames])
-        result_b = detect_stalks(stitched.cloud, up=_up_in_camera(flash.frames[0].pose))
-        truth_b = flash.truth.transformed(np.linalg.inv(flash.frames[0].pose), "camera0")
+        result_b = detect_stalks(
+            stitched.cloud, StalkParams.improved(), up=_up_in_camera(flash.frames[0].pose)
+        )
+        # Far-row stalks seen through the gaps count as optional (pipeline/stalk_bench.py).
+        truth_b = scored_truth(flash.truth).transformed(
+            np.linalg.inv(flash.frames[0].pose), "camera0"
+        )
         s = match_stalks(result_b.stalks, truth_b).scores
         table.add_row(
             "B: stalks in stitched cloud",
@@ -108,8 +100,13 @@ def demo(
         table.add_row("twin s7, 5 frames", f"{len(s7.truth.stalks)} true stalks", f"{t_gen:.1f}")
         t0 = time.perf_counter()
         poses = [f.pose for f in s7.frames]
+        # The robot stopped at the last frame; the arm's IK decides what it can reach.
         result_c = detect_grasp_points_in_frames(
-            [f.cloud() for f in s7.frames], [f.odometry for f in s7.frames], reach_frame=-1
+            [f.cloud() for f in s7.frames],
+            [f.odometry for f in s7.frames],
+            GraspParams.tuned(),
+            reachable=arm_reachability(None),
+            reach_frame=-1,
         )
         truth_c = s7.truth.transformed(np.linalg.inv(poses[0]), "camera0")
         g = score_grasp_points(result_c.grasp_points, truth_c)
@@ -120,10 +117,11 @@ def demo(
             + (f" ({result_c.reason})" if result_c.reason else ""),
             f"{time.perf_counter() - t0:.2f}",
         )
-        reachable = [p for p in result_c.grasp_points if p.reachable is not False]
+        reachable = [p for p in result_c.grasp_points if p.reachable]
         if reachable:
             t0 = time.perf_counter()
-            T_world_robot = _robot_pose_in_world(poses[-1], PROFILES["s7"].mount_height_m)
+            # The simulated field is the twin's truth, so place the robot by the true pose.
+            T_world_robot = poses[-1] @ np.linalg.inv(MAST_CAMERA_IN_ROBOT)
             T_robot_cam0 = np.linalg.inv(T_world_robot) @ poses[0]
             target = T_robot_cam0[:3, :3] @ np.asarray(reachable[0].position) + T_robot_cam0[:3, 3]
             stalks = from_truth(s7.truth.stalks, np.linalg.inv(T_world_robot))
