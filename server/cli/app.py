@@ -7,10 +7,14 @@ library warnings as one line each, so a user never sees a traceback for their ow
 
 import sys
 import warnings
+from pathlib import Path
+from typing import NoReturn, TypeVar
 
 import typer
+from pydantic import BaseModel, ValidationError
 
 from pipeline.errors import StalkbotError
+from pipeline.results import first_validation_error, read_json
 
 app = typer.Typer(
     name="stalkbot",
@@ -44,9 +48,21 @@ def _one_line_warning(
     print(f"warning: {message}", file=sys.stderr)
 
 
-def fail(message: str) -> None:
+def fail(message: str) -> NoReturn:
     """Raise the error a command uses to stop with ``message`` (no traceback)."""
     raise StalkbotError(message)
+
+
+Model = TypeVar("Model", bound=BaseModel)
+
+
+def read_model(path: Path, model: type[Model], what: str) -> Model:
+    """A parameter or configuration model from a JSON file (missing keys take the defaults),
+    or a one-line error: ``PATH: not WHAT (field: problem)``."""
+    try:
+        return model.model_validate(read_json(path))
+    except ValidationError as exc:
+        fail(f"{path}: not {what} ({first_validation_error(exc)})")
 
 
 def main() -> None:

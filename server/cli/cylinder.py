@@ -15,13 +15,12 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 from numpy.typing import NDArray
-from pydantic import ValidationError
 
 from pipeline.cloud import PointCloud, atomic_write, parse_vector, read_cloud, write_cloud
 from pipeline.cylinder import CylinderParams, detect_cylinders
 from pipeline.evaluate import Truth, match_stalks, score_grasp_points
-from pipeline.results import GraspPoint, Stalk, first_validation_error, read_json
-from server.cli.app import bench_app, detect_app, fail
+from pipeline.results import GraspPoint, Stalk
+from server.cli.app import bench_app, detect_app, fail, read_model
 
 
 def load_params(path: Path | None) -> CylinderParams:
@@ -31,12 +30,7 @@ def load_params(path: Path | None) -> CylinderParams:
         return CylinderParams()
     if str(path) == "thesis" and not path.exists():
         return CylinderParams.thesis()
-    data = read_json(path)
-    try:
-        return CylinderParams.model_validate(data)
-    except ValidationError as exc:
-        fail(f"{path}: not valid cylinder parameters: {first_validation_error(exc)}")
-        raise  # unreachable: fail() raises
+    return read_model(path, CylinderParams, "valid cylinder parameters")
 
 
 @detect_app.command("cylinder")

@@ -41,10 +41,9 @@ from pipeline.grasp import (
     preset,
 )
 from pipeline.grasp_params import PRESETS, Reachability
-from pipeline.results import read_json
 from pipeline.stitch import read_poses
 from pipeline.twin.labels import STALK_BASE
-from server.cli.app import bench_app, detect_app, fail
+from server.cli.app import bench_app, detect_app, fail, read_model
 
 MAST_CAMERA_IN_ROBOT = np.array(
     [[1.0, 0.0, 0.0, 0.025], [0.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]]
@@ -62,10 +61,7 @@ def arm_reachability(robot_config: Path | None) -> Reachability:
     if robot_config is None:
         config = RobotConfig()
     else:
-        try:
-            config = RobotConfig.model_validate(read_json(robot_config))
-        except ValueError as exc:
-            fail(f"{robot_config}: not a robot configuration ({str(exc).splitlines()[-1]})")
+        config = read_model(robot_config, RobotConfig, "a robot configuration")
 
     def reachable(xyz: np.ndarray) -> np.ndarray:
         return inverse(config.arm, config.stage, apply_rigid(xyz, MAST_CAMERA_IN_ROBOT)).ok
@@ -94,10 +90,7 @@ def load_params(
 ) -> GraspParams:
     """The preset (or a GraspParams JSON file) with the reach options applied."""
     if params_file is not None:
-        try:
-            params = GraspParams.model_validate(read_json(params_file))
-        except ValueError as exc:
-            fail(f"{params_file}: not grasp parameters ({str(exc).splitlines()[-1].strip()})")
+        params = read_model(params_file, GraspParams, "grasp parameters")
     else:
         params = preset(preset_name)
     if (reach_center is None) != (reach_radius is None):

@@ -21,11 +21,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from pydantic import ValidationError
 
 from pipeline.cloud import atomic_write, parse_vector, read_cloud
 from pipeline.evaluate import Scores
-from pipeline.results import first_validation_error, read_json
 from pipeline.stalk_bench import (
     evaluate_discrete,
     evaluate_row,
@@ -34,16 +32,13 @@ from pipeline.stalk_bench import (
     scene_dataset,
 )
 from pipeline.stalks import PARAMETER_SETS, StalkParams, detect_stalks
-from server.cli.app import bench_app, detect_app, fail
+from server.cli.app import bench_app, detect_app, fail, read_model
 
 
 def load_stalk_params(set_name: str, params_file: Path | None) -> StalkParams:
     """The named parameter set, or a StalkParams JSON file."""
     if params_file is not None:
-        try:
-            return StalkParams.model_validate(read_json(params_file))
-        except ValidationError as exc:
-            fail(f"{params_file}: not stalk parameters ({first_validation_error(exc)})")
+        return read_model(params_file, StalkParams, "stalk parameters")
     if set_name not in PARAMETER_SETS:
         fail(f"unknown parameter set {set_name!r}; choose one of {', '.join(PARAMETER_SETS)}")
     return PARAMETER_SETS[set_name]()
