@@ -276,8 +276,8 @@ def test_all_non_finite_is_an_error(tmp_path: Path) -> None:
 def test_finite_cloud_reads_without_warning(tmp_path: Path) -> None:
     p = write_cloud(make_cloud(10), tmp_path / "ok.ply")
     with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        read_cloud(p)
+        warnings.simplefilter("error")  # any warning fails the read
+        assert len(read_cloud(p)) == 10
 
 
 # --- atomic writes ----------------------------------------------------------------------------
