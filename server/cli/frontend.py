@@ -23,7 +23,7 @@ from pipeline.calibration import (
 )
 from pipeline.cloud import atomic_write, parse_vector, read_cloud, write_cloud
 from pipeline.errors import StalkbotError
-from pipeline.level import LevelParams, level_ground
+from pipeline.level import LevelParams, level_ground, surface_tilt_rad
 from pipeline.stereo import SgbmParams, compute_disparity, disparity_to_cloud, read_image
 from pipeline.stitch import StitchParams, read_poses, stitch_clouds, write_poses
 from server.cli.app import app, bench_app, fail, stereo_app
@@ -293,9 +293,8 @@ def _tilt_note(res: object, frame: object) -> str:
     ground = res.cloud.xyz[labels == GROUND]  # type: ignore[attr-defined]
     if len(ground) < 3:
         return "no ground points to check"
-    normal = np.linalg.svd(ground - ground.mean(axis=0), full_matrices=False)[2][2]
-    tilt = np.degrees(np.arccos(abs(normal[2])))
-    return f"residual tilt of the twin's ground {tilt:.2f} deg"
+    tilt = np.degrees(surface_tilt_rad(ground))
+    return f"tilt left in the twin's soil (area-weighted plane) {tilt:.2f} deg"
 
 
 def _pose_note(est: np.ndarray, truth: np.ndarray) -> str:

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pipeline.cloud import PointCloud
-from pipeline.level import level_ground
+from pipeline.level import level_ground, surface_tilt_rad
 from pipeline.stitch import stitch_clouds
 from pipeline.twin import generate_dataset
 from pipeline.twin.field import FieldParams
@@ -93,9 +93,7 @@ def test_level_tilted_twin_frames(flash, extra_deg: float) -> None:
     for cloud, labels in frames:
         res = level_ground(cloud.transformed(tilt))
         ground = res.cloud.xyz[labels == GROUND]
-        normal = np.linalg.svd(ground - ground.mean(axis=0), full_matrices=False)[2][2]
-        # Rough soil has no single plane: RANSAC and least squares on its truth points alone
-        # differ by 1.2-1.7 deg. Measured: planar 0.02-0.03 deg, rough 0.5-1.9 deg.
-        assert np.degrees(np.arccos(abs(normal[2]))) < (0.5 if soil == "planar" else 2.5)
+        # Rough soil has no single plane: the tilt is that of its area-weighted plane.
+        assert np.degrees(surface_tilt_rad(ground)) < 0.5, soil
         assert abs(np.median(ground[:, 2])) < 0.01
         assert np.median(res.cloud.xyz[labels >= 1000, 2]) > 0.1  # stalks stand up

@@ -7,7 +7,13 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
-from pipeline.level import LevelParams, brown_mask, level_ground, rotation_between
+from pipeline.level import (
+    LevelParams,
+    brown_mask,
+    level_ground,
+    rotation_between,
+    surface_tilt_rad,
+)
 
 
 def _tilt_deg(ground: np.ndarray) -> float:
@@ -87,3 +93,20 @@ def test_params_round_trip() -> None:
     assert LevelParams.model_validate_json(p.model_dump_json()) == p
     with pytest.raises(ValueError):
         LevelParams(hue_min_deg=60, hue_max_deg=50)
+
+
+def test_surface_tilt_weights_area_not_points() -> None:
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(0, 1, (4000, 2))
+    flat = np.column_stack([xy, np.zeros(len(xy))])
+    # A small patch sloping 10 degrees, sampled 20 times as densely (near the camera).
+    pxy = rng.uniform(0, 0.2, (16000, 2))
+    patch = np.column_stack([pxy, np.tan(np.radians(10)) * (pxy[:, 0] - 0.1)])
+    pts = np.vstack([flat, patch])
+    plain = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)[2][2]
+    assert np.degrees(np.arccos(abs(plain[2]))) > 0.8
+    assert np.degrees(surface_tilt_rad(pts)) < 0.2
+    tilted = pts @ Rotation.from_euler("x", 7, degrees=True).as_matrix().T
+    assert np.degrees(surface_tilt_rad(tilted)) == pytest.approx(7.0, abs=0.5)
+    with pytest.raises(StalkbotError, match="at least 3 points"):
+        surface_tilt_rad(np.zeros((2, 3)))
