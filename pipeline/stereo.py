@@ -49,12 +49,16 @@ class SgbmParams(BaseModel):
     ``pad_left``: pad the pair on the left by the search range so the leftmost columns, which
     OpenCV leaves unmatched, are searched too (on the Aloe pair coverage 69 -> 86 %).
     ``lr_check``: also match right-to-left and drop left pixels whose disparity disagrees with the
-    right view by more than ``lr_max_diff_px`` (errors > 2 px 2.6 -> 1.6 %, at twice the time).
-    ``fill_max_px``: afterwards fill holes of at most that width along a row when both ends
-    agree within ``fill_max_jump_px`` (0, the default, disables). Mode 3WAY is the default: on
-    the Aloe pair it is as accurate as HH and about five times faster. Measured on the Aloe pair
-    (full resolution, against its ground truth): defaults 83 % coverage, 1.6 % of valid pixels
-    off by more than 2 px; ``downsample=2`` 83 % / 2.9 % in a fifth of the time.
+    right view by more than ``lr_max_diff_px``. It is off by default because it costs 2.4 times
+    the time for errors > 2 px of 1.6 % instead of 2.6 %, well inside the 5 % the front end
+    asks; the speckle filter already removes most mismatches. ``fill_max_px``: afterwards fill
+    holes of at most that width along a row when both ends agree within ``fill_max_jump_px``
+    (0, the default, disables). Mode 3WAY is the default: on the Aloe pair it is as accurate
+    as HH and about five times faster. Measured on the Aloe pair (full resolution, 1282x1110,
+    against its ground truth; time on its 1.1 MP top, 2 quiet cores): defaults 85.6 %
+    coverage, 2.6 % of valid pixels off by more than 2 px, 0.29 s; ``lr_check=True`` 83.0 % /
+    1.6 %, 0.71 s; ``downsample=2`` 86.9 % / 4.4 %, 0.04 s (with the LR check 82.8 % / 2.9 %,
+    0.09 s). ``stalkbot bench frontend`` prints these.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -72,7 +76,7 @@ class SgbmParams(BaseModel):
     mode: Literal["sgbm", "hh", "3way", "hh4"] = "3way"
     downsample: int = Field(1, ge=1, le=16)
     pad_left: bool = True
-    lr_check: bool = True
+    lr_check: bool = False
     lr_max_diff_px: float = Field(1.0, ge=0.0)
     fill_max_px: int = Field(0, ge=0, le=256)
     fill_max_jump_px: float = Field(1.0, ge=0.0)

@@ -133,7 +133,11 @@ def stereo_matcher_params(profile: CameraProfile, focal_px: float) -> SgbmParams
     num = _ceil16(fb / profile.min_range_m - lo + 1)
     if profile.matcher == "bm":
         return BmParams(min_disparity=lo, num_disparities=num, block_size=11)
-    return SgbmParams(min_disparity=lo, num_disparities=num, block_size=5, mode="sgbm")
+    # The LR check keeps the twin's stereo clouds as clean as they were made before it stopped
+    # being the matcher's default.
+    return SgbmParams(
+        min_disparity=lo, num_disparities=num, block_size=5, mode="sgbm", lr_check=True
+    )
 
 
 def _check_args(out: Path, profile: str, seed: int, frames: int, scale: float) -> None:

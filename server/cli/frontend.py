@@ -66,10 +66,15 @@ def calibrate(
     print(f"wrote {out}")
 
 
-def _sgbm_params(num_disparities: int, block_size: int, downsample: int) -> SgbmParams:
+def _sgbm_params(
+    num_disparities: int, block_size: int, downsample: int, lr_check: bool
+) -> SgbmParams:
     try:
         return SgbmParams(
-            num_disparities=num_disparities, block_size=block_size, downsample=downsample
+            num_disparities=num_disparities,
+            block_size=block_size,
+            downsample=downsample,
+            lr_check=lr_check,
         )
     except ValueError as exc:
         raise StalkbotError(f"bad stereo parameters: {exc.errors()[0]['msg']}") from exc  # type: ignore[attr-defined]
@@ -78,6 +83,9 @@ def _sgbm_params(num_disparities: int, block_size: int, downsample: int) -> Sgbm
 NumDisp = Annotated[int, typer.Option(help="disparity search range, full-resolution px")]
 Block = Annotated[int, typer.Option(help="SGBM block size (odd)")]
 Down = Annotated[int, typer.Option(help="shrink the images this many times before matching")]
+LrCheck = Annotated[
+    bool, typer.Option(help="also match right-to-left and drop inconsistent pixels (2.4x time)")
+]
 
 
 @stereo_app.command("disparity")
@@ -88,9 +96,10 @@ def disparity(
     num_disparities: NumDisp = 256,
     block_size: Block = 5,
     downsample: Down = 1,
+    lr_check: LrCheck = False,
 ) -> None:
     """Disparity map of a rectified pair (StereoSGBM), saved as float32 .npy."""
-    params = _sgbm_params(num_disparities, block_size, downsample)
+    params = _sgbm_params(num_disparities, block_size, downsample, lr_check)
     disp = compute_disparity(read_image(left), read_image(right), params)
     with atomic_write(out) as f:
         np.save(f, disp)
@@ -113,11 +122,12 @@ def cloud(
     num_disparities: NumDisp = 256,
     block_size: Block = 5,
     downsample: Down = 1,
+    lr_check: LrCheck = False,
     max_depth: Annotated[float | None, typer.Option(help="drop points farther, metres")] = None,
 ) -> None:
     """Rectify (unless the camera is already rectified), match and reproject to a cloud."""
     cal = load_calibration(calib)
-    params = _sgbm_params(num_disparities, block_size, downsample)
+    params = _sgbm_params(num_disparities, block_size, downsample, lr_check)
     li, ri = read_image(left), read_image(right)
     if li.shape != ri.shape:
         fail(
@@ -216,9 +226,11 @@ def _aloe_figures(runs: int) -> list[tuple[str, tuple[float, float], str]]:
     # The 1282x858 top of the pair is the issue's 1.1 MP case.
     l11, r11 = left[:858], right[:858]
     for name, params in (
-        ("default (3way, LR check)", SgbmParams()),
+        ("default (3way, 256/5)", SgbmParams()),
+        ("with LR check", SgbmParams(lr_check=True)),
         ("downsample 2", SgbmParams(downsample=2)),
-        ("plain HH 256/5", SgbmParams(mode="hh", pad_left=False, lr_check=False)),
+        ("downsample 2, LR check", SgbmParams(downsample=2, lr_check=True)),
+        ("plain HH 256/5", SgbmParams(mode="hh", pad_left=False)),
     ):
         t, _ = _median_time(lambda p=params: compute_disparity(l11, r11, p), runs)
         disp = compute_disparity(left, right, params)

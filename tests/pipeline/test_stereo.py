@@ -65,8 +65,8 @@ def test_bm_on_grey_pair() -> None:
 
 def test_lr_check_removes_occlusion_errors() -> None:
     left, right, truth = _pair(40, 12)
-    plain = compute_disparity(left, right, SgbmParams(num_disparities=64, lr_check=False))
-    checked = compute_disparity(left, right, SgbmParams(num_disparities=64))
+    plain = compute_disparity(left, right, SgbmParams(num_disparities=64))
+    checked = compute_disparity(left, right, SgbmParams(num_disparities=64, lr_check=True))
 
     def bad(d: np.ndarray) -> float:
         v = np.isfinite(d)
@@ -75,16 +75,21 @@ def test_lr_check_removes_occlusion_errors() -> None:
     assert bad(checked) <= bad(plain)
 
 
-def test_aloe_quality(shared_data: Path) -> None:
+@pytest.mark.parametrize(
+    "params",
+    [SgbmParams(), SgbmParams(lr_check=True), SgbmParams(downsample=2, lr_check=True)],
+    ids=["default", "lr-check", "downsample-2"],
+)
+def test_aloe_quality(shared_data: Path, params: SgbmParams) -> None:
     aloe = shared_data / "stereo_aloe"
     left, right = read_image(aloe / "aloeL.jpg"), read_image(aloe / "aloeR.jpg")
     gt = cv2.imread(str(aloe / "aloeGT.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
-    disp = compute_disparity(left, right, SgbmParams())
+    disp = compute_disparity(left, right, params)
     known = gt > 0
     valid = known & np.isfinite(disp)
     coverage = valid.sum() / known.sum()
     err = np.abs(disp[valid] - gt[valid])
-    # Benchmark target 75 % / 5 %; measured about 83 % / 1.6 %.
+    # Target 75 % / 5 %; measured 85.6 / 2.6 %, 83.0 / 1.6 %, 82.8 / 2.9 %.
     assert coverage >= 0.75
     assert (err > 2).mean() <= 0.05
     assert np.median(err) < 0.5

@@ -68,6 +68,12 @@ def test_stereo_disparity_and_cloud(aloe_crop: tuple[Path, Path], tmp_path: Path
     assert disp.dtype == np.float32 and disp.shape == (360, 480)
     assert 0.5 < np.isfinite(disp).mean() <= 1.0
     assert 40 < np.nanmedian(disp) < 215  # the aloe's disparities are 43-211 px
+    checked_path = tmp_path / "checked.npy"
+    run("stereo", "disparity", left, right, "--out", checked_path, "--lr-check")
+    checked = np.load(checked_path)
+    # The LR check only removes pixels.
+    assert np.isfinite(checked).sum() < np.isfinite(disp).sum()
+    assert not (np.isfinite(checked) & ~np.isfinite(disp)).any()
     calib = tmp_path / "manifest.json"
     k = [[800.0, 0, 240], [0, 800.0, 180], [0, 0, 1]]
     calib.write_text(json.dumps({"calibration": {"K": k, "baseline_m": 0.1, "width": 480,
