@@ -138,3 +138,20 @@ def test_params_round_trip_and_validate() -> None:
     assert p.dark_min_rgb == (15, 15, 15) and p.color_min_rgb == (70, 80, 40)
     with pytest.raises(ValueError):
         FilterParams(dark_min_rgb=(300, 0, 0))
+
+
+def test_statistical_outliers_match_a_brute_force_reference() -> None:
+    rng = np.random.default_rng(4)
+    centre = np.array([500.0, -200.0, 3.0])
+    surface = rng.normal(0, 0.02, (3000, 3)) * [1, 1, 0.1] + centre
+    noise = rng.uniform(-0.1, 0.1, (150, 3)) + centre
+    xyz = np.vstack([surface, noise, surface[:5]])  # five duplicated points
+    d = np.linalg.norm(xyz[:, None, :] - xyz[None, :, :], axis=2)
+    d.sort(axis=1)
+    mean = d[:, 1:11].mean(axis=1)
+    expect = np.flatnonzero((mean > 0) & (mean <= mean.mean() + 1.5 * mean.std(ddof=1)))
+    _, kept = remove_statistical_outliers(PointCloud(xyz), k=10, std_ratio=1.5)
+    np.testing.assert_array_equal(kept, expect)
+    assert kept.dtype == np.intp
+    pairs = np.vstack([rng.normal(0, 0.01, (200, 3))] * 2)  # every point has a twin
+    np.testing.assert_array_equal(remove_statistical_outliers(PointCloud(pairs), k=1)[1], [])
