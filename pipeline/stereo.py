@@ -46,19 +46,22 @@ class SgbmParams(BaseModel):
     the thesis's 9 MP setup. ``p1``/``p2`` default to OpenCV's recommended
     8*channels*block^2 and 32*channels*block^2.
 
+    ``match_colour``: match on all three channels instead of the pair's grey (luma) images.
+    Off by default: on the Aloe pair grey matching costs a third less time for the same
+    quality (85.4 % coverage, 2.4 % off by more than 2 px, median error 0.19 px); the cloud
+    is coloured from the left image either way.
+
     ``pad_left``: pad the pair on the left by the search range so the leftmost columns, which
     OpenCV leaves unmatched, are searched too (on the Aloe pair coverage 69 -> 86 %).
     ``lr_check``: also match right-to-left and drop left pixels whose disparity disagrees with the
-    right view by more than ``lr_max_diff_px``. It is off by default because it costs 2.4 times
-    the time for errors > 2 px of 1.6 % instead of 2.6 %, well inside the 5 % the front end
-    asks; the speckle filter already removes most mismatches. ``fill_max_px``: afterwards fill
+    right view by more than ``lr_max_diff_px``. It is off by default: on the Aloe pair it more
+    than doubles the time to remove about one point of the share of pixels off by more than
+    2 px, which is well inside the front end's 5 % without it. ``fill_max_px``: afterwards fill
     holes of at most that width along a row when both ends agree within ``fill_max_jump_px``
     (0, the default, disables). Mode 3WAY is the default: on the Aloe pair it is as accurate
     as HH and about five times faster. Measured on the Aloe pair (full resolution, 1282x1110,
-    against its ground truth; time on its 1.1 MP top, 2 quiet cores): defaults 85.6 %
-    coverage, 2.6 % of valid pixels off by more than 2 px, 0.29 s; ``lr_check=True`` 83.0 % /
-    1.6 %, 0.71 s; ``downsample=2`` 86.9 % / 4.4 %, 0.04 s (with the LR check 82.8 % / 2.9 %,
-    0.09 s). ``stalkbot bench frontend`` prints these.
+    against its ground truth; time on its 1.1 MP top): ``stalkbot bench frontend`` prints
+    defaults, ``lr_check``, ``match_colour`` and ``downsample=2`` side by side.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -74,6 +77,7 @@ class SgbmParams(BaseModel):
     speckle_window_size: int = Field(100, ge=0)
     speckle_range: int = Field(2, ge=0)
     mode: Literal["sgbm", "hh", "3way", "hh4"] = "3way"
+    match_colour: bool = False
     downsample: int = Field(1, ge=1, le=16)
     pad_left: bool = True
     lr_check: bool = False
@@ -271,6 +275,8 @@ def compute_disparity(
         bm.setDisp12MaxDiff(params.disp12_max_diff)
         disp = _match(bm, lg, rg, min_d, num_d, params.pad_left)
     else:
+        if not params.match_colour:
+            left_u, right_u = _grey(left_u), _grey(right_u)
         channels = 1 if left_u.ndim == 2 else 3
         matcher = _sgbm(params, min_d, num_d, channels)
         disp = _match(matcher, left_u, right_u, min_d, num_d, params.pad_left)

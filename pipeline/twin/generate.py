@@ -133,10 +133,15 @@ def stereo_matcher_params(profile: CameraProfile, focal_px: float) -> SgbmParams
     num = _ceil16(fb / profile.min_range_m - lo + 1)
     if profile.matcher == "bm":
         return BmParams(min_disparity=lo, num_disparities=num, block_size=11)
-    # The LR check keeps the twin's stereo clouds as clean as they were made before it stopped
-    # being the matcher's default.
+    # Colour matching with the LR check: the twin's stereo clouds as they were made before
+    # the matcher's defaults became grey and unchecked.
     return SgbmParams(
-        min_disparity=lo, num_disparities=num, block_size=5, mode="sgbm", lr_check=True
+        min_disparity=lo,
+        num_disparities=num,
+        block_size=5,
+        mode="sgbm",
+        lr_check=True,
+        match_colour=True,
     )
 
 

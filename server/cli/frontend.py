@@ -228,9 +228,10 @@ def _aloe_figures(runs: int) -> list[tuple[str, tuple[float, float], str]]:
     for name, params in (
         ("default (3way, 256/5)", SgbmParams()),
         ("with LR check", SgbmParams(lr_check=True)),
+        ("colour matching", SgbmParams(match_colour=True)),
         ("downsample 2", SgbmParams(downsample=2)),
         ("downsample 2, LR check", SgbmParams(downsample=2, lr_check=True)),
-        ("plain HH 256/5", SgbmParams(mode="hh", pad_left=False)),
+        ("plain HH 256/5 (colour)", SgbmParams(mode="hh", pad_left=False, match_colour=True)),
     ):
         t, _ = _median_time(lambda p=params: compute_disparity(l11, r11, p), runs)
         disp = compute_disparity(left, right, params)

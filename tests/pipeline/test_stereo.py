@@ -89,7 +89,7 @@ def test_aloe_quality(shared_data: Path, params: SgbmParams) -> None:
     valid = known & np.isfinite(disp)
     coverage = valid.sum() / known.sum()
     err = np.abs(disp[valid] - gt[valid])
-    # Target 75 % / 5 %; measured 85.6 / 2.6 %, 83.0 / 1.6 %, 82.8 / 2.9 %.
+    # Target 75 % / 5 %; measured 85.4 / 2.4 %, 83.1 / 1.5 %, 82.7 / 2.8 %.
     assert coverage >= 0.75
     assert (err > 2).mean() <= 0.05
     assert np.median(err) < 0.5
