@@ -145,7 +145,8 @@ def estop_stop(config: RobotConfig, at_s: float = 0.9) -> dict[str, float]:
     speed0 = np.abs(sim.qd[1:]).copy()
     t_call = robot.clock.now()
     robot.estop("benchmark")
-    zero = [t for t, v in sim.commands if t >= t_call and not np.any(v)]
+    # The control thread is still running: read a snapshot, not the live deque.
+    zero = [t for t, v in sim.command_log() if t >= t_call and not np.any(v)]
     latency = zero[0] - t_call if zero else np.inf
     limit = 0.01 * np.asarray(config.arm.velocity_limit_rad_s)
     t_slow = np.inf
@@ -205,7 +206,7 @@ def estop_sweep(
             speed = float(np.abs(sim.qd[1:]).max())
             t_e = robot.clock.now()
             robot.estop("benchmark")
-            zero = next((tc for tc, v in sim.commands if tc >= t_e and not v.any()), np.inf)
+            zero = next((tc for tc, v in sim.command_log() if tc >= t_e and not v.any()), np.inf)
             t_joints = t_stage = np.inf
             while robot.clock.now() - t_e < 1.0 and not np.isfinite(max(t_joints, t_stage)):
                 robot.clock.advance(dt_s)

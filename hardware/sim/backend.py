@@ -129,6 +129,12 @@ class SimRobot:
         # A lost link comes back after an outage; the other faults persist.
         return name != "comm_timeout" or self.t < self.params.fault_at_s + self.params.outage_s
 
+    def command_log(self) -> list[tuple[float, np.ndarray]]:
+        """A snapshot of the joint commands kept (time s, velocity rad/s), oldest first; safe
+        while a control thread is still sending."""
+        with self._lock:
+            return list(self.commands)
+
     # -- physics -------------------------------------------------------------------------
     def sync(self) -> None:
         """Integrate up to the clock's current time (thread-safe)."""

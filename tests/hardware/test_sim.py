@@ -175,3 +175,32 @@ def test_vblock_centres_a_stalk_aimed_at_on_its_near_surface(diameter_mm: float)
     # beyond the fingers' reach in front of the v-block: missed too
     far = TARGET + np.array([*((g.capture_depth_m + 0.005) * u), 0.0])
     assert simulate_reading(TARGET, stalks=[upright_stalk(far, 2 * r)]).outcome == "missed"
+
+
+def test_command_log_is_a_safe_snapshot_while_a_thread_sends() -> None:
+    import sys
+    import threading
+
+    _, sim = make_sim_robot(RobotConfig())
+    for _ in range(6000):  # a full history: every new command also drops the oldest
+        sim.joints.command(np.array([0.1, -0.1]))
+    done = threading.Event()
+
+    def send() -> None:
+        while not done.is_set():
+            sim.joints.command(np.array([0.1, -0.1]))
+
+    # Switching threads every microsecond, iterating the live deque fails 1 time in 6 here.
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    worker = threading.Thread(target=send, daemon=True)
+    worker.start()
+    try:
+        for _ in range(300):
+            times = [t for t, _ in sim.command_log()]
+            assert len(times) == 5000 and times == sorted(times)
+    finally:
+        done.set()
+        worker.join(timeout=5)
+        sys.setswitchinterval(interval)
+    assert not worker.is_alive()
