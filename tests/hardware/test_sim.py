@@ -1,5 +1,8 @@
 """The simulation behaves like the machine: motors, stage, plunger, rind, faults end safe."""
 
+import sys
+import threading
+
 import numpy as np
 import pytest
 
@@ -178,9 +181,6 @@ def test_vblock_centres_a_stalk_aimed_at_on_its_near_surface(diameter_mm: float)
 
 
 def test_command_log_is_a_safe_snapshot_while_a_thread_sends() -> None:
-    import sys
-    import threading
-
     _, sim = make_sim_robot(RobotConfig())
     for _ in range(6000):  # a full history: every new command also drops the oldest
         sim.joints.command(np.array([0.1, -0.1]))
