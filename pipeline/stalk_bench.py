@@ -119,12 +119,36 @@ class CloudRun:
     timings_s: dict[str, float]
 
 
-def run_cloud(frames: Sequence[TwinFrame], params: StalkParams, stitching: Stitching) -> CloudRun:
-    """Stitch ``frames``, detect (the camera's -y is the rough vertical), map to the world."""
+def thinned(cloud: PointCloud, points: int | None, seed: int = 0) -> PointCloud:
+    """A uniform random subset of ``points`` of the cloud's points (all if it has fewer)."""
+    if points is None or len(cloud) <= points:
+        return cloud
+    keep = np.random.default_rng(seed).choice(len(cloud), size=points, replace=False)
+    return cloud.select(np.sort(keep))
+
+
+def run_cloud(
+    frames: Sequence[TwinFrame],
+    params: StalkParams,
+    stitching: Stitching,
+    *,
+    thin_points: int | None = None,
+    seed: int = 0,
+) -> CloudRun:
+    """Stitch ``frames``, optionally thin the stitched cloud to ``thin_points`` at random
+    (:func:`thinned`), detect (the camera's -y is the rough vertical), map to the world.
+
+    The timings are the stages' wall times, ``detect`` their sum (levelling and normals
+    included) and ``detect_cpu`` the process CPU time detection took (all threads: on a busy
+    machine it is the steadier figure)."""
     cloud, pose, stitch_s = stitched_cloud(frames, stitching)
+    cloud = thinned(cloud, thin_points, seed)
+    cpu0 = time.process_time()
     res = detect_stalks(cloud, params, up=(0.0, -1.0, 0.0))
+    cpu = time.process_time() - cpu0
     timings = {"stitch": stitch_s, **res.timings_s}
     timings["detect"] = sum(v for k, v in res.timings_s.items())
+    timings["detect_cpu"] = cpu
     return CloudRun(to_world(res.stalks, pose), len(cloud), timings)
 
 
@@ -151,15 +175,19 @@ def evaluate_discrete(
     stitching: Stitching = "icp",
     rows: Rows = "imaged",
     *,
+    thin_points: int | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> DiscreteResult:
-    """Pipeline B on each dataset's stitched cloud, scored against its truth (6.2.1)."""
+    """Pipeline B on each dataset's stitched cloud, scored against its truth (6.2.1).
+
+    With ``thin_points``, each stitched cloud is first thinned to that many points at random
+    (the issue's ~800k-point clouds; the twin's 5-frame clouds at scale 0.5 have ~2.6 M)."""
     per, pts, times = [], [], []
     for i, ds in enumerate(datasets):
         check(cancel)
         report(progress, i / max(1, len(datasets)), f"scene {i + 1} of {len(datasets)}")
-        run = run_cloud(ds.frames, params, stitching)
+        run = run_cloud(ds.frames, params, stitching, thin_points=thin_points, seed=i)
         per.append(match_stalks(run.stalks, scored_truth(ds.truth, rows)).scores)
         pts.append(run.points)
         times.append(run.timings_s)

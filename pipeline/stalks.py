@@ -2,7 +2,7 @@
 
 Steps (:func:`detect_stalks`): level the cloud (ground z = 0, +z up; :mod:`pipeline.level`),
 estimate normals, slice and histogram it (:mod:`pipeline.slices`), then search upward cones
-from the region centroids of the two lowest slices and fit lines through the centroids
+from the region centroids of the lowest slices and fit lines through the centroids
 (:func:`find_stalk_lines`); stalks are reported in the input cloud's frame.
 
 Line search as published (6.1.3): for each base centroid C in slices 0-1, the candidates S are
@@ -29,11 +29,24 @@ Parameter sets: ``thesis`` (Table 6.1 as printed, alpha/beta absolute point coun
 - centroids get the mean height of their region's points instead of the slice's mid height;
 - near-duplicate stalks (axes within ``dedupe_m`` at two heights) are merged, keeping the one
   with more inliers;
-- 8 slices (up to 0.9 m) instead of 6, bases from the 3 lowest instead of 2 (a stalk hidden
-  behind dead leaves at the ground still starts low);
+- the best line over all bases is accepted first, not the first base's (``best_first``): in a
+  clump of stalks the line from the first base reached can borrow a neighbour's upper
+  centroids and leave the neighbour too few;
+- 16 thinner slices, 0.1 m every 0.05 m up to 0.85 m, instead of 6 of 0.2 m every 0.1 m: twice
+  the centroids along a stalk, so a stalk seen over 0.25 m still makes ``min_inliers`` (5),
+  and bases from the 6 lowest (up to 0.35 m: a stalk hidden behind dead leaves at the ground
+  or below the view still starts low enough);
 - each stalk is checked and sized against the cloud with a cylinder fit
   (:func:`pipeline.stalk_fit.fit_stalk_cylinder`): a candidate whose nearby points do not
-  wrap around a thin axis (a vertical leaf) is dropped, and the fitted radius is reported.
+  wrap around a thin axis (a vertical leaf) is dropped, the fitted radius is reported, and so
+  is the fitted axis (``report_axis``; the centroids lie on the visible surface, a radius in
+  front of it: on training scenes the median offset to the true axis drops from 11 to 1 mm).
+
+What the training misses are (twin flash seeds 0-19, improved set, 79 of 427 stalks): 35 seen
+over less than 0.3 m of their height (the rest hidden by leaves or neighbours, or out of
+view), 21 found as a line but rejected by the cylinder check (mostly stalks in clumps, whose
+neighbours' points crowd the check's neighbourhood), 17 in clumps of stalks under 4 cm apart
+whose histogram regions merge, 6 others.
 """
 
 from __future__ import annotations
@@ -46,6 +59,7 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, Field
 
 from pipeline.cloud import PointCloud
+from pipeline.cylinder_fit import Cylinder
 from pipeline.filters import voxel_downsample
 from pipeline.normals import estimate_normals
 from pipeline.progress import CancelToken, ProgressCallback, check, report
@@ -70,6 +84,9 @@ class StalkParams(BaseModel):
     )
     refit_line: bool = Field(default=False, description="least-squares line through inliers")
     one_per_slice: bool = Field(default=False, description="a line takes one centroid a slice")
+    best_first: bool = Field(
+        default=False, description="accept the best line over all bases first (not bottom-up)"
+    )
     msac: bool = Field(default=False, description="score lines by sum of 1 - (d/rho)^2")
     refit_inlier_m: float = Field(
         default=0.0, ge=0.0, description="trim the refit to centroids this near, m (0: off)"
@@ -78,6 +95,9 @@ class StalkParams(BaseModel):
     dedupe_m: float = Field(default=0.0, ge=0.0, description="merge axes closer than this, m")
     cylinder: CylinderCheckParams | None = Field(
         default=None, description="cylinder confirmation and sizing (None: off)"
+    )
+    report_axis: bool = Field(
+        default=False, description="report the fitted cylinder's axis, not the centroid line"
     )
     ground: GroundParams = Field(default_factory=GroundParams)
 
@@ -110,7 +130,8 @@ class StalkParams(BaseModel):
     def improved() -> StalkParams:
         """Our default: the published method plus the improvements in the module docstring.
 
-        Tuned on twin flash seeds 0-3 only (held out: 100 on, which ``bench stalks`` reports).
+        Tuned on twin flash seeds 0-19 only (held out: 100 on, which ``bench stalks`` reports),
+        checked on twin variants (lower resolution, crowded and leafy, weedy and dim).
         """
         return StalkParams(
             slices=SliceParams(
@@ -119,16 +140,21 @@ class StalkParams(BaseModel):
                 beta_strips=0.3,
                 split_distance_m=0.02,
                 centroid="peak",
-                n_slices=8,
+                step_m=0.05,
+                thickness_m=0.1,
+                n_slices=16,
             ),
-            base_slices=3,
+            base_slices=6,
+            min_inliers=5,
             voxel_m=0.004,
             msac=True,
+            best_first=True,
             refit_line=True,
             refit_inlier_m=0.01,
             region_height=True,
             dedupe_m=0.015,
             cylinder=CylinderCheckParams(),
+            report_axis=True,
         )
 
 
@@ -212,58 +238,100 @@ def _closest_per_slice(
     return keep
 
 
+@dataclass(frozen=True, eq=False)
+class _Candidate:
+    """The best line from one base centroid and the centroids it looked at (its cone)."""
+
+    line: StalkLine | None
+    score: float
+    looked_at: NDArray[np.int64]
+
+
+def _line_from_base(
+    b: int, c: NDArray[np.float64], s: NDArray[np.int64], used: NDArray[np.bool_], p: StalkParams
+) -> _Candidate:
+    """Cone search and line RANSAC from base centroid ``b`` over the unused centroids."""
+    rel = c - c[b]
+    dz = rel[:, 2]
+    in_cone = (dz > 1e-9) & (np.hypot(rel[:, 0], rel[:, 1]) < dz * np.tan(p.cone_angle_rad))
+    cand = np.flatnonzero(in_cone & ~used)
+    looked_at = np.concatenate([[b], cand])
+    if len(cand) + 1 < p.min_inliers:
+        return _Candidate(None, 0.0, looked_at)
+    group = looked_at
+    dirs = rel[cand] / np.linalg.norm(rel[cand], axis=1, keepdims=True)
+    dist = _line_distances(c[group], c[b], dirs)  # (candidates, group)
+    inl = dist <= p.inlier_m
+    if p.one_per_slice:
+        inl = _closest_per_slice(dist, inl, s[group])
+    count = inl.sum(axis=1)
+    ssd = np.where(inl, dist**2, 0.0).sum(axis=1)
+    if p.msac:
+        # Each inlier scores 1 - (d / rho)^2: a line through the centres beats one that
+        # merely passes within rho of as many of them.
+        best = int(np.argmax(count - ssd / p.inlier_m**2))
+    else:
+        best = int(np.lexsort((ssd, -count))[0])
+    if count[best] < p.min_inliers:
+        return _Candidate(None, 0.0, looked_at)
+    members = group[inl[best]]
+    members = members[np.argsort(c[members, 2], kind="stable")]
+    point, direction, best_ssd = c[b], dirs[best], float(ssd[best])
+    if p.refit_line:
+        point, direction, members = _refit(c, members, p)
+        if len(members) < p.min_inliers:
+            return _Candidate(None, 0.0, looked_at)
+        best_ssd = float((_line_distances(c[members], point, direction[None])[0] ** 2).sum())
+    line = StalkLine(point, direction, members, best_ssd)
+    return _Candidate(line, len(members) - best_ssd / p.inlier_m**2, looked_at)
+
+
 def find_stalk_lines(
     centroids: ArrayLike, slice_index: ArrayLike, params: StalkParams | None = None
 ) -> list[StalkLine]:
     """Cone search and line RANSAC over slice centroids (Algorithm 2 lines 14-21).
 
     ``centroids`` (K, 3) in the levelled frame, ``slice_index`` (K,) the slice of each.
+    As published, bases are taken bottom-up and each keeps its best line. With
+    ``best_first``, every base's best line is found and the best of all is accepted first
+    (most inliers, MSAC-scored), the bases whose cones lost centroids to it are searched again,
+    and so on: in a clump of stalks a line from the first base reached can borrow the upper
+    centroids of a neighbour and leave that neighbour too few.
     """
     p = params or StalkParams()
     c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)
     s = np.asarray(slice_index, dtype=np.int64).reshape(-1)
     used = np.zeros(len(c), dtype=bool)
-    tan = np.tan(p.cone_angle_rad)
     lines: list[StalkLine] = []
     # Bases bottom-up so a stalk is found from its lowest centroid first.
     bases = np.flatnonzero(s < p.base_slices)
     bases = bases[np.lexsort((c[bases, 1], c[bases, 0], s[bases]))]
-    for b in bases:
-        if used[b]:
-            continue
-        rel = c - c[b]
-        dz = rel[:, 2]
-        in_cone = (dz > 1e-9) & (np.hypot(rel[:, 0], rel[:, 1]) < dz * tan) & ~used
-        cand = np.flatnonzero(in_cone)
-        if len(cand) + 1 < p.min_inliers:
-            continue
-        group = np.concatenate([[b], cand])
-        dirs = rel[cand] / np.linalg.norm(rel[cand], axis=1, keepdims=True)
-        dist = _line_distances(c[group], c[b], dirs)  # (candidates, group)
-        inl = dist <= p.inlier_m
-        if p.one_per_slice:
-            inl = _closest_per_slice(dist, inl, s[group])
-        count = inl.sum(axis=1)
-        ssd = np.where(inl, dist**2, 0.0).sum(axis=1)
-        if p.msac:
-            # Each inlier scores 1 - (d / rho)^2: a line through the centres beats one that
-            # merely passes within rho of as many of them.
-            best = int(np.argmax(count - ssd / p.inlier_m**2))
-        else:
-            best = int(np.lexsort((ssd, -count))[0])
-        if count[best] < p.min_inliers:
-            continue
-        members = group[inl[best]]
-        members = members[np.argsort(c[members, 2], kind="stable")]
-        point, direction, best_ssd = c[b], dirs[best], float(ssd[best])
-        if p.refit_line:
-            point, direction, members = _refit(c, members, p)
-            if len(members) < p.min_inliers:
+    if not p.best_first:
+        for b in bases:
+            if used[b]:
                 continue
-            best_ssd = float((_line_distances(c[members], point, direction[None])[0] ** 2).sum())
-        used[members] = True
-        lines.append(StalkLine(point, direction, members, best_ssd))
-    return lines
+            line = _line_from_base(int(b), c, s, used, p).line
+            if line is not None:
+                used[line.inliers] = True
+                lines.append(line)
+        return lines
+    cands = {int(b): _line_from_base(int(b), c, s, used, p) for b in bases}
+    while True:
+        live = [(k, v) for k, v in cands.items() if v.line is not None and not used[k]]
+        if not live:
+            return lines
+        # Highest score; ties to the lower (earlier) base, as in the bottom-up order.
+        b, best = max(live, key=lambda kv: kv[1].score)
+        assert best.line is not None
+        taken = best.line.inliers
+        used[taken] = True
+        lines.append(best.line)
+        del cands[b]
+        for k in list(cands):
+            if used[k]:
+                del cands[k]
+            elif used[cands[k].looked_at].any():
+                cands[k] = _line_from_base(k, c, s, used, p)
 
 
 def dedupe_lines(
@@ -349,11 +417,19 @@ def extract_stalks(
             if fit is None:
                 continue
             radius = fit.radius_m
+            if p.report_axis:
+                # The centroids lie on the visible surface, a radius in front of the axis.
+                base, top = _on_axis(fit.cylinder, base[2]), _on_axis(fit.cylinder, top[2])
         stalks.append(
             Stalk(base=_vec(base), top=_vec(top), radius=radius, score=float(len(line.inliers)))
         )
     timings["cylinder"] = time.perf_counter() - t0
     return StalkExtraction(stalks, lines, slices, cents, sidx, timings)
+
+
+def _on_axis(cyl: Cylinder, z: float) -> NDArray[np.float64]:
+    """The point of the cylinder's axis at height ``z`` (the axis is near vertical)."""
+    return cyl.center + (z - cyl.center[2]) / cyl.axis[2] * cyl.axis
 
 
 def _vec(v: NDArray[np.float64]) -> tuple[float, float, float]:

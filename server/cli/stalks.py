@@ -99,6 +99,13 @@ def bench_stalks_command(
     cache: Annotated[
         Path | None, typer.Option(help="keep generated twin datasets here and reuse them")
     ] = None,
+    thin_points: Annotated[
+        int,
+        typer.Option(
+            help="also score and time the scenes' clouds thinned to this many points "
+            "at random (the issue's ~800k-point clouds; 0: skip)"
+        ),
+    ] = 800_000,
     json_out: Annotated[Path | None, typer.Option("--json", help="also write figures")] = None,
 ) -> None:
     """Discrete and continuous precision/recall/F1 of pipeline B on the twin, stage times."""
@@ -110,13 +117,13 @@ def bench_stalks_command(
         fail(f"--stitch must be icp or poses, got {stitch!r}")
     if rows not in ("imaged", "all"):
         fail(f"--rows must be imaged or all, got {rows!r}")
-    if scenes < 0 or window < 1 or stride < 1:
-        fail("--scenes must be >= 0, --window and --stride >= 1")
+    if scenes < 0 or window < 1 or stride < 1 or thin_points < 0:
+        fail("--scenes and --thin-points must be >= 0, --window and --stride >= 1")
     with tempfile.TemporaryDirectory(prefix="stalkbot-bench-") as tmp:
         root = cache if cache is not None else Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
         figures = _bench(root, names, scenes, first_seed, scale, row_length, row_seed,
-                         row_scale, stitch, rows, window, stride)  # fmt: skip
+                         row_scale, stitch, rows, window, stride, thin_points)  # fmt: skip
     if json_out is not None:
         with atomic_write(json_out, "w") as f:
             f.write(json.dumps(figures, indent=2))  # type: ignore[arg-type]
@@ -135,6 +142,7 @@ def _bench(
     rows: str,
     window: int,
     stride: int,
+    thin_points: int,
 ) -> dict[str, object]:
     figures: dict[str, object] = {}
     datasets = [scene_dataset(root, first_seed + i, scale=scale) for i in range(scenes)]
@@ -142,13 +150,16 @@ def _bench(
     for name in names:
         p = PARAMETER_SETS[name]()
         out: dict[str, object] = {}
-        if datasets:
-            d = evaluate_discrete(datasets, p, stitch, rows)  # type: ignore[arg-type]
+        for key, thin in [("discrete", None), ("discrete_thinned", thin_points or None)]:
+            if not datasets or (key != "discrete" and thin is None):
+                continue
+            d = evaluate_discrete(datasets, p, stitch, rows, thin_points=thin)  # type: ignore[arg-type]
             times = d.median_timings()
-            out["discrete"] = {**d.scores.model_dump(), "scenes": len(datasets),
-                               "median_points": statistics.median(d.points),
-                               "median_times_s": times}  # fmt: skip
-            print(f"{name:9s} discrete   {_fmt(d.scores)}  scenes {len(datasets)}, median "
+            out[key] = {**d.scores.model_dump(), "scenes": len(datasets),
+                        "median_points": statistics.median(d.points),
+                        "median_times_s": times}  # fmt: skip
+            label = "discrete" if thin is None else f"thin {thin // 1000}k"
+            print(f"{name:9s} {label:10s} {_fmt(d.scores)}  scenes {len(datasets)}, median "
                   f"{statistics.median(d.points):,.0f} points")  # fmt: skip
             print(f"{'':9s} times (median s): " + ", ".join(f"{k} {v:.2f}" for k, v in
                                                             times.items()))  # fmt: skip

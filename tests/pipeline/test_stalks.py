@@ -155,6 +155,36 @@ def test_line_search_on_centroids() -> None:
     assert find_stalk_lines(np.empty((0, 3)), [], StalkParams()) == []
 
 
+def test_best_first_line_search_in_a_clump() -> None:
+    """Two stalks 2.5 cm apart: A upright with 12 centroids, B leaning away and seen only low.
+    Bottom-up (as published) B's base, reached first, takes A's upper centroids into a hybrid
+    line and leaves A only its lower half; best-first accepts A's 12-centroid line first."""
+    z = 0.05 + 0.05 * np.arange(12)
+    a = np.column_stack([np.zeros(12), np.zeros(12), z])
+    b = np.column_stack([-0.025 - 0.02 * z[:6], np.zeros(6), z[:6]])
+    cents, sidx = np.concatenate([b, a]), np.concatenate([np.arange(6), np.arange(12)])
+    common = {"min_inliers": 5, "base_slices": 6, "msac": True, "refit_line": True}
+    bottom_up = find_stalk_lines(cents, sidx, StalkParams(**common, refit_inlier_m=0.01))
+    assert sorted(len(line.inliers) for line in bottom_up) == [6, 9]  # hybrid + A's lower half
+    best = find_stalk_lines(
+        cents, sidx, StalkParams(**common, refit_inlier_m=0.01, best_first=True)
+    )
+    assert [list(line.inliers) for line in best] == [list(range(6, 18)), list(range(6))]
+
+
+def test_default_set_reports_the_axis_not_the_visible_surface() -> None:
+    """The centroids lie on the camera-facing surface, a radius (1 cm) in front of the axis;
+    the default set reports the fitted cylinder's axis instead."""
+    rng = np.random.default_rng(5)
+    truth = truth_of(VERTICAL)
+    for axis, tol in [(True, 0.003), (False, 0.02)]:
+        p = StalkParams.improved().model_copy(update={"report_axis": axis})
+        ev = match_stalks(detect_stalks(scene(VERTICAL, rng), p, levelled=True).stalks, truth)
+        assert ev.scores.tp == 3
+        offsets = [m.distance_m for m in ev.matches]
+        assert max(offsets) < tol and (axis or min(offsets) > 0.005), offsets
+
+
 def test_parameter_sets_round_trip() -> None:
     for make in PARAMETER_SETS.values():
         p = make()
@@ -167,7 +197,8 @@ def test_parameter_sets_round_trip() -> None:
 def test_real_maize_stems(shared_data) -> None:
     """Label3DMaize S2: single real maize shoots scanned by hand (millimetres, roughly y-up,
     stem = label 1, no ground). Only the V12 shoots have stems long enough for the method
-    (4 centroids 0.1 m apart need ~0.4 m of stem); the V3-V9 stems are 5-25 cm. With +y as
+    (the default set's 5 centroids 0.05 m apart need ~0.3 m of stem, the published set's 4
+    0.1 m apart ~0.4 m); the V3-V9 stems are 5-25 cm. With +y as
     the vertical (within 0.2 rad, SOURCE.md), no ground is found, the lowest points become the
     ground, and the default set finds the stem of v-12-2 (1.0 m) with a plausible diameter and
     nothing else in any shoot."""

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from pipeline.cloud import PointCloud, write_cloud
+from pipeline.evaluate import match_stalks
 from pipeline.results import DetectionResult
-from pipeline.stalk_bench import evaluate_row, scene_dataset
+from pipeline.stalk_bench import evaluate_row, run_cloud, scene_dataset, scored_truth
 from pipeline.stalks import StalkParams
 
 VERTICAL = [(0.0, 0.0), (0.15, 0.02), (0.4, -0.03)]
@@ -115,11 +116,17 @@ def test_bench_stalks_on_a_twin_scene(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
     cache = str(tmp_path / "twin")
     proc = run("bench", "stalks", "--scenes", "1", "--first-seed", "7", "--scale", "0.25",
-               "--row-length", "0", "--cache", cache, "--json", str(out))  # fmt: skip
+               "--row-length", "0", "--thin-points", "300000", "--cache", cache,
+               "--json", str(out))  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "published discrete" in proc.stdout and "default   discrete" in proc.stdout
+    assert "default   thin 300k" in proc.stdout
     figures = json.loads(out.read_text())
     pub, dflt = figures["published"]["discrete"], figures["default"]["discrete"]
+    thin = figures["default"]["discrete_thinned"]
+    assert thin["median_points"] == 300000 < dflt["median_points"]
+    assert thin["precision"] >= 0.85 and thin["tp"] >= 5
+    assert {"detect", "detect_cpu", "normals"} <= set(thin["median_times_s"])
     # The thesis's behaviour: precision well above recall (0.95 / 0.51 there).
     assert pub["precision"] >= 0.65 and pub["precision"] > pub["recall"]
     assert dflt["precision"] >= 0.85 and dflt["tp"] >= 8
@@ -129,7 +136,13 @@ def test_bench_stalks_on_a_twin_scene(tmp_path: Path) -> None:
     c = evaluate_row(ds, StalkParams.improved(), window=3, stride=1, stitching="poses")
     assert c.clouds == 3 and c.detections >= c.stalk_map.count > 0
     # Each stalk gets several chances: tracking finds more than one cloud does (6.2.2).
-    assert c.scores.precision >= 0.8 and c.scores.recall > dflt["recall"]
+    truth = scored_truth(ds.truth)
+    single = [
+        match_stalks(run_cloud(ds.frames[s : s + 3], StalkParams.improved(), "poses").stalks,
+                     truth).scores.recall
+        for s in range(3)
+    ]  # fmt: skip
+    assert c.scores.precision >= 0.8 and c.scores.recall > max(single)
     assert c.stalk_map.mean_diameter_m is not None and 0.01 < c.stalk_map.mean_diameter_m < 0.05
 
 
