@@ -52,12 +52,16 @@ class LevelParams(BaseModel):
     ridged soil the residual tilt drops from 6-12 to 0.5-1.9 degrees.
 
     The plane is then refitted by least squares to every point from ``refit_below_m`` under it
-    to ``refit_above_m`` over it, until it settles (at most ``refit_iterations`` times; the
-    band is symmetric, +-``refit_above_m``, without an up hint since "under" is unknown). The
-    band spans a tilled soil's furrows and ridges: on 36 twin flash frames with rough, ridged
-    soil (seeds 0-23, chosen on, and held-out 100-111) the tilt left in the soil
-    (:func:`surface_tilt_rad`) falls from a median 0.46 / worst 4.73 degrees (refit on the
-    RANSAC inliers only) to 0.11 / 0.79, with 35 of the 36 under 0.5.
+    to ``refit_above_m`` over it, the band above capped at ``refit_above_sigmas`` robust
+    standard deviations of the points' offsets, until it settles (at most ``refit_iterations``
+    times; without an up hint "under" is unknown and both sides get the capped band). The band
+    spans a tilled soil's furrows and ridges; the cap keeps dead leaves lying on smooth soil
+    out. Tilt left in the soil (:func:`surface_tilt_rad`) on twin flash frames, before (refit
+    on the RANSAC inliers only) and after: default rough, ridged soil, seeds 0-23 (chosen on)
+    median 0.50 / worst 2.81 -> 0.08 / 0.49 degrees, held-out seeds 100-111 0.30 / 4.73 ->
+    0.11 / 0.79; held-out variants (seeds 300-307): 3 cm roughness with 4 cm ridges 1.01 /
+    9.73 -> 0.29 / 1.58, near-flat soil 0.03 / 0.08 -> 0.03 / 0.08, fields tilted up to
+    0.1 rad 0.21 / 0.71 -> 0.12 / 0.26.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -82,6 +86,7 @@ class LevelParams(BaseModel):
     max_normal_angle_rad: float | None = Field(0.45, gt=0.0, le=np.pi / 2)
     refit_below_m: float = Field(0.10, ge=0.0)
     refit_above_m: float = Field(0.05, gt=0.0)
+    refit_above_sigmas: float = Field(3.0, gt=0.0)
     refit_iterations: int = Field(10, ge=0, le=100)
     seed: int = 0
 
@@ -213,10 +218,19 @@ def fit_plane_ransac(
     # The RANSAC inliers alone are one facet of a rough, ridged soil (a 2 cm band, normals
     # agreeing) and tilt with it; the band takes in the furrows (anything below the ground is
     # soil) and the ridges, but not the dead leaves lying higher.
-    below = params.refit_below_m if params.up_hint is not None else params.refit_above_m
+    hinted = params.up_hint is not None
     for _ in range(params.refit_iterations):
         off = _dot(xyz, plane[:3]) + plane[3]
+        below = params.refit_below_m if hinted else params.refit_above_m
         band = (off >= -below) & (off <= params.refit_above_m)
+        if band.sum() < 3:
+            break
+        # The soil's own spread (a robust sigma) caps the band above, so on smooth soil the
+        # dead leaves lying a few centimetres up stay out of the fit.
+        mad = float(np.median(np.abs(off[band] - np.median(off[band]))))
+        above = min(params.refit_above_m, params.refit_above_sigmas * 1.4826 * mad)
+        above = max(above, params.distance_threshold_m / 2)
+        band &= (off <= above) & (off >= (-below if hinted else -above))
         if band.sum() < 3:
             break
         pts = xyz[band]
