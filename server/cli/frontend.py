@@ -246,7 +246,32 @@ def _aloe_figures(runs: int) -> list[tuple[str, tuple[float, float], str]]:
     return rows
 
 
-def run_frontend_bench(runs: int, seed: int) -> None:
+def _levelling_figures(
+    tmp: Path, frames: int, first_seed: int
+) -> tuple[str, tuple[float, float], str]:
+    """Levelling over ``frames`` twin flash frames (one per seed): median time, tilt left."""
+    from pipeline.twin import generate_dataset
+    from pipeline.twin.labels import GROUND
+
+    tilts, walls, cpus = [], [], []
+    for seed in range(first_seed, first_seed + frames):
+        ds = generate_dataset(tmp / f"level{seed}", "flash", seed, frames=1, scale=0.35,
+                              stereo=False)  # fmt: skip
+        frame = ds.frames[0]
+        cloud, ground = frame.cloud(), frame.labels() == GROUND
+        (wall, cpu), res = _median_time(lambda c=cloud: level_ground(c), 1)
+        walls.append(wall)
+        cpus.append(cpu)
+        tilts.append(np.degrees(surface_tilt_rad(res.cloud.xyz[ground])))  # type: ignore[attr-defined]
+    t = np.array(tilts)
+    note = (f"soil tilt left median {np.median(t):.2f}, worst {t.max():.2f} deg; "
+            f"{int((t < 0.5).sum())} of {len(t)} under 0.5 deg")  # fmt: skip
+    last = first_seed + frames - 1
+    name = f"levelling, {frames} flash frames (seeds {first_seed}-{last})"
+    return name, (float(np.median(walls)), float(np.median(cpus))), note
+
+
+def run_frontend_bench(runs: int, seed: int, level_frames: int = 0, level_seed: int = 100) -> None:
     """The ``bench frontend`` body: twin data in a temporary directory, medians per stage."""
     from pipeline.filters import estimate_normals, remove_statistical_outliers
     from pipeline.twin import generate_dataset
@@ -281,6 +306,8 @@ def run_frontend_bench(runs: int, seed: int) -> None:
         rows.append(("SOR (k 10, 1 std) + normals (10 mm)", t, f"{len(sub)} -> {kept} points"))
         t, res = _median_time(lambda: level_ground(cloud), runs)
         rows.append(("levelling (flash frame)", t, _tilt_note(res, frame)))  # type: ignore[arg-type]
+        if level_frames:
+            rows.append(_levelling_figures(Path(tmp), level_frames, level_seed))
 
         s7 = generate_dataset(Path(tmp) / "s7", "s7", seed, frames=5, scale=0.5, stereo=False)
         clouds = [f.cloud() for f in s7.frames]
@@ -325,6 +352,12 @@ def _pose_note(est: np.ndarray, truth: np.ndarray) -> str:
 def bench_frontend(
     runs: Annotated[int, typer.Option(min=1, help="runs per stage (median reported)")] = 5,
     seed: Annotated[int, typer.Option(help="twin seed")] = 0,
+    level_frames: Annotated[
+        int, typer.Option(min=0, help="also level this many twin flash frames, one per seed")
+    ] = 0,
+    level_seed: Annotated[
+        int, typer.Option(help="seed of the first of them (levelling was tuned on 0-23)")
+    ] = 100,
 ) -> None:
     """Time each front-end stage on twin data (and the real aloe pair); print medians."""
-    run_frontend_bench(runs, seed)
+    run_frontend_bench(runs, seed, level_frames, level_seed)

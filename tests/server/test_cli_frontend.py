@@ -159,3 +159,17 @@ def test_level(tmp_path: Path) -> None:
     flat = write_cloud(PointCloud(rng.normal(size=(500, 3))), tmp_path / "blob.ply")
     assert "no ground plane" in run("level", flat, "--out", out, ok=False).stderr
     assert "--up must be" in run("level", src, "--out", out, "--up", "0,0,0", ok=False).stderr
+
+
+@pytest.mark.slow
+def test_bench_frontend_prints_every_stage() -> None:
+    proc = run("bench", "frontend", "--runs", "1", "--level-frames", "1")
+    assert proc.returncode == 0, proc.stderr
+    for stage in ("SGBM default (3way, 256/5), 1.1 MP", "SGBM with LR check", "SOR (k 10, 1 std)",
+                  "levelling, 1 flash frames (seeds 100-100)", "stitch 5 x 200k, with odometry",
+                  "stitch 5 x 200k, from identity"):  # fmt: skip
+        assert stage in proc.stdout, stage
+    aloe = next(line for line in proc.stdout.splitlines() if line.startswith("SGBM default (3way"))
+    coverage = float(aloe.split("coverage ")[1].split(" %")[0])
+    assert coverage >= 75.0
+    assert "1 of 1 under 0.5 deg" in proc.stdout
