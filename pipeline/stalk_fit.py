@@ -68,9 +68,21 @@ class StalkFit:
 
 
 class CloudIndex:
-    """A k-d tree over a cloud, built once and shared by every stalk's fit."""
+    """A k-d tree over a cloud, built once and shared by every stalk's fit.
 
-    def __init__(self, cloud: PointCloud) -> None:
+    With ``segments`` (L, 2, 3: base and top of each), only the points within ``radius_m``
+    horizontally of one of their x-y paths are indexed: all that :meth:`near_segment` can
+    return for those segments within that radius, and a far smaller tree to build.
+    """
+
+    def __init__(
+        self,
+        cloud: PointCloud,
+        segments: NDArray[np.float64] | None = None,
+        radius_m: float = 0.0,
+    ) -> None:
+        if segments is not None and len(cloud):
+            cloud = cloud.select(near_paths(cloud.xyz[:, :2], segments[..., :2], radius_m))
         self.cloud = cloud
         self.tree = cKDTree(cloud.xyz) if len(cloud) else None
 
@@ -93,6 +105,29 @@ class CloudIndex:
         s = np.clip(q @ d / max(length**2, 1e-12), 0.0, 1.0)
         dist = np.linalg.norm(q - s[:, None] * d, axis=1)
         return idx[dist <= radius_m]
+
+
+def near_paths(
+    xy: NDArray[np.float64], paths: NDArray[np.float64], radius_m: float
+) -> NDArray[np.bool_]:
+    """Which ``xy`` points lie in a ``radius_m`` grid cell within one cell of a cell that one
+    of the 2-D ``paths`` (L, 2, 2: start and end) crosses; a superset of those within
+    ``radius_m`` of a path."""
+    if not len(paths) or not len(xy) or radius_m <= 0:
+        return np.zeros(len(xy), dtype=bool)
+    origin = xy.min(axis=0)
+    ij = np.floor((xy - origin) / radius_m).astype(np.int64)
+    shape = ij.max(axis=0) + 3
+    grid = np.zeros(shape, dtype=bool)
+    length = np.linalg.norm(paths[:, 1] - paths[:, 0], axis=1).max()
+    t = np.linspace(0.0, 1.0, max(2, int(np.ceil(2 * length / radius_m)) + 1))
+    along = paths[:, None, 0] + t[None, :, None] * (paths[:, None, 1] - paths[:, None, 0])
+    cells = np.floor((along.reshape(-1, 2) - origin) / radius_m).astype(np.int64) + 1
+    for d in np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)]):
+        c = cells + d
+        c = c[(c >= 0).all(axis=1) & (c < shape).all(axis=1)]
+        grid[c[:, 0], c[:, 1]] = True
+    return grid[ij[:, 0] + 1, ij[:, 1] + 1]
 
 
 def fit_stalk_cylinder(

@@ -34,19 +34,19 @@ Parameter sets: ``thesis`` (Table 6.1 as printed, alpha/beta absolute point coun
   centroids and leave the neighbour too few;
 - 16 thinner slices, 0.1 m every 0.05 m up to 0.85 m, instead of 6 of 0.2 m every 0.1 m: twice
   the centroids along a stalk, so a stalk seen over 0.25 m still makes ``min_inliers`` (5),
-  and bases from the 6 lowest (up to 0.35 m: a stalk hidden behind dead leaves at the ground
-  or below the view still starts low enough);
+  and bases from the lower half (the 8 lowest, up to 0.45 m: a stalk hidden behind dead
+  leaves at the ground or below the view still has a base);
 - each stalk is checked and sized against the cloud with a cylinder fit
   (:func:`pipeline.stalk_fit.fit_stalk_cylinder`): a candidate whose nearby points do not
   wrap around a thin axis (a vertical leaf) is dropped, the fitted radius is reported, and so
   is the fitted axis (``report_axis``; the centroids lie on the visible surface, a radius in
   front of it: on training scenes the median offset to the true axis drops from 11 to 1 mm).
 
-What the training misses are (twin flash seeds 0-19, improved set, 79 of 427 stalks): 35 seen
+What the training misses are (twin flash seeds 0-19, improved set, 75 of 427 stalks): 30 seen
 over less than 0.3 m of their height (the rest hidden by leaves or neighbours, or out of
-view), 21 found as a line but rejected by the cylinder check (mostly stalks in clumps, whose
-neighbours' points crowd the check's neighbourhood), 17 in clumps of stalks under 4 cm apart
-whose histogram regions merge, 6 others.
+view), 22 found as a line but rejected by the cylinder check (mostly stalks in clumps, whose
+neighbours' points crowd the check's neighbourhood), 16 in clumps of stalks under 4 cm apart
+(touching, at 2.5-3.5 cm diameters) whose histogram regions merge, 7 others.
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ class StalkParams(BaseModel):
                 thickness_m=0.1,
                 n_slices=16,
             ),
-            base_slices=6,
+            base_slices=8,
             min_inliers=5,
             voxel_m=0.004,
             msac=True,
@@ -407,10 +407,14 @@ def extract_stalks(
     check(cancel)
     t0 = time.perf_counter()
     stalks: list[Stalk] = []
-    index = CloudIndex(cloud) if p.cylinder is not None and lines else None
-    for line in lines:
-        base = line.at_height(p.slices.base_z_m)
-        top = line.at_height(float(cents[line.inliers[-1], 2]))
+    ends = [
+        (line.at_height(p.slices.base_z_m), line.at_height(float(cents[line.inliers[-1], 2])))
+        for line in lines
+    ]
+    index = None
+    if p.cylinder is not None and lines:
+        index = CloudIndex(cloud, np.array(ends), p.cylinder.search_m)
+    for line, (base, top) in zip(lines, ends, strict=True):
         radius = None
         if index is not None:
             fit = fit_stalk_cylinder(index, base, top, p.cylinder)

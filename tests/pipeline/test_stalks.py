@@ -6,6 +6,7 @@ import pytest
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk, match_stalks
+from pipeline.stalk_fit import near_paths
 from pipeline.stalk_level import level_transform
 from pipeline.stalks import (
     PARAMETER_SETS,
@@ -183,6 +184,23 @@ def test_default_set_reports_the_axis_not_the_visible_surface() -> None:
         assert ev.scores.tp == 3
         offsets = [m.distance_m for m in ev.matches]
         assert max(offsets) < tol and (axis or min(offsets) > 0.005), offsets
+
+
+def test_near_paths_keeps_every_point_near_a_path() -> None:
+    """The cylinder check's index keeps a superset of the points within the radius of some
+    stalk's x-y path, and drops most of the rest."""
+    rng = np.random.default_rng(6)
+    xy = rng.uniform(-1, 1, (100_000, 2))
+    start = rng.uniform(-1.1, 1.1, (30, 2))
+    paths = np.stack([start, start + rng.normal(0, 0.1, (30, 2))], axis=1)
+    r = 0.025
+    kept = near_paths(xy, paths, r)
+    a, d = paths[:, None, 0], paths[:, None, 1] - paths[:, None, 0]
+    t = np.clip(((xy[None] - a) * d).sum(-1) / (d * d).sum(-1), 0, 1)
+    near = (np.linalg.norm(xy[None] - (a + t[..., None] * d), axis=-1) <= r).any(axis=0)
+    assert near.sum() > 1000 and not (near & ~kept).any()
+    assert kept.sum() < 4 * near.sum() < len(xy)
+    assert not near_paths(xy, paths[:0], r).any()
 
 
 def test_parameter_sets_round_trip() -> None:
