@@ -8,7 +8,11 @@ that is an error). ``--set published`` runs the thesis's method and values (Tabl
 ``--set default`` (the default) our improved one; ``--params FILE`` reads a StalkParams JSON.
 
 ``bench stalks`` scores both sets on twin scenes (discrete, thesis 6.2.1) and along a twin row
-(continuous, 6.2.2) and prints per-stage median times; see :mod:`pipeline.stalk_bench`.
+(continuous, 6.2.2) and prints per-stage median times; see :mod:`pipeline.stalk_bench`. The
+scenes' stitched clouds (~2.6 M points at scale 0.5) are scored and timed twice: as they are,
+and thinned to ``--thin-points`` (800,000, the issue's cloud size) by a uniform random subset
+of their points. ``detect`` is the sum of the stages (voxel thinning, levelling, normals,
+slices, lines, cylinder check) in wall time, ``detect_cpu`` the CPU time of all threads.
 """
 
 from __future__ import annotations
