@@ -18,6 +18,20 @@ drives along, so by default (``rows="imaged"``) far-row stalks are optional: fin
 a false positive, missing one not a false negative. ``rows="all"`` scores every row.
 
 Datasets are generated on first use into a cache directory and reused after.
+
+Measured (2 cores, the machine lightly shared; ``stalkbot bench stalks --cache DIR`` with
+``--scenes 20 --first-seed 100 --row-length 0`` for the held-out scenes, ``--first-seed 0`` for
+the training ones, ``--scenes 0 --row-length 20 [--stitch poses]`` for the row), default
+(improved) set first, published second:
+
+- held-out scenes 100-119, ~2.6 M points: P 0.994 R 0.820 F1 0.899; P 0.835 R 0.630 F1 0.718;
+- the same thinned to 800k points: P 0.991 R 0.810 F1 0.892; P 0.813 R 0.590 F1 0.684;
+- training scenes 0-19: P 0.980 R 0.810 F1 0.887; P 0.791 R 0.585 F1 0.673;
+- 20 m row, ICP stitching: P 0.972 R 0.988 F1 0.980; P 0.876 R 0.934 F1 0.904;
+- 20 m row, true poses: P 0.967 R 0.983 F1 0.975; P 0.886 R 0.934 F1 0.909;
+- detection per cloud, median (default set): 2.0 s at 2.6 M points, 1.0 s at 800k (CPU 1.2 s);
+- the row's stalk map (default set, ICP): 237 stalks, 12.4 per metre, mean diameter 26.4 mm;
+  truth 233, 12.2 per metre, 26.4 mm.
 """
 
 from __future__ import annotations
