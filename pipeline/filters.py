@@ -188,7 +188,7 @@ def remove_statistical_outliers(
     local = np.ascontiguousarray(xyz - xyz.mean(axis=0), dtype=np.float32)
     dist, _ = KDTree(local).query(local, k=min(k, n - 1) + 1)
     # Column 0 is the point itself (distance 0), or a coincident twin: either way distance 0.
-    mean = dist[:, 1:].astype(np.float64).mean(axis=1)
+    mean = dist[:, 1:].mean(axis=1, dtype=np.float64)
     cut = mean.mean() + std_ratio * mean.std(ddof=1)
     return _result(cloud, np.flatnonzero((mean > 0) & (mean <= cut)).astype(np.intp))
 
