@@ -165,11 +165,16 @@ def test_level(tmp_path: Path) -> None:
 def test_bench_frontend_prints_every_stage() -> None:
     proc = run("bench", "frontend", "--runs", "1", "--level-frames", "1")
     assert proc.returncode == 0, proc.stderr
-    for stage in ("SGBM default (3way, 256/5), 1.1 MP", "SGBM with LR check", "SOR (k 10, 1 std)",
+    for stage in ("SGBM default, twin flash", "SOR (k 10, 1 std)",
                   "levelling, 1 flash frames (seeds 100-100)", "stitch 5 x 200k, with odometry",
                   "stitch 5 x 200k, from identity"):  # fmt: skip
         assert stage in proc.stdout, stage
+    assert "1 of 1 under 0.5 deg" in proc.stdout
+    aloe_dir = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "stereo_aloe"
+    if not aloe_dir.is_dir():  # the real Aloe pair is beside the repository, or not
+        assert "aloe pair" in proc.stdout and "skipped" in proc.stdout
+        return
     aloe = next(line for line in proc.stdout.splitlines() if line.startswith("SGBM default (3way"))
     coverage = float(aloe.split("coverage ")[1].split(" %")[0])
     assert coverage >= 75.0
-    assert "1 of 1 under 0.5 deg" in proc.stdout
+    assert "SGBM with LR check" in proc.stdout
