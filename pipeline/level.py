@@ -36,7 +36,7 @@ class LevelParams(BaseModel):
     """Ground plane RANSAC and the "brown" colour rule.
 
     The thesis gives neither a distance threshold nor a brown definition; ours: inliers within
-    2 cm, 500 hypotheses scored on a 5,000-point sample, then a least-squares refit on the inliers.
+    2 cm, 500 hypotheses scored on a 5,000-point sample, then a least-squares refit (below).
     Brown = hue 10-50 degrees, saturation 0.15-0.85, value 0.02-0.85 (HSV; soil under a flash
     at a grazing angle is very dark). Refused unless at least ``min_inlier_fraction`` of the
     points used lie on the plane. ``up_hint`` / ``max_tilt_rad``: see the module docstring (the

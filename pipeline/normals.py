@@ -60,7 +60,7 @@ def estimate_normals(
     normals = np.asarray(pcd.normals, dtype=np.float64).copy()
 
     to_view = vp.reshape(1, 3) - cloud.xyz
-    # einsum row dots: a third of the time of norm / multiply-and-sum on 300k points.
+    # Row dot products by einsum: no (n, 3) temporaries.
     norm_sq = np.einsum("ij,ij->i", normals, normals)
     # Open3D leaves a zero (or default) normal where the neighbourhood is degenerate.
     bad = ~np.isfinite(norm_sq) | (norm_sq < 0.25)
