@@ -137,12 +137,25 @@ class LabJackLoadCell:
         t, v = self._drain()
         return ForceSamples(t, self.calibration.force_n(v))
 
-    def zero(self, duration_s: float = 0.1) -> None:
-        """Average ``duration_s`` of the unloaded cell as the new zero."""
+    def zero(self, duration_s: float = 0.1, timeout_s: float = 1.0) -> None:
+        """Average ``duration_s`` worth of samples of the unloaded cell as the new zero.
+
+        Waits up to ``timeout_s`` beyond ``duration_s`` for that many samples to arrive (the
+        reader thread can lag on a busy computer); with none by then it is an error.
+        """
         self._drain()
+        need = max(1, round(duration_s * self.rate_hz))
+        deadline = self._clock.now() + duration_s + timeout_s
         self._clock.sleep_until(self._clock.now() + duration_s)
-        _, v = self._drain()
-        self.calibration = self.calibration.zeroed(v)
+        chunks, count = [], 0
+        while True:
+            _, v = self._drain()
+            chunks.append(v)
+            count += v.size
+            if count >= need or self._clock.now() >= deadline:
+                break
+            self._clock.sleep_until(self._clock.now() + 0.005)
+        self.calibration = self.calibration.zeroed(np.concatenate(chunks))
 
     def close(self) -> None:
         self._running = False

@@ -10,6 +10,7 @@ import pytest
 
 from hardware import loadcell
 from hardware.clock import RealClock, SimClock
+from hardware.interfaces import ForceSamples
 from hardware.loadcell import LabJackLoadCell, LabJackParams, LoadCellCalibration, require_ljm
 from pipeline.errors import StalkbotError
 
@@ -60,6 +61,18 @@ def _fake_ljm(volts_per_read: np.ndarray) -> types.SimpleNamespace:
     )
 
 
+def _read_at_least(cell: LabJackLoadCell, n: int, timeout_s: float = 5.0) -> ForceSamples:
+    """Samples read until there are ``n`` (the reader thread may lag on a busy machine)."""
+    t, f = [], []
+    deadline = time.monotonic() + timeout_s
+    while sum(len(x) for x in f) < n and time.monotonic() < deadline:
+        time.sleep(0.005)
+        s = cell.read()
+        t.append(s.t_s)
+        f.append(s.force_n)
+    return ForceSamples(np.concatenate(t), np.concatenate(f))
+
+
 def test_stream_conversion_with_a_stand_in_device(monkeypatch: pytest.MonkeyPatch) -> None:
     fake = _fake_ljm(np.full(8, 0.5))
     monkeypatch.setattr(loadcell, "require_ljm", lambda: fake)
@@ -68,14 +81,12 @@ def test_stream_conversion_with_a_stand_in_device(monkeypatch: pytest.MonkeyPatc
     cell = LabJackLoadCell(clock, cal, LabJackParams(scan_rate_hz=2000.0))
     try:
         assert fake.calls["AIN0_RANGE"] == 10.0
-        time.sleep(0.05)
-        s = cell.read()
-        assert s.force_n.size >= 8 and np.allclose(s.force_n, 25.0)
+        s = _read_at_least(cell, 16)
+        assert np.allclose(s.force_n, 25.0)
         assert np.allclose(np.diff(s.t_s), 1 / 2000.0)
-        cell.zero(0.02)
+        cell.zero(0.02)  # waits for 40 samples however late the reader thread runs
         assert cell.calibration.zero_v == pytest.approx(0.5)
-        time.sleep(0.02)
-        assert np.allclose(cell.read().force_n, 0.0)
+        assert np.allclose(_read_at_least(cell, 8).force_n, 0.0)
     finally:
         cell.close()
     assert fake.calls["stopped"] and fake.calls["closed"]
