@@ -9,6 +9,7 @@ import pytest
 from hardware import kinematics as kin
 from hardware.config import X5_MOTORS, RobotConfig
 from hardware.faults import INJECTABLE_FAULTS
+from hardware.sim.backend import SimRobot
 from hardware.sim.models import clip_torque, manual_readings, rind_force
 from hardware.sim.run import make_sim_robot, simulate_reading
 from hardware.sim.stalks import LeafGeometry, upright_stalk
@@ -180,20 +181,20 @@ def test_vblock_centres_a_stalk_aimed_at_on_its_near_surface(diameter_mm: float)
     assert simulate_reading(TARGET, stalks=[upright_stalk(far, 2 * r)]).outcome == "missed"
 
 
+def _send_until(sim: SimRobot, done: threading.Event) -> None:
+    while not done.is_set():
+        sim.joints.command(np.array([0.1, -0.1]))
+
+
 def test_command_log_is_a_safe_snapshot_while_a_thread_sends() -> None:
     _, sim = make_sim_robot(RobotConfig())
     for _ in range(6000):  # a full history: every new command also drops the oldest
         sim.joints.command(np.array([0.1, -0.1]))
     done = threading.Event()
-
-    def send() -> None:
-        while not done.is_set():
-            sim.joints.command(np.array([0.1, -0.1]))
-
     # Switching threads every microsecond, iterating the live deque fails 1 time in 6 here.
     interval = sys.getswitchinterval()
     sys.setswitchinterval(1e-6)
-    worker = threading.Thread(target=send, daemon=True)
+    worker = threading.Thread(target=_send_until, args=(sim, done), daemon=True)
     worker.start()
     try:
         for _ in range(300):

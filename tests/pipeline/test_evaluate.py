@@ -74,17 +74,18 @@ def test_offset_tolerance_is_3_cm_horizontal() -> None:
     assert match_stalks([stalk_at(0.01, 0.0, z0=0.4, z1=0.6)], truth).scores.tp == 1
 
 
+def _leaning(angle: float) -> Stalk:
+    """A stalk leaning ``angle`` about the window's middle, so its horizontal offsets stay
+    small at both matching heights."""
+    t = math.tan(angle)
+    return Stalk(base=(-0.5 * t, 0.0, 0.0), top=(0.5 * t, 0.0, 1.0))
+
+
 def test_angle_tolerance_is_0_15_rad() -> None:
     truth = truth_of((0.0, 0.0, 0.01))
-
-    # Lean about the window's middle so the horizontal offsets stay small at both heights.
-    def leaning(angle: float) -> Stalk:
-        t = math.tan(angle)
-        return Stalk(base=(-0.5 * t, 0.0, 0.0), top=(0.5 * t, 0.0, 1.0))
-
-    assert match_stalks([leaning(0.05)], truth, MatchParams(max_offset_m=1.0)).scores.tp == 1
-    assert match_stalks([leaning(0.14)], truth, MatchParams(max_offset_m=1.0)).scores.tp == 1
-    assert match_stalks([leaning(0.16)], truth, MatchParams(max_offset_m=1.0)).scores.tp == 0
+    assert match_stalks([_leaning(0.05)], truth, MatchParams(max_offset_m=1.0)).scores.tp == 1
+    assert match_stalks([_leaning(0.14)], truth, MatchParams(max_offset_m=1.0)).scores.tp == 1
+    assert match_stalks([_leaning(0.16)], truth, MatchParams(max_offset_m=1.0)).scores.tp == 0
 
 
 def test_leaning_axis_matched_at_two_heights() -> None:

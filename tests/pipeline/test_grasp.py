@@ -258,19 +258,20 @@ def s7(tmp_path_factory: pytest.TempPathFactory):  # -> pipeline.twin.TwinDatase
 
 
 @pytest.mark.slow
+def _share(mask: np.ndarray, kept: np.ndarray) -> float:
+    """Share of the points in ``mask`` whose indices are in ``kept``."""
+    return float(np.isin(np.flatnonzero(mask), kept).mean())
+
+
 def test_twin_colour_and_normal_pruning_remove_what_they_should(s7) -> None:
     frame = s7.frames[0]
     cloud, labels = frame.cloud(), frame.labels()
     pr = prune(cloud, GraspParams(), up=up_from_pose(frame.odometry))
     stalk, leaf = labels >= 1000, labels == 2
-
-    def share(mask: np.ndarray, kept: np.ndarray) -> float:
-        return np.isin(np.flatnonzero(mask), kept).mean()
-
     # Colour (Table 7.1's RGB >= (70, 80, 40)): most leaf points go (the flash still lights
     # near leaves brightly), most stalk points stay.
-    assert share(leaf, pr.color_kept) < 0.35
-    assert share(stalk, pr.color_kept) > 0.5
+    assert _share(leaf, pr.color_kept) < 0.35
+    assert _share(stalk, pr.color_kept) > 0.5
     # Normals (|n . up| <= 0.2), on their own (colour test off, near points only): most stalk
     # surface stays, a much larger share of the leaf points goes.
     near = cloud.xyz[:, 2] < 0.7
@@ -278,8 +279,8 @@ def test_twin_colour_and_normal_pruning_remove_what_they_should(s7) -> None:
         cloud.select(near), GraspParams(color_min_rgb=(0, 0, 0)), up=up_from_pose(frame.odometry)
     )
     lab = labels[near]
-    leaf_kept = share(lab == 2, alone.kept)
-    stalk_kept = share(lab >= 1000, alone.kept)
+    leaf_kept = _share(lab == 2, alone.kept)
+    stalk_kept = _share(lab >= 1000, alone.kept)
     assert stalk_kept > 0.65
     assert leaf_kept < stalk_kept - 0.2
 

@@ -63,16 +63,18 @@ def test_bm_on_grey_pair() -> None:
     assert np.median(np.abs(disp[valid] - truth[valid])) < 0.5
 
 
+def _bad_share(disp: np.ndarray, truth: np.ndarray) -> float:
+    """Share of valid pixels more than 2 px off the truth."""
+    v = np.isfinite(disp)
+    return float((np.abs(disp[v] - truth[v]) > 2).mean())
+
+
 def test_lr_check_removes_occlusion_errors() -> None:
     left, right, truth = _pair(40, 12)
     plain = compute_disparity(left, right, SgbmParams(num_disparities=64))
     checked = compute_disparity(left, right, SgbmParams(num_disparities=64, lr_check=True))
-
-    def bad(d: np.ndarray) -> float:
-        v = np.isfinite(d)
-        return float((np.abs(d[v] - truth[v]) > 2).mean())
-
-    assert bad(checked) <= bad(plain)
+    assert np.isfinite(checked).sum() < np.isfinite(plain).sum()
+    assert _bad_share(checked, truth) <= _bad_share(plain, truth)
 
 
 @pytest.mark.parametrize(

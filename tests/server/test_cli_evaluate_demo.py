@@ -52,6 +52,11 @@ def test_evaluate_prints_scores(tmp_path: Path) -> None:
     assert (g["correct"], g["wrong"]) == (1, 1) and g["covered_truth_ids"] == [10]
 
 
+def _apply(t: np.ndarray, p: tuple[float, float, float]) -> tuple[float, float, float]:
+    q = t[:3, :3] @ np.asarray(p) + t[:3, 3]
+    return (float(q[0]), float(q[1]), float(q[2]))
+
+
 def test_evaluate_with_a_pose(tmp_path: Path) -> None:
     """The result in a camera frame, the truth in the world: --pose maps one onto the other."""
     result, truth = write_case(tmp_path)
@@ -60,15 +65,12 @@ def test_evaluate_with_a_pose(tmp_path: Path) -> None:
     t[:3, 3] = [0.3, 0.0, 0.4]
     det = DetectionResult.read(result)
     inv = np.linalg.inv(t)
-
-    def to_cam(p: tuple[float, float, float]) -> tuple[float, float, float]:
-        q = inv[:3, :3] @ np.asarray(p) + inv[:3, 3]
-        return (float(q[0]), float(q[1]), float(q[2]))
-
     cam = det.model_copy(
         update={
-            "stalks": [Stalk(base=to_cam(s.base), top=to_cam(s.top)) for s in det.stalks],
-            "grasp_points": [GraspPoint(position=to_cam(g.position)) for g in det.grasp_points],
+            "stalks": [Stalk(base=_apply(inv, s.base), top=_apply(inv, s.top)) for s in det.stalks],
+            "grasp_points": [
+                GraspPoint(position=_apply(inv, g.position)) for g in det.grasp_points
+            ],
         }
     )
     cam.write(tmp_path / "cam.json")
