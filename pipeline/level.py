@@ -235,7 +235,7 @@ def fit_plane_ransac(
             break
         pts = xyz[band]
         centre = pts.mean(axis=0)
-        normal = np.linalg.svd(pts - centre, full_matrices=False)[2][2]
+        normal = _plane_normal(pts)
         normal = normal if normal @ plane[:3] >= 0 else -normal
         settled = float(normal @ plane[:3]) > np.cos(1e-4)
         plane = np.append(normal, -normal @ centre)
@@ -256,10 +256,7 @@ def surface_tilt_rad(xyz: ArrayLike, cell_m: float = 0.02) -> float:
     if not cell_m > 0:
         raise StalkbotError(f"cell size must be positive, got {cell_m}")
 
-    def normal(p: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.linalg.svd(p - p.mean(axis=0), full_matrices=False)[2][2]
-
-    n0 = normal(pts)
+    n0 = _plane_normal(pts)
     u = np.cross(n0, [1.0, 0.0, 0.0] if abs(n0[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     cells = np.floor(np.column_stack([pts @ u, pts @ np.cross(n0, u)]) / cell_m).astype(np.int64)
@@ -267,8 +264,13 @@ def surface_tilt_rad(xyz: ArrayLike, cell_m: float = 0.02) -> float:
     means = np.zeros((len(count), 3))
     np.add.at(means, inv.reshape(-1), pts)
     means /= count[:, None]
-    n = normal(means) if len(means) >= 3 else n0
+    n = _plane_normal(means) if len(means) >= 3 else n0
     return float(np.arccos(min(1.0, abs(float(n[2])))))
+
+
+def _plane_normal(pts: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Unit normal (either sign) of the least-squares plane through ``pts``."""
+    return np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)[2][2]
 
 
 def _dot(xyz: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
