@@ -9,46 +9,29 @@ model (:mod:`.noise`), OpenCV stereo reconstructions, true poses and drifting od
 Per-point and per-pixel labels are int32: 0 background, 1 ground, 2 leaf, 3 dead (brown,
 necrotic) leaf, 4 vine, and 1000 + id for the stalk with truth id ``id``, leaf sheaths that
 wrap it included; :func:`stalk_id_from_label` gives -1 where a label is not a stalk.
+Names are imported on first use (:mod:`pipeline.lazy`): the renderer loads Open3D.
 """
 
-from pipeline.twin.cameras import PROFILES, CameraProfile
-from pipeline.twin.dataset import Calibration, Manifest, TwinDataset, TwinFrame, load_dataset
-from pipeline.twin.field import FieldParams
-from pipeline.twin.generate import TwinParams, VariationParams, generate_dataset
-from pipeline.twin.labels import (
-    BACKGROUND,
-    DEAD_LEAF,
-    GROUND,
-    LEAF,
-    STALK_BASE,
-    VINE,
-    stalk_id_from_label,
-)
-from pipeline.twin.noise import NoiseParams
-from pipeline.twin.poses import MotionParams, OdometryParams
-from pipeline.twin.render import RenderParams
+from pipeline.lazy import lazy_exports
 
-__all__ = [
-    "BACKGROUND",
-    "DEAD_LEAF",
-    "GROUND",
-    "LEAF",
-    "PROFILES",
-    "STALK_BASE",
-    "VINE",
-    "Calibration",
-    "CameraProfile",
-    "FieldParams",
-    "Manifest",
-    "MotionParams",
-    "NoiseParams",
-    "OdometryParams",
-    "RenderParams",
-    "TwinDataset",
-    "TwinFrame",
-    "TwinParams",
-    "VariationParams",
-    "generate_dataset",
-    "load_dataset",
-    "stalk_id_from_label",
-]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "cameras": ["PROFILES", "CameraProfile"],
+        "dataset": ["Calibration", "Manifest", "TwinDataset", "TwinFrame", "load_dataset"],
+        "field": ["FieldParams"],
+        "generate": ["TwinParams", "VariationParams", "generate_dataset"],
+        "labels": [
+            "BACKGROUND",
+            "DEAD_LEAF",
+            "GROUND",
+            "LEAF",
+            "STALK_BASE",
+            "VINE",
+            "stalk_id_from_label",
+        ],
+        "noise": ["NoiseParams"],
+        "poses": ["MotionParams", "OdometryParams"],
+        "render": ["RenderParams"],
+    },
+)

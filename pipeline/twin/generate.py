@@ -23,8 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pipeline.cloud import PointCloud, atomic_write, write_cloud
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk
+from pipeline.frontend.stereo import BmParams, SgbmParams, compute_disparity, disparity_to_cloud
 from pipeline.progress import CancelToken, ProgressCallback, check, report
-from pipeline.stereo import BmParams, SgbmParams, compute_disparity, disparity_to_cloud
 from pipeline.twin import labels as lab
 from pipeline.twin.cameras import PROFILES, CameraProfile, q_matrix, shrink_intrinsics
 from pipeline.twin.dataset import (

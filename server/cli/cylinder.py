@@ -17,7 +17,7 @@ import typer
 from numpy.typing import NDArray
 
 from pipeline.cloud import PointCloud, atomic_write, parse_vector, read_cloud, write_cloud
-from pipeline.cylinder import CylinderParams, detect_cylinders
+from pipeline.cylinder.detect import CylinderParams, detect_cylinders
 from pipeline.evaluate import Truth, match_stalks, score_grasp_points
 from pipeline.results import GraspPoint, Stalk
 from server.cli.app import bench_app, detect_app, fail, read_model

@@ -47,13 +47,13 @@ def demo(
     """Generate a twin field, run every pipeline and a simulated reading, print a summary."""
     from hardware.sim.run import simulate_reading
     from hardware.sim.stalks import from_truth
-    from pipeline.cylinder import detect_cylinders
+    from pipeline.cylinder.detect import detect_cylinders
     from pipeline.evaluate import match_stalks, score_grasp_points
+    from pipeline.frontend.stitch import stitch_clouds
     from pipeline.grasp import detect_grasp_points_in_frames
-    from pipeline.grasp_params import GraspParams
-    from pipeline.stalk_bench import scored_truth
-    from pipeline.stalks import StalkParams, detect_stalks
-    from pipeline.stitch import stitch_clouds
+    from pipeline.grasp.params import GraspParams
+    from pipeline.stalks.bench import scored_truth
+    from pipeline.stalks.detect import StalkParams, detect_stalks
     from pipeline.twin import generate_dataset
     from server.cli.grasp import MAST_CAMERA_IN_ROBOT, arm_reachability
 
@@ -84,7 +84,7 @@ def demo(
         result_b = detect_stalks(
             stitched.cloud, StalkParams.improved(), up=_up_in_camera(flash.frames[0].pose)
         )
-        # Far-row stalks seen through the gaps count as optional (pipeline/stalk_bench.py).
+        # Far-row stalks seen through the gaps count as optional (pipeline/stalks/bench.py).
         truth_b = scored_truth(flash.truth).transformed(
             np.linalg.inv(flash.frames[0].pose), "camera0"
         )

@@ -14,18 +14,18 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from pipeline.calibration import (
+from pipeline.cloud import atomic_write, parse_vector, read_cloud, write_cloud
+from pipeline.errors import StalkbotError
+from pipeline.frontend.calibration import (
     CalibrationParams,
     calibrate_stereo,
     check_image_size,
     load_calibration,
     rectify_pair,
 )
-from pipeline.cloud import atomic_write, parse_vector, read_cloud, write_cloud
-from pipeline.errors import StalkbotError
-from pipeline.level import LevelParams, level_ground, surface_tilt_rad
-from pipeline.stereo import SgbmParams, compute_disparity, disparity_to_cloud, read_image
-from pipeline.stitch import StitchParams, read_poses, stitch_clouds, write_poses
+from pipeline.frontend.level import LevelParams, level_ground, surface_tilt_rad
+from pipeline.frontend.stereo import SgbmParams, compute_disparity, disparity_to_cloud, read_image
+from pipeline.frontend.stitch import StitchParams, read_poses, stitch_clouds, write_poses
 from server.cli.app import app, bench_app, fail, stereo_app
 
 
@@ -273,7 +273,8 @@ def _levelling_figures(
 
 def run_frontend_bench(runs: int, seed: int, level_frames: int = 0, level_seed: int = 100) -> None:
     """The ``bench frontend`` body: twin data in a temporary directory, medians per stage."""
-    from pipeline.filters import estimate_normals, remove_statistical_outliers
+    from pipeline.frontend.filters import remove_statistical_outliers
+    from pipeline.frontend.normals import estimate_normals
     from pipeline.twin import generate_dataset
     from pipeline.twin.cameras import PROFILES
     from pipeline.twin.generate import stereo_matcher_params

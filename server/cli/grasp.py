@@ -31,6 +31,7 @@ import numpy as np
 import typer
 
 from pipeline.cloud import read_cloud
+from pipeline.frontend.stitch import read_poses
 from pipeline.grasp import (
     GraspParams,
     ReachCylinder,
@@ -40,8 +41,7 @@ from pipeline.grasp import (
     detect_grasp_points_in_frames,
     preset,
 )
-from pipeline.grasp_params import PRESETS, Reachability
-from pipeline.stitch import read_poses
+from pipeline.grasp.params import PRESETS, Reachability
 from pipeline.twin.labels import STALK_BASE
 from server.cli.app import bench_app, detect_app, fail, read_model
 

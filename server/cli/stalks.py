@@ -8,7 +8,7 @@ that is an error). ``--set published`` runs the thesis's method and values (Tabl
 ``--set default`` (the default) our improved one; ``--params FILE`` reads a StalkParams JSON.
 
 ``bench stalks`` scores both sets on twin scenes (discrete, thesis 6.2.1) and along a twin row
-(continuous, 6.2.2) and prints per-stage median times; see :mod:`pipeline.stalk_bench`. The
+(continuous, 6.2.2) and prints per-stage median times; see :mod:`pipeline.stalks.bench`. The
 scenes' stitched clouds (~2.6 M points at scale 0.5) are scored and timed twice: as they are,
 and thinned to ``--thin-points`` (800,000, the issue's cloud size) by a uniform random subset
 of their points. ``detect`` is the sum of the stages (voxel thinning, levelling, normals,
@@ -28,14 +28,14 @@ import typer
 
 from pipeline.cloud import atomic_write, parse_vector, read_cloud
 from pipeline.evaluate import Scores
-from pipeline.stalk_bench import (
+from pipeline.stalks.bench import (
     evaluate_discrete,
     evaluate_row,
     median_timings,
     row_dataset,
     scene_dataset,
 )
-from pipeline.stalks import PARAMETER_SETS, StalkParams, detect_stalks
+from pipeline.stalks.detect import PARAMETER_SETS, StalkParams, detect_stalks
 from server.cli.app import bench_app, detect_app, fail, read_model
 
 

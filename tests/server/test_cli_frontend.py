@@ -9,11 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from frontend_scenes import drifted, frames, scene
 
 from pipeline.cloud import PointCloud, read_cloud, write_cloud
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipeline"))
-from frontend_scenes import drifted, frames, scene
 
 STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
 

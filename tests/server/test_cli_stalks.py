@@ -11,8 +11,8 @@ import pytest
 from pipeline.cloud import PointCloud, write_cloud
 from pipeline.evaluate import match_stalks
 from pipeline.results import DetectionResult
-from pipeline.stalk_bench import evaluate_row, run_cloud, scene_dataset, scored_truth
-from pipeline.stalks import StalkParams
+from pipeline.stalks.bench import evaluate_row, run_cloud, scene_dataset, scored_truth
+from pipeline.stalks.detect import StalkParams
 
 VERTICAL = [(0.0, 0.0), (0.15, 0.02), (0.4, -0.03)]
 

@@ -1,0 +1,341 @@
+"""Stereo matching: rectified image pair -> disparity map -> coloured point cloud (thesis 6.1.2).
+
+Images are numpy arrays, (H, W, 3) uint8 **RGB** (the order :class:`PointCloud` stores; use
+:func:`read_image`, which converts OpenCV's BGR) or (H, W) uint8 grey. The pair must already be
+rectified (see :func:`pipeline.frontend.calibration.rectify_pair`).
+
+Disparity maps are float32, in pixels of the LEFT image at the full input resolution, NaN where
+no valid match was found, whatever downsampling the matcher used inside.
+
+Colour pairs go through OpenCV's StereoSGBM (:class:`SgbmParams`), the grey DUO3D pairs of
+chapter 5 through StereoBM (:class:`BmParams`). On top of OpenCV's own checks the SGBM path can
+run a left-right consistency check against a right-view matcher and fill small holes inside
+consistent surfaces only (never across depth jumps), which raises coverage without inventing
+depth; see :class:`SgbmParams`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline.cloud import PointCloud
+from pipeline.errors import InputFileError, StalkbotError
+
+_MODES = {
+    "sgbm": cv2.StereoSGBM_MODE_SGBM,
+    "hh": cv2.StereoSGBM_MODE_HH,
+    "3way": cv2.StereoSGBM_MODE_SGBM_3WAY,
+    "hh4": cv2.StereoSGBM_MODE_HH4,
+}
+
+
+class SgbmParams(BaseModel):
+    """OpenCV StereoSGBM settings for colour pairs (thesis 6.1.2).
+
+    ``num_disparities`` and ``min_disparity`` are in pixels of the full-resolution input; with
+    ``downsample`` f > 1 the images are shrunk f times before matching (the thesis shrank its
+    9 MP images 4x) and the search range is scaled to match (rounded up to a multiple of 16).
+    The default ``downsample`` is 1 because our 1 MP cameras do not need it; set 4 to reproduce
+    the thesis's 9 MP setup. ``p1``/``p2`` default to OpenCV's recommended
+    8*channels*block^2 and 32*channels*block^2.
+
+    ``match_colour``: match on all three channels instead of the pair's grey (luma) images.
+    Off by default: on the Aloe pair grey matching costs a third less time for the same
+    quality (85.4 % coverage, 2.4 % off by more than 2 px, median error 0.19 px); the cloud
+    is coloured from the left image either way.
+
+    ``pad_left``: pad the pair on the left by the search range so the leftmost columns, which
+    OpenCV leaves unmatched, are searched too (on the Aloe pair coverage 69 -> 86 %).
+    ``lr_check``: also match right-to-left and drop left pixels whose disparity disagrees with the
+    right view by more than ``lr_max_diff_px``. It is off by default: on the Aloe pair it more
+    than doubles the time to remove about one point of the share of pixels off by more than
+    2 px, which is well inside the front end's 5 % without it. ``fill_max_px``: afterwards fill
+    holes of at most that width along a row when both ends agree within ``fill_max_jump_px``
+    (0, the default, disables). Mode 3WAY is the default: on the Aloe pair it is as accurate
+    as HH and about five times faster. Measured on the Aloe pair (full resolution, 1282x1110,
+    against its ground truth; time on its 1.1 MP top): ``stalkbot bench frontend`` prints
+    defaults, ``lr_check``, ``match_colour`` and ``downsample=2`` side by side.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_disparity: int = Field(0, ge=-1024, le=1024)
+    num_disparities: int = Field(256, ge=16, le=1024)
+    block_size: int = Field(5, ge=1, le=31)
+    p1: int | None = Field(None, ge=0)
+    p2: int | None = Field(None, ge=0)
+    disp12_max_diff: int = Field(-1, ge=-1)
+    pre_filter_cap: int = Field(63, ge=1, le=63)
+    uniqueness_ratio: int = Field(10, ge=0, le=100)
+    speckle_window_size: int = Field(100, ge=0)
+    speckle_range: int = Field(2, ge=0)
+    mode: Literal["sgbm", "hh", "3way", "hh4"] = "3way"
+    match_colour: bool = False
+    downsample: int = Field(1, ge=1, le=16)
+    pad_left: bool = True
+    lr_check: bool = False
+    lr_max_diff_px: float = Field(1.0, ge=0.0)
+    fill_max_px: int = Field(0, ge=0, le=256)
+    fill_max_jump_px: float = Field(1.0, ge=0.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> SgbmParams:
+        if self.block_size % 2 == 0:
+            raise ValueError(f"block_size must be odd, got {self.block_size}")
+        if self.p1 is not None and self.p2 is not None and self.p2 <= self.p1:
+            raise ValueError(f"p2 must be greater than p1, got p1={self.p1} p2={self.p2}")
+        return self
+
+
+class BmParams(BaseModel):
+    """OpenCV StereoBM settings for grey pairs (the DUO3D camera of chapter 5, 640x480).
+
+    Search range in full-resolution pixels, as in :class:`SgbmParams`.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_disparity: int = Field(0, ge=-1024, le=1024)
+    num_disparities: int = Field(64, ge=16, le=1024)
+    block_size: int = Field(15, ge=5, le=255)
+    pre_filter_cap: int = Field(31, ge=1, le=63)
+    texture_threshold: int = Field(10, ge=0)
+    uniqueness_ratio: int = Field(15, ge=0, le=100)
+    speckle_window_size: int = Field(100, ge=0)
+    speckle_range: int = Field(2, ge=0)
+    disp12_max_diff: int = Field(1, ge=-1)
+    downsample: int = Field(1, ge=1, le=16)
+    pad_left: bool = True
+
+    @model_validator(mode="after")
+    def _check(self) -> BmParams:
+        if self.block_size % 2 == 0:
+            raise ValueError(f"block_size must be odd, got {self.block_size}")
+        return self
+
+
+def read_image(path: str | os.PathLike[str], *, grey: bool = False) -> NDArray[np.uint8]:
+    """Read an image file as RGB (H, W, 3) uint8, or (H, W) grey with ``grey=True``."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputFileError(p, "no such image file")
+    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputFileError(p, "not a readable image (OpenCV could not decode it)")
+    return img if grey else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _check_pair(left: NDArray[np.generic], right: NDArray[np.generic]) -> None:
+    if left.ndim not in (2, 3) or (left.ndim == 3 and left.shape[2] not in (1, 3)):
+        raise StalkbotError(f"left image must be HxW or HxWx3, got shape {left.shape}")
+    if left.shape != right.shape:
+        raise StalkbotError(
+            f"left and right images differ in size: {left.shape[1]}x{left.shape[0]} vs "
+            f"{right.shape[1]}x{right.shape[0]} (a rectified pair has equal sizes)"
+        )
+    if left.shape[0] < 8 or left.shape[1] < 8:
+        raise StalkbotError(f"images are too small to match: {left.shape[1]}x{left.shape[0]}")
+
+
+def _as_uint8(img: NDArray[np.generic]) -> NDArray[np.uint8]:
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.dtype == np.uint8:
+        return np.ascontiguousarray(img)
+    if np.issubdtype(img.dtype, np.floating) and img.size and float(np.nanmax(img)) <= 1.0:
+        img = img * 255.0
+    return np.clip(np.nan_to_num(img), 0, 255).astype(np.uint8)
+
+
+def _grey(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def _scaled_range(min_d: int, num_d: int, f: int) -> tuple[int, int]:
+    lo = int(np.floor(min_d / f))
+    span = int(np.ceil((min_d + num_d) / f)) - lo
+    return lo, max(16, int(np.ceil(span / 16.0)) * 16)
+
+
+def _sgbm(params: SgbmParams, min_d: int, num_d: int, channels: int) -> cv2.StereoSGBM:
+    b = params.block_size
+    p1 = params.p1 if params.p1 is not None else 8 * channels * b * b
+    p2 = params.p2 if params.p2 is not None else 32 * channels * b * b
+    return cv2.StereoSGBM_create(
+        minDisparity=min_d,
+        numDisparities=num_d,
+        blockSize=b,
+        P1=p1,
+        P2=max(p2, p1 + 1),
+        disp12MaxDiff=params.disp12_max_diff,
+        preFilterCap=params.pre_filter_cap,
+        uniquenessRatio=params.uniqueness_ratio,
+        speckleWindowSize=params.speckle_window_size,
+        speckleRange=params.speckle_range,
+        mode=_MODES[params.mode],
+    )
+
+
+def _match(
+    matcher: cv2.StereoMatcher,
+    left: NDArray[np.uint8],
+    right: NDArray[np.uint8],
+    min_d: int,
+    num_d: int,
+    pad: bool,
+) -> NDArray[np.float32]:
+    """Run ``matcher``; float32 disparity in pixels of ``left``, NaN invalid.
+
+    OpenCV cannot match the leftmost ``min_d + num_d`` columns; with ``pad`` the pair is padded
+    on the left so those columns are searched over the disparities the right view does cover.
+    """
+    border = max(0, min_d + num_d) if pad else 0
+    if border:
+        widths = ((0, 0), (border, 0)) + (((0, 0),) if left.ndim == 3 else ())
+        left = np.pad(left, widths, mode="edge")
+        right = np.pad(right, widths, mode="edge")
+    raw = matcher.compute(left, right)
+    disp = raw[:, border:].astype(np.float32) / 16.0
+    disp[raw[:, border:] < min_d * 16] = np.nan
+    return disp
+
+
+def _lr_consistency(
+    disp_l: NDArray[np.float32], disp_r: NDArray[np.float32], max_diff: float
+) -> NDArray[np.float32]:
+    """Invalidate left disparities the right view contradicts (right disparity is positive,
+    indexed at x - d)."""
+    w = disp_l.shape[1]
+    ys, xs = np.nonzero(np.isfinite(disp_l))
+    xr = np.rint(xs - disp_l[ys, xs]).astype(np.int64)
+    inside = (xr >= 0) & (xr < w)
+    ok = np.zeros(ys.shape, dtype=bool)
+    dr = disp_r[ys[inside], xr[inside]]
+    ok[inside] = np.abs(dr - disp_l[ys[inside], xs[inside]]) <= max_diff
+    out = disp_l.copy()
+    out[ys[~ok], xs[~ok]] = np.nan
+    return out
+
+
+def _fill_rows(disp: NDArray[np.float32], max_px: int, max_jump: float) -> NDArray[np.float32]:
+    """Fill horizontal gaps of at most ``max_px`` pixels whose two ends agree within
+    ``max_jump`` pixels, by linear interpolation; gaps at depth jumps stay invalid."""
+    out = disp.copy()
+    valid = np.isfinite(disp)
+    w = disp.shape[1]
+    flat = disp.reshape(-1)
+    idx = np.where(valid, np.arange(w)[None, :], -1)
+    prev = np.maximum.accumulate(idx, axis=1)
+    idx_n = np.where(valid, np.arange(w)[None, :], w)
+    nxt = np.minimum.accumulate(idx_n[:, ::-1], axis=1)[:, ::-1]
+    hole = ~valid & (prev >= 0) & (nxt < w) & (nxt - prev - 1 <= max_px)
+    ys, xs = np.nonzero(hole)
+    if ys.size == 0:
+        return out
+    p, q = prev[ys, xs], nxt[ys, xs]
+    dp, dq = flat[ys * w + p], flat[ys * w + q]
+    ok = np.abs(dp - dq) <= max_jump
+    t = (xs - p) / (q - p)
+    out[ys[ok], xs[ok]] = (dp + (dq - dp) * t)[ok]
+    return out
+
+
+def compute_disparity(
+    left: NDArray[np.generic], right: NDArray[np.generic], params: SgbmParams | BmParams
+) -> NDArray[np.float32]:
+    """Disparity of a rectified pair: float32, pixels of the LEFT image at full input
+    resolution, NaN where invalid. :class:`SgbmParams` -> StereoSGBM, :class:`BmParams` ->
+    StereoBM (grey)."""
+    left_u, right_u = _as_uint8(np.asarray(left)), _as_uint8(np.asarray(right))
+    _check_pair(left_u, right_u)
+    full_h, full_w = left_u.shape[:2]
+    f = params.downsample
+    if f > 1:
+        size = (max(8, full_w // f), max(8, full_h // f))
+        left_u = cv2.resize(left_u, size, interpolation=cv2.INTER_AREA)
+        right_u = cv2.resize(right_u, size, interpolation=cv2.INTER_AREA)
+    min_d, num_d = _scaled_range(params.min_disparity, params.num_disparities, f)
+
+    if isinstance(params, BmParams):
+        lg, rg = _grey(left_u), _grey(right_u)
+        bm = cv2.StereoBM_create(numDisparities=num_d, blockSize=params.block_size)
+        bm.setMinDisparity(min_d)
+        bm.setPreFilterCap(params.pre_filter_cap)
+        bm.setTextureThreshold(params.texture_threshold)
+        bm.setUniquenessRatio(params.uniqueness_ratio)
+        bm.setSpeckleWindowSize(params.speckle_window_size)
+        bm.setSpeckleRange(params.speckle_range)
+        bm.setDisp12MaxDiff(params.disp12_max_diff)
+        disp = _match(bm, lg, rg, min_d, num_d, params.pad_left)
+    else:
+        if not params.match_colour:
+            left_u, right_u = _grey(left_u), _grey(right_u)
+        channels = 1 if left_u.ndim == 2 else 3
+        matcher = _sgbm(params, min_d, num_d, channels)
+        disp = _match(matcher, left_u, right_u, min_d, num_d, params.pad_left)
+        if params.lr_check:
+            # Right-view disparities: match the mirrored pair, then mirror back.
+            right_matcher = _sgbm(params, min_d, num_d, channels)
+            disp_r = _match(
+                right_matcher,
+                np.ascontiguousarray(right_u[:, ::-1]),
+                np.ascontiguousarray(left_u[:, ::-1]),
+                min_d,
+                num_d,
+                params.pad_left,
+            )[:, ::-1]
+            disp = _lr_consistency(disp, disp_r, params.lr_max_diff_px / f)
+        if params.fill_max_px:
+            disp = _fill_rows(disp, max(1, params.fill_max_px // f), params.fill_max_jump_px / f)
+
+    if f > 1:
+        disp = cv2.resize(disp, (full_w, full_h), interpolation=cv2.INTER_NEAREST) * float(f)
+    return disp.astype(np.float32, copy=False)
+
+
+def disparity_to_cloud(
+    disparity: NDArray[np.floating],
+    left_image: NDArray[np.generic],
+    Q: NDArray[np.floating],
+    *,
+    max_depth_m: float | None = None,
+) -> PointCloud:
+    """Reproject a disparity map with the 4x4 ``Q`` (from stereoRectify) to a coloured cloud.
+
+    Points are in the rectified left camera frame (OpenCV axes: x right, y down, z forward),
+    metres if ``Q`` was built with metres. Colour comes from ``left_image`` (RGB, or grey
+    replicated). Invalid (NaN or non-positive) disparities, points behind the camera or beyond
+    ``max_depth_m`` are dropped.
+    """
+    disp = np.asarray(disparity, dtype=np.float64)
+    q = np.asarray(Q, dtype=np.float64)
+    if q.shape != (4, 4):
+        raise StalkbotError(f"Q must be a 4x4 matrix, got shape {q.shape}")
+    if disp.ndim != 2:
+        raise StalkbotError(f"disparity must be a 2-D map, got shape {disp.shape}")
+    img = _as_uint8(np.asarray(left_image))
+    if img.shape[:2] != disp.shape:
+        raise StalkbotError(
+            f"left image is {img.shape[1]}x{img.shape[0]} but the disparity map is "
+            f"{disp.shape[1]}x{disp.shape[0]}"
+        )
+    ys, xs = np.nonzero(np.isfinite(disp) & (disp > 0))
+    d = disp[ys, xs]
+    hom = np.einsum("ij,kj->ik", np.column_stack([xs, ys, d, np.ones_like(d)]), q)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xyz = hom[:, :3] / hom[:, 3:4]
+    keep = np.isfinite(xyz).all(axis=1) & (xyz[:, 2] > 0)
+    if max_depth_m is not None:
+        keep &= xyz[:, 2] <= max_depth_m
+    ys, xs, xyz = ys[keep], xs[keep], xyz[keep]
+    rgb = img[ys, xs]
+    if rgb.ndim == 1:
+        rgb = np.repeat(rgb[:, None], 3, axis=1)
+    return PointCloud(xyz, rgb)
