@@ -10,6 +10,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from hardware import kinematics as kin
 from hardware.clock import realtime_priority
@@ -19,6 +20,24 @@ from hardware.sim.run import make_sim_robot
 from hardware.sim.stalks import upright_stalk
 from hardware.trajectory import plan_approach
 from pipeline.errors import StalkbotError
+
+class ArmBenchParams(BaseModel):
+    """What ``bench arm`` runs: ``ik_batch`` targets per IK batch, ``loop_s`` seconds of the
+    real-time loop (also under SCHED_FIFO at ``rt_priority`` when given), ``targets`` random
+    workspace targets timed, ``estop_runs`` real-time e-stop trials, and a simulated sweep of
+    ``estop_sweep`` e-stops per target over ``estop_targets`` random targets."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    ik_batch: int = Field(1_000_000, ge=1)
+    loop_s: float = Field(3.0, gt=0.0)
+    targets: int = Field(30, ge=0)
+    estop_runs: int = Field(3, ge=1)
+    estop_sweep: int = Field(12, ge=1)
+    estop_targets: int = Field(5, ge=0)
+    seed: int = Field(0, ge=0)
+    rt_priority: int | None = Field(None, ge=1, le=99)
+
 
 TARGETS_M = np.array([[0.10, 0.38, 0.60], [-0.15, 0.40, 1.10], [0.20, -0.38, 0.35]])
 """Stalks in the next row on either side (rows 0.76 m apart, robot centred)."""

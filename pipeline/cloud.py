@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.errors import InputFileError, StalkbotError
+from pipeline.o3d import open3d
 
 if TYPE_CHECKING:
     import open3d as o3d
@@ -105,12 +106,8 @@ class PointCloud:
         t = np.asarray(transform, dtype=np.float64)
         if t.shape != (4, 4):
             raise ValueError(f"transform must be 4x4, got {t.shape}")
-        # einsum, not ``@``: a (N, 3) x (3, 3) matmul goes through multithreaded BLAS, which
-        # was ~10x slower than this plain loop on a busy 2-core machine.
-        r = t[:3, :3]
-        xyz = np.einsum("ij,nj->ni", r, self.xyz) + t[:3, 3]
-        normals = None if self.normals is None else np.einsum("ij,nj->ni", r, self.normals)
-        return PointCloud(xyz, self.rgb, normals)
+        normals = None if self.normals is None else apply_rigid(self.normals, t, rotate_only=True)
+        return PointCloud(apply_rigid(self.xyz, t), self.rgb, normals)
 
     @staticmethod
     def concatenate(clouds: Sequence[PointCloud]) -> PointCloud:
@@ -131,8 +128,7 @@ class PointCloud:
         return PointCloud(xyz, rgb, normals)
 
     def to_open3d(self) -> o3d.geometry.PointCloud:
-        import open3d as o3d
-
+        o3d = open3d()
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz))
         if self.rgb is not None:
             pcd.colors = o3d.utility.Vector3dVector(self.rgb.astype(np.float64) / 255.0)
@@ -261,6 +257,26 @@ def write_cloud(cloud: PointCloud, path: str | os.PathLike[str], *, binary: bool
     return p
 
 
+CAMERA_UP = (0.0, -1.0, 0.0)
+"""The vertical of a level camera in its own frame (OpenCV axes: y points down, SPEC 2)."""
+WORLD_UP = (0.0, 0.0, 1.0)
+"""The vertical of a world or robot frame (+z up, SPEC 2)."""
+
+
+def apply_rigid(
+    xyz: ArrayLike, transform: ArrayLike, *, rotate_only: bool = False
+) -> NDArray[np.float64]:
+    """(N, 3) points (or with ``rotate_only`` directions) mapped by a rigid 4x4 ``transform``.
+
+    einsum, not ``xyz @ R.T``: an (N, 3) x (3, 3) matmul goes through multithreaded BLAS,
+    which spent several times the CPU of this plain loop (36 ms against 7 ms for 180k points,
+    ~10x slower on a busy 2-core machine).
+    """
+    t = np.asarray(transform, dtype=np.float64)
+    out = np.einsum("nj,ij->ni", np.asarray(xyz, dtype=np.float64), t[:3, :3])
+    return out if rotate_only else out + t[:3, 3]
+
+
 def parse_vector(text: str, name: str = "vector") -> NDArray[np.float64]:
     """Parse ``"x,y,z"`` (as given on a command line) into a float array of 3."""
     parts = [p for p in re.split(r"[,\s]+", text.strip()) if p]
@@ -268,6 +284,8 @@ def parse_vector(text: str, name: str = "vector") -> NDArray[np.float64]:
         values = np.array([float(p) for p in parts])
     except ValueError as exc:
         raise StalkbotError(f"{name} must be three numbers like 0,0,1; got {text!r}") from exc
-    if values.shape != (3,) or not np.isfinite(values).all():
+    if values.shape != (3,):
+        raise StalkbotError(f"{name} must be three numbers like 0,0,1; got {text!r}")
+    if not np.isfinite(values).all():
         raise StalkbotError(f"{name} must be three finite numbers like 0,0,1; got {text!r}")
     return values

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import InputFileError
+from pipeline.o3d import open3d
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -239,8 +240,7 @@ def read_pcd(path: Path) -> PointCloud:
 
 
 def _read_with_open3d(path: Path) -> PointCloud:
-    import open3d as o3d
-
+    o3d = open3d()
     pcd = o3d.io.read_point_cloud(str(path))
     return PointCloud.from_open3d(pcd)
 

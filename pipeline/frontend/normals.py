@@ -12,6 +12,7 @@ from numpy.typing import ArrayLike
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
+from pipeline.o3d import open3d
 
 DEFAULT_RADIUS_M = 0.01
 """Normal patch radius, thesis Table 7.1 (r_normal = 10 mm)."""
@@ -42,8 +43,7 @@ def estimate_normals(
     n = len(cloud)
     if n == 0:
         return cloud.with_normals(np.empty((0, 3)))
-    import open3d as o3d
-
+    o3d = open3d()
     if radius_m is None and k is None:
         radius_m = DEFAULT_RADIUS_M
     if radius_m is not None and k is not None:

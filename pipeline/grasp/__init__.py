@@ -26,7 +26,6 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "preset",
         ],
         "steps": [
-            "apply_rigid",
             "group_into_stalks",
             "level_basis",
             "mean_brightness",

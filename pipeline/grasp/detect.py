@@ -33,7 +33,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from pipeline.cloud import PointCloud
+from pipeline.cloud import PointCloud, apply_rigid
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.frontend.filters import voxel_downsample
 from pipeline.frontend.stitch import check_rigid, stitch_clouds
@@ -43,7 +43,6 @@ from pipeline.grasp.params import (
     unit_up,
 )
 from pipeline.grasp.steps import (
-    apply_rigid,
     group_into_stalks,
     mean_brightness,
     onto_axis,

@@ -237,6 +237,8 @@ class GraspParams(BaseModel):
 
 
 PRESETS = ("thesis", "tuned")
+DEFAULT_PRESET = "tuned"
+"""What the command line, the server and the benchmark run unless told otherwise."""
 
 
 def preset(name: str) -> GraspParams:

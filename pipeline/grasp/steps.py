@@ -18,22 +18,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from pipeline.cloud import PointCloud
+from pipeline.cloud import PointCloud, apply_rigid
 from pipeline.errors import StalkbotError
 from pipeline.frontend.filters import color_threshold
 from pipeline.frontend.normals import estimate_normals
 from pipeline.grasp.params import CloudStage, GraspParams, Reachability, unit_up
 from pipeline.results import Stalk, Vec3
 from pipeline.stalks.slices import SliceParams, slice_histograms
-
-
-def apply_rigid(xyz: NDArray[np.float64], transform: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``xyz`` (N, 3) mapped by a 4x4 rigid ``transform``.
-
-    einsum rather than ``xyz @ R.T``: on (N, 3) x (3, 3) products a threaded BLAS spends
-    several times the CPU of the plain loop (measured 36 ms vs 7 ms for 180k points).
-    """
-    return np.einsum("nj,ij->ni", xyz, transform[:3, :3]) + transform[:3, 3]
 
 
 def level_basis(up: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -42,10 +42,11 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
@@ -53,7 +54,7 @@ from pipeline.evaluate import Scores, Truth, match_stalks
 from pipeline.frontend.stitch import stitch_clouds
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import Stalk
-from pipeline.stalks.detect import StalkParams, detect_stalks
+from pipeline.stalks.detect import PARAMETER_SETS, StalkParams, detect_stalks
 from pipeline.stalks.tracking import StalkMap, TrackParams, stalk_map, track_stalks, tracked_stalks
 from pipeline.twin.cameras import PROFILES
 from pipeline.twin.dataset import TwinDataset, TwinFrame, load_dataset
@@ -61,6 +62,39 @@ from pipeline.twin.generate import generate_dataset
 
 Stitching = Literal["icp", "poses"]
 Rows = Literal["imaged", "all"]
+
+
+class StalkBenchParams(BaseModel):
+    """What ``bench stalks`` runs: ``scenes`` twin flash scenes (5-frame stitched clouds at
+    image ``scale``) from ``first_seed`` on (tuning used 0-19, so 100 and up are held out),
+    scored as they are and thinned at random to ``thin_points`` (0: not); and a twin row of
+    ``row_length_m`` (0: none) from ``row_seed`` at ``row_scale``, stitched every ``stride``
+    frames over ``window`` frames and scored continuously. ``sets`` are the parameter sets of
+    :data:`pipeline.stalks.detect.PARAMETER_SETS` to run; ``stitch`` and ``rows`` as in
+    :func:`evaluate_discrete`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scenes: int = Field(20, ge=0)
+    first_seed: int = Field(100, ge=0)
+    scale: float = Field(0.5, gt=0.0, le=1.0)
+    row_length_m: float = Field(20.0, ge=0.0)
+    row_seed: int = Field(200, ge=0)
+    row_scale: float = Field(0.25, gt=0.0, le=1.0)
+    sets: list[str] = Field(default_factory=lambda: ["published", "default"])
+    stitch: Stitching = "icp"
+    rows: Rows = "imaged"
+    window: int = Field(5, ge=1)
+    stride: int = Field(2, ge=1)
+    thin_points: int = Field(800_000, ge=0)
+
+    @model_validator(mode="after")
+    def _known_sets(self) -> StalkBenchParams:
+        for name in self.sets:
+            if name not in PARAMETER_SETS:
+                raise ValueError(f"unknown parameter set {name!r}; choose from "
+                                 f"{', '.join(PARAMETER_SETS)}")  # fmt: skip
+        return self
 
 
 def scored_truth(truth: Truth, rows: Rows = "imaged") -> Truth:
@@ -267,3 +301,48 @@ def truth_map(truth: Truth, extent_m: tuple[float, float]) -> dict[str, float]:
         "per_metre": len(row0) / length if length > 0 else 0.0,
         "mean_diameter_m": float(np.mean([2 * s.radius for s in row0])) if row0 else 0.0,
     }
+
+
+def stalk_bench(
+    params: StalkBenchParams,
+    cache: Path,
+    *,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Per parameter set: ``discrete`` (and ``discrete_thinned``) scores with the scenes'
+    median points and stage times, and ``continuous`` scores with the row's stalk map and its
+    truth; datasets are generated into ``cache`` on first use and reused after."""
+    from pipeline.stalks.detect import PARAMETER_SETS
+
+    report(progress, 0.0, "twin datasets")
+    datasets = [scene_dataset(cache, params.first_seed + i, scale=params.scale)
+                for i in range(params.scenes)]  # fmt: skip
+    row = None
+    if params.row_length_m > 0:
+        row = row_dataset(cache, params.row_seed, params.row_length_m, scale=params.row_scale)
+    figures: dict[str, dict[str, Any]] = {}
+    for k, name in enumerate(params.sets):
+        report(progress, k / len(params.sets), f"parameter set {name}")
+        p = PARAMETER_SETS[name]()
+        out: dict[str, Any] = {}
+        thin = params.thin_points or None
+        for key, points in (("discrete", None), ("discrete_thinned", thin)):
+            if not datasets or (key != "discrete" and points is None):
+                continue
+            d = evaluate_discrete(datasets, p, params.stitch, params.rows, thin_points=points,
+                                  cancel=cancel)  # fmt: skip
+            out[key] = {**d.scores.model_dump(), "scenes": len(datasets),
+                        "thin_points": points, "median_points": statistics.median(d.points),
+                        "median_times_s": d.median_timings()}  # fmt: skip
+        if row is not None:
+            c = evaluate_row(row, p, window=params.window, stride=params.stride,
+                             stitching=params.stitch, rows=params.rows, cancel=cancel)  # fmt: skip
+            out["continuous"] = {**c.scores.model_dump(), "clouds": c.clouds,
+                                 "detections": c.detections, "row_length_m": params.row_length_m,
+                                 "stalk_map": c.stalk_map.model_dump(exclude={"stalks"}),
+                                 "truth_map": c.truth_map,
+                                 "median_times_s": median_timings(c.timings_s)}  # fmt: skip
+        figures[name] = out
+    report(progress, 1.0, "done")
+    return figures

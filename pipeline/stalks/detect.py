@@ -165,6 +165,8 @@ PARAMETER_SETS = {
     "default": StalkParams.improved,
 }
 """Named parameter sets (the CLI's ``--set``)."""
+DEFAULT_SET = "default"
+"""The set the command line, the server and the benchmark run unless told otherwise."""
 
 
 @dataclass(frozen=True, eq=False)

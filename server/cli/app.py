@@ -1,20 +1,177 @@
-"""The ``stalkbot`` command: the Typer application and its command groups.
+"""The ``stalkbot`` command: its groups and commands, loaded lazily, and the error boundary.
 
-Command modules register themselves on these groups; :func:`main` turns user errors
-(:class:`pipeline.errors.StalkbotError`) into one line on stderr and a non-zero exit, and prints
-library warnings as one line each, so a user never sees a traceback for their own mistake.
+Every command lives in a module of :mod:`server.cli` as a plain function with Typer-annotated
+parameters; :data:`COMMANDS` names where each one is and its one-line help. A group imports a
+command's module only to run it or to show its own ``--help``, so ``stalkbot --help`` and
+``stalkbot detect --help`` import neither Open3D nor SciPy and answer at once, and a command
+pays only for what it runs.
+
+:func:`main` turns user errors (:class:`pipeline.errors.StalkbotError`) into one line on stderr
+and exit code 1, and prints library warnings as one line each, so a user never sees a traceback
+for their own mistake.
 """
 
 import sys
 import warnings
-from pathlib import Path
-from typing import NoReturn, TypeVar
+from importlib import import_module
+from typing import Any, ClassVar
 
 import typer
-from pydantic import BaseModel, ValidationError
+from typer.core import TyperCommand, TyperGroup
 
 from pipeline.errors import StalkbotError
-from pipeline.results import first_validation_error, read_json
+
+EXIT_USER_ERROR = 1
+
+Entry = tuple[str, str]
+"""Where a command is (``"module:function"`` under :mod:`server.cli`) and its one-line help,
+which must be the first line of the function's docstring (a test checks it)."""
+
+COMMANDS: dict[str, dict[str, Entry]] = {
+    "": {
+        "calibrate": (
+            "frontend:calibrate",
+            "Calibrate a stereo pair from chessboard images; print RMS and rejected pairs.",
+        ),
+        "stitch": (
+            "frontend:stitch",
+            "Stitch clouds by chained point-to-plane ICP (from odometry or from identity).",
+        ),
+        "level": (
+            "frontend:level",
+            "Find the ground by RANSAC on brown points and rotate it to z = 0.",
+        ),
+        "evaluate": (
+            "evaluate:evaluate",
+            "Print precision, recall, F1 (and grasp-point correctness) as JSON.",
+        ),
+        "demo": (
+            "demo:demo",
+            "Generate a twin field, run every pipeline and a simulated reading, print a summary.",
+        ),
+    },
+    "twin": {
+        "generate": (
+            "twin:generate",
+            "Render a twin row: stereo pairs, truth depth and labels, clouds, poses, odometry, "
+            "truth.",
+        ),
+        "info": ("twin:info", "Print a dataset's manifest summary."),
+    },
+    "stereo": {
+        "disparity": (
+            "frontend:disparity",
+            "Disparity map of a rectified pair (StereoSGBM), saved as float32 .npy.",
+        ),
+        "cloud": (
+            "frontend:cloud",
+            "Rectify (unless the camera is already rectified), match and reproject to a cloud.",
+        ),
+    },
+    "detect": {
+        "cylinder": (
+            "cylinder:detect_cylinder",
+            "Pipeline A (thesis ch. 5): find stalks as cylinders and pick the one to grasp.",
+        ),
+        "stalks": (
+            "stalks:detect_stalks",
+            "Find the stalks of a stitched cloud; print a summary, write the result JSON.",
+        ),
+        "grasp": (
+            "grasp:detect_grasp",
+            "Grasp points of a mast-camera cloud (or stitched frames), as result JSON.",
+        ),
+    },
+    "bench": {
+        "frontend": (
+            "bench:bench_frontend",
+            "Time each front-end stage on twin data (and the real aloe pair); print medians.",
+        ),
+        "cylinder": (
+            "bench:bench_cylinder",
+            "Hit rate, radius error and stage times of pipeline A on twin duo3d scenes (and "
+            "PCL's).",
+        ),
+        "stalks": (
+            "bench:bench_stalks",
+            "Discrete and continuous precision/recall/F1 of pipeline B on the twin, stage times.",
+        ),
+        "grasp": (
+            "bench:bench_grasp",
+            "Precision, coverage and per-stage median times of pipeline C on twin s7 scenes.",
+        ),
+        "arm": (
+            "bench:bench_arm",
+            "Print IK solves/s, real-time loop period error, time to target and e-stop stopping.",
+        ),
+        "twin": (
+            "bench:bench_twin",
+            "Time twin generation (median of runs), dataset size, and stereo depth error on "
+            "stalks.",
+        ),
+    },
+    "arm": {
+        "simulate": (
+            "arm:simulate",
+            "Run one full gripping and penetrometer routine on the simulated robot.",
+        ),
+    },
+}
+
+GROUP_HELP = {
+    "twin": "Digital-twin sorghum fields with known truth.",
+    "stereo": "Stereo matching: disparity maps and clouds.",
+    "detect": "Run a detection pipeline on a cloud.",
+    "bench": "Benchmarks that print measured figures.",
+    "arm": "The arm, gripper and penetrometer.",
+}
+
+
+def load_command(name: str, entry: Entry) -> typer.core.TyperCommand:
+    """The Click command of ``entry``: its module imported, its function made a command."""
+    module, function = entry[0].split(":")
+    callback = getattr(import_module(f"server.cli.{module}"), function)
+    single = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    single.command(name)(callback)
+    command = typer.main.get_command(single)
+    command.name = name
+    return command  # type: ignore[return-value]
+
+
+class LazyGroup(TyperGroup):
+    """A group whose commands (:data:`COMMANDS` under ``key``) are imported on first use.
+
+    While the group prints its own help, a command not yet imported is listed from its entry
+    (name and one-line help) without being imported."""
+
+    key: ClassVar[str] = ""
+    _listing = False
+
+    def list_commands(self, ctx: Any) -> list[str]:
+        return [*super().list_commands(ctx), *COMMANDS[self.key]]
+
+    def get_command(self, ctx: Any, cmd_name: str) -> Any:
+        found = super().get_command(ctx, cmd_name)
+        entry = COMMANDS[self.key].get(cmd_name)
+        if found is not None or entry is None:
+            return found
+        if self._listing:
+            return TyperCommand(cmd_name, help=entry[1])
+        command = load_command(cmd_name, entry)
+        self.add_command(command, cmd_name)
+        return command
+
+    def format_help(self, ctx: Any, formatter: Any) -> None:
+        self._listing = True
+        try:
+            super().format_help(ctx, formatter)
+        finally:
+            self._listing = False
+
+
+def _group_class(key: str) -> type[LazyGroup]:
+    return type(f"LazyGroup_{key or 'root'}", (LazyGroup,), {"key": key})
+
 
 app = typer.Typer(
     name="stalkbot",
@@ -22,19 +179,20 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    cls=_group_class(""),
 )
-twin_app = typer.Typer(help="Digital-twin sorghum fields with known truth.", no_args_is_help=True)
-stereo_app = typer.Typer(help="Stereo matching: disparity maps and clouds.", no_args_is_help=True)
-detect_app = typer.Typer(help="Run a detection pipeline on a cloud.", no_args_is_help=True)
-bench_app = typer.Typer(help="Benchmarks that print measured figures.", no_args_is_help=True)
-arm_app = typer.Typer(help="The arm, gripper and penetrometer.", no_args_is_help=True)
-app.add_typer(twin_app, name="twin")
-app.add_typer(stereo_app, name="stereo")
-app.add_typer(detect_app, name="detect")
-app.add_typer(bench_app, name="bench")
-app.add_typer(arm_app, name="arm")
 
-EXIT_USER_ERROR = 1
+
+@app.callback()
+def _root() -> None:
+    """Find stalks in stereo point clouds, grasp them and measure rind strength."""
+
+
+for _key, _help in GROUP_HELP.items():
+    app.add_typer(
+        typer.Typer(help=_help, no_args_is_help=True, cls=_group_class(_key)),
+        name=_key,
+    )
 
 
 def _one_line_warning(
@@ -46,23 +204,6 @@ def _one_line_warning(
     line: str | None = None,
 ) -> None:
     print(f"warning: {message}", file=sys.stderr)
-
-
-def fail(message: str) -> NoReturn:
-    """Raise the error a command uses to stop with ``message`` (no traceback)."""
-    raise StalkbotError(message)
-
-
-Model = TypeVar("Model", bound=BaseModel)
-
-
-def read_model(path: Path, model: type[Model], what: str) -> Model:
-    """A parameter or configuration model from a JSON file (missing keys take the defaults),
-    or a one-line error: ``PATH: not WHAT (field: problem)``."""
-    try:
-        return model.model_validate(read_json(path))
-    except ValidationError as exc:
-        fail(f"{path}: not {what} ({first_validation_error(exc)})")
 
 
 def main() -> None:

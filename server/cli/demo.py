@@ -23,28 +23,46 @@ from typing import Annotated
 
 import numpy as np
 import typer
+from pydantic import BaseModel, ConfigDict, Field
 from rich.console import Console
 from rich.table import Table
 
-from server.cli.app import app
+from server.cli.common import build_model, default
 
 F64 = np.ndarray
+
+
+class DemoParams(BaseModel):
+    """The demo's twin fields: ``seed`` (7 shows every pipeline at work), image ``scale``, and
+    whether to make the twin's OpenCV stereo clouds too."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = Field(7, ge=0)
+    scale: float = Field(0.5, gt=0.0, le=1.0)
+    stereo: bool = False
 
 
 def _up_in_camera(pose: F64) -> F64:
     return pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
-@app.command("demo")
 def demo(
     out: Annotated[
         Path | None, typer.Option(help="keep the generated datasets here (default: a temp dir)")
     ] = None,
-    seed: Annotated[int, typer.Option(help="seed of the twin fields", min=0)] = 7,
-    scale: Annotated[float, typer.Option(help="twin image scale in (0, 1]")] = 0.5,
-    stereo: Annotated[bool, typer.Option(help="also reconstruct frames by OpenCV stereo")] = False,
+    seed: Annotated[int, typer.Option(help="seed of the twin fields", min=0)] = default(
+        DemoParams, "seed"
+    ),
+    scale: Annotated[float, typer.Option(help="twin image scale in (0, 1]")] = default(
+        DemoParams, "scale"
+    ),
+    stereo: Annotated[
+        bool, typer.Option(help="also reconstruct frames by OpenCV stereo")
+    ] = default(DemoParams, "stereo"),
 ) -> None:
     """Generate a twin field, run every pipeline and a simulated reading, print a summary."""
+    from hardware.reach import arm_reachability, robot_pose, to_robot
     from hardware.sim.run import simulate_reading
     from hardware.sim.stalks import from_truth
     from pipeline.cylinder.detect import detect_cylinders
@@ -55,8 +73,8 @@ def demo(
     from pipeline.stalks.bench import scored_truth
     from pipeline.stalks.detect import StalkParams, detect_stalks
     from pipeline.twin import generate_dataset
-    from server.cli.grasp import MAST_CAMERA_IN_ROBOT, arm_reachability
 
+    build_model(DemoParams, "demo settings", seed=seed, scale=scale, stereo=stereo)
     console = Console()
     with tempfile.TemporaryDirectory(prefix="stalkbot-demo-") as tmp:
         root = out if out is not None else Path(tmp)
@@ -105,7 +123,7 @@ def demo(
             [f.cloud() for f in s7.frames],
             [f.odometry for f in s7.frames],
             GraspParams.tuned(),
-            reachable=arm_reachability(None),
+            reachable=arm_reachability(),
             reach_frame=-1,
         )
         truth_c = s7.truth.transformed(np.linalg.inv(poses[0]), "camera0")
@@ -121,9 +139,8 @@ def demo(
         if reachable:
             t0 = time.perf_counter()
             # The simulated field is the twin's truth, so place the robot by the true pose.
-            T_world_robot = poses[-1] @ np.linalg.inv(MAST_CAMERA_IN_ROBOT)
-            T_robot_cam0 = np.linalg.inv(T_world_robot) @ poses[0]
-            target = T_robot_cam0[:3, :3] @ np.asarray(reachable[0].position) + T_robot_cam0[:3, 3]
+            T_world_robot = robot_pose(poses[-1])
+            target = to_robot(reachable[0].position, poses[0], T_world_robot)[0]
             stalks = from_truth(s7.truth.stalks, np.linalg.inv(T_world_robot))
             reading = simulate_reading(target, stalks=stalks, seed=seed)
             d = "-" if reading.diameter_m is None else f"{reading.diameter_m * 1000:.1f} mm"

@@ -9,10 +9,9 @@ import typer
 
 from pipeline.evaluate import MatchParams, Truth, evaluate_result
 from pipeline.results import DetectionResult, read_json
-from server.cli.app import app, fail
+from server.cli.common import default, fail
 
 
-@app.command("evaluate")
 def evaluate(
     result: Annotated[Path, typer.Argument(help="detection result JSON (stalkbot detect --json)")],
     truth: Annotated[Path, typer.Argument(help="truth JSON (twin truth.json or labels)")],
@@ -23,8 +22,12 @@ def evaluate(
             "truth's frame (e.g. the first frame's pose for a stitched twin cloud)"
         ),
     ] = None,
-    max_angle: Annotated[float, typer.Option(help="axis angle tolerance, radians")] = 0.15,
-    max_offset: Annotated[float, typer.Option(help="horizontal axis offset tolerance, m")] = 0.03,
+    max_angle: Annotated[float, typer.Option(help="axis angle tolerance, radians")] = default(
+        MatchParams, "max_angle_rad"
+    ),
+    max_offset: Annotated[
+        float, typer.Option(help="horizontal axis offset tolerance, m")
+    ] = default(MatchParams, "max_offset_m"),
 ) -> None:
     """Print precision, recall, F1 (and grasp-point correctness) as JSON."""
     det = DetectionResult.read(result)

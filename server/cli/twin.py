@@ -1,22 +1,15 @@
-"""``stalkbot twin``: generate digital-twin sorghum datasets and summarise them."""
+"""``stalkbot twin generate`` and ``stalkbot twin info``: digital-twin sorghum datasets."""
 
-import json
-import resource
-import statistics
-import tempfile
 import time
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 
-from pipeline.twin import PROFILES, generate_dataset, load_dataset
-from pipeline.twin.quality import stereo_depth_error
-from server.cli.app import bench_app, fail, twin_app
+from pipeline.twin.cameras import PROFILES
+from server.cli.common import fail
 
 
-@twin_app.command("generate")
 def generate(
     out: Annotated[Path, typer.Argument(help="new (or empty) output directory")],
     profile: Annotated[str, typer.Option(help=f"camera: {', '.join(PROFILES)}")] = "flash",
@@ -31,6 +24,8 @@ def generate(
     stereo: Annotated[bool, typer.Option(help="also reconstruct clouds by OpenCV stereo")] = True,
 ) -> None:
     """Render a twin row: stereo pairs, truth depth and labels, clouds, poses, odometry, truth."""
+    from pipeline.twin.generate import generate_dataset
+
     if profile not in PROFILES:
         fail(f"unknown profile {profile!r}; use one of {', '.join(PROFILES)}")
     start = time.perf_counter()
@@ -45,9 +40,12 @@ def generate(
     )
 
 
-@twin_app.command("info")
 def info(path: Annotated[Path, typer.Argument(help="dataset directory")]) -> None:
     """Print a dataset's manifest summary."""
+    import numpy as np
+
+    from pipeline.twin.dataset import load_dataset
+
     ds = load_dataset(path)
     m = ds.manifest
     c = ds.calibration
@@ -75,49 +73,3 @@ def info(path: Annotated[Path, typer.Argument(help="dataset directory")]) -> Non
         print(
             f"truth: {len(t.stalks)} stalks, {seen} with >= {t.min_visible_points} points{window}"
         )
-
-
-def _cpu_s() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-@bench_app.command("twin")
-def bench_twin(
-    profile: Annotated[str, typer.Option(help=f"camera: {', '.join(PROFILES)}")] = "flash",
-    scale: Annotated[float, typer.Option(help="image resolution / the camera's full")] = 0.5,
-    frames: Annotated[int, typer.Option(help="frames per dataset")] = 5,
-    runs: Annotated[int, typer.Option(help="generations to take the median of")] = 3,
-    seed: Annotated[int, typer.Option(help="seed of the first run (then +1, +2, ...)")] = 1,
-    stereo: Annotated[bool, typer.Option(help="include OpenCV stereo clouds")] = True,
-) -> None:
-    """Time twin generation (median of runs), dataset size, and stereo depth error on stalks."""
-    if profile not in PROFILES:
-        fail(f"unknown profile {profile!r}; use one of {', '.join(PROFILES)}")
-    if runs < 1:
-        fail(f"runs must be at least 1, got {runs}")
-    wall, cpu, size, errors = [], [], [], []
-    for r in range(runs):
-        with tempfile.TemporaryDirectory(prefix="stalkbot-bench-twin-") as tmp:
-            out = Path(tmp) / "ds"
-            t0, c0 = time.perf_counter(), _cpu_s()
-            ds = generate_dataset(out, profile, seed + r, frames, None, scale, stereo=stereo)
-            wall.append(time.perf_counter() - t0)
-            cpu.append(_cpu_s() - c0)
-            size.append(sum(p.stat().st_size for p in out.rglob("*") if p.is_file()))
-            if stereo:
-                errors.append(stereo_depth_error(ds, 0).median_rel)
-    figures = {
-        "profile": profile,
-        "scale": scale,
-        "frames": frames,
-        "runs": runs,
-        "image": f"{ds.calibration.width}x{ds.calibration.height}",
-        "wall_s_median": round(statistics.median(wall), 2),
-        "cpu_s_median": round(statistics.median(cpu), 2),
-        "size_mb_median": round(statistics.median(size) / 1e6, 1),
-        "stereo_median_rel_depth_error_on_stalks": (
-            round(statistics.median(errors), 5) if errors else None
-        ),
-    }
-    print(json.dumps(figures))

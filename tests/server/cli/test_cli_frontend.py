@@ -168,7 +168,7 @@ def test_bench_frontend_prints_every_stage() -> None:
                   "stitch 5 x 200k, from identity"):  # fmt: skip
         assert stage in proc.stdout, stage
     assert "1 of 1 under 0.5 deg" in proc.stdout
-    aloe_dir = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "stereo_aloe"
+    aloe_dir = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "stereo_aloe"
     if not aloe_dir.is_dir():  # the real Aloe pair is beside the repository, or not
         assert "aloe pair" in proc.stdout and "skipped" in proc.stdout
         return

@@ -1,0 +1,419 @@
+"""``stalkbot bench ...``: each benchmark's options and printout. The benchmarks themselves sit
+beside what they measure (``pipeline/<stage>/bench.py``, :mod:`pipeline.twin.bench`,
+:mod:`hardware.bench`), and every option's default comes from their parameter models."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from hardware.bench import ArmBenchParams
+from pipeline.cloud import atomic_write
+from pipeline.cylinder.bench import CylinderBenchParams
+from pipeline.frontend.bench import FrontendBenchParams
+from pipeline.grasp.bench import GraspBenchParams
+from pipeline.grasp.params import DEFAULT_PRESET, PRESETS
+from pipeline.stalks.bench import StalkBenchParams
+from pipeline.twin.bench import TwinBenchParams
+from server.cli.common import build_model, default, fail
+from server.cli.cylinder import ParamsOption, load_params
+
+REPO_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+"""The real data folder beside the repository, where ``bench frontend`` looks for the Aloe
+pair."""
+
+JsonOut = Annotated[Path | None, typer.Option("--json", help="also write the figures as JSON")]
+
+
+def _write_json(path: Path | None, figures: object) -> None:
+    if path is not None:
+        with atomic_write(path, "w") as f:
+            f.write(json.dumps(figures, indent=2))  # type: ignore[arg-type]
+
+
+def bench_frontend(
+    runs: Annotated[int, typer.Option(min=1, help="runs per stage (median reported)")] = default(
+        FrontendBenchParams, "runs"
+    ),
+    seed: Annotated[int, typer.Option(help="twin seed")] = default(FrontendBenchParams, "seed"),
+    level_frames: Annotated[
+        int, typer.Option(min=0, help="also level this many twin flash frames, one per seed")
+    ] = default(FrontendBenchParams, "level_frames"),
+    level_seed: Annotated[
+        int, typer.Option(help="seed of the first of them (levelling was tuned on 0-23)")
+    ] = default(FrontendBenchParams, "level_seed"),
+) -> None:
+    """Time each front-end stage on twin data (and the real aloe pair); print medians."""
+    from pipeline.frontend.bench import frontend_bench
+
+    params = build_model(FrontendBenchParams, "benchmark settings", runs=runs, seed=seed,
+                         level_frames=level_frames, level_seed=level_seed)  # fmt: skip
+    rows = frontend_bench(params, REPO_DATA / "stereo_aloe")
+    width = max(len(r.stage) for r in rows)
+    print(f"{'stage':<{width}}  wall s   CPU s  notes   (medians of {runs} runs)")
+    for r in rows:
+        print(f"{r.stage:<{width}}  {r.wall_s:6.3f}  {r.cpu_s:6.3f}  {r.note}")
+
+
+def bench_cylinder(
+    scenes: Annotated[int, typer.Option(min=1, help="twin duo3d scenes (seeds seed..)")] = default(
+        CylinderBenchParams, "scenes"
+    ),
+    seed: Annotated[int, typer.Option(min=0, help="first twin seed")] = default(
+        CylinderBenchParams, "seed"
+    ),
+    peer: Annotated[
+        tuple[str, Path] | None,
+        typer.Option(help="also run a peer program: 'pcl PATH' (the built pcl_cylinder)"),
+    ] = None,
+    params: ParamsOption = None,
+    peer_timeout: Annotated[float, typer.Option(help="seconds per peer run")] = default(
+        CylinderBenchParams, "peer_timeout_s"
+    ),
+    json_out: JsonOut = None,
+) -> None:
+    """Hit rate, radius error and stage times of pipeline A on twin duo3d scenes (and PCL's)."""
+    from pipeline.cylinder.bench import scene_rows, summary
+
+    p = load_params(params)
+    binary = None
+    if peer is not None:
+        kind, binary = peer
+        if kind != "pcl":
+            fail(f"--peer: unknown peer {kind!r}; the only one is 'pcl PATH'")
+    bench = build_model(CylinderBenchParams, "benchmark settings", scenes=scenes, seed=seed,
+                        peer_timeout_s=peer_timeout)  # fmt: skip
+    rows = []
+    for row in scene_rows(bench, p, binary):
+        rows.append(row)
+        print(_cylinder_row(row), flush=True)
+    figures = summary(rows)
+    for line in _cylinder_summary(figures, binary is not None):
+        print(line)
+    _write_json(json_out, {"summary": figures, "scenes": rows})
+
+
+def _cylinder_row(row: dict[str, Any]) -> str:
+    t = row["times_s"]
+    err = row["radius_error_m"]
+    line = (
+        f"seed {row['seed']:3d}: {row['points']:6d} pts  hit {int(row['hit'])} "
+        f"grasp {int(row['grasp_hit'])}  r err "
+        f"{'  -   ' if err is None else f'{err * 1000:5.2f}'} mm  "
+        f"ransac+refine {t.get('ransac', 0) + t.get('refine', 0):.3f} s"
+    )
+    if "peer" in row:
+        pt = row["peer"]["times_s"]
+        line += (
+            f"  | pcl hit {int(row['peer']['hit'])} ransac {pt.get('ransac', float('nan')):.2f} s"
+        )
+    return line
+
+
+def _cylinder_summary(summary: dict[str, Any], with_peer: bool) -> list[str]:
+    lines = []
+    for name in ("stalkbot", "pcl") if with_peer else ("stalkbot",):
+        s = summary[name]
+        err = s["median_radius_error_m"]
+        times = ", ".join(f"{k} {v:.3f}" for k, v in s["median_times_s"].items())
+        lines.append(
+            f"{name:8s}: hit rate {s['hit_rate']:.2f} ({s['scenes']} scenes), grasp-point hit "
+            f"rate {s['grasp_hit_rate']:.2f}, median radius error "
+            f"{'n/a' if err is None else f'{err * 1000:.2f} mm'}; median times (s): {times}"
+        )
+    if with_peer:
+        lines.append(
+            f"RANSAC stage time ratio PCL / stalkbot (medians, stalkbot incl. refine and vote): "
+            f"{summary['ransac_time_ratio_pcl_over_stalkbot']:.1f}x; whole-run CPU time ratio "
+            f"{summary['cpu_time_ratio_pcl_over_stalkbot']:.1f}x; PCL timeouts "
+            f"{summary['pcl_timeouts']}"
+        )
+    return lines
+
+
+def bench_stalks(
+    scenes: Annotated[
+        int, typer.Option(help="twin flash scenes (5-frame stitched clouds)")
+    ] = default(StalkBenchParams, "scenes"),
+    first_seed: Annotated[
+        int, typer.Option(help="seed of the first scene (tuning used 0-19; 100+ is held out)")
+    ] = default(StalkBenchParams, "first_seed"),
+    scale: Annotated[
+        float, typer.Option(help="image scale of the scenes' frames (0.5: ~550k points a frame)")
+    ] = default(StalkBenchParams, "scale"),
+    row_length: Annotated[
+        float, typer.Option(help="length of the twin row for continuous scoring, m (0: skip)")
+    ] = default(StalkBenchParams, "row_length_m"),
+    row_seed: Annotated[int, typer.Option(help="seed of the twin row")] = default(
+        StalkBenchParams, "row_seed"
+    ),
+    row_scale: Annotated[
+        float, typer.Option(help="image scale of the row's frames (smaller: faster to make)")
+    ] = default(StalkBenchParams, "row_scale"),
+    sets: Annotated[str, typer.Option(help="comma-separated parameter sets")] = ",".join(
+        default(StalkBenchParams, "sets")
+    ),
+    stitch: Annotated[str, typer.Option(help="icp (from odometry) or poses (true)")] = default(
+        StalkBenchParams, "stitch"
+    ),
+    rows: Annotated[str, typer.Option(help="imaged: far-row stalks optional; all")] = default(
+        StalkBenchParams, "rows"
+    ),
+    window: Annotated[int, typer.Option(help="frames per stitched cloud along the row")] = default(
+        StalkBenchParams, "window"
+    ),
+    stride: Annotated[int, typer.Option(help="frames between row clouds")] = default(
+        StalkBenchParams, "stride"
+    ),
+    cache: Annotated[
+        Path | None, typer.Option(help="keep generated twin datasets here and reuse them")
+    ] = None,
+    thin_points: Annotated[
+        int,
+        typer.Option(
+            help="also score and time the scenes' clouds thinned to this many points "
+            "at random (the issue's ~800k-point clouds; 0: skip)"
+        ),
+    ] = default(StalkBenchParams, "thin_points"),
+    json_out: JsonOut = None,
+) -> None:
+    """Discrete and continuous precision/recall/F1 of pipeline B on the twin, stage times."""
+    import tempfile
+
+    from pipeline.stalks.bench import stalk_bench
+
+    params = build_model(
+        StalkBenchParams, "benchmark settings", scenes=scenes, first_seed=first_seed,
+        scale=scale, row_length_m=row_length, row_seed=row_seed, row_scale=row_scale,
+        sets=[s.strip() for s in sets.split(",") if s.strip()], stitch=stitch, rows=rows,
+        window=window, stride=stride, thin_points=thin_points,
+    )  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="stalkbot-bench-") as tmp:
+        root = cache if cache is not None else Path(tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        figures = stalk_bench(params, root)
+    for name, out in figures.items():
+        for key, d in out.items():
+            if key == "continuous":
+                m, t = d["stalk_map"], d["truth_map"]
+                diam = (
+                    "n/a"
+                    if m["mean_diameter_m"] is None
+                    else f"{1000 * m['mean_diameter_m']:.1f} mm"
+                )
+                print(f"{name:9s} continuous {_scores(d)}  {d['clouds']} clouds over "
+                      f"{d['row_length_m']:g} m; map: {m['count']} stalks, {m['per_metre']:.1f}/m, "
+                      f"mean diameter {diam} (truth: {t['count']:.0f}, {t['per_metre']:.1f}/m, "
+                      f"{1000 * t['mean_diameter_m']:.1f} mm)")  # fmt: skip
+                continue
+            label = "discrete" if d["thin_points"] is None else f"thin {d['thin_points'] // 1000}k"
+            print(f"{name:9s} {label:10s} {_scores(d)}  scenes {d['scenes']}, median "
+                  f"{d['median_points']:,.0f} points")  # fmt: skip
+            times = ", ".join(f"{k} {v:.2f}" for k, v in d["median_times_s"].items())
+            print(f"{'':9s} times (median s): {times}")
+    _write_json(json_out, figures)
+
+
+def _scores(d: dict[str, Any]) -> str:
+    return (f"P {d['precision']:.3f} R {d['recall']:.3f} F1 {d['f1']:.3f} "
+            f"(tp {d['tp']}, fp {d['fp']}, fn {d['fn']})")  # fmt: skip
+
+
+def bench_grasp(
+    scenes: Annotated[int, typer.Option(help="twin s7 datasets to run", min=1)] = default(
+        GraspBenchParams, "scenes"
+    ),
+    seed: Annotated[int, typer.Option(help="seed of the first scene")] = default(
+        GraspBenchParams, "seed"
+    ),
+    frames: Annotated[int, typer.Option(help="frames per dataset", min=2)] = default(
+        GraspBenchParams, "frames"
+    ),
+    scale: Annotated[
+        float, typer.Option(help="twin image scale (1 = full S7 resolution)")
+    ] = default(GraspBenchParams, "scale"),
+    preset_name: Annotated[
+        str, typer.Option("--preset", help=f"parameter set: {' or '.join(PRESETS)}")
+    ] = DEFAULT_PRESET,
+    params_file: Annotated[
+        Path | None, typer.Option("--params", help="GraspParams JSON (overrides --preset)")
+    ] = None,
+    data_dir: Annotated[
+        Path | None, typer.Option(help="keep/reuse the generated datasets here (default: temp)")
+    ] = None,
+    json_out: JsonOut = None,
+) -> None:
+    """Precision, coverage and per-stage median times of pipeline C on twin s7 scenes.
+
+    See :mod:`pipeline.grasp.bench`: the reach is the arm's IK with the robot at the last
+    frame (:func:`hardware.reach.arm_reachability`).
+    """
+    import tempfile
+
+    from hardware.reach import arm_reachability
+    from pipeline.grasp.bench import scene_rows, summarize
+    from server.cli.grasp import load_params as load_grasp_params
+
+    params = load_grasp_params(preset_name, params_file, None, None, None)
+    bench = build_model(GraspBenchParams, "benchmark settings", scenes=scenes, seed=seed,
+                        frames=frames, scale=scale)  # fmt: skip
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="stalkbot-bench-grasp-") as tmp:
+        root = data_dir or Path(tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        for row in scene_rows(bench, params, arm_reachability(), root):
+            rows.append(row)
+            odo = row["odometry_pairs"]
+            typer.echo(
+                f"seed {row['seed']}: {row['grasp_points']} grasp points, {row['wrong']} wrong, "
+                f"{row['covered']}/{row['required']} reachable stalks covered, "
+                f"{row['timings_s']['total']:.2f} s wall, {row['cpu_s']:.2f} s CPU"
+                + (f", {odo} of {frames - 1} pairs by odometry only" if odo else "")
+            )
+    figures = summarize(rows)
+    figures["preset"] = preset_name if params_file is None else str(params_file)
+    typer.echo(json.dumps(figures, indent=2))
+    _write_json(json_out, figures)
+
+
+def bench_arm(
+    ik_batch: Annotated[int, typer.Option(help="targets per IK batch")] = default(
+        ArmBenchParams, "ik_batch"
+    ),
+    loop_s: Annotated[float, typer.Option(help="real-time control loop run, s")] = default(
+        ArmBenchParams, "loop_s"
+    ),
+    targets: Annotated[int, typer.Option(help="random workspace targets timed")] = default(
+        ArmBenchParams, "targets"
+    ),
+    estop_runs: Annotated[int, typer.Option(help="real-time e-stop trials (median)")] = default(
+        ArmBenchParams, "estop_runs"
+    ),
+    estop_sweep: Annotated[int, typer.Option(help="simulated e-stops per target")] = default(
+        ArmBenchParams, "estop_sweep"
+    ),
+    estop_targets: Annotated[int, typer.Option(help="workspace targets of the sweep")] = default(
+        ArmBenchParams, "estop_targets"
+    ),
+    seed: Annotated[int, typer.Option(help="seed of the random targets")] = default(
+        ArmBenchParams, "seed"
+    ),
+    rt_priority: Annotated[
+        int | None, typer.Option(help="also run the loop under SCHED_FIFO at this priority")
+    ] = default(ArmBenchParams, "rt_priority"),
+) -> None:
+    """Print IK solves/s, real-time loop period error, time to target and e-stop stopping."""
+    import statistics
+
+    import numpy as np
+
+    from hardware import bench
+    from hardware.config import RobotConfig
+
+    p = build_model(ArmBenchParams, "benchmark settings", ik_batch=ik_batch, loop_s=loop_s,
+                    targets=targets, estop_runs=estop_runs, estop_sweep=estop_sweep,
+                    estop_targets=estop_targets, seed=seed, rt_priority=rt_priority)  # fmt: skip
+    cfg = RobotConfig()
+    rate = bench.ik_rate(cfg, p.ik_batch)
+    print(f"IK (batched, {p.ik_batch} targets, median of 5): {rate / 1e6:.2f} M solves/s")
+    for prio in (None, p.rt_priority) if p.rt_priority is not None else (None,):
+        lp = bench.loop_periods(cfg, p.loop_s, prio)
+        how = (
+            "normal priority"
+            if prio is None
+            else (
+                f"SCHED_FIFO {prio}" if lp["realtime_priority"] else "SCHED_FIFO refused by the OS"
+            )
+        )
+        print(
+            f"control loop at {cfg.gains.rate_hz:.0f} Hz, real time, {how}, {int(lp['ticks'])} "
+            f"periods: period error p50 {lp['error_p50_s'] * 1e3:.3f} ms, p99 "
+            f"{lp['error_p99_s'] * 1e3:.3f} ms, max {lp['error_max_s'] * 1e3:.3f} ms; wake-up "
+            f"lateness p50 {lp['late_p50_s'] * 1e3:.3f} ms, p99 {lp['late_p99_s'] * 1e3:.3f} ms, "
+            f"max {lp['late_max_s'] * 1e3:.3f} ms; missed periods {int(lp['missed'])}"
+            + ("; a stall faulted the supervisor" if lp["faulted"] else "")
+        )
+        gaps = bench.busy_loop_gaps(1.0, prio)
+        print(
+            f"  machine check ({how}): a busy loop lost the CPU for up to "
+            f"{gaps['max_s'] * 1e3:.1f} ms, {int(gaps['over_2ms'])} times over 2 ms in 1 s"
+        )
+    times = bench.time_to_target(cfg)
+    print(
+        "time to target (after the imaging hold), thesis targets: "
+        + ", ".join(f"{t:.2f} s" for t in times)
+    )
+    for stalks_only in (True, False) if p.targets > 0 else ():
+        ws = bench.workspace_targets(cfg, p.targets, p.seed, stalks_only=stalks_only)
+        t_ws = np.asarray(bench.time_to_target(cfg, ws))
+        where = (
+            f"where stalks stand (|y| > {cfg.trajectory.corridor_half_width_m:.2f} m, outside "
+            "the robot's corridor)"
+            if stalks_only
+            else "anywhere in reach (also above the robot's own corridor)"
+        )
+        print(
+            f"time to target over {p.targets} random targets {where}: median "
+            f"{np.median(t_ws):.2f} s, p90 {np.percentile(t_ws, 90):.2f} s, worst "
+            f"{t_ws.max():.2f} s at {_xyz(ws[np.argmax(t_ws)])}"
+        )
+    runs = [bench.estop_stop(cfg) for _ in range(p.estop_runs)]
+    lat = statistics.median(r["zero_command_latency_s"] for r in runs)
+    slow = statistics.median(r["time_to_1pct_s"] for r in runs)
+    v0 = statistics.median(r["joint_speed_at_estop_rad_s"] for r in runs)
+    print(
+        f"e-stop, real time (median of {len(runs)}, at {v0:.2f} rad/s): zero velocity commanded "
+        f"after {lat * 1e3:.3f} ms (period {cfg.period_s * 1e3:.1f} ms); joints below 1 % of "
+        f"their limit after {slow * 1e3:.0f} ms"
+    )
+    sweep_targets = np.vstack(
+        [bench.TARGETS_M, bench.workspace_targets(cfg, p.estop_targets, p.seed + 1)]
+    )
+    sweep = bench.estop_sweep(cfg, p.estop_sweep, sweep_targets)
+    stops = np.array([tr.joints_stop_s for tr in sweep])
+    worst = sweep[int(np.argmax(stops))]
+    stage = np.array([tr.stage_stop_s for tr in sweep])
+    zero = max(tr.zero_command_s for tr in sweep)
+    print(
+        f"e-stop sweep ({len(sweep)} e-stops over the approach to {len(sweep_targets)} targets, "
+        f"simulated time): zero velocity commanded within {zero * 1e3:.1f} ms; arm joints below "
+        f"1 % of their limit after median {np.median(stops) * 1e3:.0f} ms, worst "
+        f"{worst.joints_stop_s * 1e3:.0f} ms (from {worst.joint_speed_rad_s:.2f} rad/s); stage "
+        f"below 1 % after median {np.median(stage) * 1e3:.0f} ms, worst {stage.max() * 1e3:.0f} "
+        "ms (8 m/s^2, Appendix D)"
+    )
+
+
+def _xyz(p: Any) -> str:
+    return "(" + ", ".join(f"{v:.2f}" for v in p) + ") m"
+
+
+def bench_twin(
+    profile: Annotated[str, typer.Option(help="camera profile")] = default(
+        TwinBenchParams, "profile"
+    ),
+    scale: Annotated[float, typer.Option(help="image resolution / the camera's full")] = default(
+        TwinBenchParams, "scale"
+    ),
+    frames: Annotated[int, typer.Option(help="frames per dataset")] = default(
+        TwinBenchParams, "frames"
+    ),
+    runs: Annotated[int, typer.Option(help="generations to take the median of")] = default(
+        TwinBenchParams, "runs"
+    ),
+    seed: Annotated[int, typer.Option(help="seed of the first run (then +1, +2, ...)")] = default(
+        TwinBenchParams, "seed"
+    ),
+    stereo: Annotated[bool, typer.Option(help="include OpenCV stereo clouds")] = default(
+        TwinBenchParams, "stereo"
+    ),
+) -> None:
+    """Time twin generation (median of runs), dataset size, and stereo depth error on stalks."""
+    from pipeline.twin.bench import twin_bench
+
+    params = build_model(TwinBenchParams, "benchmark settings", profile=profile, scale=scale,
+                         frames=frames, runs=runs, seed=seed, stereo=stereo)  # fmt: skip
+    print(json.dumps(twin_bench(params)))
