@@ -157,3 +157,18 @@ def test_arm_ik_reach_from_the_mast(tmp_path: Path) -> None:
     assert res.grasp_points and all(g.reachable for g in res.grasp_points)
     assert all(g.position[2] < 0.5 for g in res.grasp_points)
     assert res.model_extra["counts"]["reach"] < len(cloud)
+
+
+def test_bench_grasp_on_one_twin_scene(tmp_path: Path) -> None:
+    out = tmp_path / "figures.json"
+    proc = run("bench", "grasp", "--scenes", "1", "--seed", "1000", "--frames", "3", "--scale",
+               "0.3", "--data-dir", str(tmp_path / "data"), "--json", str(out))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("seed 1000: ") and "reachable stalks covered" in proc.stdout
+    figures = json.loads(out.read_text())
+    assert figures["scenes"] == 1 and figures["preset"] == "tuned"
+    assert figures["grasp_points"] > 0 and 0.0 <= figures["precision"] <= 1.0
+    assert 0 <= figures["covered_stalks"] <= figures["reachable_visible_stalks"]
+    assert {"stitch", "total"} <= set(figures["median_wall_s"])
+    # The datasets were kept where asked and are reused by a second run.
+    assert (tmp_path / "data" / "s7-1000-f3-x0.3" / "manifest.json").is_file()
