@@ -6,6 +6,7 @@ server can show a progress bar and stop a run without threads being killed. Both
 
 import threading
 from collections.abc import Callable
+from typing import Protocol
 
 from pipeline.errors import Cancelled
 
@@ -13,11 +14,23 @@ ProgressCallback = Callable[[float, str], None]
 """Called with (fraction done in [0, 1], short description of the current step)."""
 
 
-class CancelToken:
-    """A thread-safe flag a caller sets to ask a running operation to stop at its next check."""
+class Flag(Protocol):
+    """What a cancel token needs of its flag: ``threading.Event`` and a multiprocessing
+    manager's ``Event`` (which reaches a worker process) both qualify."""
 
-    def __init__(self) -> None:
-        self._event = threading.Event()
+    def set(self) -> None: ...
+
+    def is_set(self) -> bool: ...
+
+
+class CancelToken:
+    """A thread-safe flag a caller sets to ask a running operation to stop at its next check.
+
+    ``event`` lets the flag live elsewhere, e.g. in the server's process that started a job in
+    a worker process; by default it is a fresh ``threading.Event``."""
+
+    def __init__(self, event: Flag | None = None) -> None:
+        self._event: Flag = event if event is not None else threading.Event()
 
     def cancel(self) -> None:
         self._event.set()

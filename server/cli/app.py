@@ -45,6 +45,10 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "evaluate:evaluate",
             "Print precision, recall, F1 (and grasp-point correctness) as JSON.",
         ),
+        "serve": (
+            "serve:serve",
+            "Start the stalkbot server (the REST API; the console once it lands).",
+        ),
         "demo": (
             "demo:demo",
             "Generate a twin field, run every pipeline and a simulated reading, print a summary.",
@@ -110,6 +114,12 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "stalks.",
         ),
     },
+    "user": {
+        "add": (
+            "serve:user_add",
+            "Add a user with a role and print their token (shown once, stored hashed).",
+        ),
+    },
     "arm": {
         "simulate": (
             "arm:simulate",
@@ -124,6 +134,7 @@ GROUP_HELP = {
     "detect": "Run a detection pipeline on a cloud.",
     "bench": "Benchmarks that print measured figures.",
     "arm": "The arm, gripper and penetrometer.",
+    "user": "Users of the server and their tokens.",
 }
 
 

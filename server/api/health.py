@@ -1,0 +1,20 @@
+"""``GET /api/health`` (no token needed) and ``GET /api/me`` (who the token belongs to)."""
+
+from fastapi import APIRouter
+
+from server.deps import CurrentUser
+from server.schemas import Health, Me
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/health", response_model=Health)
+def health() -> Health:
+    """The server is up."""
+    return Health()
+
+
+@router.get("/me", response_model=Me)
+def me(user: CurrentUser) -> Me:
+    """The user of the request's token and their role."""
+    return Me(id=int(user.id or 0), name=user.name, role=user.role)

@@ -1,0 +1,127 @@
+"""``/api/runs``: detection runs on a stored cloud or a dataset, as jobs.
+
+``POST`` checks the input and the parameters at once (a bad one is a 4xx, nothing is queued),
+then queues the run; its id is its job's. When the run ends, its result JSON, its stalks as
+detection rows and, for a dataset, the stitched cloud it ran on are stored in one transaction.
+"""
+
+import uuid
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException, Query, status
+from sqlmodel import Session, select
+
+from pipeline.errors import StalkbotError
+from server.deps import (
+    CurrentUser,
+    JobsDep,
+    Operator,
+    PagingDep,
+    RunDep,
+    SessionDep,
+    SettingsDep,
+    one_or_404,
+)
+from server.schemas import JobStarted, Page, RunCreate, RunPublic
+from server.store.models import Cloud, Dataset, Detection, Job, JobStatus, Run
+from server.tasks import detect_on_cloud, detect_on_dataset, pipeline_params
+
+router = APIRouter(prefix="/runs", tags=["runs"])
+
+
+def run_public(run: Run, job: Job) -> RunPublic:
+    result = job.result if job.status == JobStatus.done else None
+    return RunPublic(id=run.id, status=job.status, progress=job.progress, message=job.message,
+                     pipeline=run.pipeline, cloud_id=run.cloud_id,  # type: ignore[arg-type]
+                     dataset_id=run.dataset_id, params=run.params, timings_s=run.timings_s,
+                     result=result, error=job.error, created_at=job.created_at,  # type: ignore[arg-type]
+                     finished_at=job.finished_at)  # fmt: skip
+
+
+def _store_detections(session: Session, run: Run, result: dict[str, Any]) -> None:
+    for k, s in enumerate(result.get("stalks", [])):
+        session.add(Detection(run_id=run.id, k=k, base=list(s["base"]), top=list(s["top"]),
+                              radius_m=s.get("radius"), score=s.get("score")))  # fmt: skip
+
+
+@router.post("", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+def start_run(
+    body: RunCreate, session: SessionDep, user: Operator, jobs: JobsDep, settings: SettingsDep
+) -> JobStarted:
+    """Queue a detection run; poll ``GET /api/runs/{id}`` (or ``/api/jobs/{id}``)."""
+    try:
+        params = pipeline_params(body.pipeline, body.preset, body.params)
+    except StalkbotError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
+    up = None if body.up is None else list(body.up)
+    record = {"preset": body.preset, **params.model_dump(mode="json")}
+    if body.cloud_id is not None:
+        cloud = one_or_404(session, Cloud, body.cloud_id, "cloud")
+        fn, args = detect_on_cloud, (body.pipeline, body.preset, body.params,
+                                     str(settings.data / cloud.path), up)  # fmt: skip
+    else:
+        dataset = one_or_404(session, Dataset, body.dataset_id or 0, "dataset")
+        stitched = f"clouds/{uuid.uuid4().hex}.ply"
+        (settings.data / "clouds").mkdir(parents=True, exist_ok=True)
+        fn, args = detect_on_dataset, (body.pipeline, body.preset, body.params,
+                                       str(settings.data / dataset.path),
+                                       str(settings.data / stitched), up)  # fmt: skip
+
+    def prepare(s: Session, job: Job) -> None:
+        s.add(Run(id=job.id, pipeline=body.pipeline, params=record, cloud_id=body.cloud_id,
+                  dataset_id=body.dataset_id))  # fmt: skip
+
+    def store(s: Session, job: Job, value: dict[str, Any]) -> dict[str, Any]:
+        run = s.get(Run, job.id)
+        assert run is not None
+        result = value["result"]
+        if "stitched" in value:
+            facts = {k: v for k, v in value["stitched"].items() if k != "path"}
+            path = value["stitched"]["path"]
+            rel = str(settings.data.joinpath(path).relative_to(settings.data))
+            cloud = Cloud(name=f"run {run.id} stitched", path=rel, dataset_id=run.dataset_id,
+                          pose=value["pose"], user_id=job.user_id, **facts)  # fmt: skip
+            s.add(cloud)
+            s.flush()
+            run.cloud_id = cloud.id
+        elif "frame_cloud" in value:
+            query = select(Cloud).where(
+                Cloud.dataset_id == run.dataset_id, Cloud.frame_index == value["frame_cloud"]
+            )
+            first = s.exec(query).first()
+            run.cloud_id = None if first is None else first.id
+        run.timings_s = result.get("timings_s")
+        s.add(run)
+        _store_detections(s, run, result)
+        return result  # type: ignore[no-any-return]
+
+    job = jobs.submit("run", fn, args, store, params={"pipeline": body.pipeline, **record},
+                      user_id=user.id, prepare=prepare)  # fmt: skip
+    return JobStarted(id=int(job.id or 0), status=job.status)
+
+
+@router.get("", response_model=Page[RunPublic])
+def list_runs(
+    session: SessionDep,
+    user: CurrentUser,
+    paging: PagingDep,
+    cloud_id: Annotated[int | None, Query()] = None,
+    dataset_id: Annotated[int | None, Query()] = None,
+    pipeline: Annotated[str | None, Query()] = None,
+) -> Page[RunPublic]:
+    """Runs, newest first."""
+    query = select(Run, Job).join(Job, Job.id == Run.id).order_by(Run.id.desc())  # type: ignore[arg-type,attr-defined]
+    for column, value in ((Run.cloud_id, cloud_id), (Run.dataset_id, dataset_id),
+                          (Run.pipeline, pipeline)):  # fmt: skip
+        if value is not None:
+            query = query.where(column == value)
+    rows, total = paging.page(session, query)
+    return Page(items=[run_public(r, j) for r, j in rows], total=total)
+
+
+@router.get("/{run_id}", response_model=RunPublic)
+def get_run(run: RunDep, session: SessionDep, user: CurrentUser) -> RunPublic:
+    """A run: status, progress in [0, 1], the result JSON when done, the error when failed."""
+    job = session.get(Job, run.id)
+    assert job is not None
+    return run_public(run, job)

@@ -1,0 +1,108 @@
+"""The FastAPI application: :func:`create_app` builds it from :class:`server.settings.Settings`.
+
+At start-up it creates the data directory, applies the database migrations, marks the jobs a
+previous process left running as failed, and starts the job manager (and the robot); at
+shutdown it stops them. A user's mistake (:class:`pipeline.errors.StalkbotError`) answers 400
+with its message; a request body larger than the settings allow is refused (413) from its
+declared size, before it is read.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+from pipeline.errors import StalkbotError
+from server.api import api_router
+from server.jobs import JobManager, recover
+from server.settings import Settings
+from server.store.db import make_engine, migrate
+
+log = logging.getLogger("stalkbot.server")
+
+ASGIApp = Callable[[dict[str, Any], Callable[..., Awaitable[Any]], Callable[..., Awaitable[Any]]],
+                   Awaitable[None]]  # fmt: skip
+
+
+class BodyLimit:
+    """Refuse a request whose declared body is over ``limit_bytes`` (413), or an upload that
+    declares no size (411), before any of it is read."""
+
+    def __init__(self, app: ASGIApp, limit_bytes: int) -> None:
+        self.app, self.limit = app, limit_bytes
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "http" and scope["method"] in ("POST", "PUT", "PATCH"):
+            headers = dict(scope["headers"])
+            length = headers.get(b"content-length")
+            problem = None
+            if length is None:
+                if headers.get(b"transfer-encoding", b"").lower() == b"chunked":
+                    problem = (411, "send the body with a Content-Length (chunked uploads are "
+                                    "refused)")  # fmt: skip
+            elif not length.isdigit():
+                problem = (400, "Content-Length must be a number of bytes")
+            elif int(length) > self.limit:
+                problem = (413, f"the body is {int(length):,} bytes; the server takes at most "
+                                f"{self.limit:,} (STALKBOT_MAX_UPLOAD_BYTES)")  # fmt: skip
+            if problem is not None:
+                response = JSONResponse({"detail": problem[1]}, status_code=problem[0])
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    settings.data.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(settings.database())
+    migrate(engine)
+    failed = recover(engine)
+    if failed:
+        log.warning("marked jobs of a previous server process failed", extra={"jobs": failed})
+    app.state.engine = engine
+    app.state.users = {}
+    app.state.jobs = JobManager(engine, settings.workers)
+    try:
+        yield
+    finally:
+        app.state.jobs.close()
+        engine.dispose()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The stalkbot API, serving under ``/api``."""
+    app = FastAPI(
+        title="stalkbot",
+        version="0.1.0",
+        summary="Find sorghum stalks in stereo point clouds, grasp them, measure rind strength.",
+        lifespan=_lifespan,
+    )
+    app.state.settings = settings or Settings()
+    app.include_router(api_router, prefix="/api")
+
+    @app.exception_handler(StalkbotError)
+    async def _user_error(request: Request, exc: StalkbotError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=400)
+
+    @app.middleware("http")
+    async def _log_request(request: Request, call_next: Any) -> Any:
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        log.info(
+            "request",
+            extra={"method": request.method, "path": request.url.path,
+                   "status": response.status_code,
+                   "ms": round(1000 * (time.perf_counter() - t0), 2)},
+        )  # fmt: skip
+        return response
+
+    app.add_middleware(BodyLimit, limit_bytes=app.state.settings.max_upload_bytes)
+    return app

@@ -1,0 +1,81 @@
+"""``stalkbot serve`` (the API server) and ``stalkbot user add`` (a user and their token).
+
+Options left out take the environment's ``STALKBOT_*`` / ``DATABASE_URL`` values, then the
+settings' defaults (:class:`server.settings.Settings`): the user's data folder, SQLite in it,
+127.0.0.1:8000, the simulated robot.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from server.cli.common import build_model
+
+Host = Annotated[str | None, typer.Option(help="address to listen on [127.0.0.1]")]
+Port = Annotated[int | None, typer.Option(help="port to listen on [8000]")]
+Data = Annotated[
+    Path | None, typer.Option(help="data directory [STALKBOT_DATA, or the user's data folder]")
+]
+
+
+def _settings(**given: Any) -> Any:
+    from server.settings import Settings
+
+    return build_model(
+        Settings, "server settings", **{k: v for k, v in given.items() if v is not None}
+    )
+
+
+def serve(
+    host: Host = None,
+    port: Port = None,
+    data: Data = None,
+    robot: Annotated[str | None, typer.Option(help="robot backend: sim or hebi [sim]")] = None,
+) -> None:
+    """Start the stalkbot server (the REST API; the console once it lands)."""
+    import uvicorn
+    from sqlmodel import Session
+
+    from server.app import create_app
+    from server.logs import configure
+    from server.security import add_user, has_users
+    from server.store.db import make_engine, migrate
+
+    settings = _settings(host=host, port=port, data=data, robot=robot)
+    configure(settings.log_level)
+    settings.data.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(settings.database())
+    migrate(engine)
+    with Session(engine) as session:
+        if not has_users(session):
+            _, token = add_user(session, "operator", "operator")
+            print(
+                "No users yet: created the operator 'operator'. Log in with this URL (shown "
+                f"once):\n\n    http://{settings.host}:{settings.port}/?token={token}\n",
+                flush=True,
+            )
+    engine.dispose()
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
+                access_log=False)  # fmt: skip
+
+
+def user_add(
+    name: Annotated[str, typer.Argument(help="the user's name (letters, digits, _ . @ -)")],
+    role: Annotated[str, typer.Option(help="viewer, labeller or operator")],
+    data: Data = None,
+) -> None:
+    """Add a user with a role and print their token (shown once, stored hashed)."""
+    from sqlmodel import Session
+
+    from server.security import add_user
+    from server.store.db import make_engine, migrate
+
+    settings = _settings(data=data)
+    engine = make_engine(settings.database())
+    migrate(engine)
+    with Session(engine) as session:
+        user, token = add_user(session, name, role)
+    print(f"added {user.role} {user.name!r}; token (shown once): {token}")

@@ -1,0 +1,274 @@
+"""The API's request and response models (the store's tables are in
+:mod:`server.store.models`). Lengths are metres, forces newtons, times UTC; vectors are in the
+frame of the cloud they belong to. Every list answers ``{"items": [...], "total": N}``."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline.results import DetectionResult, PipelineName
+from server.store.models import JobStatus, LabelStatus, ReadingSource, Role
+
+Item = TypeVar("Item")
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+"""x, y, z in metres; NaN and infinities are refused."""
+
+
+class Page(BaseModel, Generic[Item]):
+    """A page of a list: ``items`` from ``?offset=`` (at most ``?limit=``), ``total`` in all."""
+
+    items: list[Item]
+    total: int
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Me(BaseModel):
+    id: int
+    name: str
+    role: Role
+
+
+class JobStarted(BaseModel):
+    """A job was queued: poll ``GET /api/jobs/{id}``."""
+
+    id: int
+    status: JobStatus
+
+
+class JobPublic(BaseModel):
+    """A job of any kind; ``progress`` is the fraction done in [0, 1]."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    kind: str
+    status: JobStatus
+    progress: float
+    message: str
+    result: dict[str, Any] | None
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
+class CloudPublic(BaseModel):
+    """A stored cloud: its points, file format, checksum and bounding box (metres)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    format: str
+    points: int
+    sha256: str
+    size_bytes: int
+    has_rgb: bool
+    has_normals: bool
+    bounds_min: list[float] | None
+    bounds_max: list[float] | None
+    dataset_id: int | None
+    frame_index: int | None
+    created_at: datetime
+
+
+class CloudCreated(BaseModel):
+    id: int
+    points: int
+
+
+class TwinCreate(BaseModel):
+    """A twin field to generate: camera ``profile``, ``seed``, ``frames`` (one every 0.1 m)
+    and image ``scale``; the defaults are the command line's."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    profile: str = "flash"
+    seed: int = Field(0, ge=0)
+    frames: int = Field(5, ge=1, le=200)
+    scale: float = Field(0.5, gt=0.0, le=1.0)
+    stereo: bool = False
+
+
+class FramePublic(BaseModel):
+    index: int
+    cloud_id: int | None
+    pose: list[list[float]] | None
+
+
+class DatasetPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    kind: str
+    profile: str
+    seed: int | None
+    frames: int
+    has_truth: bool
+    created_at: datetime
+
+
+class DatasetDetail(DatasetPublic):
+    """A dataset with its frames (each frame's cloud and true pose) and its truth, if any."""
+
+    frame_list: list[FramePublic]
+    truth: dict[str, Any] | None
+
+
+class RunCreate(BaseModel):
+    """A detection run on a stored cloud, or on a dataset's frames (stitched by the run);
+    ``params`` override the pipeline's defaults (``GET /api/pipelines/{name}/params``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    cloud_id: int | None = None
+    dataset_id: int | None = None
+    pipeline: PipelineName
+    preset: str | None = Field(None, description="named parameter set (default: the CLI's)")
+    params: dict[str, Any] = Field(default_factory=dict, description="overrides of the set")
+    up: Vec3 | None = Field(
+        None,
+        description="the vertical in the cloud's frame (default: the pipeline's; for a "
+        "dataset, world +z seen from its first frame)",
+    )
+
+    @model_validator(mode="after")
+    def _one_input(self) -> RunCreate:
+        if (self.cloud_id is None) == (self.dataset_id is None):
+            raise ValueError("give exactly one of cloud_id and dataset_id")
+        return self
+
+
+class RunPublic(BaseModel):
+    """A run and its job's state; ``result`` is the result JSON of SPEC section 3, in the frame
+    of ``cloud_id`` (for a dataset run: the stitched cloud the run stored)."""
+
+    id: int
+    status: JobStatus
+    progress: float
+    message: str
+    pipeline: PipelineName
+    cloud_id: int | None
+    dataset_id: int | None
+    params: dict[str, Any] | None
+    timings_s: dict[str, float] | None
+    result: DetectionResult | None
+    error: str | None
+    created_at: datetime
+    finished_at: datetime | None
+
+
+class LabelCreate(BaseModel):
+    """A true stalk in a cloud: axis from ``base`` to ``top`` (metres, the cloud's frame),
+    ``radius`` in metres."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    cloud_id: int
+    base: Vec3
+    top: Vec3
+    radius: Finite = Field(gt=0.0, le=0.1)
+    status: LabelStatus = LabelStatus.proposed
+    plot_id: int | None = None
+
+
+class LabelUpdate(BaseModel):
+    """What a labeller may change; absent fields stay."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    base: Vec3 | None = None
+    top: Vec3 | None = None
+    radius: Finite | None = Field(None, gt=0.0, le=0.1)
+    status: LabelStatus | None = None
+    plot_id: int | None = None
+
+
+class LabelPublic(BaseModel):
+    id: int
+    cloud_id: int
+    base: Vec3
+    top: Vec3
+    radius: float
+    status: LabelStatus
+    plot_id: int | None
+    detection_id: int | None
+    author: str | None
+    created_at: datetime
+    updated_at: datetime
+
+
+class PlotCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    row: str = Field(min_length=1, max_length=64)
+    plot: str = Field(min_length=1, max_length=64)
+    accession: str | None = Field(None, max_length=128)
+
+
+class PlotPublic(PlotCreate):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+
+
+class ReadingCreate(BaseModel):
+    """A penetrometer reading of a labelled stalk or of a plot: peak ``force_n`` (N) and stalk
+    ``diameter_m`` (m). ``request_id`` makes a retried POST store one reading."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    label_id: int | None = None
+    plot_id: int | None = None
+    source: ReadingSource = ReadingSource.manual
+    force_n: Finite | None = Field(None, ge=0.0, le=2000.0)
+    diameter_m: Finite | None = Field(None, gt=0.0, le=0.2)
+    force_trace_n: list[Finite] | None = Field(None, max_length=200_000)
+    trace_t_s: list[Finite] | None = Field(None, max_length=200_000)
+    taken_by: str | None = Field(None, max_length=64, description="default: the user")
+    taken_at: datetime | None = Field(None, description="default: now")
+    notes: str = Field("", max_length=2000)
+    request_id: str | None = Field(None, min_length=1, max_length=64)
+
+    @model_validator(mode="after")
+    def _linked(self) -> ReadingCreate:
+        if self.label_id is None and self.plot_id is None:
+            raise ValueError("a reading belongs to a label or a plot: give label_id or plot_id")
+        if (self.force_trace_n is None) != (self.trace_t_s is None) or (
+            self.force_trace_n is not None and len(self.force_trace_n) != len(self.trace_t_s or [])
+        ):
+            raise ValueError("force_trace_n and trace_t_s go together, one time per force")
+        if self.taken_at is not None and self.taken_at.tzinfo is None:
+            raise ValueError("taken_at needs a time zone, e.g. 2026-06-01T10:00:00Z")
+        return self
+
+
+class ReadingPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    source: ReadingSource
+    label_id: int | None
+    plot_id: int | None
+    force_n: float | None
+    diameter_m: float | None
+    outcome: str | None
+    notes: str
+    taken_by: str
+    taken_at: datetime
+    job_id: int | None
+    request_id: str | None
+
+
+class ReadingDetail(ReadingPublic):
+    force_trace_n: list[float] | None
+    trace_t_s: list[float] | None

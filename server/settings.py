@@ -1,0 +1,44 @@
+"""The server's settings, from the environment (``STALKBOT_*``, ``DATABASE_URL``) or ``serve``'s
+options, with embedded defaults: nothing needs configuring to start."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+import platformdirs
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def _default_data() -> Path:
+    return Path(platformdirs.user_data_dir("stalkbot", appauthor=False))
+
+
+class Settings(BaseSettings):
+    """Where the server keeps its data, which database and robot it uses, where it listens.
+
+    ``data`` holds the SQLite database (unless ``database_url`` names another), the clouds and
+    the datasets; it is the user's data folder (platformdirs) unless ``STALKBOT_DATA`` says
+    otherwise. ``database_url`` is an SQLAlchemy URL (``DATABASE_URL`` or
+    ``STALKBOT_DATABASE_URL``), e.g. ``postgresql+psycopg://user:pw@localhost/stalkbot``.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="STALKBOT_", extra="ignore")
+
+    data: Path = Field(default_factory=_default_data)
+    database_url: str | None = Field(
+        None, validation_alias=AliasChoices("DATABASE_URL", "STALKBOT_DATABASE_URL")
+    )
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    robot: Literal["sim", "hebi"] = "sim"
+    viewer_port: int = Field(8080, ge=0, le=65535)
+    workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1)
+    max_upload_bytes: int = Field(512 * 1024 * 1024, gt=0)
+    log_level: str = "INFO"
+
+    def database(self) -> str:
+        """The database URL: ``database_url``, or the SQLite file in ``data``."""
+        return self.database_url or f"sqlite:///{self.data / 'stalkbot.db'}"

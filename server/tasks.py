@@ -1,0 +1,221 @@
+"""What jobs run in the worker processes: detection on a cloud or a dataset, twin generation.
+
+Each function takes plain arguments (paths, JSON-able parameters), calls the library with the
+job's ``progress`` and ``cancel``, writes any file it makes atomically under the data directory,
+and returns plain data for the server's process to store. Nothing here touches the database.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import StalkbotError
+from pipeline.progress import CancelToken, ProgressCallback
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def cloud_facts(path: Path) -> dict[str, Any]:
+    """What the store keeps of a cloud file: points, colour and normals, bounds, checksum."""
+    from pipeline.cloud import read_cloud
+
+    cloud = read_cloud(path)
+    lo = cloud.xyz.min(axis=0).tolist() if len(cloud) else None
+    hi = cloud.xyz.max(axis=0).tolist() if len(cloud) else None
+    return {
+        "points": len(cloud),
+        "has_rgb": cloud.rgb is not None,
+        "has_normals": cloud.normals is not None,
+        "bounds_min": lo,
+        "bounds_max": hi,
+        "sha256": sha256_file(path),
+        "size_bytes": path.stat().st_size,
+        "format": path.suffix.lstrip(".").lower(),
+    }
+
+
+def pipeline_params(pipeline: str, preset: str | None, overrides: dict[str, Any]) -> Any:
+    """The parameter model of ``pipeline``: the named ``preset`` (default: the command line's)
+    with ``overrides`` applied and validated; a :class:`StalkbotError` names a bad one."""
+    from pydantic import ValidationError
+
+    from pipeline.results import first_validation_error
+
+    base = preset_params(pipeline, preset)
+    try:
+        return type(base).model_validate({**base.model_dump(), **overrides})
+    except ValidationError as exc:
+        raise StalkbotError(f"bad {pipeline} parameters: {first_validation_error(exc)}") from exc
+
+
+def presets(pipeline: str) -> dict[str, Any]:
+    """The named parameter sets of ``pipeline`` and which one runs by default."""
+    if pipeline == "cylinder":
+        from pipeline.cylinder.detect import CylinderParams
+
+        return {
+            "default": "default",
+            "sets": {"default": CylinderParams, "thesis": CylinderParams.thesis},
+        }
+    if pipeline == "stalks":
+        from pipeline.stalks.detect import DEFAULT_SET, PARAMETER_SETS
+
+        return {"default": DEFAULT_SET, "sets": dict(PARAMETER_SETS)}
+    if pipeline == "grasp":
+        from pipeline.grasp.params import DEFAULT_PRESET, PRESETS, preset
+
+        return {"default": DEFAULT_PRESET, "sets": {n: (lambda n=n: preset(n)) for n in PRESETS}}
+    raise StalkbotError(f"unknown pipeline {pipeline!r}; use cylinder, stalks or grasp")
+
+
+def preset_params(pipeline: str, name: str | None) -> Any:
+    known = presets(pipeline)
+    name = name or known["default"]
+    if name not in known["sets"]:
+        raise StalkbotError(
+            f"unknown {pipeline} parameter set {name!r}; use one of {', '.join(known['sets'])}"
+        )
+    return known["sets"][name]()
+
+
+def detect_on_cloud(
+    pipeline: str,
+    preset: str | None,
+    overrides: dict[str, Any],
+    cloud_path: str,
+    up: list[float] | None,
+    *,
+    progress: ProgressCallback,
+    cancel: CancelToken,
+) -> dict[str, Any]:
+    """A pipeline on one stored cloud; the result JSON (SPEC section 3)."""
+    import time
+
+    from pipeline.cloud import CAMERA_UP, WORLD_UP, read_cloud
+
+    params = pipeline_params(pipeline, preset, overrides)
+    t0 = time.perf_counter()
+    cloud = read_cloud(cloud_path)
+    load_s = time.perf_counter() - t0
+    if pipeline == "cylinder":
+        from pipeline.cylinder.detect import detect_cylinders
+
+        result = detect_cylinders(cloud, up=up or WORLD_UP, params=params, seed=0,
+                                  progress=progress, cancel=cancel).result  # fmt: skip
+    elif pipeline == "stalks":
+        from pipeline.stalks.detect import detect_stalks
+
+        result = detect_stalks(cloud, params, up=up, progress=progress, cancel=cancel)
+    else:
+        from pipeline.grasp.detect import detect_grasp_points
+
+        result = detect_grasp_points(cloud, params, up=up or CAMERA_UP, progress=progress,
+                                     cancel=cancel)  # fmt: skip
+    result.timings_s = {"load": load_s, **result.timings_s}
+    return {"result": result.model_dump(mode="json")}
+
+
+def detect_on_dataset(
+    pipeline: str,
+    preset: str | None,
+    overrides: dict[str, Any],
+    dataset_dir: str,
+    stitched_path: str,
+    up: list[float] | None,
+    *,
+    progress: ProgressCallback,
+    cancel: CancelToken,
+) -> dict[str, Any]:
+    """A pipeline on a dataset's frames: pipeline A on the first frame, B on the frames
+    stitched from odometry, C on the frames with the arm's reach (the robot at the last
+    frame). The stitched cloud (B, C) is written to ``stitched_path``; the result is in the
+    first frame's camera frame."""
+    import time
+
+    from pipeline.cloud import PointCloud, write_cloud
+    from pipeline.twin.dataset import load_dataset
+
+    params = pipeline_params(pipeline, preset, overrides)
+    t0 = time.perf_counter()
+    ds = load_dataset(dataset_dir)
+    frames = ds.frames
+    clouds = [f.cloud() for f in frames]
+    load_s = time.perf_counter() - t0
+    first = frames[0].pose
+    up_first = up or (first[:3, :3].T @ np.array([0.0, 0.0, 1.0])).tolist()
+    odometry = np.stack([f.odometry if f.odometry is not None else f.pose for f in frames])
+    stitched: PointCloud | None = None
+    if pipeline == "cylinder":
+        from pipeline.cylinder.detect import detect_cylinders
+
+        result = detect_cylinders(clouds[0], up=up_first, params=params, seed=0,
+                                  progress=progress, cancel=cancel).result  # fmt: skip
+    elif pipeline == "stalks":
+        from pipeline.frontend.stitch import stitch_clouds
+        from pipeline.stalks.detect import detect_stalks
+
+        t1 = time.perf_counter()
+        stitched = stitch_clouds(clouds, odometry, cancel=cancel).cloud
+        stitch_s = time.perf_counter() - t1
+        result = detect_stalks(stitched, params, up=up_first, progress=progress, cancel=cancel)
+        result.timings_s = {"stitch": stitch_s, **result.timings_s}
+    else:
+        from hardware.reach import arm_reachability
+        from pipeline.grasp.detect import detect_grasp_points_in_frames
+
+        result = detect_grasp_points_in_frames(
+            clouds, odometry, params, up=up, reachable=arm_reachability(), reach_frame=-1,
+            progress=progress, cancel=cancel,
+        )  # fmt: skip
+        inv0 = np.linalg.inv(odometry[0])
+        stitched = PointCloud.concatenate([c.transformed(inv0 @ o) for c, o in
+                                           zip(clouds, odometry, strict=True)])  # fmt: skip
+    result.timings_s = {"load": load_s, **result.timings_s}
+    out: dict[str, Any] = {"result": result.model_dump(mode="json"), "pose": first.tolist()}
+    if stitched is not None:
+        path = write_cloud(stitched, stitched_path)
+        out["stitched"] = {"path": stitched_path, **cloud_facts(path)}
+    else:
+        out["frame_cloud"] = 0
+    return out
+
+
+def generate_twin(
+    request: dict[str, Any], out_dir: str, *, progress: ProgressCallback, cancel: CancelToken
+) -> dict[str, Any]:
+    """A twin dataset generated into ``out_dir``, and what the store keeps of it."""
+    from pipeline.twin.generate import generate_dataset
+
+    ds = generate_dataset(Path(out_dir), request["profile"], request["seed"],
+                          frames=request["frames"], scale=request["scale"],
+                          stereo=request["stereo"], progress=progress, cancel=cancel)  # fmt: skip
+    return dataset_facts(Path(out_dir), ds)
+
+
+def dataset_facts(root: Path, ds: Any) -> dict[str, Any]:
+    """A loaded dataset's manifest facts and each frame's cloud facts (paths relative to
+    ``root``)."""
+    frames = []
+    for f in ds.frames:
+        cloud_path = root / f.entry.cloud
+        frames.append({"index": f.entry.index, "cloud": f.entry.cloud,
+                       "pose": f.pose.tolist(), **cloud_facts(cloud_path)})  # fmt: skip
+    manifest = root / "manifest.json"
+    return {
+        "profile": ds.manifest.profile,
+        "seed": ds.manifest.seed,
+        "frames": frames,
+        "has_truth": ds.manifest.truth is not None,
+        "manifest_sha256": sha256_file(manifest),
+        "generator": ds.manifest.generator,
+    }
