@@ -26,8 +26,9 @@ from server.store.db import make_engine, migrate
 
 log = logging.getLogger("stalkbot.server")
 
-ASGIApp = Callable[[dict[str, Any], Callable[..., Awaitable[Any]], Callable[..., Awaitable[Any]]],
-                   Awaitable[None]]  # fmt: skip
+ASGIApp = Callable[
+    [dict[str, Any], Callable[..., Awaitable[Any]], Callable[..., Awaitable[Any]]], Awaitable[None]
+]
 
 
 class BodyLimit:
@@ -44,13 +45,18 @@ class BodyLimit:
             problem = None
             if length is None:
                 if headers.get(b"transfer-encoding", b"").lower() == b"chunked":
-                    problem = (411, "send the body with a Content-Length (chunked uploads are "
-                                    "refused)")  # fmt: skip
+                    problem = (
+                        411,
+                        "send the body with a Content-Length (chunked uploads are refused)",
+                    )
             elif not length.isdigit():
                 problem = (400, "Content-Length must be a number of bytes")
             elif int(length) > self.limit:
-                problem = (413, f"the body is {int(length):,} bytes; the server takes at most "
-                                f"{self.limit:,} (STALKBOT_MAX_UPLOAD_BYTES)")  # fmt: skip
+                problem = (
+                    413,
+                    f"the body is {int(length):,} bytes; the server takes at most "
+                    f"{self.limit:,} (STALKBOT_MAX_UPLOAD_BYTES)",
+                )
             if problem is not None:
                 response = JSONResponse({"detail": problem[1]}, status_code=problem[0])
                 await response(scope, receive, send)
@@ -98,10 +104,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         response = await call_next(request)
         log.info(
             "request",
-            extra={"method": request.method, "path": request.url.path,
-                   "status": response.status_code,
-                   "ms": round(1000 * (time.perf_counter() - t0), 2)},
-        )  # fmt: skip
+            extra={
+                "method": request.method,
+                "path": request.url.path,
+                "status": response.status_code,
+                "ms": round(1000 * (time.perf_counter() - t0), 2),
+            },
+        )
         return response
 
     app.add_middleware(BodyLimit, limit_bytes=app.state.settings.max_upload_bytes)

@@ -128,8 +128,9 @@ class JobManager:
         self._lock = threading.Lock()
         self._progress: dict[int, tuple[float, str]] = {}
         self._stopping = threading.Event()
-        self._drain = threading.Thread(target=self._drain_progress, name="stalkbot-progress",
-                                       daemon=True)  # fmt: skip
+        self._drain = threading.Thread(
+            target=self._drain_progress, name="stalkbot-progress", daemon=True
+        )
         self._drain.start()
 
     # -- process pool ------------------------------------------------------------------------
@@ -138,9 +139,11 @@ class JobManager:
         with self._lock:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(
-                    max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
+                    max_workers=self.workers,
+                    mp_context=self._ctx,
+                    initializer=_worker_init,
                     initargs=(self._queue,),
-                )  # fmt: skip
+                )
                 self._manager = self._ctx.Manager()
             return self._pool
 

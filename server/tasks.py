@@ -110,8 +110,9 @@ def detect_on_cloud(
     if pipeline == "cylinder":
         from pipeline.cylinder.detect import detect_cylinders
 
-        result = detect_cylinders(cloud, up=up or WORLD_UP, params=params, seed=0,
-                                  progress=progress, cancel=cancel).result  # fmt: skip
+        result = detect_cylinders(
+            cloud, up=up or WORLD_UP, params=params, seed=0, progress=progress, cancel=cancel
+        ).result
     elif pipeline == "stalks":
         from pipeline.stalks.detect import detect_stalks
 
@@ -119,8 +120,9 @@ def detect_on_cloud(
     else:
         from pipeline.grasp.detect import detect_grasp_points
 
-        result = detect_grasp_points(cloud, params, up=up or CAMERA_UP, progress=progress,
-                                     cancel=cancel)  # fmt: skip
+        result = detect_grasp_points(
+            cloud, params, up=up or CAMERA_UP, progress=progress, cancel=cancel
+        )
     result.timings_s = {"load": load_s, **result.timings_s}
     return {"result": result.model_dump(mode="json")}
 
@@ -158,8 +160,9 @@ def detect_on_dataset(
     if pipeline == "cylinder":
         from pipeline.cylinder.detect import detect_cylinders
 
-        result = detect_cylinders(clouds[0], up=up_first, params=params, seed=0,
-                                  progress=progress, cancel=cancel).result  # fmt: skip
+        result = detect_cylinders(
+            clouds[0], up=up_first, params=params, seed=0, progress=progress, cancel=cancel
+        ).result
     elif pipeline == "stalks":
         from pipeline.frontend.stitch import stitch_clouds
         from pipeline.stalks.detect import detect_stalks
@@ -174,12 +177,19 @@ def detect_on_dataset(
         from pipeline.grasp.detect import detect_grasp_points_in_frames
 
         result = detect_grasp_points_in_frames(
-            clouds, odometry, params, up=up, reachable=arm_reachability(), reach_frame=-1,
-            progress=progress, cancel=cancel,
-        )  # fmt: skip
+            clouds,
+            odometry,
+            params,
+            up=up,
+            reachable=arm_reachability(),
+            reach_frame=-1,
+            progress=progress,
+            cancel=cancel,
+        )
         inv0 = np.linalg.inv(odometry[0])
-        stitched = PointCloud.concatenate([c.transformed(inv0 @ o) for c, o in
-                                           zip(clouds, odometry, strict=True)])  # fmt: skip
+        stitched = PointCloud.concatenate(
+            [c.transformed(inv0 @ o) for c, o in zip(clouds, odometry, strict=True)]
+        )
     result.timings_s = {"load": load_s, **result.timings_s}
     out: dict[str, Any] = {"result": result.model_dump(mode="json"), "pose": first.tolist()}
     if stitched is not None:
@@ -196,9 +206,16 @@ def generate_twin(
     """A twin dataset generated into ``out_dir``, and what the store keeps of it."""
     from pipeline.twin.generate import generate_dataset
 
-    ds = generate_dataset(Path(out_dir), request["profile"], request["seed"],
-                          frames=request["frames"], scale=request["scale"],
-                          stereo=request["stereo"], progress=progress, cancel=cancel)  # fmt: skip
+    ds = generate_dataset(
+        Path(out_dir),
+        request["profile"],
+        request["seed"],
+        frames=request["frames"],
+        scale=request["scale"],
+        stereo=request["stereo"],
+        progress=progress,
+        cancel=cancel,
+    )
     return dataset_facts(Path(out_dir), ds)
 
 
@@ -208,8 +225,14 @@ def dataset_facts(root: Path, ds: Any) -> dict[str, Any]:
     frames = []
     for f in ds.frames:
         cloud_path = root / f.entry.cloud
-        frames.append({"index": f.entry.index, "cloud": f.entry.cloud,
-                       "pose": f.pose.tolist(), **cloud_facts(cloud_path)})  # fmt: skip
+        frames.append(
+            {
+                "index": f.entry.index,
+                "cloud": f.entry.cloud,
+                "pose": f.pose.tolist(),
+                **cloud_facts(cloud_path),
+            }
+        )
     manifest = root / "manifest.json"
     return {
         "profile": ds.manifest.profile,

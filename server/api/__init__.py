@@ -2,8 +2,19 @@
 
 from fastapi import APIRouter
 
-from server.api import clouds, datasets, health, jobs, pipelines, runs
+from server.api import (
+    clouds,
+    datasets,
+    health,
+    jobs,
+    labels,
+    pipelines,
+    plots,
+    readings,
+    review,
+    runs,
+)
 
 api_router = APIRouter()
-for module in (health, jobs, clouds, datasets, runs, pipelines):
+for module in (health, jobs, clouds, datasets, runs, pipelines, labels, plots, readings, review):
     api_router.include_router(module.router)

@@ -32,17 +32,34 @@ def record_dataset(
     session: Session, job: Job, facts: dict[str, Any], rel: str, name: str, kind: str
 ) -> Dataset:
     """The dataset row and one cloud row per frame, from :func:`server.tasks.dataset_facts`."""
-    ds = Dataset(name=name, kind=kind, path=rel, profile=facts["profile"], seed=facts["seed"],
-                 frames=len(facts["frames"]), manifest_sha256=facts["manifest_sha256"],
-                 has_truth=facts["has_truth"], generator=facts["generator"], job_id=job.id,
-                 user_id=job.user_id)  # fmt: skip
+    ds = Dataset(
+        name=name,
+        kind=kind,
+        path=rel,
+        profile=facts["profile"],
+        seed=facts["seed"],
+        frames=len(facts["frames"]),
+        manifest_sha256=facts["manifest_sha256"],
+        has_truth=facts["has_truth"],
+        generator=facts["generator"],
+        job_id=job.id,
+        user_id=job.user_id,
+    )
     session.add(ds)
     session.flush()
     for f in facts["frames"]:
         cloud_facts = {k: v for k, v in f.items() if k not in ("index", "cloud", "pose")}
-        session.add(Cloud(name=f"{name} frame {f['index']}", path=f"{rel}/{f['cloud']}",
-                          dataset_id=ds.id, frame_index=f["index"], pose=f["pose"],
-                          user_id=job.user_id, **cloud_facts))  # fmt: skip
+        session.add(
+            Cloud(
+                name=f"{name} frame {f['index']}",
+                path=f"{rel}/{f['cloud']}",
+                dataset_id=ds.id,
+                frame_index=f["index"],
+                pose=f["pose"],
+                user_id=job.user_id,
+                **cloud_facts,
+            )
+        )
     return ds
 
 
@@ -65,8 +82,14 @@ def generate(body: TwinCreate, user: Operator, jobs: JobsDep, settings: Settings
         ds = record_dataset(session, job, facts, rel, name, "twin")
         return {"dataset_id": ds.id}
 
-    job = jobs.submit("twin", generate_twin, (body.model_dump(), str(settings.data / rel)), store,
-                      params=body.model_dump(), user_id=user.id)  # fmt: skip
+    job = jobs.submit(
+        "twin",
+        generate_twin,
+        (body.model_dump(), str(settings.data / rel)),
+        store,
+        params=body.model_dump(),
+        user_id=user.id,
+    )
     return JobStarted(id=int(job.id or 0), status=job.status)
 
 
@@ -82,9 +105,11 @@ def get_dataset(
     dataset: DatasetDep, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> DatasetDetail:
     """A dataset, its frames (cloud id and true pose of each) and its truth, if it has one."""
-    clouds = session.exec(select(Cloud).where(Cloud.dataset_id == dataset.id,
-                                              Cloud.frame_index.is_not(None))  # type: ignore[union-attr]
-                          .order_by(Cloud.frame_index)).all()  # fmt: skip
+    clouds = session.exec(
+        select(Cloud)
+        .where(Cloud.dataset_id == dataset.id, Cloud.frame_index.is_not(None))  # type: ignore[union-attr]
+        .order_by(Cloud.frame_index)
+    ).all()
     frames = [
         FramePublic(index=int(c.frame_index or 0), cloud_id=c.id, pose=c.pose) for c in clouds
     ]

@@ -47,5 +47,10 @@ def pipeline_params(name: PipelineName) -> PipelineParams:
     known = presets(name)
     sets = {k: make().model_dump(mode="json") for k, make in known["sets"].items()}
     model = type(known["sets"][known["default"]]())
-    return PipelineParams(name=name, default_set=known["default"], defaults=sets[known["default"]],
-                          sets=sets, json_schema=model.model_json_schema())  # fmt: skip
+    return PipelineParams(
+        name=name,
+        default_set=known["default"],
+        defaults=sets[known["default"]],
+        sets=sets,
+        json_schema=model.model_json_schema(),
+    )

@@ -31,17 +31,35 @@ router = APIRouter(prefix="/runs", tags=["runs"])
 
 def run_public(run: Run, job: Job) -> RunPublic:
     result = job.result if job.status == JobStatus.done else None
-    return RunPublic(id=run.id, status=job.status, progress=job.progress, message=job.message,
-                     pipeline=run.pipeline, cloud_id=run.cloud_id,  # type: ignore[arg-type]
-                     dataset_id=run.dataset_id, params=run.params, timings_s=run.timings_s,
-                     result=result, error=job.error, created_at=job.created_at,  # type: ignore[arg-type]
-                     finished_at=job.finished_at)  # fmt: skip
+    return RunPublic(
+        id=run.id,
+        status=job.status,
+        progress=job.progress,
+        message=job.message,
+        pipeline=run.pipeline,
+        cloud_id=run.cloud_id,  # type: ignore[arg-type]
+        dataset_id=run.dataset_id,
+        params=run.params,
+        timings_s=run.timings_s,
+        result=result,
+        error=job.error,
+        created_at=job.created_at,  # type: ignore[arg-type]
+        finished_at=job.finished_at,
+    )
 
 
 def _store_detections(session: Session, run: Run, result: dict[str, Any]) -> None:
     for k, s in enumerate(result.get("stalks", [])):
-        session.add(Detection(run_id=run.id, k=k, base=list(s["base"]), top=list(s["top"]),
-                              radius_m=s.get("radius"), score=s.get("score")))  # fmt: skip
+        session.add(
+            Detection(
+                run_id=run.id,
+                k=k,
+                base=list(s["base"]),
+                top=list(s["top"]),
+                radius_m=s.get("radius"),
+                score=s.get("score"),
+            )
+        )
 
 
 @router.post("", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
@@ -57,19 +75,36 @@ def start_run(
     record = {"preset": body.preset, **params.model_dump(mode="json")}
     if body.cloud_id is not None:
         cloud = one_or_404(session, Cloud, body.cloud_id, "cloud")
-        fn, args = detect_on_cloud, (body.pipeline, body.preset, body.params,
-                                     str(settings.data / cloud.path), up)  # fmt: skip
+        fn, args = (
+            detect_on_cloud,
+            (body.pipeline, body.preset, body.params, str(settings.data / cloud.path), up),
+        )
     else:
         dataset = one_or_404(session, Dataset, body.dataset_id or 0, "dataset")
         stitched = f"clouds/{uuid.uuid4().hex}.ply"
         (settings.data / "clouds").mkdir(parents=True, exist_ok=True)
-        fn, args = detect_on_dataset, (body.pipeline, body.preset, body.params,
-                                       str(settings.data / dataset.path),
-                                       str(settings.data / stitched), up)  # fmt: skip
+        fn, args = (
+            detect_on_dataset,
+            (
+                body.pipeline,
+                body.preset,
+                body.params,
+                str(settings.data / dataset.path),
+                str(settings.data / stitched),
+                up,
+            ),
+        )
 
     def prepare(s: Session, job: Job) -> None:
-        s.add(Run(id=job.id, pipeline=body.pipeline, params=record, cloud_id=body.cloud_id,
-                  dataset_id=body.dataset_id))  # fmt: skip
+        s.add(
+            Run(
+                id=job.id,
+                pipeline=body.pipeline,
+                params=record,
+                cloud_id=body.cloud_id,
+                dataset_id=body.dataset_id,
+            )
+        )
 
     def store(s: Session, job: Job, value: dict[str, Any]) -> dict[str, Any]:
         run = s.get(Run, job.id)
@@ -79,8 +114,14 @@ def start_run(
             facts = {k: v for k, v in value["stitched"].items() if k != "path"}
             path = value["stitched"]["path"]
             rel = str(settings.data.joinpath(path).relative_to(settings.data))
-            cloud = Cloud(name=f"run {run.id} stitched", path=rel, dataset_id=run.dataset_id,
-                          pose=value["pose"], user_id=job.user_id, **facts)  # fmt: skip
+            cloud = Cloud(
+                name=f"run {run.id} stitched",
+                path=rel,
+                dataset_id=run.dataset_id,
+                pose=value["pose"],
+                user_id=job.user_id,
+                **facts,
+            )
             s.add(cloud)
             s.flush()
             run.cloud_id = cloud.id
@@ -95,8 +136,15 @@ def start_run(
         _store_detections(s, run, result)
         return result  # type: ignore[no-any-return]
 
-    job = jobs.submit("run", fn, args, store, params={"pipeline": body.pipeline, **record},
-                      user_id=user.id, prepare=prepare)  # fmt: skip
+    job = jobs.submit(
+        "run",
+        fn,
+        args,
+        store,
+        params={"pipeline": body.pipeline, **record},
+        user_id=user.id,
+        prepare=prepare,
+    )
     return JobStarted(id=int(job.id or 0), status=job.status)
 
 
@@ -111,8 +159,11 @@ def list_runs(
 ) -> Page[RunPublic]:
     """Runs, newest first."""
     query = select(Run, Job).join(Job, Job.id == Run.id).order_by(Run.id.desc())  # type: ignore[arg-type,attr-defined]
-    for column, value in ((Run.cloud_id, cloud_id), (Run.dataset_id, dataset_id),
-                          (Run.pipeline, pipeline)):  # fmt: skip
+    for column, value in (
+        (Run.cloud_id, cloud_id),
+        (Run.dataset_id, dataset_id),
+        (Run.pipeline, pipeline),
+    ):
         if value is not None:
             query = query.where(column == value)
     rows, total = paging.page(session, query)

@@ -1,0 +1,229 @@
+"""``/api/labels``: true stalks marked in a cloud (by a labeller, or a detection accepted as
+one), their review status, and their CSV export."""
+
+import csv
+import io
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, status
+from fastapi.responses import Response
+from sqlmodel import Session, func, select
+
+from server.deps import (
+    CurrentUser,
+    LabelDep,
+    Labeller,
+    PagingDep,
+    RunDep,
+    SessionDep,
+    one_or_404,
+)
+from server.schemas import LabelCreate, LabelPublic, LabelUpdate, Page
+from server.store.models import (
+    Cloud,
+    Detection,
+    Job,
+    JobStatus,
+    Label,
+    LabelStatus,
+    Plot,
+    Reading,
+    User,
+    utcnow,
+)
+
+router = APIRouter(tags=["labels"])
+
+TYPICAL_RADIUS_M = 0.011
+"""A detection accepted without a radius (pipeline C sizes no stalks) gets the thesis's typical
+stalk, 22 mm across (Appendix E); the labeller adjusts it."""
+
+
+def label_public(session: Session, label: Label) -> LabelPublic:
+    author = None if label.author_id is None else session.get(User, label.author_id)
+    return LabelPublic(
+        id=int(label.id or 0),
+        cloud_id=label.cloud_id,
+        base=tuple(label.base),  # type: ignore[arg-type]
+        top=tuple(label.top),
+        radius=label.radius_m,
+        status=label.status,  # type: ignore[arg-type]
+        plot_id=label.plot_id,
+        detection_id=label.detection_id,
+        author=None if author is None else author.name,
+        created_at=label.created_at,
+        updated_at=label.updated_at,
+    )
+
+
+def _check_axis(base: tuple[float, ...], top: tuple[float, ...]) -> None:
+    if sum((a - b) ** 2 for a, b in zip(base, top, strict=True)) < 1e-8:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, "base and top must be different points"
+        )
+
+
+@router.get("/labels", response_model=Page[LabelPublic])
+def list_labels(
+    session: SessionDep,
+    user: CurrentUser,
+    paging: PagingDep,
+    cloud_id: Annotated[int | None, Query()] = None,
+    plot_id: Annotated[int | None, Query()] = None,
+    label_status: Annotated[LabelStatus | None, Query(alias="status")] = None,
+) -> Page[LabelPublic]:
+    """Labels, oldest first."""
+    query = select(Label).order_by(Label.id)  # type: ignore[arg-type]
+    for column, value in (
+        (Label.cloud_id, cloud_id),
+        (Label.plot_id, plot_id),
+        (Label.status, label_status),
+    ):
+        if value is not None:
+            query = query.where(column == value)
+    rows, total = paging.page(session, query)
+    return Page(items=[label_public(session, r) for r in rows], total=total)
+
+
+@router.post("/labels", response_model=LabelPublic, status_code=status.HTTP_201_CREATED)
+def create_label(body: LabelCreate, session: SessionDep, user: Labeller) -> LabelPublic:
+    """Mark a true stalk in a cloud (metres, the cloud's frame)."""
+    one_or_404(session, Cloud, body.cloud_id, "cloud")
+    if body.plot_id is not None:
+        one_or_404(session, Plot, body.plot_id, "plot")
+    _check_axis(body.base, body.top)
+    label = Label(
+        cloud_id=body.cloud_id,
+        base=list(body.base),
+        top=list(body.top),
+        radius_m=body.radius,
+        status=body.status,
+        plot_id=body.plot_id,
+        author_id=user.id,
+    )
+    session.add(label)
+    session.commit()
+    session.refresh(label)
+    return label_public(session, label)
+
+
+@router.get("/labels/export.csv", response_class=Response)
+def export_labels(session: SessionDep, user: CurrentUser) -> Response:
+    """Every label as CSV (metres, each in its cloud's frame)."""
+    out = io.StringIO()
+    w = csv.writer(out)
+    w.writerow(
+        [
+            "id",
+            "cloud_id",
+            "base_x_m",
+            "base_y_m",
+            "base_z_m",
+            "top_x_m",
+            "top_y_m",
+            "top_z_m",
+            "radius_m",
+            "status",
+            "plot_id",
+            "detection_id",
+            "author",
+            "updated_at",
+        ]
+    )
+    for label in session.exec(select(Label).order_by(Label.id)).all():  # type: ignore[arg-type]
+        p = label_public(session, label)
+        w.writerow(
+            [
+                p.id,
+                p.cloud_id,
+                *p.base,
+                *p.top,
+                p.radius,
+                p.status.value,
+                p.plot_id,
+                p.detection_id,
+                p.author,
+                p.updated_at.isoformat(),
+            ]
+        )
+    return Response(
+        out.getvalue(),
+        media_type="text/csv",
+        headers={"Content-Disposition": 'attachment; filename="labels.csv"'},
+    )
+
+
+@router.get("/labels/{label_id}", response_model=LabelPublic)
+def get_label(label: LabelDep, session: SessionDep, user: CurrentUser) -> LabelPublic:
+    return label_public(session, label)
+
+
+@router.patch("/labels/{label_id}", response_model=LabelPublic)
+def update_label(
+    label: LabelDep, body: LabelUpdate, session: SessionDep, user: Labeller
+) -> LabelPublic:
+    """Move a label's ends, change its radius, review it (accept or reject), or file it
+    under a plot."""
+    changes = body.model_dump(exclude_unset=True)
+    if "plot_id" in changes and changes["plot_id"] is not None:
+        one_or_404(session, Plot, changes["plot_id"], "plot")
+    base = changes.get("base") or tuple(label.base)
+    top = changes.get("top") or tuple(label.top)
+    _check_axis(base, top)
+    for key, value in changes.items():
+        if value is None and key != "plot_id":
+            continue
+        column = {"radius": "radius_m"}.get(key, key)
+        setattr(label, column, list(value) if key in ("base", "top") else value)
+    label.updated_at = utcnow()
+    session.add(label)
+    session.commit()
+    session.refresh(label)
+    return label_public(session, label)
+
+
+@router.delete("/labels/{label_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_label(label: LabelDep, session: SessionDep, user: Labeller) -> None:
+    """Delete a label; refused while readings belong to it (they would lose their stalk)."""
+    readings = session.exec(select(func.count()).where(Reading.label_id == label.id)).one()
+    if readings:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"label {label.id} has {readings} reading(s); reject it instead, or move them first",
+        )
+    session.delete(label)
+    session.commit()
+
+
+@router.post(
+    "/runs/{run_id}/detections/{k}/accept",
+    response_model=LabelPublic,
+    status_code=status.HTTP_201_CREATED,
+    tags=["runs"],
+)
+def accept_detection(run: RunDep, k: int, session: SessionDep, user: Labeller) -> LabelPublic:
+    """Make stalk ``k`` of a finished run an accepted label of the run's cloud."""
+    job = session.get(Job, run.id)
+    if job is None or job.status != JobStatus.done or run.cloud_id is None:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT, f"run {run.id} has no result to accept from yet"
+        )
+    detection = session.exec(
+        select(Detection).where(Detection.run_id == run.id, Detection.k == k)
+    ).first()
+    if detection is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"run {run.id} has no stalk {k}")
+    one_or_404(session, Cloud, run.cloud_id, "cloud")
+    label = Label(
+        cloud_id=run.cloud_id,
+        base=detection.base,
+        top=detection.top,
+        radius_m=detection.radius_m or TYPICAL_RADIUS_M,
+        status=LabelStatus.accepted,
+        detection_id=detection.id,
+        author_id=user.id,
+    )
+    session.add(label)
+    session.commit()
+    session.refresh(label)
+    return label_public(session, label)
