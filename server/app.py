@@ -17,12 +17,15 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
+from sqlmodel import Session
 
 from pipeline.errors import StalkbotError
 from server.api import api_router
 from server.jobs import JobManager, recover
+from server.robot import RobotService
 from server.settings import Settings
 from server.store.db import make_engine, migrate
+from server.store.models import RobotEvent
 
 log = logging.getLogger("stalkbot.server")
 
@@ -64,6 +67,33 @@ class BodyLimit:
         await self.app(scope, receive, send)
 
 
+def start_robot(settings: Settings, engine: Any) -> RobotService:
+    """The robot of ``settings.robot``, started, its supervisor's events stored as they come."""
+    if settings.robot == "hebi":
+        raise StalkbotError(
+            "--robot hebi: the HEBI backend drives the arm's two X5 modules, but the linear "
+            "stage, the gripper's plunger and the v-block have no drivers in stalkbot yet "
+            "(hardware/interfaces.py), so a whole robot cannot run on hardware; use --robot sim"
+        )
+    robot = RobotService.simulated()
+
+    def store_events(events: list[dict[str, Any]]) -> None:
+        with Session(engine) as session:
+            for e in events:
+                session.add(
+                    RobotEvent(
+                        name=str(e["name"]),
+                        state=str(e["to_state"]),
+                        detail=str(e.get("detail", "")),
+                    )
+                )
+            session.commit()
+
+    robot.on_events = store_events
+    robot.start()
+    return robot
+
+
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
@@ -76,9 +106,12 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.engine = engine
     app.state.users = {}
     app.state.jobs = JobManager(engine, settings.workers)
+    app.state.robot = robot = start_robot(settings, engine)
+    app.state.robot_plot = None
     try:
         yield
     finally:
+        robot.close()
         app.state.jobs.close()
         engine.dispose()
 

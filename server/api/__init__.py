@@ -12,9 +12,11 @@ from server.api import (
     plots,
     readings,
     review,
+    robot,
     runs,
 )
 
 api_router = APIRouter()
 for module in (health, jobs, clouds, datasets, runs, pipelines, labels, plots, readings, review):
     api_router.include_router(module.router)
+api_router.include_router(robot.router)

@@ -1,0 +1,290 @@
+"""The server's one robot: a control thread that owns the controller and its supervisor, runs
+one motion at a time, and publishes state snapshots.
+
+Between motions the thread reads the robot's state at ``idle_rate_hz`` (enough for the state
+stream; nothing moves). A motion (a drive along the row, a penetrometer routine) is handed to
+the thread, which runs it in the 250 Hz loop of :class:`hardware.robot.Robot` while the caller
+(a job on a server thread) waits for it. The e-stop, reset and heartbeat go straight to the
+supervisor from any thread: an e-stop commands zero velocity at once, whatever runs. Operators'
+clients send heartbeats; a motion whose operator falls silent stops (the supervisor's
+watchdog, and the drive's own check).
+
+The simulated backend stands in a twin field: the field's stalks (and leaves) are placed in
+the robot frame from the robot's pose along the row, so a grasp aimed at a stalk grips it and a
+poorly aimed one misses or closes on a leaf.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hardware.clock import RealClock
+from hardware.config import RobotConfig
+from hardware.robot import Robot
+from hardware.sim.stalks import LeafGeometry, StalkGeometry
+from hardware.supervisor import State
+from pipeline.errors import Cancelled, StalkbotError
+from pipeline.progress import CancelToken, ProgressCallback, check, report
+
+log = logging.getLogger("stalkbot.robot")
+
+F64 = NDArray[np.float64]
+
+DRIVE_SPEED_M_S = 0.5
+"""The platform's speed along the row (thesis 6.1.1: 0.5 m/s while imaging at 5 Hz)."""
+IDLE_RATE_HZ = 50.0
+"""State refresh between motions: the state stream runs at up to 50 Hz."""
+
+
+@dataclass
+class TwinField:
+    """The field the simulated robot stands in (world frame, metres): the dataset it came from,
+    its stalks (with radius and rind strength), leaf centre lines, and the ground's height."""
+
+    dataset_id: int
+    stalks: list[Any]
+    leaves: list[F64] = field(default_factory=list)
+    ground_z: Callable[[float, float], float] = lambda x, y: 0.0
+    x_range_m: tuple[float, float] = (0.0, 0.0)
+
+
+def planar_pose(x_m: float, y_m: float = 0.0, yaw_rad: float = 0.0, z_m: float = 0.0) -> F64:
+    """T_world_robot of a robot at (x, y) heading ``yaw`` with its frame at height ``z``."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s, 0, x_m], [s, c, 0, y_m], [0, 0, 1, z_m], [0, 0, 0, 1.0]])
+
+
+class RobotService:
+    """The robot behind the API (module docstring)."""
+
+    def __init__(self, robot: Robot, *, sim: Any = None) -> None:
+        self.robot = robot
+        self.sim = sim
+        self.config: RobotConfig = robot.config
+        self.field: TwinField | None = None
+        self.pose = planar_pose(0.0)
+        self._lock = threading.RLock()
+        self._pending: list[tuple[Callable[[Robot], Any], Future[Any], str]] = []
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._busy: str | None = None
+        self._snapshot: dict[str, Any] = {}
+        self._last_heartbeat = time.monotonic()
+        self._events_seen = 0
+        self.on_events: Callable[[list[dict[str, Any]]], None] | None = None
+        self._thread = threading.Thread(target=self._loop, name="stalkbot-robot", daemon=True)
+
+    @classmethod
+    def simulated(cls, config: RobotConfig | None = None, seed: int = 0) -> RobotService:
+        """The simulated robot in real time (the default backend), at home, in no field yet."""
+        from hardware.sim.backend import SimRobot
+
+        cfg = config or RobotConfig()
+        clock = RealClock(spin_s=0.0)
+        sim = SimRobot(cfg, clock, [], seed=seed)
+        return cls(Robot(sim, cfg, clock, auto_heartbeat=False), sim=sim)
+
+    # -- life ---------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._refresh()
+        self._thread.start()
+
+    def close(self) -> None:
+        self.estop("the server is stopping")
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=5)
+        if self.sim is not None:
+            self.sim.close()
+
+    # -- commands from any thread -------------------------------------------------------------
+
+    def estop(self, detail: str = "") -> None:
+        """Latch the e-stop and command zero velocity now, whatever runs."""
+        self.robot.estop(detail)
+        self._refresh()
+
+    def reset(self) -> None:
+        """Leave an e-stop or fault (back to inactive); refused while a motion still runs."""
+        if self._busy is not None:
+            raise StalkbotError(f"the robot is still running {self._busy}; e-stop it first")
+        self.robot.supervisor.reset()
+        self._refresh()
+
+    def heartbeat(self) -> None:
+        self._last_heartbeat = time.monotonic()
+        self.robot.heartbeat()
+
+    def heartbeat_age_s(self) -> float:
+        return time.monotonic() - self._last_heartbeat
+
+    def state(self) -> dict[str, Any]:
+        """The latest state snapshot (refreshed by the control thread)."""
+        with self._lock:
+            return dict(self._snapshot)
+
+    # -- motions on the control thread --------------------------------------------------------
+
+    def run(self, name: str, motion: Callable[[Robot], Any], timeout_s: float = 300.0) -> Any:
+        """Run ``motion(robot)`` on the control thread (one at a time) and return its result;
+        refused at once while the robot is e-stopped or faulted."""
+        state = self.robot.supervisor.state
+        if state in (State.ESTOPPED, State.FAULT):
+            why = self.robot.supervisor.fault_name or state.value
+            raise StalkbotError(f"the robot is {state.value} ({why}); reset it first")
+        done: Future[Any] = Future()
+        with self._lock:
+            if self._busy is not None or self._pending:
+                raise StalkbotError(f"the robot is busy ({self._busy or self._pending[0][2]})")
+            self._pending.append((motion, done, name))
+        self._wake.set()
+        return done.result(timeout=timeout_s)
+
+    def _loop(self) -> None:
+        period = 1.0 / IDLE_RATE_HZ
+        while not self._stop.is_set():
+            with self._lock:
+                job = self._pending.pop(0) if self._pending else None
+            if job is None:
+                self._refresh()
+                self._wake.wait(period)
+                self._wake.clear()
+                continue
+            motion, done, name = job
+            self._busy = name
+            self._refresh()
+            try:
+                done.set_result(motion(self.robot))
+            except BaseException as exc:  # handed to the waiting job, which reports it
+                done.set_exception(exc)
+            finally:
+                self._busy = None
+                self._refresh()
+
+    def _refresh(self) -> None:
+        """Read the robot and publish a snapshot; pass new supervisor events on."""
+        q = self.robot.read_state()
+        sup = self.robot.supervisor
+        events = sup.events[self._events_seen :]
+        self._events_seen += len(events)
+        x, y = float(self.pose[0, 3]), float(self.pose[1, 3])
+        snap = {
+            "state": sup.state.value,
+            "fault": sup.fault_name,
+            "busy": self._busy,
+            "q": [float(v) for v in q],
+            "qd": [float(v) for v in self.robot.qd],
+            "x_m": x,
+            "y_m": y,
+            "yaw_rad": float(math.atan2(self.pose[1, 0], self.pose[0, 0])),
+            "plunger_m": None if self.sim is None else float(self.sim.p),
+            "gripping": None if self.sim is None else bool(self.sim.gripping),
+            "field_dataset_id": None if self.field is None else self.field.dataset_id,
+            "heartbeat_age_s": round(self.heartbeat_age_s(), 3),
+            "t": time.time(),
+        }
+        with self._lock:
+            self._snapshot = snap
+        if events and self.on_events is not None:
+            self.on_events([e.to_dict() for e in events])
+
+    # -- the field and the drive --------------------------------------------------------------
+
+    def set_field(self, field_: TwinField, x_m: float | None = None) -> None:
+        """Stand the simulated robot in ``field_`` at ``x_m`` along the row (default: where it
+        is, or the start of the field)."""
+        if self.sim is None:
+            raise StalkbotError("only the simulated robot stands in a twin field")
+        self.field = field_
+        x = float(self.pose[0, 3]) if x_m is None else x_m
+        lo, hi = field_.x_range_m
+        self._place(min(max(x, lo), hi) if hi > lo else x)
+
+    def _place(self, x_m: float) -> None:
+        z = 0.0 if self.field is None else float(self.field.ground_z(x_m, 0.0))
+        self.pose = planar_pose(x_m, 0.0, 0.0, z)
+        if self.sim is not None and self.field is not None:
+            from hardware.sim.stalks import from_truth
+
+            inv = np.linalg.inv(self.pose)
+            stalks: list[StalkGeometry] = from_truth(self.field.stalks, inv)
+            leaves = [
+                LeafGeometry(tuple(map(tuple, (c @ inv[:3, :3].T + inv[:3, 3]).tolist())))
+                for c in self.field.leaves
+                if len(c) >= 2
+            ]
+            with self.sim._lock:
+                self.sim.stalks, self.sim.leaves = stalks, leaves
+
+    def drive(
+        self, x_m: float, *, progress: ProgressCallback | None = None, cancel: CancelToken | None
+    ) -> float:
+        """Drive along the row to ``x_m`` (the arm stays home); returns where it stopped. An
+        e-stop, a fault or a silent operator stops the drive where it is."""
+        if not math.isfinite(x_m):
+            raise StalkbotError(f"x must be a finite position along the row in metres, got {x_m}")
+        if self.field is not None:
+            lo, hi = self.field.x_range_m
+            if not lo <= x_m <= hi:
+                raise StalkbotError(f"x {x_m:.2f} m is outside the field ({lo:.2f}-{hi:.2f} m)")
+        timeout = self.config.supervisor.heartbeat_timeout_s
+
+        def motion(robot: Robot) -> float:
+            x0 = float(self.pose[0, 3])
+            distance = x_m - x0
+            t0 = time.monotonic()
+            duration = abs(distance) / DRIVE_SPEED_M_S
+            x = x0
+            while (elapsed := time.monotonic() - t0) < duration:
+                if robot.supervisor.state in (State.ESTOPPED, State.FAULT):
+                    break
+                if self.heartbeat_age_s() > timeout:
+                    robot.estop("operator heartbeat lost during the drive")
+                    break
+                check(cancel)
+                x = x0 + math.copysign(min(abs(distance), elapsed * DRIVE_SPEED_M_S), distance)
+                self.pose = planar_pose(x, 0.0, 0.0, float(self.pose[2, 3]))
+                report(progress, elapsed / max(duration, 1e-9), f"driving, x {x:.2f} m")
+                self._refresh()
+                time.sleep(1.0 / IDLE_RATE_HZ)
+            else:
+                x = x_m
+            self._place(x)
+            return x
+
+        return float(self.run(f"drive to x {x_m:.2f} m", motion))
+
+    def measure(
+        self,
+        target_robot_m: F64,
+        *,
+        progress: ProgressCallback | None = None,
+        cancel: CancelToken | None = None,
+    ) -> Any:
+        """The penetrometer routine on ``target_robot_m`` (robot frame); the reading."""
+        from hardware.penetrometer import run_routine
+
+        target = np.asarray(target_robot_m, dtype=np.float64).reshape(3)
+        if not np.isfinite(target).all():
+            raise StalkbotError("the target must be three finite numbers (metres, robot frame)")
+        self.heartbeat()  # the routine's watchdog starts from the request that asked for it
+
+        def motion(robot: Robot) -> Any:
+            try:
+                return run_routine(robot, target, progress=progress, cancel=cancel)
+            except Cancelled:
+                robot.stop()
+                raise
+
+        return self.run("penetrometer routine", motion)
