@@ -17,6 +17,7 @@ from fastapi.responses import FileResponse
 from sqlmodel import select
 
 from pipeline.cloud import CLOUD_SUFFIXES
+from pipeline.errors import InputFileError
 from server.deps import CloudDep, CurrentUser, Labeller, PagingDep, SessionDep, SettingsDep
 from server.schemas import CloudCreated, CloudPublic, Page
 from server.store.models import Cloud, utcnow
@@ -43,7 +44,10 @@ def upload_cloud(
     try:
         with os.fdopen(fd, "wb") as out:
             shutil.copyfileobj(file.file, out, 1 << 20)
-        facts = cloud_facts(Path(tmp))  # an InputFileError says what is wrong with the file
+        try:
+            facts = cloud_facts(Path(tmp))
+        except InputFileError as exc:  # it names the temporary file: name the upload instead
+            raise InputFileError(name, exc.problem) from None
         rel = f"clouds/{uuid.uuid4().hex}{suffix}"
         os.replace(tmp, settings.data / rel)
     except BaseException:
