@@ -95,31 +95,35 @@ def one_or_404(session: Session, table: type[Table], ident: int, what: str) -> T
     return row
 
 
-def _cloud(cloud_id: int, session: SessionDep) -> Cloud:
+# The object dependencies need the current user, so a request without a valid token is a 401
+# whether or not the id exists (a 404 would tell a stranger which ids do).
+
+
+def _cloud(cloud_id: int, session: SessionDep, user: CurrentUser) -> Cloud:
     return one_or_404(session, Cloud, cloud_id, "cloud")
 
 
-def _dataset(dataset_id: int, session: SessionDep) -> Dataset:
+def _dataset(dataset_id: int, session: SessionDep, user: CurrentUser) -> Dataset:
     return one_or_404(session, Dataset, dataset_id, "dataset")
 
 
-def _run(run_id: int, session: SessionDep) -> Run:
+def _run(run_id: int, session: SessionDep, user: CurrentUser) -> Run:
     return one_or_404(session, Run, run_id, "run")
 
 
-def _job(job_id: int, session: SessionDep) -> Job:
+def _job(job_id: int, session: SessionDep, user: CurrentUser) -> Job:
     return one_or_404(session, Job, job_id, "job")
 
 
-def _label(label_id: int, session: SessionDep) -> Label:
+def _label(label_id: int, session: SessionDep, user: CurrentUser) -> Label:
     return one_or_404(session, Label, label_id, "label")
 
 
-def _reading(reading_id: int, session: SessionDep) -> Reading:
+def _reading(reading_id: int, session: SessionDep, user: CurrentUser) -> Reading:
     return one_or_404(session, Reading, reading_id, "reading")
 
 
-def _plot(plot_id: int, session: SessionDep) -> Plot:
+def _plot(plot_id: int, session: SessionDep, user: CurrentUser) -> Plot:
     return one_or_404(session, Plot, plot_id, "plot")
 
 
