@@ -6,6 +6,7 @@ from typing import Any, Literal
 from fastapi import APIRouter
 from pydantic import BaseModel
 
+from server.deps import CurrentUser
 from server.tasks import presets
 
 router = APIRouter(prefix="/pipelines", tags=["pipelines"])
@@ -36,13 +37,13 @@ class PipelineParams(BaseModel):
 
 
 @router.get("", response_model=list[PipelineInfo])
-def list_pipelines() -> list[PipelineInfo]:
+def list_pipelines(user: CurrentUser) -> list[PipelineInfo]:
     """The three detection pipelines."""
     return [PipelineInfo(name=n, description=d) for n, d in DESCRIPTIONS.items()]  # type: ignore[arg-type]
 
 
 @router.get("/{name}/params", response_model=PipelineParams)
-def pipeline_params(name: PipelineName) -> PipelineParams:
+def pipeline_params(name: PipelineName, user: CurrentUser) -> PipelineParams:
     """The parameter model of pipeline ``name``: JSON schema, named sets, defaults."""
     known = presets(name)
     sets = {k: make().model_dump(mode="json") for k, make in known["sets"].items()}
