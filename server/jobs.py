@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
+from multiprocessing.managers import SyncManager
 from typing import Any, Literal
 
 from sqlalchemy import Engine, update
@@ -49,8 +51,24 @@ WORKER_MODULES = (
 _queue: Any = None
 
 
+def _exit_with_parent() -> None:
+    """In a worker process (or the manager's): exit as soon as the server's process is gone, so
+    a server killed mid-job leaves no processes behind (a worker would finish its job for no
+    one, then wait for work forever)."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()  # returns when the server's end of the spawn pipe closes: it died
+        os._exit(1)
+
+    threading.Thread(target=watch, name="stalkbot-parent-watch", daemon=True).start()
+
+
 def _worker_init(queue: Any) -> None:
     global _queue
+    _exit_with_parent()
     _queue = queue
     from importlib import import_module
 
@@ -144,7 +162,8 @@ class JobManager:
                     initializer=_worker_init,
                     initargs=(self._queue,),
                 )
-                self._manager = self._ctx.Manager()
+                self._manager = SyncManager(ctx=self._ctx)
+                self._manager.start(_exit_with_parent)
             return self._pool
 
     def warm_up(self) -> None:
