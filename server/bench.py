@@ -1,0 +1,440 @@
+"""``stalkbot bench server``: a real ``stalkbot serve`` process measured from outside, against the
+targets of issue 12.
+
+:func:`serve` starts ``stalkbot serve`` on a free port of 127.0.0.1 with a data directory of its
+own, in a session of its own, and times it from the process start to the first 200 on
+``/api/health``; the tests use it too (a server killed mid-job, the start-up time).
+:func:`server_bench` then measures, as clients on the same machine would see it:
+
+- ``GET /api/robot/state`` latency (p50, p99) with ``state_clients`` concurrent keep-alive
+  clients (asyncio and httpx, one connection each);
+- the state WebSocket's message rate per client with ``ws_clients`` clients;
+- reading inserts per second on SQLite, one client after the other and ``reading_clients`` at
+  once (on PostgreSQL too with ``database_url``: a second server on that database);
+- a detection run on a cloud of ``cloud_points`` points: the job's time from created to finished
+  minus the pipeline's own ``timings_s`` (its cloud loading included), the first run (the worker
+  processes start and import the pipelines) and the next ones apart.
+
+The cloud is a twin flash scene (5 frames stitched from odometry, as ``bench stalks`` makes
+them) thinned at random to ``cloud_points``, or a cloud file given as ``cloud``. The machine's
+load average is reported with the figures: the clients share the machine with the server.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import re
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import httpx
+from pydantic import BaseModel, ConfigDict, Field
+
+from pipeline.errors import StalkbotError
+
+REPO = Path(__file__).resolve().parents[1]
+TOKEN = re.compile(r"\?token=(\S+)")
+
+TARGETS = {
+    "health_s": 3.0,
+    "state_p99_ms": 20.0,
+    "ws_hz": 50.0,
+    "readings_per_s": 500.0,
+    "run_overhead_s": 0.3,
+}
+"""Issue 12's targets: first /api/health within 3 s; state p99 < 20 ms with 50 clients; 50 Hz
+to each of 10 WebSocket clients; >= 500 reading inserts/s on SQLite; a run adds < 0.3 s."""
+
+
+class ServerBenchParams(BaseModel):
+    """What ``bench server`` runs (module docstring); the defaults are issue 12's load."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    state_clients: int = Field(50, ge=1, description="concurrent GET /api/robot/state clients")
+    state_requests: int = Field(5000, ge=1, description="state requests in all")
+    ws_clients: int = Field(10, ge=0, description="state WebSocket clients (0: skip)")
+    ws_duration_s: float = Field(5.0, gt=0.0, description="how long they listen (s)")
+    ws_rate_hz: float = Field(50.0, ge=1.0, le=50.0, description="the rate they ask for")
+    sequential_readings: int = Field(1000, ge=0, description="readings POSTed one by one")
+    reading_clients: int = Field(10, ge=1, description="clients POSTing readings at once")
+    readings_per_client: int = Field(100, ge=0, description="readings each of them POSTs")
+    cloud_points: int = Field(800_000, ge=0, description="detection run's cloud (0: skip)")
+    cloud: Path | None = Field(None, description="a cloud file instead of the twin scene")
+    cloud_seed: int = Field(0, ge=0, description="twin flash scene seed")
+    cloud_scale: float = Field(0.5, gt=0.0, le=1.0, description="twin image scale")
+    pipeline: Literal["stalks", "cylinder", "grasp"] = "stalks"
+    warm_runs: int = Field(2, ge=0, description="runs after the first (median reported)")
+    database_url: str | None = Field(None, description="also insert readings on this database")
+    startup_timeout_s: float = Field(120.0, gt=0.0)
+
+
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Served:
+    """A running ``stalkbot serve``: its process, URL, the token its first start printed (None
+    when the data directory had users already), and how long it took to answer."""
+
+    process: subprocess.Popen[str]
+    url: str
+    data: Path
+    startup_s: float
+    token: str | None
+    output: list[str] = field(default_factory=list)
+
+    def headers(self, token: str | None = None) -> dict[str, str]:
+        return {"Authorization": f"Bearer {token or self.token}"}
+
+    def kill(self) -> None:
+        """SIGKILL the server process (its workers are left to notice on their own)."""
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(timeout=30)
+
+
+def stalkbot_command(*args: str) -> list[str]:
+    """``stalkbot ARGS`` run by this interpreter from this checkout."""
+    return [sys.executable, "-c", "from server.cli import main; main()", *args]
+
+
+def _env(database_url: str | None) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    for key in ("DATABASE_URL", "STALKBOT_DATABASE_URL"):
+        env.pop(key, None)
+    if database_url is not None:
+        env["DATABASE_URL"] = database_url
+    return env
+
+
+def add_user(data: Path, name: str, role: str, database_url: str | None = None) -> str:
+    """``stalkbot user add``; the token it printed."""
+    out = subprocess.run(
+        stalkbot_command("user", "add", name, "--role", role, "--data", str(data)),
+        capture_output=True,
+        text=True,
+        env=_env(database_url),
+        cwd=REPO,
+        timeout=120,
+    )
+    if out.returncode != 0:
+        raise StalkbotError(f"stalkbot user add failed: {out.stderr.strip()}")
+    return out.stdout.strip().rsplit(" ", 1)[-1]
+
+
+@contextmanager
+def serve(
+    data: Path,
+    *,
+    port: int | None = None,
+    database_url: str | None = None,
+    timeout_s: float = 120.0,
+    poll_s: float = 0.005,
+    stop: bool = True,
+) -> Iterator[Served]:
+    """Start ``stalkbot serve --data DATA`` on ``port`` (a free one), wait for the first 200 on
+    ``/api/health``, yield it; stop it afterwards (SIGINT, then SIGKILL) unless it is gone or
+    ``stop`` is False. Its stderr (JSON logs) goes to ``DATA/serve.log``."""
+    data.mkdir(parents=True, exist_ok=True)
+    port = port or free_port()
+    url = f"http://127.0.0.1:{port}"
+    log = (data / "serve.log").open("ab")
+    t0 = time.perf_counter()
+    process = subprocess.Popen(
+        stalkbot_command("serve", "--port", str(port), "--data", str(data)),
+        stdout=subprocess.PIPE,
+        stderr=log,
+        text=True,
+        env=_env(database_url),
+        cwd=REPO,
+        start_new_session=True,
+    )
+    log.close()
+    output: list[str] = []
+
+    def read() -> None:
+        assert process.stdout is not None
+        for line in process.stdout:
+            output.append(line)
+
+    reader = threading.Thread(target=read, name="serve-stdout", daemon=True)
+    reader.start()
+    startup = None
+    try:
+        with httpx.Client(timeout=1.0) as http:
+            while startup is None:
+                if process.poll() is not None:
+                    tail = (data / "serve.log").read_text(errors="replace")[-2000:]
+                    raise StalkbotError(f"stalkbot serve exited ({process.returncode}): {tail}")
+                if time.perf_counter() - t0 > timeout_s:
+                    raise StalkbotError(f"stalkbot serve did not answer within {timeout_s} s")
+                try:
+                    if http.get(f"{url}/api/health").status_code == 200:
+                        startup = time.perf_counter() - t0
+                        break
+                except httpx.TransportError:
+                    pass
+                time.sleep(poll_s)
+        # the first start prints the token before it serves; the reader may lag a little
+        deadline = time.monotonic() + 0.5
+        while not any(TOKEN.search(line) for line in output) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        found = next((m.group(1) for line in output if (m := TOKEN.search(line))), None)
+        yield Served(process, url, data, startup, found, output)
+    finally:
+        if stop and process.poll() is None:
+            process.send_signal(signal.SIGINT)
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait(timeout=10)
+        reader.join(timeout=5)
+
+
+# -- the measurements --------------------------------------------------------------------------
+
+
+def percentile(values: list[float], q: float) -> float:
+    """The ``q`` quantile (0-1) of ``values``, nearest rank."""
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, round(q * len(ordered)) - 1))]
+
+
+async def _state_latencies(url: str, token: str, clients: int, requests: int) -> dict[str, Any]:
+    headers = {"Authorization": f"Bearer {token}"}
+    per_client = [requests // clients + (i < requests % clients) for i in range(clients)]
+    latencies: list[float] = []
+
+    async def client(n: int) -> None:
+        async with httpx.AsyncClient(base_url=url, headers=headers, timeout=30) as http:
+            await http.get("/api/robot/state")  # connect first: latencies are keep-alive ones
+            await ready.wait()
+            for _ in range(n):
+                t0 = time.perf_counter()
+                r = await http.get("/api/robot/state")
+                latencies.append(time.perf_counter() - t0)
+                if r.status_code != 200:
+                    raise StalkbotError(f"GET /api/robot/state: {r.status_code} {r.text}")
+
+    ready = asyncio.Event()
+    tasks = [asyncio.create_task(client(n)) for n in per_client]
+    await asyncio.sleep(0.5)
+    t0 = time.perf_counter()
+    ready.set()
+    await asyncio.gather(*tasks)
+    elapsed = time.perf_counter() - t0
+    return {
+        "clients": clients,
+        "requests": len(latencies),
+        "p50_ms": 1000 * percentile(latencies, 0.50),
+        "p99_ms": 1000 * percentile(latencies, 0.99),
+        "max_ms": 1000 * max(latencies),
+        "per_s": len(latencies) / elapsed,
+    }
+
+
+async def _websocket_rates(
+    url: str, token: str, clients: int, duration_s: float, rate_hz: float
+) -> dict[str, Any]:
+    from websockets.asyncio.client import connect
+
+    ws_url = url.replace("http://", "ws://") + f"/api/robot/ws?token={token}&rate_hz={rate_hz:g}"
+
+    async def client() -> float:
+        async with connect(ws_url) as ws:
+            await ws.recv()
+            count, t0 = 0, time.perf_counter()
+            while (elapsed := time.perf_counter() - t0) < duration_s:
+                try:
+                    await asyncio.wait_for(ws.recv(), timeout=duration_s - elapsed)
+                except TimeoutError:
+                    break
+                count += 1
+            return count / (time.perf_counter() - t0)
+
+    rates = await asyncio.gather(*(client() for _ in range(clients)))
+    return {
+        "clients": clients,
+        "asked_hz": rate_hz,
+        "duration_s": duration_s,
+        "min_hz": min(rates),
+        "mean_hz": statistics.fmean(rates),
+        "per_client_hz": [round(r, 1) for r in rates],
+    }
+
+
+async def _post_readings(
+    url: str, token: str, plot_id: int, clients: int, each: int, tag: str
+) -> float:
+    """``clients`` clients POST ``each`` readings at once (each client one after the other);
+    readings stored per second."""
+    headers = {"Authorization": f"Bearer {token}"}
+
+    async def client(i: int) -> None:
+        async with httpx.AsyncClient(base_url=url, headers=headers, timeout=60) as http:
+            for j in range(each):
+                body = {"plot_id": plot_id, "force_n": 70.0, "request_id": f"{tag}-{i}-{j}"}
+                r = await http.post("/api/readings", json=body)
+                if r.status_code != 201:
+                    raise StalkbotError(f"POST /api/readings: {r.status_code} {r.text}")
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(client(i) for i in range(clients)))
+    return clients * each / (time.perf_counter() - t0)
+
+
+def reading_inserts(served: Served, token: str, params: ServerBenchParams) -> dict[str, Any]:
+    """Reading inserts per second: one client, then ``reading_clients`` at once."""
+    tag = uuid.uuid4().hex[:8]
+    with httpx.Client(base_url=served.url, headers=served.headers(token), timeout=60) as http:
+        r = http.post("/api/plots", json={"row": f"bench-{tag}", "plot": "1"})
+        if r.status_code != 201:
+            raise StalkbotError(f"POST /api/plots: {r.status_code} {r.text}")
+        plot_id = r.json()["id"]
+        n = params.sequential_readings
+        sequential = None
+        if n:
+            sequential = asyncio.run(_post_readings(served.url, token, plot_id, 1, n, f"s{tag}"))
+    concurrent = None
+    if params.readings_per_client:
+        concurrent = asyncio.run(
+            _post_readings(
+                served.url,
+                token,
+                plot_id,
+                params.reading_clients,
+                params.readings_per_client,
+                f"c{tag}",
+            )
+        )
+    return {
+        "sequential": n,
+        "sequential_per_s": sequential,
+        "clients": params.reading_clients,
+        "concurrent": params.reading_clients * params.readings_per_client,
+        "concurrent_per_s": concurrent,
+    }
+
+
+def bench_cloud(params: ServerBenchParams, work: Path, cache: Path | None) -> Path:
+    """The detection run's cloud: ``params.cloud`` or a stitched twin flash scene, thinned at
+    random to ``cloud_points`` (colour kept), as a binary PLY in ``work``."""
+    from pipeline.cloud import read_cloud, write_cloud
+    from pipeline.stalks.bench import scene_dataset, stitched_cloud, thinned
+
+    if params.cloud is not None:
+        cloud = read_cloud(params.cloud)
+    else:
+        root = cache or work
+        root.mkdir(parents=True, exist_ok=True)
+        ds = scene_dataset(root, params.cloud_seed, scale=params.cloud_scale)
+        cloud = stitched_cloud(ds.frames)[0]
+    cloud = thinned(cloud, params.cloud_points)
+    work.mkdir(parents=True, exist_ok=True)
+    return write_cloud(cloud, work / f"bench_{len(cloud)}.ply")
+
+
+def _time(text: str) -> datetime:
+    return datetime.fromisoformat(text.replace("Z", "+00:00"))
+
+
+def detection_overhead(
+    served: Served, token: str, cloud_path: Path, params: ServerBenchParams
+) -> dict[str, Any]:
+    """Upload the cloud, run the pipeline ``1 + warm_runs`` times; each run's job time
+    (created to finished), the pipeline's own time (its ``timings_s`` summed) and the
+    difference."""
+    runs = []
+    with httpx.Client(base_url=served.url, headers=served.headers(token), timeout=600) as http:
+        with cloud_path.open("rb") as f:
+            r = http.post("/api/clouds", files={"file": (cloud_path.name, f)})
+        if r.status_code != 201:
+            raise StalkbotError(f"POST /api/clouds: {r.status_code} {r.text}")
+        cloud = r.json()
+        for _ in range(1 + params.warm_runs):
+            body = {"cloud_id": cloud["id"], "pipeline": params.pipeline, "up": [0, -1, 0]}
+            r = http.post("/api/runs", json=body)
+            if r.status_code != 202:
+                raise StalkbotError(f"POST /api/runs: {r.status_code} {r.text}")
+            run_id = r.json()["id"]
+            while (job := http.get(f"/api/jobs/{run_id}").json())["status"] in (
+                "queued",
+                "running",
+            ):
+                time.sleep(0.01)
+            if job["status"] != "done":
+                raise StalkbotError(f"run {run_id} {job['status']}: {job['error']}")
+            run = http.get(f"/api/runs/{run_id}").json()
+            job_s = (_time(job["finished_at"]) - _time(job["created_at"])).total_seconds()
+            own_s = sum(run["timings_s"].values())
+            runs.append({"job_s": job_s, "pipeline_s": own_s, "overhead_s": job_s - own_s})
+    warm = runs[1:]
+    return {
+        "points": cloud["points"],
+        "pipeline": params.pipeline,
+        "first": runs[0],
+        "warm": None
+        if not warm
+        else {
+            k: statistics.median(r[k] for r in warm) for k in ("job_s", "pipeline_s", "overhead_s")
+        },
+        "runs": runs,
+    }
+
+
+def server_bench(params: ServerBenchParams, cache: Path | None = None) -> dict[str, Any]:
+    """Every figure of the module docstring, as plain data."""
+    figures: dict[str, Any] = {"targets": TARGETS}
+    with tempfile.TemporaryDirectory(prefix="stalkbot-bench-server-") as tmp:
+        work = Path(tmp)
+        cloud_path = None
+        if params.cloud_points:  # before the server starts: the twin is not what is measured
+            cloud_path = bench_cloud(params, work / "cloud", cache)
+        with serve(work / "sqlite", timeout_s=params.startup_timeout_s) as served:
+            if served.token is None:
+                raise StalkbotError("stalkbot serve printed no token on its first start")
+            token = served.token
+            figures["startup_s"] = served.startup_s
+            figures["state"] = asyncio.run(
+                _state_latencies(served.url, token, params.state_clients, params.state_requests)
+            )
+            if params.ws_clients:
+                figures["websocket"] = asyncio.run(
+                    _websocket_rates(
+                        served.url,
+                        token,
+                        params.ws_clients,
+                        params.ws_duration_s,
+                        params.ws_rate_hz,
+                    )
+                )
+            figures["readings"] = {"sqlite": reading_inserts(served, token, params)}
+            if cloud_path is not None:
+                figures["detection"] = detection_overhead(served, token, cloud_path, params)
+        if params.database_url:
+            data = work / "postgresql"
+            token = add_user(data, f"bench-{uuid.uuid4().hex[:8]}", "operator", params.database_url)
+            with serve(data, database_url=params.database_url) as served:
+                figures["readings"]["postgresql"] = reading_inserts(served, token, params)
+    figures["load_average"] = list(os.getloadavg())
+    return figures
