@@ -108,6 +108,11 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "bench:bench_arm",
             "Print IK solves/s, real-time loop period error, time to target and e-stop stopping.",
         ),
+        "server": (
+            "bench_server:bench_server",
+            "Time a real stalkbot serve: start-up, state under load, WebSocket rate, inserts, a "
+            "run.",
+        ),
         "twin": (
             "bench:bench_twin",
             "Time twin generation (median of runs), dataset size, and stereo depth error on "
