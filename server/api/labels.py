@@ -3,9 +3,10 @@ one), their review status, and their CSV export."""
 
 import csv
 import io
+import math
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, status
 from fastapi.responses import Response
 from sqlmodel import Session, func, select
 
@@ -18,7 +19,7 @@ from server.deps import (
     SessionDep,
     one_or_404,
 )
-from server.schemas import LabelCreate, LabelPublic, LabelUpdate, Page
+from server.schemas import MAX_ID, Id, LabelCreate, LabelPublic, LabelUpdate, Page
 from server.store.models import (
     Cloud,
     Detection,
@@ -57,7 +58,7 @@ def label_public(session: Session, label: Label) -> LabelPublic:
 
 
 def _check_axis(base: tuple[float, ...], top: tuple[float, ...]) -> None:
-    if sum((a - b) ** 2 for a, b in zip(base, top, strict=True)) < 1e-8:
+    if math.dist(base, top) < 1e-4:  # not a sum of squares: 1e200 squared overflows
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT, "base and top must be different points"
         )
@@ -68,8 +69,8 @@ def list_labels(
     session: SessionDep,
     user: CurrentUser,
     paging: PagingDep,
-    cloud_id: Annotated[int | None, Query()] = None,
-    plot_id: Annotated[int | None, Query()] = None,
+    cloud_id: Annotated[Id | None, Query()] = None,
+    plot_id: Annotated[Id | None, Query()] = None,
     label_status: Annotated[LabelStatus | None, Query(alias="status")] = None,
 ) -> Page[LabelPublic]:
     """Labels, oldest first."""
@@ -201,7 +202,12 @@ def delete_label(label: LabelDep, session: SessionDep, user: Labeller) -> None:
     status_code=status.HTTP_201_CREATED,
     tags=["runs"],
 )
-def accept_detection(run: RunDep, k: int, session: SessionDep, user: Labeller) -> LabelPublic:
+def accept_detection(
+    run: RunDep,
+    k: Annotated[int, Path(ge=0, le=MAX_ID, description="the stalk's index in the result")],
+    session: SessionDep,
+    user: Labeller,
+) -> LabelPublic:
     """Make stalk ``k`` of a finished run an accepted label of the run's cloud."""
     job = session.get(Job, run.id)
     if job is None or job.status != JobStatus.done or run.cloud_id is None:
