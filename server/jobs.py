@@ -162,8 +162,9 @@ class JobManager:
                     initializer=_worker_init,
                     initargs=(self._queue,),
                 )
-                self._manager = SyncManager(ctx=self._ctx)
-                self._manager.start(_exit_with_parent)
+                manager = SyncManager(ctx=self._ctx)
+                manager.start(_exit_with_parent)
+                self._manager = manager
             return self._pool
 
     def warm_up(self) -> None:
