@@ -20,6 +20,7 @@ from sqlalchemy import select as sa_select
 from sqlmodel import Session, SQLModel
 
 from server.jobs import JobManager
+from server.schemas import MAX_ID, Id
 from server.security import hash_token
 from server.settings import Settings
 from server.store.models import Cloud, Dataset, Job, Label, Plot, Reading, Role, Run, User
@@ -99,31 +100,31 @@ def one_or_404(session: Session, table: type[Table], ident: int, what: str) -> T
 # whether or not the id exists (a 404 would tell a stranger which ids do).
 
 
-def _cloud(cloud_id: int, session: SessionDep, user: CurrentUser) -> Cloud:
+def _cloud(cloud_id: Id, session: SessionDep, user: CurrentUser) -> Cloud:
     return one_or_404(session, Cloud, cloud_id, "cloud")
 
 
-def _dataset(dataset_id: int, session: SessionDep, user: CurrentUser) -> Dataset:
+def _dataset(dataset_id: Id, session: SessionDep, user: CurrentUser) -> Dataset:
     return one_or_404(session, Dataset, dataset_id, "dataset")
 
 
-def _run(run_id: int, session: SessionDep, user: CurrentUser) -> Run:
+def _run(run_id: Id, session: SessionDep, user: CurrentUser) -> Run:
     return one_or_404(session, Run, run_id, "run")
 
 
-def _job(job_id: int, session: SessionDep, user: CurrentUser) -> Job:
+def _job(job_id: Id, session: SessionDep, user: CurrentUser) -> Job:
     return one_or_404(session, Job, job_id, "job")
 
 
-def _label(label_id: int, session: SessionDep, user: CurrentUser) -> Label:
+def _label(label_id: Id, session: SessionDep, user: CurrentUser) -> Label:
     return one_or_404(session, Label, label_id, "label")
 
 
-def _reading(reading_id: int, session: SessionDep, user: CurrentUser) -> Reading:
+def _reading(reading_id: Id, session: SessionDep, user: CurrentUser) -> Reading:
     return one_or_404(session, Reading, reading_id, "reading")
 
 
-def _plot(plot_id: int, session: SessionDep, user: CurrentUser) -> Plot:
+def _plot(plot_id: Id, session: SessionDep, user: CurrentUser) -> Plot:
     return one_or_404(session, Plot, plot_id, "plot")
 
 
@@ -154,7 +155,9 @@ class Paging:
     def __init__(
         self,
         limit: Annotated[int, Query(ge=1, le=1000, description="at most this many items")] = 100,
-        offset: Annotated[int, Query(ge=0, description="skip this many items first")] = 0,
+        offset: Annotated[
+            int, Query(ge=0, le=MAX_ID, description="skip this many items first")
+        ] = 0,
     ) -> None:
         self.limit, self.offset = limit, offset
 

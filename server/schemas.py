@@ -14,6 +14,12 @@ from server.store.models import JobStatus, LabelStatus, ReadingSource, Role
 
 Item = TypeVar("Item")
 
+MAX_ID = 2**31 - 1
+"""The largest id (and count) a request may give: PostgreSQL's ``integer``, the store's id type
+(SQLite's are wider). A larger one is a 422 naming the field, not a database error."""
+Id = Annotated[int, Field(ge=1, le=MAX_ID)]
+"""A row id in a request."""
+
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
 """x, y, z in metres; NaN and infinities are refused."""
@@ -92,7 +98,7 @@ class TwinCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     profile: str = "flash"
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_ID)
     frames: int = Field(5, ge=1, le=200)
     scale: float = Field(0.5, gt=0.0, le=1.0)
     stereo: bool = False
@@ -130,8 +136,8 @@ class RunCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    cloud_id: int | None = None
-    dataset_id: int | None = None
+    cloud_id: Id | None = None
+    dataset_id: Id | None = None
     pipeline: PipelineName
     preset: str | None = Field(None, description="named parameter set (default: the CLI's)")
     params: dict[str, Any] = Field(default_factory=dict, description="overrides of the set")
@@ -173,12 +179,12 @@ class LabelCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    cloud_id: int
+    cloud_id: Id
     base: Vec3
     top: Vec3
     radius: Finite = Field(gt=0.0, le=0.1)
     status: LabelStatus = LabelStatus.proposed
-    plot_id: int | None = None
+    plot_id: Id | None = None
 
 
 class LabelUpdate(BaseModel):
@@ -190,7 +196,7 @@ class LabelUpdate(BaseModel):
     top: Vec3 | None = None
     radius: Finite | None = Field(None, gt=0.0, le=0.1)
     status: LabelStatus | None = None
-    plot_id: int | None = None
+    plot_id: Id | None = None
 
 
 class LabelPublic(BaseModel):
@@ -227,8 +233,8 @@ class ReadingCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    label_id: int | None = None
-    plot_id: int | None = None
+    label_id: Id | None = None
+    plot_id: Id | None = None
     source: ReadingSource = ReadingSource.manual
     force_n: Finite | None = Field(None, ge=0.0, le=2000.0)
     diameter_m: Finite | None = Field(None, gt=0.0, le=0.2)

@@ -19,7 +19,7 @@ from sqlmodel import select
 from pipeline.cloud import CLOUD_SUFFIXES
 from pipeline.errors import InputFileError
 from server.deps import CloudDep, CurrentUser, Labeller, PagingDep, SessionDep, SettingsDep
-from server.schemas import CloudCreated, CloudPublic, Page
+from server.schemas import CloudCreated, CloudPublic, Id, Page
 from server.store.models import Cloud, utcnow
 from server.tasks import cloud_facts
 
@@ -68,7 +68,7 @@ def list_clouds(
     session: SessionDep,
     user: CurrentUser,
     paging: PagingDep,
-    dataset_id: Annotated[int | None, Query(description="only this dataset's clouds")] = None,
+    dataset_id: Annotated[Id | None, Query(description="only this dataset's clouds")] = None,
 ) -> Page[CloudPublic]:
     """Stored clouds, newest first."""
     query = select(Cloud).where(Cloud.deleted_at.is_(None)).order_by(Cloud.id.desc())  # type: ignore[union-attr]

@@ -17,7 +17,7 @@ from sqlmodel import Session, select
 
 from pipeline.results import first_validation_error
 from server.deps import CurrentUser, Labeller, PagingDep, ReadingDep, SessionDep, one_or_404
-from server.schemas import Page, ReadingCreate, ReadingDetail, ReadingPublic
+from server.schemas import Id, Page, ReadingCreate, ReadingDetail, ReadingPublic
 from server.store.models import Label, Plot, Reading, ReadingSource, User, utcnow
 
 router = APIRouter(prefix="/readings", tags=["readings"])
@@ -89,8 +89,8 @@ def list_readings(
     session: SessionDep,
     user: CurrentUser,
     paging: PagingDep,
-    label_id: Annotated[int | None, Query()] = None,
-    plot_id: Annotated[int | None, Query()] = None,
+    label_id: Annotated[Id | None, Query()] = None,
+    plot_id: Annotated[Id | None, Query()] = None,
     source: Annotated[ReadingSource | None, Query()] = None,
 ) -> Page[ReadingPublic]:
     """Readings, oldest first."""

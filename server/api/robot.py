@@ -20,7 +20,7 @@ from hardware.reach import to_robot
 from pipeline.errors import StalkbotError
 from server.api.labels import TYPICAL_RADIUS_M
 from server.deps import CurrentUser, JobsDep, Operator, SessionDep, one_or_404
-from server.schemas import Finite, JobStarted, Vec3
+from server.schemas import MAX_ID, Finite, Id, JobStarted, Vec3
 from server.security import hash_token
 from server.store.models import (
     Cloud,
@@ -70,7 +70,7 @@ class MoveRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     x: Finite = Field(description="position along the row to drive to, metres (world x)")
-    plot_id: int | None = Field(None, description="the plot the robot is in (for readings)")
+    plot_id: Id | None = Field(None, description="the plot the robot is in (for readings)")
 
 
 class MeasureRequest(BaseModel):
@@ -80,10 +80,10 @@ class MeasureRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     target: Vec3 | None = None
-    run_id: int | None = None
-    grasp_index: int | None = Field(None, ge=0)
-    label_id: int | None = None
-    plot_id: int | None = None
+    run_id: Id | None = None
+    grasp_index: int | None = Field(None, ge=0, le=MAX_ID)
+    label_id: Id | None = None
+    plot_id: Id | None = None
 
     @model_validator(mode="after")
     def _one(self) -> MeasureRequest:

@@ -22,7 +22,7 @@ from server.deps import (
     SettingsDep,
     one_or_404,
 )
-from server.schemas import JobStarted, Page, RunCreate, RunPublic
+from server.schemas import Id, JobStarted, Page, RunCreate, RunPublic
 from server.store.models import Cloud, Dataset, Detection, Job, JobStatus, Run
 from server.tasks import detect_on_cloud, detect_on_dataset, pipeline_params
 
@@ -153,8 +153,8 @@ def list_runs(
     session: SessionDep,
     user: CurrentUser,
     paging: PagingDep,
-    cloud_id: Annotated[int | None, Query()] = None,
-    dataset_id: Annotated[int | None, Query()] = None,
+    cloud_id: Annotated[Id | None, Query()] = None,
+    dataset_id: Annotated[Id | None, Query()] = None,
     pipeline: Annotated[str | None, Query()] = None,
 ) -> Page[RunPublic]:
     """Runs, newest first."""
