@@ -20,6 +20,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DataError
 from sqlmodel import Session
 
 from pipeline.errors import StalkbotError
@@ -133,6 +134,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(StalkbotError)
     async def _user_error(request: Request, exc: StalkbotError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=400)
+
+    @app.exception_handler(DataError)
+    async def _unstorable(request: Request, exc: DataError) -> JSONResponse:
+        # PostgreSQL refuses what SQLite keeps: a NUL character in a text, a text longer than
+        # its column (a file name), a number out of its column's range
+        reason = str(getattr(exc, "orig", None) or exc).splitlines()[0]
+        return JSONResponse({"detail": f"a value cannot be stored: {reason}"}, status_code=422)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
