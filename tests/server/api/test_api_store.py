@@ -165,3 +165,24 @@ def test_ten_clients_post_readings_at_once(backend_api: Api) -> None:
     assert set(created.values()) == {1}
     stored_ids = {r["request_id"]: r["id"] for r in items}
     assert all(stored_ids[k] == next(iter(v)) for k, v in ids.items())
+
+
+def test_values_a_database_cannot_keep_are_refused(backend_api: Api, tmp_path: Path) -> None:
+    """NUL characters and over-long names (PostgreSQL refuses them, SQLite keeps them), and ids
+    past the store's integer: a 4xx either way, never a 500, and nothing half-stored."""
+    api = backend_api
+    before = api.ok("GET", "/api/clouds", "viewer")["total"]
+    r = api.client.post("/api/plots", json={"row": "a\u0000b", "plot": "1"}, headers=api.auth())
+    assert r.status_code in (201, 422), r.text
+    if r.status_code == 422:
+        assert "NUL" in r.json()["detail"]
+    xyz = np.random.default_rng(2).uniform(size=(50, 3))
+    path = write_cloud(PointCloud(xyz), tmp_path / "n.ply")
+    r = upload(api, path, name="n" * 300 + ".ply")
+    assert r.status_code in (201, 422), r.text
+    stored = 1 if r.status_code == 201 else 0
+    assert api.ok("GET", "/api/clouds", "viewer")["total"] == before + stored
+    assert len(list((api.settings.data / "clouds").glob("*.ply"))) == before + stored
+    for path in ("/api/clouds/2147483648", "/api/labels?cloud_id=99999999999999999999"):
+        r = api.client.get(path, headers=api.auth())
+        assert r.status_code == 422 and "2147483647" in r.text, r.text
