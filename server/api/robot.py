@@ -316,9 +316,14 @@ async def state_stream(
     await websocket.accept()
     period = 1.0 / rate_hz
     robot = app.state.robot
+    clock = asyncio.get_running_loop().time
+    due = clock()
     try:
         while True:
             await websocket.send_json(robot.state())
-            await asyncio.sleep(period)
+            # on a schedule, not a sleep after each send (that ran at 1 / (period + send time));
+            # a client that fell a whole period behind skips the missed messages
+            due = max(due + period, clock() - period)
+            await asyncio.sleep(max(0.0, due - clock()))
     except (WebSocketDisconnect, RuntimeError):
         return
