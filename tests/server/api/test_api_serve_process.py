@@ -60,6 +60,7 @@ def test_health_answers_soon_after_the_start(tmp_path: Path) -> None:
     _wait_gone(pgid)  # a clean stop leaves nothing running either
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads /proc (Linux)")
 def test_a_server_killed_mid_job_restarts_consistent(tmp_path: Path) -> None:
     data = tmp_path / "data"

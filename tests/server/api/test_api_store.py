@@ -14,6 +14,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 from api_support import CYLINDER_FAST, Api, live_server, stalk_cloud, upload
 
 from pipeline.cloud import PointCloud, write_cloud
@@ -100,6 +101,7 @@ SHARED = 10
 """Per pair of clients, this many request ids both send at the same moment."""
 
 
+@pytest.mark.slow
 def test_ten_clients_post_readings_at_once(backend_api: Api) -> None:
     api = backend_api
     plot_id = api.ok("POST", "/api/plots", "labeller", json={"row": "C", "plot": "1"})["id"]

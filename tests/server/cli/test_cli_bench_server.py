@@ -13,6 +13,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from pipeline.cloud import PointCloud, write_cloud
@@ -42,6 +43,7 @@ def _spare_postgres() -> Iterator[str | None]:
         admin.dispose()
 
 
+@pytest.mark.slow
 def test_bench_server_with_tiny_counts(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     t = rng.uniform(0, 1, 4000)
