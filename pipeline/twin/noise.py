@@ -6,13 +6,21 @@ baseline in metres, sigma_d the disparity error in pixels). Points move along th
 A small fraction of pixels become outliers with a disparity drawn uniformly over the matcher's
 search range (wrong correspondences); they get label 0 (background) because they lie on no
 surface.
+
+Two further kinds of error that real stereo has are options, off by default (the default
+model is unchanged, so datasets of the same seed stay identical): mismatched pixels whose
+depth is off by a bounded factor (a correspondence found a few texels away on a similar
+patch: depth -40 % to +50 % on real mast-camera frames), and sparse dark points far behind
+the row where the truth has no surface (a matcher whose search range reaches past the row
+finds the unlit background). Both are labelled background. :meth:`NoiseParams.real_stereo`
+names the set measured on real mast-camera frames.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.cloud import PointCloud
 from pipeline.twin import labels
@@ -22,12 +30,46 @@ F64 = NDArray[np.float64]
 
 class NoiseParams(BaseModel):
     """Disparity noise and outliers of the truth-depth clouds (sub-pixel SGBM is good to a few
-    tenths of a pixel on textured surfaces)."""
+    tenths of a pixel on textured surfaces).
+
+    ``mismatch_fraction`` of the pixels (not already outliers) get their depth multiplied by
+    ``1 + e``, ``e`` uniform in ``mismatch_depth_error``. ``background_fraction`` of the pixels
+    where the truth has no surface get a point at a depth uniform in ``background_depth_m``,
+    coloured as the (unlit, dark) image there; these are added after the range cut, since they
+    stand for what a matcher with a deeper search range finds beyond the rendered range.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
     sigma_disparity_px: float = Field(0.3, ge=0.0, le=5.0)
     outlier_fraction: float = Field(0.005, ge=0.0, le=0.5)
+    mismatch_fraction: float = Field(0.0, ge=0.0, le=0.5)
+    mismatch_depth_error: tuple[float, float] = (-0.40, 0.50)
+    background_fraction: float = Field(0.0, ge=0.0, le=1.0)
+    background_depth_m: tuple[float, float] = (1.4, 2.5)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> NoiseParams:
+        lo, hi = self.mismatch_depth_error
+        if not -1.0 < lo <= hi:
+            raise ValueError(f"mismatch_depth_error must have -1 < low <= high, got {lo}, {hi}")
+        near, far = self.background_depth_m
+        if not 0.0 < near <= far:
+            raise ValueError(f"background_depth_m must have 0 < near <= far, got {near}, {far}")
+        return self
+
+    @classmethod
+    def real_stereo(cls) -> NoiseParams:
+        """What real mast-camera stereo frames carry (measured on five of them): 0.35 px of
+        disparity noise, 2 % of pixels mismatched by -40 % to +50 % of their depth, and sparse
+        dark background points 1.4-2.5 m away (a fifth of the pixels without a surface)."""
+        return cls(
+            sigma_disparity_px=0.35,
+            mismatch_fraction=0.02,
+            mismatch_depth_error=(-0.40, 0.50),
+            background_fraction=0.2,
+            background_depth_m=(1.4, 2.5),
+        )
 
 
 def depth_sigma_m(z_m: F64 | float, focal_px: float, baseline_m: float, sigma_px: float) -> F64:
@@ -49,9 +91,11 @@ def noisy_cloud(
     """The cloud of a truth ``depth`` map (NaN: no point) in the camera frame, with noise.
 
     ``colour`` is the left image at the depth map's resolution (RGB or grey). Returns the cloud
-    and its per-point labels. Points outside ``range_m`` after noise are dropped.
+    and its per-point labels. Points outside ``range_m`` after noise are dropped (background
+    points excepted, see :class:`NoiseParams`).
     """
-    v, u = np.nonzero(np.isfinite(depth))
+    hit = np.isfinite(depth)
+    v, u = np.nonzero(hit)
     z = depth[v, u].astype(np.float64)
     lab = label_image[v, u].astype(np.int32)
     f = float(K[0, 0])
@@ -62,8 +106,21 @@ def noisy_cloud(
     d_lo, d_hi = f * baseline_m / range_m[1], f * baseline_m / range_m[0]
     z[out] = f * baseline_m / rng.uniform(d_lo, d_hi, int(out.sum()))
     lab[out] = labels.BACKGROUND
+    # The optional errors draw only when enabled: the default model's random stream (and so
+    # every default dataset) stays as it was.
+    if params.mismatch_fraction > 0.0:
+        mis = ~out & (rng.random(len(z)) < params.mismatch_fraction)
+        z[mis] *= 1.0 + rng.uniform(*params.mismatch_depth_error, int(mis.sum()))
+        lab[mis] = labels.BACKGROUND
     keep = (z >= range_m[0]) & (z <= range_m[1])
     u, v, z, lab = u[keep], v[keep], z[keep], lab[keep]
+    if params.background_fraction > 0.0:
+        bv, bu = np.nonzero(~hit)
+        far = rng.random(len(bu)) < params.background_fraction
+        bu, bv = bu[far], bv[far]
+        u, v = np.concatenate([u, bu]), np.concatenate([v, bv])
+        z = np.concatenate([z, rng.uniform(*params.background_depth_m, len(bu))])
+        lab = np.concatenate([lab, np.full(len(bu), labels.BACKGROUND, np.int32)])
     xyz = np.column_stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
     rgb = colour[v, u]
     if rgb.ndim == 1:

@@ -5,7 +5,9 @@ at the profile's mount (height above the ground under the robot, pitch), shaken 
 frame (the mast oscillates, thesis 3.2.2). Wheel odometry integrates the true planar steps with
 a per-run scale error, per-step noise and a heading drift, starting at the true first pose, so
 its error grows with distance (about 1-2 % of the distance travelled by default). It knows
-nothing of the per-frame shake.
+nothing of the per-frame shake. Optionally its attitude drifts too (roll and pitch growing with
+distance, and the height it integrates from that pitch), as odometry fused with a drifting
+tilt estimate does; with :meth:`OdometryParams.rough` five frames end up to 3 cm / 1.5 deg off.
 """
 
 from __future__ import annotations
@@ -39,6 +41,23 @@ class OdometryParams(BaseModel):
     step_noise_sd: float = Field(0.005, ge=0.0, le=0.2, description="fraction of each step")
     yaw_drift_sd_rad_per_m: float = Field(0.01, ge=0.0, le=0.5)
     yaw_noise_sd_rad_per_sqrt_m: float = Field(0.002, ge=0.0, le=0.5)
+    tilt_drift_sd_rad_per_m: float = Field(
+        0.0, ge=0.0, le=0.5, description="roll and pitch drift rates, drawn per run"
+    )
+
+    @classmethod
+    def rough(cls) -> OdometryParams:
+        """Odometry on rough ground: 5 % scale error, 0.03 rad/m heading and 0.02 rad/m tilt
+        drift. Over five frames (0.4 m) the fifth pose relative to the first is off by a median
+        12 mm / 0.95 deg against the true (shaken) poses, 30 mm / 1.5 deg at the 90th
+        percentile (200 runs)."""
+        return cls(
+            scale_error_sd=0.05,
+            step_noise_sd=0.01,
+            yaw_drift_sd_rad_per_m=0.03,
+            yaw_noise_sd_rad_per_sqrt_m=0.004,
+            tilt_drift_sd_rad_per_m=0.02,
+        )
 
 
 def rotation_camera_in_robot(pitch_rad: float) -> F64:
@@ -127,4 +146,25 @@ def odometry(
         y += np.sin(yaw) * fwd + np.cos(yaw) * side
         yaw += dyaw
         est.append((x, y, yaw))
-    return [_planar(ex, ey, eyaw, z_m) @ mount for ex, ey, eyaw in est]
+    odo = [_planar(ex, ey, eyaw, z_m) @ mount for ex, ey, eyaw in est]
+    # Drawn only when enabled, after everything else: default odometry stays as it was.
+    if params.tilt_drift_sd_rad_per_m > 0.0:
+        _tilt(odo, planar, mount, rng.normal(0.0, params.tilt_drift_sd_rad_per_m, 2))
+    return odo
+
+
+def _tilt(odo: list[F64], planar: F64, mount: F64, rates_rad_per_m: F64) -> None:
+    """Roll (about the robot's forward axis) and pitch (about its left axis) growing at
+    ``rates_rad_per_m`` with the distance driven, applied to ``odo`` in place; the height
+    follows the pitch as dead reckoning integrates it."""
+    dist = np.r_[0.0, np.cumsum(np.hypot(*np.diff(planar[:, :2], axis=0).T))]
+    climb = 0.0
+    for i in range(1, len(odo)):
+        pitch_mid = 0.5 * (dist[i] + dist[i - 1]) * rates_rad_per_m[1]
+        climb -= np.sin(pitch_mid) * (dist[i] - dist[i - 1])
+        roll, pitch = dist[i] * rates_rad_per_m
+        att = np.eye(4)
+        att[:3, :3] = _rot(np.array([1.0, 0.0, 0.0]), roll) @ _rot(np.array([0.0, 1.0, 0.0]), pitch)
+        robot = odo[i] @ np.linalg.inv(mount)
+        robot[2, 3] += climb
+        odo[i] = robot @ att @ mount
