@@ -3,8 +3,8 @@ levelled, stitched, coloured cloud.
 
 Calibration and rectification (:mod:`.calibration`), stereo matching and reprojection
 (:mod:`.stereo`), filters (:mod:`.filters`), per-point normals (:mod:`.normals`), stitching by
-ICP (:mod:`.stitch`) and ground levelling (:mod:`.level`); :mod:`.bench` times them. Names are
-imported on first use (:mod:`pipeline.lazy`).
+ICP (:mod:`.stitch`, pair registration in :mod:`.icp`) and ground levelling (:mod:`.level`);
+:mod:`.bench` times them. Names are imported on first use (:mod:`pipeline.lazy`).
 """
 
 from pipeline.lazy import lazy_exports
@@ -39,8 +39,11 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "read_image",
         ],
         "stitch": [
+            "IcpStage",
+            "PairFit",
             "StitchParams",
             "StitchResult",
+            "register_clouds",
             "read_poses",
             "stitch_clouds",
             "transform_cloud",

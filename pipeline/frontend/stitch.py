@@ -1,16 +1,28 @@
-"""Stitching N clouds into one by chained frame-to-frame ICP (thesis 6.1.2 and 7.3).
+"""Stitching N clouds into one by chained frame-to-frame ICP (thesis 6.1.2 and 7.3), made to hold
+on real stereo noise.
 
-Each frame ``i`` is registered onto frame ``i - 1`` with Open3D's point-to-plane ICP on
-voxel-downsampled copies, coarse to fine: the thesis's 3 cm voxels and 0.15 m maximum
-correspondence distance (6.1.2) first, then finer stages to reach millimetres. The start is the
-relative odometry pose when wheel odometry is given (7.3: fewer local minima, 10 s -> 3.2 s),
-identity otherwise, refined by a translation search (see :class:`StitchParams`). A pair whose
-final fit is poor, or that ICP moved far from its odometry, is refused with a
-:class:`StalkbotError` rather than yielding a silently wrong cloud.
+Each frame ``i`` is registered onto frame ``i - 1`` (:mod:`pipeline.frontend.icp` does the
+work). Before matching, each frame is filtered: points outside a depth range and dark points
+(all channels below RGB 15, thesis 6.1.2) go, the rest are binned into voxel centroids, voxels
+holding far fewer points than a typical point's voxel go (a mismatched stereo pixel lands
+alone in empty space, a surface fills its voxels), and statistical outliers among the centroids
+go (6.1.2). ICP then runs coarse to fine: point-to-plane, with a Tukey kernel whose scale is
+measured on the pair before each stage (a robust sigma of the point-to-plane residuals at the
+current estimate), so it follows the clouds' own noise rather than a fixed gate. The first
+stage is the thesis's 3 cm voxels and 0.15 m correspondences (6.1.2).
 
-Poses are ``T_world_camera`` 4x4 matrices (SPEC 2). The stitched cloud is in the frame of the
-first camera; the returned poses are the first odometry pose (identity without odometry)
-composed with the ICP chain.
+Each pair starts from the relative odometry pose when wheel odometry is given (7.3: fewer local
+minima, 10 s -> 3.2 s), otherwise from identity refined by a translation search. A pair is then
+judged by whether ICP improved on that start: its robust fitness at the finest scale (share of
+points with a correspondence whose point-to-plane residual is within the finest kernel) must
+beat the start's, and with odometry ICP must not have moved the pair further than odometry
+plausibly errs. Otherwise the pair keeps its start, and its :class:`PairFit` says so and why;
+a poor pair never raises. Bad input raises :class:`StalkbotError` (see
+:func:`register_clouds`).
+
+Poses are ``T_world_camera`` 4x4 matrices (SPEC 2). The stitched cloud holds every input point
+(the filters only pick what ICP matches), in the frame of the first camera; the returned poses
+are the first odometry pose (identity without odometry) composed with the pair chain.
 """
 
 from __future__ import annotations
@@ -19,19 +31,32 @@ import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from pipeline.cloud import PointCloud, atomic_write
 from pipeline.errors import InputFileError, StalkbotError
+from pipeline.frontend.icp import (
+    PreparedFrame,
+    kernel_m,
+    prepare_frame,
+    register_pair,
+    residuals_m,
+    robust_fitness,
+    search_translation,
+)
 from pipeline.progress import CancelToken, ProgressCallback, check, report
+
+F64 = NDArray[np.float64]
+Rgb = tuple[int, int, int]
 
 
 class IcpStage(BaseModel):
     """One ICP pass: voxel size of the downsampled copies, correspondence cut-off, and the scale
-    of the Tukey robust kernel (None: plain least squares)."""
+    of the Tukey robust kernel (None: measured on the pair, see :class:`StitchParams`)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -42,63 +67,138 @@ class IcpStage(BaseModel):
 
 
 class StitchParams(BaseModel):
-    """ICP stitching settings.
+    """ICP stitching settings (one source of truth for the library, pipeline C and the CLI).
 
-    The first stage is the thesis's (6.1.2): 3 cm voxels, 0.15 m maximum correspondence
-    distance. The rest is ours (the thesis reports no stitching accuracy): a finer 1.5 cm stage
-    to reach millimetres, and a Tukey robust kernel in both, because near leaves seen from two
-    positions overlap only in part and pull plain least squares centimetres off.
-    ``normal_radius_factor`` times the voxel is the radius for the point-to-plane normals (at
-    most ``normal_max_nn`` neighbours: on a voxel grid a dozen already fix the plane).
+    Filters before matching: points with depth (camera z) outside ``min_depth_m`` ..
+    ``max_depth_m`` (stereo depth error grows with depth squared: 12 mm at 1.2 m for the S7
+    camera's 0.35 px; real frames carry sparse background points 1.4-2.5 m away), points with
+    every channel below ``dark_min_rgb`` (thesis 6.1.2's 15; None keeps them), and then, on the
+    finest stage's voxel grid, voxels holding fewer than ``min_voxel_share`` times the points
+    of the voxel a typical point lies in (the median over points, so the threshold scales with
+    the cloud's resolution; a cloud as sparse as one point per voxel keeps all), and
+    statistical outliers among the voxel centroids (``sor_k`` neighbours, ``sor_std_ratio``:
+    thesis 6.1.2's filter with :class:`~pipeline.frontend.filters.FilterParams`' values; None
+    skips it). On twin mast frames with real stereo noise the voxel filter is the one that
+    matters: without it pairs ended up to 30 mm off; the others each change the errors by
+    tenths of a millimetre. A pair whose frames keep fewer than ``min_points`` centroids at any
+    stage is not registered.
+
+    Stages run coarse to fine. The first is the thesis's (6.1.2): 3 cm voxels, 0.15 m maximum
+    correspondence distance; it takes out the odometry's centimetres. The finer ones are ours
+    (the thesis reports no stitching accuracy): 1 cm, then 6 mm to reach millimetres (5 mm
+    is no more accurate on the twin and slower; going from 3 cm straight to 6 mm lands a few
+    millimetres off). Before each stage the point-to-plane residuals of the source's
+    correspondences at the current estimate are measured; their robust sigma (1.4826 MAD)
+    times ``kernel_sigmas`` (Tukey's 4.685, 95 % efficiency on Gaussian noise), at least
+    ``min_kernel_m`` and at most the stage's correspondence distance, is the Tukey kernel,
+    unless the stage fixes ``tukey_m``. ``normal_radius_factor`` times the voxel is the radius
+    for the point-to-plane normals (at most ``normal_max_nn`` neighbours: on a voxel grid a
+    dozen already fix the plane); ``relative_fitness`` and ``relative_rmse`` are Open3D's
+    convergence tests.
+
+    A pair's robust fitness is measured at the finest stage with the kernel measured at ICP's
+    result, for ICP's result and for the start alike: the share of the source's centroids with
+    a target centroid within the correspondence distance and a point-to-plane residual r within
+    the kernel k, each weighted by ``(1 - (r / k)^2)^3`` (one minus Tukey's normalised loss),
+    so that it drops when a pose shifts the overlap by a fraction of the noise, where a plain
+    inlier count may not. ICP's result is kept only if its fitness beats the start's and, with
+    odometry, it moved the pair at most ``max_odometry_correction_m`` /
+    ``max_odometry_correction_rad`` (generous by default: 10 cm / 5.7 deg, for odometry as
+    poor as the tests' 3 cm / 2 deg per pose; the twin's rough odometry is up to 2 cm /
+    0.6 deg off per pair, and a slide onto a neighbouring stalk is 5-12 cm). Otherwise the
+    pair keeps its start.
 
     Without odometry each pair starts from identity, then (unless ``translation_search_m`` is 0)
-    the translation within that range that best overlaps the two clouds' ``search_voxel_m``
-    occupancy grids (FFT correlation) is taken as the start: leaves slide along themselves, so
-    ICP alone stays in the identity's local minimum once frames are 10 cm apart.
-
-    A pair is refused when its final fitness (share of source points with a correspondence) is
-    below ``min_fitness``, its inlier RMSE is above ``max_rmse_m``, or, with odometry, ICP
-    moved it more than ``max_odometry_correction_m`` / ``max_odometry_correction_rad`` from the
-    odometry's relative pose (a sign that it slid into a wrong minimum).
+    the translation within that range that best overlaps the two frames' filtered centroids'
+    ``search_voxel_m`` occupancy grids (FFT correlation) is taken as the start: leaves slide
+    along themselves, so ICP alone stays in the identity's local minimum once frames are 10 cm
+    apart.
     """
 
     model_config = ConfigDict(extra="forbid")
 
+    min_depth_m: float = Field(0.05, ge=0.0)
+    max_depth_m: float = Field(1.2, gt=0.0)
+    dark_min_rgb: Rgb | None = (15, 15, 15)
+    min_voxel_share: float = Field(0.3, ge=0.0, le=1.0)
+    sor_k: int = Field(10, ge=1, le=1000)
+    sor_std_ratio: float | None = Field(1.0, gt=0.0)
+    min_points: int = Field(30, ge=3)
     stages: list[IcpStage] = Field(
         default_factory=lambda: [
-            IcpStage(voxel_m=0.03, max_correspondence_m=0.15, tukey_m=0.05),
-            IcpStage(voxel_m=0.015, max_correspondence_m=0.03, tukey_m=0.01),
+            IcpStage(voxel_m=0.03, max_correspondence_m=0.15, max_iterations=15),
+            IcpStage(voxel_m=0.01, max_correspondence_m=0.03, max_iterations=15),
+            IcpStage(voxel_m=0.006, max_correspondence_m=0.018, max_iterations=20),
         ]
     )
+    kernel_sigmas: float = Field(4.685, gt=0.0)
+    min_kernel_m: float = Field(0.001, gt=0.0)
     normal_radius_factor: float = Field(2.0, gt=1.0)
     normal_max_nn: int = Field(12, ge=3, le=100)
     relative_fitness: float = Field(1e-6, gt=0.0)
     relative_rmse: float = Field(1e-6, gt=0.0)
     translation_search_m: float = Field(0.3, ge=0.0, le=5.0)
     search_voxel_m: float = Field(0.02, gt=0.0)
-    min_fitness: float = Field(0.15, ge=0.0, le=1.0)
-    max_rmse_m: float = Field(0.02, gt=0.0)
     max_odometry_correction_m: float = Field(0.1, gt=0.0)
     max_odometry_correction_rad: float = Field(0.1, gt=0.0)
+
+    @field_validator("dark_min_rgb")
+    @classmethod
+    def _rgb_range(cls, v: Rgb | None) -> Rgb | None:
+        if v is not None and any(not 0 <= c <= 255 for c in v):
+            raise ValueError(f"RGB values must be in 0..255, got {v}")
+        return v
 
     @model_validator(mode="after")
     def _check(self) -> StitchParams:
         if not self.stages:
             raise ValueError("stitching needs at least one ICP stage")
+        if self.min_depth_m >= self.max_depth_m:
+            raise ValueError(
+                f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})"
+            )
         return self
+
+    @property
+    def finest(self) -> int:
+        """Index of the stage with the smallest voxel (where pairs are judged)."""
+        return min(range(len(self.stages)), key=lambda s: self.stages[s].voxel_m)
+
+
+Start = Literal["odometry", "identity", "translation search"]
 
 
 class PairFit(BaseModel):
-    """ICP outcome of frame ``index`` registered onto frame ``index - 1``."""
+    """How frame ``index`` was registered onto frame ``index - 1``.
+
+    ``fitness`` / ``rmse_m`` are ICP's result's robust fitness (:class:`StitchParams`; 1 is a
+    perfect fit of every point, 0 no overlap) and point-to-plane RMSE of the residuals within
+    ``inlier_m`` at the finest scale, ``start_fitness`` / ``start_rmse_m`` the same for the
+    start pose, all with the same ``inlier_m`` (the finest kernel measured at ICP's result;
+    ``noise_m`` is the robust sigma it came from); None where nothing was measured (too few
+    points or inliers). ``correction_m`` / ``correction_rad`` is ICP's result relative to the
+    start. ``accepted``: ICP's result is used; otherwise ``transform`` is the start (``start``).
+    ``reason`` says which, and why, in a sentence.
+    """
 
     index: int
+    accepted: bool
+    reason: str
+    start: Start
     fitness: float
-    rmse_m: float
-    transform: list[list[float]]  # T_{index-1, index}
+    rmse_m: float | None
+    start_fitness: float
+    start_rmse_m: float | None
+    inlier_m: float | None
+    noise_m: float | None
+    correction_m: float
+    correction_rad: float
+    points: int = Field(description="the source's centroids at the finest scale")
+    transform: list[list[float]]  # T_{index-1, index}, the one used
 
 
 class StitchResult(BaseModel):
-    """The stitched cloud (first camera's frame), world poses, and per-pair fits."""
+    """The stitched cloud (first camera's frame), world poses, and per-pair reports."""
 
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
@@ -106,11 +206,16 @@ class StitchResult(BaseModel):
     poses: list[list[list[float]]]  # T_world_camera per frame
     pairs: list[PairFit]
 
-    def pose_arrays(self) -> NDArray[np.float64]:
+    def pose_arrays(self) -> F64:
         return np.asarray(self.poses, dtype=np.float64)
 
+    @property
+    def kept_start(self) -> list[int]:
+        """Indices of the frames whose pair kept its start (odometry) instead of ICP's result."""
+        return [p.index for p in self.pairs if not p.accepted]
 
-def transform_cloud(cloud: PointCloud, t: NDArray[np.float64]) -> PointCloud:
+
+def transform_cloud(cloud: PointCloud, t: F64) -> PointCloud:
     """``cloud.transformed(t)`` via einsum: OpenBLAS's threaded N x 3 @ 3 x 3 product is ten
     times slower than this when the cores are busy."""
     r = t[:3, :3]
@@ -119,7 +224,7 @@ def transform_cloud(cloud: PointCloud, t: NDArray[np.float64]) -> PointCloud:
     return PointCloud(xyz, cloud.rgb, normals)
 
 
-def check_rigid(t: ArrayLike, name: str = "pose", tol: float = 1e-4) -> NDArray[np.float64]:
+def check_rigid(t: ArrayLike, name: str = "pose", tol: float = 1e-4) -> F64:
     """``t`` as a 4x4 float array, or a clear error if it is not a rigid transform."""
     m = np.asarray(t, dtype=np.float64)
     if m.shape != (4, 4):
@@ -139,7 +244,7 @@ def check_rigid(t: ArrayLike, name: str = "pose", tol: float = 1e-4) -> NDArray[
     return m
 
 
-def read_poses(path: str | os.PathLike[str]) -> NDArray[np.float64]:
+def read_poses(path: str | os.PathLike[str]) -> F64:
     """A POSES.json: a list of 4x4 row-major ``T_world_camera`` matrices, checked rigid."""
     p = Path(path)
     if not p.is_file():
@@ -163,95 +268,140 @@ def write_poses(poses: ArrayLike, path: str | os.PathLike[str]) -> Path:
     return p
 
 
-def _prepare(cloud: PointCloud, params: StitchParams) -> list[object]:
-    """Per stage, an Open3D copy downsampled to the stage's voxel, with normals."""
-    import open3d as o3d
-
-    full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.xyz))
-    # Downsample finest first and each coarser grid from the finer copy: far fewer points to
-    # bin than going back to the full cloud every time.
-    order = sorted(range(len(params.stages)), key=lambda s: params.stages[s].voxel_m)
-    out: list[object] = [None] * len(order)
-    src = full
-    for s in order:
-        stage = params.stages[s]
-        down = src.voxel_down_sample(stage.voxel_m)
-        src = down
-        down.estimate_normals(
-            o3d.geometry.KDTreeSearchParamHybrid(
-                radius=stage.voxel_m * params.normal_radius_factor, max_nn=params.normal_max_nn
-            )
-        )
-        out[s] = down
-    return out
-
-
-def register_pair(
-    source: list[object], target: list[object], init: NDArray[np.float64], params: StitchParams
-) -> tuple[NDArray[np.float64], float, float]:
-    """Coarse-to-fine point-to-plane ICP of prepared ``source`` onto ``target``:
-    (T_target_source, fitness, inlier RMSE) of the last stage."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    t = init.copy()
-    fitness, rmse = 0.0, float("inf")
-    for stage, src, tgt in zip(params.stages, source, target, strict=True):
-        crit = reg.ICPConvergenceCriteria(
-            relative_fitness=params.relative_fitness,
-            relative_rmse=params.relative_rmse,
-            max_iteration=stage.max_iterations,
-        )
-        est = (
-            reg.TransformationEstimationPointToPlane()
-            if stage.tukey_m is None
-            else reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=stage.tukey_m))
-        )
-        res = reg.registration_icp(src, tgt, stage.max_correspondence_m, t, est, crit)
-        t = np.asarray(res.transformation, dtype=np.float64).copy()
-        fitness, rmse = float(res.fitness), float(res.inlier_rmse)
-    return t, fitness, rmse
-
-
-def search_translation(
-    source: NDArray[np.float64],
-    target: NDArray[np.float64],
-    range_m: float,
-    voxel_m: float,
-    max_cells: int = 16_000_000,
-) -> NDArray[np.float64]:
-    """The shift (3,) within ``range_m`` per axis that best overlaps the occupancy grids of
-    ``source + shift`` and ``target``, by FFT cross-correlation."""
-    from scipy import fft
-
-    lo = np.minimum(source.min(axis=0), target.min(axis=0)) - range_m
-    hi = np.maximum(source.max(axis=0), target.max(axis=0)) + range_m
-    # Coarsen the grid rather than exhaust memory on clouds with a far background.
-    voxel = max(voxel_m, float(np.cbrt(np.prod(hi - lo) / max_cells)))
-    dims = [fft.next_fast_len(int(np.ceil(e / voxel)) + 1, real=True) for e in hi - lo]
-
-    def grid(x: NDArray[np.float64]) -> NDArray[np.float32]:
-        g = np.zeros(dims, np.float32)
-        i = np.floor((x - lo) / voxel).astype(np.intp)
-        g[i[:, 0], i[:, 1], i[:, 2]] = 1.0
-        return g
-
-    corr = fft.irfftn(
-        fft.rfftn(grid(target), workers=-1) * np.conj(fft.rfftn(grid(source), workers=-1)),
-        s=dims,
-        workers=-1,
-    )
-    r = int(range_m / voxel)
-    axes = [np.r_[0 : r + 1, d - r : d] for d in dims]
-    sub = corr[np.ix_(*axes)]
-    best = np.unravel_index(int(np.argmax(sub)), sub.shape)
-    cells = np.array([axes[a][best[a]] for a in range(3)])
-    cells = np.where(cells > np.array(dims) // 2, cells - np.array(dims), cells)
-    return cells * voxel
-
-
-def _rotation_angle(r: NDArray[np.float64]) -> float:
+def _rotation_angle(r: F64) -> float:
     return float(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def fit_pair(
+    index: int,
+    source: PreparedFrame,
+    target: PreparedFrame,
+    init: F64,
+    start: Start,
+    params: StitchParams,
+) -> PairFit:
+    """Register ``source`` (frame ``index``) onto ``target`` from ``init`` and decide between
+    ICP's result and the start (module docstring)."""
+    if min(len(source), len(target)) < params.min_points:
+        return PairFit(
+            index=index, accepted=False, start=start, fitness=0.0, rmse_m=None,
+            start_fitness=0.0, start_rmse_m=None, inlier_m=None, noise_m=None, correction_m=0.0,
+            correction_rad=0.0, points=0, transform=init.tolist(),
+            reason=f"kept the {start} start: too few points to match after filtering "
+            f"({len(source)} and {len(target)} at the coarsest scale, need {params.min_points})",
+        )  # fmt: skip
+    t, r = register_pair(source, target, init, params)
+    s = params.finest
+    if s != len(params.stages) - 1:
+        r = residuals_m(source, target, s, t, params)
+    inlier_m, noise_m = kernel_m(r, params.stages[s], params)
+    points = len(source.xyz[s])
+    fitness, rmse = robust_fitness(r, points, inlier_m)
+    start_fitness, start_rmse = robust_fitness(
+        residuals_m(source, target, s, init, params), points, inlier_m
+    )
+    fix = np.linalg.inv(init) @ t
+    moved, turned = float(np.linalg.norm(fix[:3, 3])), _rotation_angle(fix[:3, :3])
+    accepted = False
+    if fitness == 0.0 and start_fitness == 0.0:
+        reason = (
+            f"kept the {start} start: the clouds do not overlap (no point within "
+            f"{inlier_m * 1000:.1f} mm of the other cloud's surface, before or after ICP)"
+        )
+    elif start == "odometry" and (
+        moved > params.max_odometry_correction_m or turned > params.max_odometry_correction_rad
+    ):
+        reason = (
+            f"kept the odometry start: ICP moved the pair {moved * 1000:.1f} mm / "
+            f"{np.degrees(turned):.2f} deg from it, beyond the "
+            f"{params.max_odometry_correction_m * 1000:.1f} mm / "
+            f"{np.degrees(params.max_odometry_correction_rad):.2f} deg odometry can be off"
+        )
+    elif fitness > start_fitness:
+        accepted = True
+        reason = (
+            f"ICP improved the fitness from {start_fitness:.3f} to {fitness:.3f}, moving the "
+            f"pair {moved * 1000:.1f} mm / {np.degrees(turned):.2f} deg from the {start} start"
+        )
+    else:
+        reason = (
+            f"kept the {start} start: ICP's fitness {fitness:.3f} does not beat the start's "
+            f"{start_fitness:.3f}"
+        )
+    return PairFit(
+        index=index, accepted=accepted, reason=reason, start=start, fitness=fitness,
+        rmse_m=rmse, start_fitness=start_fitness, start_rmse_m=start_rmse, inlier_m=inlier_m,
+        noise_m=noise_m, correction_m=moved, correction_rad=turned, points=points,
+        transform=(t if accepted else init).tolist(),
+    )  # fmt: skip
+
+
+def register_clouds(
+    clouds: Sequence[PointCloud],
+    odometry: ArrayLike | None = None,
+    params: StitchParams | None = None,
+    *,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> tuple[F64, list[PairFit]]:
+    """Each cloud's ``T_world_camera`` (n, 4, 4) by chained ICP (module docstring), and the
+    report of each pair. The first pose is the first odometry pose (identity without odometry).
+
+    With odometry, a cloud of fewer than 3 points is placed by its odometry (its pair says so);
+    without, it is an error, as are no clouds and odometry of the wrong count or not rigid.
+    """
+    first, chain, pairs = _register(clouds, odometry, params, progress, cancel)
+    return first @ chain, pairs
+
+
+def _register(
+    clouds: Sequence[PointCloud],
+    odometry: ArrayLike | None,
+    params: StitchParams | None,
+    progress: ProgressCallback | None,
+    cancel: CancelToken | None,
+) -> tuple[F64, F64, list[PairFit]]:
+    """(first pose, each cloud's pose in the first cloud's frame, pair reports)."""
+    params = params or StitchParams()
+    n = len(clouds)
+    if n == 0:
+        raise StalkbotError("stitching needs at least one cloud")
+    odo: F64 | None = None
+    if odometry is not None:
+        odo = np.asarray(odometry, dtype=np.float64)
+        if odo.ndim != 3 or odo.shape[0] != n:
+            count = odo.shape[0] if odo.ndim == 3 else "malformed"
+            raise StalkbotError(f"got {n} clouds but {count} odometry poses; give one per cloud")
+        odo = np.stack([check_rigid(m, f"odometry pose {i}") for i, m in enumerate(odo)])
+    else:
+        for i, c in enumerate(clouds):
+            if len(c) < 3:
+                raise StalkbotError(
+                    f"cloud {i} has {len(c)} points; ICP needs at least 3 (or give odometry)"
+                )
+    check(cancel)
+    chain = [np.eye(4)]
+    pairs: list[PairFit] = []
+    prev = prepare_frame(clouds[0], params)
+    for i in range(1, n):
+        check(cancel)
+        report(progress, (i - 1) / (n - 1), f"registering cloud {i + 1} of {n}")
+        cur = prepare_frame(clouds[i], params)
+        init = np.eye(4)
+        start: Start = "identity"
+        if odo is not None:
+            init, start = np.linalg.inv(odo[i - 1]) @ odo[i], "odometry"
+        elif params.translation_search_m > 0 and min(len(cur), len(prev)) > 0:
+            s = params.finest
+            init[:3, 3] = search_translation(
+                cur.xyz[s], prev.xyz[s], params.translation_search_m, params.search_voxel_m
+            )
+            start = "translation search"
+        pair = fit_pair(i, cur, prev, init, start, params)
+        pairs.append(pair)
+        chain.append(chain[-1] @ np.asarray(pair.transform))
+        prev = cur
+    return np.eye(4) if odo is None else odo[0], np.stack(chain), pairs
 
 
 def stitch_clouds(
@@ -262,70 +412,17 @@ def stitch_clouds(
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> StitchResult:
-    """Stitch ``clouds`` (each in its own camera frame) by chained ICP; see the module doc.
+    """Stitch ``clouds`` (each in its own camera frame) by chained ICP; see the module doc and
+    :func:`register_clouds`.
 
-    ``odometry``: one ``T_world_camera`` per cloud used to start each pair's ICP.
+    ``odometry``: one ``T_world_camera`` per cloud used to start each pair's ICP. Each pair's
+    report is in ``pairs`` (:class:`PairFit`); ``kept_start`` lists the frames whose pair
+    kept its start.
     """
-    params = params or StitchParams()
-    n = len(clouds)
-    if n == 0:
-        raise StalkbotError("stitching needs at least one cloud")
-    odo: NDArray[np.float64] | None = None
-    if odometry is not None:
-        odo = np.asarray(odometry, dtype=np.float64)
-        if odo.ndim != 3 or odo.shape[0] != n:
-            count = odo.shape[0] if odo.ndim == 3 else "malformed"
-            raise StalkbotError(f"got {n} clouds but {count} odometry poses; give one per cloud")
-        odo = np.stack([check_rigid(m, f"odometry pose {i}") for i, m in enumerate(odo)])
-    for i, c in enumerate(clouds):
-        if len(c) < 3:
-            raise StalkbotError(f"cloud {i} has {len(c)} points; ICP needs at least 3")
-    check(cancel)
-    first = np.eye(4) if odo is None else odo[0]
-    chain = [np.eye(4)]
-    pairs: list[PairFit] = []
-    prev = _prepare(clouds[0], params)
-    for i in range(1, n):
-        check(cancel)
-        report(progress, (i - 1) / max(1, n - 1), f"registering cloud {i + 1} of {n}")
-        cur = _prepare(clouds[i], params)
-        init = np.eye(4)
-        if odo is not None:
-            init = np.linalg.inv(odo[i - 1]) @ odo[i]
-        elif params.translation_search_m > 0:
-            init[:3, 3] = search_translation(
-                clouds[i].xyz, clouds[i - 1].xyz, params.translation_search_m,
-                params.search_voxel_m,
-            )  # fmt: skip
-        t, fitness, rmse = register_pair(cur, prev, init, params)
-        where = f"ICP of cloud {i} onto cloud {i - 1}"
-        if fitness < params.min_fitness or rmse > params.max_rmse_m:
-            raise StalkbotError(
-                f"{where} did not converge: fitness {fitness:.3f} (need >= "
-                f"{params.min_fitness}), RMSE {rmse * 1000:.1f} mm (need <= "
-                f"{params.max_rmse_m * 1000:.1f} mm); the clouds may not overlap enough"
-                + (" - try giving odometry" if odo is None else " - check the odometry")
-            )
-        if odo is not None:
-            fix = np.linalg.inv(init) @ t
-            moved, turned = float(np.linalg.norm(fix[:3, 3])), _rotation_angle(fix[:3, :3])
-            if (
-                moved > params.max_odometry_correction_m
-                or turned > params.max_odometry_correction_rad
-            ):
-                raise StalkbotError(
-                    f"{where} did not converge near the odometry: it moved the cloud "
-                    f"{moved * 1000:.0f} mm / {np.degrees(turned):.1f} deg (limits "
-                    f"{params.max_odometry_correction_m * 1000:.0f} mm / "
-                    f"{np.degrees(params.max_odometry_correction_rad):.1f} deg); check the "
-                    "odometry poses and their order"
-                )
-        pairs.append(PairFit(index=i, fitness=fitness, rmse_m=rmse, transform=t.tolist()))
-        chain.append(chain[-1] @ t)
-        prev = cur
+    first, chain, pairs = _register(clouds, odometry, params, progress, cancel)
     check(cancel)
     merged = PointCloud.concatenate(
         [transform_cloud(c, t) for c, t in zip(clouds, chain, strict=True)]
     )
     report(progress, 1.0, "stitched")
-    return StitchResult(cloud=merged, poses=[(first @ t).tolist() for t in chain], pairs=pairs)
+    return StitchResult(cloud=merged, poses=(first @ chain).tolist(), pairs=pairs)

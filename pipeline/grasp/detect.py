@@ -34,9 +34,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.cloud import PointCloud
-from pipeline.errors import Cancelled, StalkbotError
+from pipeline.errors import StalkbotError
 from pipeline.frontend.filters import voxel_downsample
-from pipeline.frontend.stitch import check_rigid, stitch_clouds
+from pipeline.frontend.stitch import PairFit, check_rigid, register_clouds
 from pipeline.grasp.params import (
     GraspParams,
     Reachability,
@@ -198,29 +198,18 @@ def stitch_frames(
     params: GraspParams,
     *,
     cancel: CancelToken | None = None,
-) -> tuple[list[NDArray[np.float64]], list[str]]:
+) -> tuple[list[NDArray[np.float64]], list[PairFit]]:
     """Each frame's pose in the first camera's frame, by ICP of consecutive pairs started from
-    the odometry (:func:`pipeline.frontend.stitch.stitch_clouds`); and a note per pair ICP refused.
+    the odometry (:func:`pipeline.frontend.stitch.register_clouds`, ``params.stitch``), and
+    each pair's report.
 
-    A refused pair (too little overlap, or ICP slid far from the odometry, e.g. a leaf in
-    front of the lens) keeps the odometry's relative pose, which is within a few centimetres,
-    instead of failing the run.
+    A pair ICP could not improve on (too little overlap, or ICP slid far from the odometry,
+    e.g. a leaf in front of the lens) keeps the odometry's relative pose, which is within a few
+    centimetres, instead of failing the run; its report says so.
     """
-    chain = [np.eye(4)]
-    notes: list[str] = []
-    for i in range(1, len(frames)):
-        check(cancel)
-        try:
-            st = stitch_clouds(frames[i - 1 : i + 1], odometry[i - 1 : i + 1], params.stitch)
-            poses = st.pose_arrays()
-            step = np.linalg.inv(poses[0]) @ poses[1]
-        except Cancelled:
-            raise
-        except StalkbotError as exc:
-            step = np.linalg.inv(odometry[i - 1]) @ odometry[i]
-            notes.append(f"frame {i}: odometry only ({exc})")
-        chain.append(chain[-1] @ step)
-    return chain, notes
+    poses, pairs = register_clouds(frames, odometry, params.stitch, cancel=cancel)
+    inv0 = np.linalg.inv(poses[0])
+    return [np.eye(4), *(inv0 @ t for t in poses[1:])], pairs
 
 
 def up_from_pose(pose: ArrayLike) -> NDArray[np.float64]:
@@ -253,8 +242,9 @@ def detect_grasp_points_in_frames(
     the camera frame of frame ``reach_frame`` (0, the first, by default; -1 is the last, where
     the robot stopped to grasp), placed by the stitching; ``arm_origin`` defaults to that
     camera. ``up`` defaults to the world's +z seen from the first odometry pose
-    (:func:`up_from_pose`). The result's ``stitch_notes`` lists the frames placed by odometry
-    alone because ICP refused them (empty when ICP placed every frame).
+    (:func:`up_from_pose`). The result's ``stitch_pairs`` holds each pair's report
+    (:class:`~pipeline.frontend.stitch.PairFit` without its transform) and ``stitch_notes``
+    one line per frame that kept its odometry, and why (empty when ICP placed every frame).
     """
     p = params or GraspParams()
     t0 = time.perf_counter()
@@ -270,7 +260,7 @@ def detect_grasp_points_in_frames(
     cut = [prune_frame(f, p) for f in frames]
     t1 = time.perf_counter()
     report(progress, 0.1, "stitching")
-    chain, notes = stitch_frames([c[0] for c in cut], odo, p, cancel=cancel)
+    chain, pairs = stitch_frames([c[0] for c in cut], odo, p, cancel=cancel)
     stitched = PointCloud.concatenate(
         [PointCloud(apply_rigid(c[1].xyz, t), c[1].rgb) for c, t in zip(cut, chain, strict=True)]
     )
@@ -314,7 +304,12 @@ def detect_grasp_points_in_frames(
     }
     total, bright = sum(len(f) for f in frames), sum(len(c[1]) for c in cut)
     counts = {"frames_input": total, "frames_bright": bright, **res.model_extra["counts"]}
-    update = {"timings_s": timings, "stitch_notes": notes, "counts": counts}
+    update = {
+        "timings_s": timings,
+        "stitch_pairs": [q.model_dump(mode="json", exclude={"transform"}) for q in pairs],
+        "stitch_notes": [f"frame {q.index}: {q.reason}" for q in pairs if not q.accepted],
+        "counts": counts,
+    }
     if bright == 0:
         depth = "" if p.frame_max_depth_m is None else f" within {p.frame_max_depth_m} m"
         update["reason"] = (

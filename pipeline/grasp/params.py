@@ -85,7 +85,8 @@ class GraspParams(BaseModel):
     (0.2 m) and 1 cm bins are chapter 6.1.3's, which chapter 7 reuses. The grouping of
     centroids into stalks reuses Table 6.1's cone angle theta (0.2 rad) and inlier distance rho
     (0.025 m). Stitching defaults to the thesis's single ICP stage (6.1.2: 3 cm voxels, 0.15 m
-    correspondences; a pair is refused above 5 cm RMSE, a limit the thesis does not give). The
+    correspondences) with the library's filters, measured kernel and keep-the-odometry test
+    (:class:`~pipeline.frontend.stitch.StitchParams`, none of them in the thesis). The
     other fields after ``reach`` are this implementation's choices; their defaults reproduce
     the thesis's method (see :meth:`tuned` for the set measured on the twin).
     """
@@ -115,7 +116,7 @@ class GraspParams(BaseModel):
     noise_factor: float = Field(default=200.0, gt=0.0, description="Table 7.1, alpha = N/this")
     reach: Reach | None = Field(default=None, description="prune outside this volume")
     stitch: StitchParams = Field(
-        default_factory=lambda: StitchParams(stages=[THESIS_ICP_STAGE], max_rmse_m=0.05),
+        default_factory=lambda: StitchParams(stages=[THESIS_ICP_STAGE]),
         description="ICP stitching of the frames (6.1.2 / 7.3)",
     )
     frame_max_depth_m: float | None = Field(
@@ -194,11 +195,12 @@ class GraspParams(BaseModel):
         benchmark's held-out seeds are 1000-1029).
 
         - Stitching: one point-to-plane ICP stage on 6 mm voxels with 2 cm correspondences and
-          a 1 cm Tukey kernel, per pair, keeping the odometry for a pair ICP moves more than
-          5 cm / 0.05 rad. The thesis's 3 cm / 0.15 m stage slides between neighbouring stalks
-          (5-12 cm apart) and ended 5-13 cm off on the twin, whose odometry is 1-4 cm off; the
-          tuned stage gives a median pair error of 0.6 mm (tuning seeds). Each frame's ICP copy
-          is thinned to 40k points (by stride) first: the 6 mm grid needs no more.
+          a 1 cm Tukey kernel, keeping the odometry for a pair ICP moves more than 5 cm /
+          0.05 rad or does not improve. The thesis's 3 cm / 0.15 m stage slides between
+          neighbouring stalks (5-12 cm apart) and ended 5-13 cm off on the twin, whose
+          odometry is 1-4 cm off; the tuned stage gives a median pair error of 0.6 mm (tuning
+          seeds). Each frame's ICP copy is thinned to 40k points (by stride) first: the 6 mm
+          grid needs no more.
         - Before stitching, each frame loses points deeper than 0.7 m (beyond the arm's 0.62 m
           reach from a stage below the camera); after stitching the bright points are thinned
           to 3 mm voxels, which gives the thesis's ~40k points.
@@ -220,7 +222,6 @@ class GraspParams(BaseModel):
                         voxel_m=0.006, max_correspondence_m=0.02, max_iterations=20, tukey_m=0.01
                     )
                 ],
-                max_rmse_m=0.02,
                 max_odometry_correction_m=0.05,
                 max_odometry_correction_rad=0.05,
             ),

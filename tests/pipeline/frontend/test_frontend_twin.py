@@ -1,6 +1,7 @@
 """The front end on digital-twin frames: stitching S7 frames recovers the true relative poses
-(from drifting odometry and from identity) and matches the truth-posed cloud; levelling tilted
-flash frames leaves less than 0.5 degrees of tilt."""
+(from drifting odometry and from identity) and matches the truth-posed cloud, also with real
+stereo noise and rough odometry; levelling tilted flash frames leaves less than 0.5 degrees of
+tilt."""
 
 import numpy as np
 import pytest
@@ -15,6 +16,8 @@ from pipeline.twin import generate_dataset
 from pipeline.twin.field import FieldParams
 from pipeline.twin.generate import TwinParams
 from pipeline.twin.labels import GROUND
+from pipeline.twin.noise import NoiseParams
+from pipeline.twin.poses import OdometryParams
 
 pytestmark = pytest.mark.slow
 
@@ -71,6 +74,40 @@ def test_stitch_twin_from_identity(s7) -> None:
     assert np.percentile(dist, 95) < 0.01
     nn, _ = cKDTree(truth.xyz[::7]).query(res.cloud.xyz[::31])
     assert np.median(nn) < 0.005
+
+
+@pytest.fixture(scope="module", params=[1, 4])
+def s7_real(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
+    """Five mast frames with what real stereo carries (0.35 px, 2 % mismatched pixels, far dark
+    background points) and odometry drifting about 3 cm by the fifth frame (seed 1: 43 mm /
+    1.2 deg, seed 4: 32 mm / 0.7 deg)."""
+    params = TwinParams(noise=NoiseParams.real_stereo(), odometry=OdometryParams.rough())
+    ds = generate_dataset(tmp_path_factory.mktemp("twin") / "s7", "s7", request.param, frames=5,
+                          scale=0.5, stereo=False, params=params)  # fmt: skip
+    frames = ds.frames
+    return (
+        [f.cloud() for f in frames],
+        np.array([f.pose for f in frames]),
+        np.array([f.odometry for f in frames]),
+    )
+
+
+def test_stitch_twin_with_real_stereo_noise_and_rough_odometry(s7_real) -> None:
+    clouds, poses, odo = s7_real
+    t5, r5 = relative_error(np.linalg.inv(poses[0]) @ poses[-1], np.linalg.inv(odo[0]) @ odo[-1])
+    assert t5 > 0.025 and r5 > 0.5  # the odometry alone is well off
+    res = stitch_clouds(clouds, odo)  # default parameters
+    est = res.pose_arrays()
+    _assert_relative(est, poses)
+    assert res.kept_start == []
+    for i in range(1, len(poses)):
+        true_step = np.linalg.inv(poses[i - 1]) @ poses[i]
+        got = relative_error(true_step, np.linalg.inv(est[i - 1]) @ est[i])
+        odo_err = relative_error(true_step, np.linalg.inv(odo[i - 1]) @ odo[i])
+        assert got[0] <= odo_err[0] and got[1] <= odo_err[1]
+    # The fifth frame relative to the first: measured 0.8-1.2 mm / 0.14-0.18 deg.
+    t, r = relative_error(np.linalg.inv(poses[0]) @ poses[-1], np.linalg.inv(est[0]) @ est[-1])
+    assert t <= 0.005 and r <= 0.5
 
 
 @pytest.fixture(scope="module", params=["planar", "rough"])

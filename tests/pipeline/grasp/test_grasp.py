@@ -324,13 +324,19 @@ def test_frames_reach_is_in_the_reach_frame_and_refused_pairs_fall_back() -> Non
     sphere = ReachSphere(center_m=(xs[2] - 0.1, 0.0, 0.35), radius_m=0.05)
     params = GraspParams(reach=sphere, frame_max_depth_m=0.7, voxel_m=0.002)
     res = detect_grasp_points_in_frames(frames, poses, params, up=UP_CAM, reach_frame=-1)
-    assert res.grasp_points and res.model_extra["stitch_notes"] == []
+    pairs = res.model_extra["stitch_pairs"]
+    assert [p["index"] for p in pairs] == [1, 2]
+    # The odometry is exact here: a pair either improves on it or keeps it, and says which.
+    kept = [p for p in pairs if not p["accepted"]]
+    assert len(res.model_extra["stitch_notes"]) == len(kept)
+    assert res.grasp_points
     assert all(abs(g.position[0] - xs[2]) < 0.012 for g in res.grasp_points)
     # A frame with almost nothing in it cannot be registered: it is placed by odometry.
     frames[1] = frames[1].select(np.arange(2))
     res = detect_grasp_points_in_frames(frames, poses, params, up=UP_CAM, reach_frame=-1)
     notes = res.model_extra["stitch_notes"]
-    assert len(notes) == 2 and all("odometry only" in n for n in notes)
+    assert len(notes) == 2 and all("kept the odometry" in n for n in notes)
+    assert not any(p["accepted"] for p in res.model_extra["stitch_pairs"])
     assert all(abs(g.position[0] - xs[2]) < 0.012 for g in res.grasp_points)
     with pytest.raises(StalkbotError, match="odometry"):
         detect_grasp_points_in_frames(frames, poses[:2], params, up=UP_CAM)
