@@ -194,13 +194,17 @@ class GraspParams(BaseModel):
         """Table 7.1 with the changes measured on twin s7 scenes (tuning seeds 1-22; the
         benchmark's held-out seeds are 1000-1029).
 
-        - Stitching: one point-to-plane ICP stage on 6 mm voxels with 2 cm correspondences and
-          a 1 cm Tukey kernel, keeping the odometry for a pair ICP moves more than 5 cm /
-          0.05 rad or does not improve. The thesis's 3 cm / 0.15 m stage slides between
-          neighbouring stalks (5-12 cm apart) and ended 5-13 cm off on the twin, whose
-          odometry is 1-4 cm off; the tuned stage gives a median pair error of 0.6 mm (tuning
-          seeds). Each frame's ICP copy is thinned to 40k points (by stride) first: the 6 mm
-          grid needs no more.
+        - Stitching: two point-to-plane stages, 1.5 cm voxels / 5 cm correspondences then
+          6 mm / 2 cm, with a Tukey kernel of 2.5 measured sigmas, tighter than the library's
+          4.685, keeping the odometry for a pair ICP moves more than 5 cm / 0.05 rad (a slide
+          onto a neighbouring stalk; the library allows 10 cm / 0.1 rad). The thesis's 3 cm /
+          0.15 m stage alone slides between neighbouring stalks (5-12 cm apart) and ended
+          5-13 cm off on the twin, whose odometry is 1-4 cm off; the library's three stages
+          are more accurate but slower. On five default and five real-stereo-noise twin scenes
+          the tuned stages give pairs within 0.63 mm / 0.09 deg and the fifth frame within
+          1.1 mm / 0.17 deg (the single 6 mm stage used before: 0.90 mm / 0.19 deg and
+          3.3 mm / 0.45 deg), in less time. Each frame's ICP copy is thinned to 40k points (by
+          stride) first: the 6 mm grid needs no more.
         - Before stitching, each frame loses points deeper than 0.7 m (beyond the arm's 0.62 m
           reach from a stage below the camera); after stitching the bright points are thinned
           to 3 mm voxels, which gives the thesis's ~40k points.
@@ -218,10 +222,10 @@ class GraspParams(BaseModel):
         return cls(
             stitch=StitchParams(
                 stages=[
-                    IcpStage(
-                        voxel_m=0.006, max_correspondence_m=0.02, max_iterations=20, tukey_m=0.01
-                    )
+                    IcpStage(voxel_m=0.015, max_correspondence_m=0.05, max_iterations=20),
+                    IcpStage(voxel_m=0.006, max_correspondence_m=0.02, max_iterations=20),
                 ],
+                kernel_sigmas=2.5,
                 max_odometry_correction_m=0.05,
                 max_odometry_correction_rad=0.05,
             ),
