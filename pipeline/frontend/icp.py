@@ -74,7 +74,7 @@ def prepare_frame(cloud: PointCloud, params: StitchParams) -> PreparedFrame:
         dense = mass >= params.min_voxel_share * typical_count(mass)
         cen, mass = cen[dense], mass[dense]
     if params.sor_std_ratio is not None and len(cen) > params.sor_k:
-        # On the centroids, not the points: the same strays go, from a tenth as many points.
+        # On the centroids, not the points: the same strays go, from a tenth of the points or less.
         _, kept = remove_statistical_outliers(PointCloud(cen), params.sor_k, params.sor_std_ratio)
         cen, mass = cen[kept], mass[kept]
     out: list[object] = [None] * len(order)

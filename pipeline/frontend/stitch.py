@@ -288,7 +288,8 @@ def fit_pair(
             start_fitness=0.0, start_rmse_m=None, inlier_m=None, noise_m=None, correction_m=0.0,
             correction_rad=0.0, points=0, transform=init.tolist(),
             reason=f"kept the {start} start: too few points to match after filtering "
-            f"({len(source)} and {len(target)} at the coarsest scale, need {params.min_points})",
+            f"({len(source)} centroids in frame {index}, {len(target)} in frame {index - 1} at "
+            f"the coarsest scale; {params.min_points} needed)",
         )  # fmt: skip
     t, r = register_pair(source, target, init, params)
     s = params.finest
@@ -380,8 +381,11 @@ def _register(
                     f"cloud {i} has {len(c)} points; ICP needs at least 3 (or give odometry)"
                 )
     check(cancel)
+    first = np.eye(4) if odo is None else odo[0]
     chain = [np.eye(4)]
     pairs: list[PairFit] = []
+    if n == 1:
+        return first, np.stack(chain), pairs
     prev = prepare_frame(clouds[0], params)
     for i in range(1, n):
         check(cancel)
@@ -401,7 +405,7 @@ def _register(
         pairs.append(pair)
         chain.append(chain[-1] @ np.asarray(pair.transform))
         prev = cur
-    return np.eye(4) if odo is None else odo[0], np.stack(chain), pairs
+    return first, np.stack(chain), pairs
 
 
 def stitch_clouds(
