@@ -32,6 +32,12 @@ the training ones, ``--scenes 0 --row-length 20 [--stitch poses]`` for the row),
 - detection per cloud, median (default set): 2.0 s at 2.6 M points, 1.0 s at 800k (CPU 1.2 s);
 - the row's stalk map (default set, ICP): 237 stalks, 12.4 per metre, mean diameter 26.4 mm;
   truth 233, 12.2 per metre, 26.4 mm.
+
+These figures predate the noise-robust stitching (filters before matching, measured kernel,
+pairs judged against their odometry). With it, default set: held-out scenes 100-119 P 0.983
+R 0.824 F1 0.897 (2 more stalks found, 4 more false ones; its poses are 2.5 times closer to
+the truth, and the true poses give P 0.992 R 0.834 F1 0.906); the 20 m row P 0.972 R 0.992
+F1 0.982, map 238 stalks, 12.5 per metre; median stitching 1.1 s a scene against 1.4 s.
 """
 
 from __future__ import annotations
