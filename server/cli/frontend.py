@@ -8,6 +8,7 @@ library is imported inside each command, so a command loads only the stages it r
 from __future__ import annotations
 
 import glob
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -17,7 +18,7 @@ from pipeline.frontend.calibration import CalibrationParams
 from pipeline.frontend.level import LevelParams
 from pipeline.frontend.stereo import SgbmParams
 from pipeline.frontend.stitch import StitchParams
-from server.cli.common import build_model, default, fail, vector_text
+from server.cli.common import build_model, default, fail, read_model, vector_text
 
 
 def _board(text: str) -> tuple[int, int]:
@@ -144,6 +145,10 @@ def cloud(
     print(f"wrote {out}: {len(pc)} points")
 
 
+def _mm(value_m: float | None) -> str:
+    return "-" if value_m is None else f"{1000 * value_m:.2f}"
+
+
 def stitch(
     frames: Annotated[list[Path], typer.Argument(help="clouds in camera frames, in order")],
     out: Annotated[Path, typer.Option(help="stitched cloud, in the first frame's camera frame")],
@@ -154,31 +159,52 @@ def stitch(
     poses_out: Annotated[
         Path | None, typer.Option(help="write the refined T_world_camera list here")
     ] = None,
-    min_fitness: Annotated[float, typer.Option(help="refuse a pair below this fitness")] = default(
-        StitchParams, "min_fitness"
-    ),
-    max_rmse: Annotated[float, typer.Option(help="refuse a pair above this RMSE, m")] = default(
-        StitchParams, "max_rmse_m"
-    ),
+    max_depth: Annotated[
+        float, typer.Option(help="match only points nearer than this along the optical axis, m")
+    ] = default(StitchParams, "max_depth_m"),
+    params_file: Annotated[
+        Path | None, typer.Option("--params", help="StitchParams JSON (overrides --max-depth)")
+    ] = None,
+    strict: Annotated[
+        bool, typer.Option(help="fail (and write nothing) if a pair kept its start pose")
+    ] = False,
 ) -> None:
     """Stitch clouds by chained point-to-plane ICP (from odometry or from identity)."""
+    import sys
+
     from pipeline.cloud import read_cloud, write_cloud
     from pipeline.frontend.stitch import read_poses, stitch_clouds, write_poses
 
     odo = None if odometry is None else read_poses(odometry)
     if odo is not None and len(odo) != len(frames):
         fail(f"{odometry} holds {len(odo)} poses but {len(frames)} frames were given")
+    if params_file is not None:
+        params = read_model(params_file, StitchParams, "stitching parameters")
+    else:
+        params = build_model(StitchParams, "stitching parameters", max_depth_m=max_depth)
     clouds = [read_cloud(f) for f in frames]
-    params = build_model(
-        StitchParams, "stitching parameters", min_fitness=min_fitness, max_rmse_m=max_rmse
-    )
     res = stitch_clouds(clouds, odo, params)
+    for p in res.pairs:
+        how = "ICP" if p.accepted else f"kept {p.start}"
+        print(
+            f"{frames[p.index].name} -> {frames[p.index - 1].name}: {how}, fitness "
+            f"{p.fitness:.3f} (start {p.start_fitness:.3f}), RMSE {_mm(p.rmse_m)} mm (start "
+            f"{_mm(p.start_rmse_m)}), noise {_mm(p.noise_m)} mm, correction "
+            f"{1000 * p.correction_m:.1f} mm / {math.degrees(p.correction_rad):.2f} deg"
+            + ("" if p.accepted else f": {p.reason}")
+        )
+    kept = [p for p in res.pairs if not p.accepted]
+    if kept:
+        names = "; ".join(
+            f"{frames[p.index].name} -> {frames[p.index - 1].name} ({p.reason})" for p in kept
+        )
+        message = f"kept the start pose for {len(kept)} of {len(res.pairs)} pairs: {names}"
+        if strict:
+            fail(f"{message}; nothing written (--strict)")
+        print(f"warning: {message}", file=sys.stderr)
     write_cloud(res.cloud, out)
     if poses_out is not None:
         write_poses(res.poses, poses_out)
-    for p in res.pairs:
-        print(f"{frames[p.index].name} -> {frames[p.index - 1].name}: fitness {p.fitness:.3f}, "
-              f"RMSE {1000 * p.rmse_m:.2f} mm")  # fmt: skip
     print(f"wrote {out}: {len(res.cloud)} points")
 
 
