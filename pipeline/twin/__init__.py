@@ -33,5 +33,6 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "noise": ["NoiseParams"],
         "poses": ["MotionParams", "OdometryParams"],
         "render": ["RenderParams"],
+        "request": ["TwinRequest"],
     },
 )

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from pipeline.cloud import PointCloud, atomic_write, write_cloud
 from pipeline.errors import StalkbotError
@@ -41,6 +41,7 @@ from pipeline.twin.field import FieldParams, generate_field, mesh_field
 from pipeline.twin.noise import NoiseParams, noisy_cloud
 from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
 from pipeline.twin.render import RenderParams, Scene, View, render_view, sensor, shrink
+from pipeline.twin.request import TwinRequest
 from pipeline.twin.specs import FieldGeometry
 
 F64 = NDArray[np.float64]
@@ -146,14 +147,11 @@ def stereo_matcher_params(profile: CameraProfile, focal_px: float) -> SgbmParams
 
 
 def _check_args(out: Path, profile: str, seed: int, frames: int, scale: float) -> None:
-    if profile not in PROFILES:
-        raise StalkbotError(f"unknown profile {profile!r}; use one of {', '.join(PROFILES)}")
-    if seed < 0:
-        raise StalkbotError(f"seed must be >= 0, got {seed}")
-    if frames < 1:
-        raise StalkbotError(f"frames must be at least 1, got {frames}")
-    if not 0.0 < scale <= 1.0:
-        raise StalkbotError(f"scale must be in (0, 1], got {scale}")
+    try:
+        TwinRequest(profile=profile, seed=seed, frames=frames, scale=scale)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise StalkbotError(str(err.get("ctx", {}).get("error", err["msg"]))) from exc
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise StalkbotError(
             f"{out}: already exists and is not an empty directory; choose a new output directory"
@@ -169,11 +167,11 @@ def generate_dataset(
     out: Path,
     profile: str,
     seed: int,
-    frames: int = 5,
+    frames: int = TwinRequest.model_fields["frames"].default,
     row_length_m: float | None = None,
-    scale: float = 0.5,
+    scale: float = TwinRequest.model_fields["scale"].default,
     *,
-    stereo: bool = True,
+    stereo: bool = TwinRequest.model_fields["stereo"].default,
     params: TwinParams | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,

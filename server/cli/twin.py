@@ -7,27 +7,34 @@ from typing import Annotated
 import typer
 
 from pipeline.twin.cameras import PROFILES
-from server.cli.common import fail
+from pipeline.twin.request import TwinRequest
+from server.cli.common import default
 
 
 def generate(
     out: Annotated[Path, typer.Argument(help="new (or empty) output directory")],
-    profile: Annotated[str, typer.Option(help=f"camera: {', '.join(PROFILES)}")] = "flash",
-    seed: Annotated[int, typer.Option(help="random seed (>= 0); same seed, same files")] = 0,
-    frames: Annotated[int, typer.Option(help="stereo frames, one every 0.1 m")] = 5,
+    profile: Annotated[str, typer.Option(help=f"camera: {', '.join(PROFILES)}")] = default(
+        TwinRequest, "profile"
+    ),
+    seed: Annotated[int, typer.Option(help="random seed (>= 0); same seed, same files")] = default(
+        TwinRequest, "seed"
+    ),
+    frames: Annotated[int, typer.Option(help="stereo frames, one every 0.1 m")] = default(
+        TwinRequest, "frames"
+    ),
     row_length: Annotated[
         float | None, typer.Option(help="row length in metres (default: just what the frames see)")
-    ] = None,
+    ] = default(TwinRequest, "row_length_m"),
     scale: Annotated[
         float, typer.Option(help="image resolution / the camera's full, (0, 1]")
-    ] = 0.5,
-    stereo: Annotated[bool, typer.Option(help="also reconstruct clouds by OpenCV stereo")] = True,
+    ] = default(TwinRequest, "scale"),
+    stereo: Annotated[
+        bool, typer.Option(help="also reconstruct clouds by OpenCV stereo")
+    ] = default(TwinRequest, "stereo"),
 ) -> None:
     """Render a twin row: stereo pairs, truth depth and labels, clouds, poses, odometry, truth."""
     from pipeline.twin.generate import generate_dataset
 
-    if profile not in PROFILES:
-        fail(f"unknown profile {profile!r}; use one of {', '.join(PROFILES)}")
     start = time.perf_counter()
     ds = generate_dataset(out, profile, seed, frames, row_length, scale, stereo=stereo)
     seconds = time.perf_counter() - start
