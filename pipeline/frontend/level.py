@@ -29,7 +29,6 @@ from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.frontend.filters import voxel_downsample
 from pipeline.frontend.normals import estimate_normals
-from pipeline.frontend.stitch import transform_cloud
 
 
 class LevelParams(BaseModel):
@@ -346,7 +345,7 @@ def level_ground(
     # A point p on the plane has n.p = -d, so after rotation its z is -d: shift by +d.
     t[2, 3] = plane[3]
     return LevelResult(
-        cloud=transform_cloud(cloud, t),
+        cloud=cloud.transformed(t),
         transform=t.tolist(),
         plane=plane.tolist(),
         inliers=count,

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from frontend_scenes import drifted, frames, scene
+from frontend_scenes import drifted, frames, relative_error, scene
 
 from pipeline.cloud import PointCloud, read_cloud, write_cloud
 
@@ -44,24 +44,65 @@ def aloe_crop(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> tu
 def test_calibrate_real_pairs(shared_data: Path, tmp_path: Path) -> None:
     folder = shared_data / "stereo_aloe" / "calib_pairs"
     out = tmp_path / "calib.json"
-    proc = run("calibrate", "--left", folder / "left*.jpg", "--right", folder / "right*.jpg",
-               "--board", "9x6", "--square", "1.0", "--out", out)  # fmt: skip
+    proc = run(
+        "calibrate",
+        "--left",
+        folder / "left*.jpg",
+        "--right",
+        folder / "right*.jpg",
+        "--board",
+        "9x6",
+        "--square",
+        "1.0",
+        "--out",
+        out,
+    )
     rms = float(proc.stdout.split("RMS reprojection error: ")[1].split()[0])
     assert rms < 1.0
     assert json.loads(out.read_text())["image_size"] == [640, 480]
-    err = run("calibrate", "--left", folder / "nothing*.jpg", "--right", folder / "right*.jpg",
-              "--out", out, ok=False)  # fmt: skip
+    err = run(
+        "calibrate",
+        "--left",
+        folder / "nothing*.jpg",
+        "--right",
+        folder / "right*.jpg",
+        "--out",
+        out,
+        ok=False,
+    )
     assert "matches no files" in err.stderr
-    assert "must be COLSxROWS" in run("calibrate", "--left", folder / "left*.jpg", "--right",
-                                      folder / "right*.jpg", "--board", "nine", "--out", out,
-                                      ok=False).stderr  # fmt: skip
+    assert (
+        "must be COLSxROWS"
+        in run(
+            "calibrate",
+            "--left",
+            folder / "left*.jpg",
+            "--right",
+            folder / "right*.jpg",
+            "--board",
+            "nine",
+            "--out",
+            out,
+            ok=False,
+        ).stderr
+    )
 
 
 def test_stereo_disparity_and_cloud(aloe_crop: tuple[Path, Path], tmp_path: Path) -> None:
     left, right = aloe_crop
     disp_path = tmp_path / "disp.npy"
-    run("stereo", "disparity", left, right, "--out", disp_path, "--num-disparities", "256",
-        "--block-size", "5")  # fmt: skip
+    run(
+        "stereo",
+        "disparity",
+        left,
+        right,
+        "--out",
+        disp_path,
+        "--num-disparities",
+        "256",
+        "--block-size",
+        "5",
+    )
     disp = np.load(disp_path)
     assert disp.dtype == np.float32 and disp.shape == (360, 480)
     assert 0.5 < np.isfinite(disp).mean() <= 1.0
@@ -74,8 +115,9 @@ def test_stereo_disparity_and_cloud(aloe_crop: tuple[Path, Path], tmp_path: Path
     assert not (np.isfinite(checked) & ~np.isfinite(disp)).any()
     calib = tmp_path / "manifest.json"
     k = [[800.0, 0, 240], [0, 800.0, 180], [0, 0, 1]]
-    calib.write_text(json.dumps({"calibration": {"K": k, "baseline_m": 0.1, "width": 480,
-                                                 "height": 360}}))  # fmt: skip
+    calib.write_text(
+        json.dumps({"calibration": {"K": k, "baseline_m": 0.1, "width": 480, "height": 360}})
+    )
     cloud_path = tmp_path / "cloud.ply"
     run("stereo", "cloud", left, right, "--calib", calib, "--out", cloud_path)
     cloud = read_cloud(cloud_path)
@@ -88,17 +130,28 @@ def test_stereo_bad_input(aloe_crop: tuple[Path, Path], tmp_path: Path, shared_d
     left, right = aloe_crop
     small = shared_data / "stereo_aloe" / "calib_pairs" / "left01.jpg"
     out = tmp_path / "d.npy"
-    assert "differ in size" in run("stereo", "disparity", left, small, "--out", out,
-                                   ok=False).stderr  # fmt: skip
+    assert (
+        "differ in size" in run("stereo", "disparity", left, small, "--out", out, ok=False).stderr
+    )
     junk = tmp_path / "junk.png"
     junk.write_bytes(b"\x89PNG broken")
-    assert "not a readable image" in run("stereo", "disparity", junk, right, "--out", out,
-                                         ok=False).stderr  # fmt: skip
+    assert (
+        "not a readable image"
+        in run("stereo", "disparity", junk, right, "--out", out, ok=False).stderr
+    )
     calib = tmp_path / "cam.json"
-    calib.write_text(json.dumps({"K": [[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]],
-                                 "baseline_m": 0.1, "image_size": [640, 480]}))  # fmt: skip
-    err = run("stereo", "cloud", left, right, "--calib", calib, "--out", tmp_path / "c.ply",
-              ok=False).stderr  # fmt: skip
+    calib.write_text(
+        json.dumps(
+            {
+                "K": [[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]],
+                "baseline_m": 0.1,
+                "image_size": [640, 480],
+            }
+        )
+    )
+    err = run(
+        "stereo", "cloud", left, right, "--calib", calib, "--out", tmp_path / "c.ply", ok=False
+    ).stderr
     assert "480x360" in err and "640x480" in err
     assert not out.exists() and not (tmp_path / "c.ply").exists()
 
@@ -163,9 +216,13 @@ def test_level(tmp_path: Path) -> None:
 def test_bench_frontend_prints_every_stage() -> None:
     proc = run("bench", "frontend", "--runs", "1", "--level-frames", "1")
     assert proc.returncode == 0, proc.stderr
-    for stage in ("SGBM default, twin flash", "SOR (k 10, 1 std)",
-                  "levelling, 1 flash frames (seeds 100-100)", "stitch 5 x 200k, with odometry",
-                  "stitch 5 x 200k, from identity"):  # fmt: skip
+    for stage in (
+        "SGBM default, twin flash",
+        "SOR (k 10, 1 std)",
+        "levelling, 1 flash frames (seeds 100-100)",
+        "stitch 5 x 200k, with odometry",
+        "stitch 5 x 200k, from identity",
+    ):
         assert stage in proc.stdout, stage
     assert "1 of 1 under 0.5 deg" in proc.stdout
     aloe_dir = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "stereo_aloe"
@@ -176,3 +233,74 @@ def test_bench_frontend_prints_every_stage() -> None:
     coverage = float(aloe.split("coverage ")[1].split(" %")[0])
     assert coverage >= 75.0
     assert "SGBM with LR check" in proc.stdout
+
+
+@pytest.fixture(scope="module")
+def noisy_mast_frames(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> tuple[list[Path], Path, np.ndarray]:
+    """Five S7 frames with what real stereo carries (0.35 px, 2 % mismatched pixels, sparse
+    dark background points) and odometry drifting about 3 cm / 1 deg by the fifth frame, as
+    files: the clouds, the odometry JSON and the true poses."""
+    from pipeline.twin import generate_dataset
+    from pipeline.twin.generate import TwinParams
+    from pipeline.twin.noise import NoiseParams
+    from pipeline.twin.poses import OdometryParams
+
+    root = tmp_path_factory.mktemp("mast")
+    params = TwinParams(noise=NoiseParams.real_stereo(), odometry=OdometryParams.rough())
+    ds = generate_dataset(root / "s7", "s7", 4, frames=5, scale=0.5, stereo=False, params=params)
+    paths = [write_cloud(f.cloud(), root / f"frame{f.index}.ply") for f in ds.frames]
+    odo = root / "odometry.json"
+    odo.write_text(json.dumps([f.odometry.tolist() for f in ds.frames]))
+    return paths, odo, np.array([f.pose for f in ds.frames])
+
+
+def test_stitch_noisy_mast_frames_within_5_mm_and_half_a_degree(noisy_mast_frames, tmp_path):
+    paths, odo, truth = noisy_mast_frames
+    odometry = np.asarray(json.loads(odo.read_text()))
+    drift_m, drift_deg = relative_error(
+        np.linalg.inv(truth[0]) @ truth[-1], np.linalg.inv(odometry[0]) @ odometry[-1]
+    )
+    assert drift_m > 0.025 and drift_deg > 0.5  # the odometry alone is centimetres off
+    out, poses_out = tmp_path / "stitched.ply", tmp_path / "poses.json"
+    proc = run(
+        "stitch", *paths, "--odometry", odo, "--out", out, "--poses-out", poses_out, "--strict"
+    )
+    assert proc.stdout.count(": ICP, fitness") == 4 and "warning" not in proc.stderr
+    est = np.asarray(json.loads(poses_out.read_text()))
+    for i in range(1, len(truth)):
+        t_m, r_deg = relative_error(
+            np.linalg.inv(truth[0]) @ truth[i], np.linalg.inv(est[0]) @ est[i]
+        )
+        assert t_m <= 0.005 and r_deg <= 0.5, (i, t_m, r_deg)
+
+
+def test_stitch_that_keeps_its_odometry_warns_or_fails_when_strict(tmp_path: Path) -> None:
+    rng = np.random.default_rng(5)
+    # Two clouds with nothing in common: ICP cannot improve on the odometry.
+    a = write_cloud(
+        PointCloud(
+            rng.uniform([-0.3, -0.3, 0.4], [0.3, 0.3, 0.9], (4000, 3)),
+            np.full((4000, 3), 120, np.uint8),
+        ),
+        tmp_path / "a.ply",
+    )
+    b = write_cloud(
+        PointCloud(
+            rng.uniform([2.0, -0.3, 0.4], [2.6, 0.3, 0.9], (4000, 3)),
+            np.full((4000, 3), 120, np.uint8),
+        ),
+        tmp_path / "b.ply",
+    )
+    odo = tmp_path / "odo.json"
+    odo.write_text(json.dumps([np.eye(4).tolist(), np.eye(4).tolist()]))
+    out = tmp_path / "s.ply"
+    proc = run("stitch", a, b, "--odometry", odo, "--out", out)
+    assert "kept odometry" in proc.stdout
+    assert proc.stderr.startswith("warning: kept the start pose for 1 of 1 pairs: b.ply -> a.ply")
+    assert out.is_file()
+    out.unlink()
+    err = run("stitch", a, b, "--odometry", odo, "--out", out, "--strict", ok=False).stderr
+    assert err.startswith("error: kept the start pose") and "--strict" in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
