@@ -10,6 +10,7 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.results import DetectionResult, PipelineName
+from pipeline.twin.request import TwinRequest
 from server.store.models import JobStatus, LabelStatus, ReadingSource, Role
 
 Item = TypeVar("Item")
@@ -19,6 +20,8 @@ MAX_ID = 2**31 - 1
 (SQLite's are wider). A larger one is a 422 naming the field, not a database error."""
 Id = Annotated[int, Field(ge=1, le=MAX_ID)]
 """A row id in a request."""
+MAX_TWIN_FRAMES = 200
+"""The most frames a twin job may render (about 10 minutes at full scale)."""
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
@@ -91,17 +94,18 @@ class CloudCreated(BaseModel):
     points: int
 
 
-class TwinCreate(BaseModel):
-    """A twin field to generate: camera ``profile``, ``seed``, ``frames`` (one every 0.1 m)
-    and image ``scale``; the defaults are the command line's."""
+class TwinCreate(TwinRequest):
+    """A twin field to generate (:class:`pipeline.twin.request.TwinRequest`: the command line's
+    defaults), within what the server stores and takes on: a seed that fits its integer
+    column, at most ``MAX_TWIN_FRAMES`` frames."""
 
-    model_config = ConfigDict(extra="forbid")
-
-    profile: str = "flash"
-    seed: int = Field(0, ge=0, le=MAX_ID)
-    frames: int = Field(5, ge=1, le=200)
-    scale: float = Field(0.5, gt=0.0, le=1.0)
-    stereo: bool = False
+    @model_validator(mode="after")
+    def _server_bounds(self) -> TwinCreate:
+        if self.seed > MAX_ID:
+            raise ValueError(f"seed must be at most {MAX_ID}, got {self.seed}")
+        if self.frames > MAX_TWIN_FRAMES:
+            raise ValueError(f"frames must be at most {MAX_TWIN_FRAMES}, got {self.frames}")
+        return self
 
 
 class FramePublic(BaseModel):

@@ -211,6 +211,7 @@ def generate_twin(
         request["profile"],
         request["seed"],
         frames=request["frames"],
+        row_length_m=request.get("row_length_m"),
         scale=request["scale"],
         stereo=request["stereo"],
         progress=progress,
