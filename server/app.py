@@ -98,6 +98,44 @@ def start_robot(settings: Settings, engine: Any) -> RobotService:
     return robot
 
 
+class RequestLog:
+    """One structured log line per HTTP request: method, path, status, milliseconds. Reads
+    (GET) log at debug level: the console polls the robot's state many times a second."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status_code = 500
+
+        async def send_and_note(message: dict[str, Any]) -> None:
+            nonlocal status_code
+            if message["type"] == "http.response.start":
+                status_code = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_note)
+        finally:
+            level = logging.DEBUG if scope["method"] in ("GET", "HEAD") else logging.INFO
+            if log.isEnabledFor(level):
+                ms = round(1000 * (time.perf_counter() - t0), 2)
+                log.log(
+                    level,
+                    "request",
+                    extra={
+                        "method": scope["method"],
+                        "path": scope["path"],
+                        "status": status_code,
+                        "ms": ms,
+                    },
+                )
+
+
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
@@ -110,6 +148,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.engine = engine
     app.state.users = {}
     app.state.jobs = JobManager(engine, settings.workers)
+    if settings.warm_workers:
+        app.state.jobs.warm_up()
     app.state.robot = robot = start_robot(settings, engine)
     app.state.robot_plot = None
     try:
@@ -150,20 +190,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             errors = [{k: v for k, v in e.items() if k != "input"} for e in exc.errors()]
             return JSONResponse({"detail": jsonable_encoder(errors)}, status_code=422)
 
-    @app.middleware("http")
-    async def _log_request(request: Request, call_next: Any) -> Any:
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        log.info(
-            "request",
-            extra={
-                "method": request.method,
-                "path": request.url.path,
-                "status": response.status_code,
-                "ms": round(1000 * (time.perf_counter() - t0), 2),
-            },
-        )
-        return response
-
     app.add_middleware(BodyLimit, limit_bytes=app.state.settings.max_upload_bytes)
+    app.add_middleware(RequestLog)
     return app

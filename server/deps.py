@@ -10,14 +10,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, HTTPException, Query, Request, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import Select, func
 from sqlalchemy import select as sa_select
-from sqlmodel import Session, SQLModel
+from sqlmodel import Session, SQLModel, select
 
 from server.jobs import JobManager
 from server.schemas import MAX_ID, Id
@@ -29,7 +30,8 @@ Table = TypeVar("Table", bound=SQLModel)
 
 
 def get_session(request: Request) -> Iterator[Session]:
-    with Session(request.app.state.engine) as session:
+    # Rows keep their values after a commit, so a response is built without reloading them.
+    with Session(request.app.state.engine, expire_on_commit=False) as session:
         yield session
 
 
@@ -38,12 +40,21 @@ SessionDep = Annotated[Session, Depends(get_session)]
 _bearer = HTTPBearer(auto_error=False, description="the token `stalkbot user add` printed")
 
 
-def current_user(
+def _lookup(engine: Any, digest: str) -> User | None:
+    with Session(engine) as session:
+        user = session.exec(select(User).where(User.token_hash == digest)).first()
+        if user is not None:
+            session.expunge(user)
+        return user
+
+
+async def current_user(
     request: Request,
-    session: SessionDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> User:
-    """The token's user; 401 with the reason when the token is missing or unknown."""
+    """The token's user; 401 with the reason when the token is missing or unknown. Known
+    tokens are kept in memory, so a request that needs nothing else of the database opens no
+    session (the robot's state is polled many times a second)."""
     if credentials is None:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
@@ -55,14 +66,13 @@ def current_user(
     cache: dict[str, User] = request.app.state.users
     user = cache.get(digest)
     if user is None:
-        user = session.query(User).filter(User.token_hash == digest).first()  # type: ignore[arg-type]
+        user = await run_in_threadpool(_lookup, request.app.state.engine, digest)
         if user is None:
             raise HTTPException(
                 status.HTTP_401_UNAUTHORIZED,
                 "unknown token: check it, or ask an operator for a new one",
                 headers={"WWW-Authenticate": "Bearer"},
             )
-        session.expunge(user)
         cache[digest] = user
     return user
 
@@ -70,10 +80,10 @@ def current_user(
 CurrentUser = Annotated[User, Depends(current_user)]
 
 
-def require(role: Role) -> Callable[[User], User]:
+def require(role: Role) -> Callable[[User], Awaitable[User]]:
     """A dependency: the current user, if their role is at least ``role`` (403 otherwise)."""
 
-    def check(user: CurrentUser) -> User:
+    async def check(user: CurrentUser) -> User:
         if Role(user.role).rank < role.rank:
             raise HTTPException(
                 status.HTTP_403_FORBIDDEN,

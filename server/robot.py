@@ -16,6 +16,7 @@ poorly aimed one misses or closes on a leaf.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
@@ -79,6 +80,7 @@ class RobotService:
         self._stop = threading.Event()
         self._busy: str | None = None
         self._snapshot: dict[str, Any] = {}
+        self._snapshot_json = "{}"
         self._last_heartbeat = time.monotonic()
         self._events_seen = 0
         self.on_events: Callable[[list[dict[str, Any]]], None] | None = None
@@ -133,6 +135,11 @@ class RobotService:
         """The latest state snapshot (refreshed by the control thread)."""
         with self._lock:
             return dict(self._snapshot)
+
+    def state_json(self) -> str:
+        """The latest snapshot as JSON text, encoded once per refresh for every reader."""
+        with self._lock:
+            return self._snapshot_json
 
     # -- motions on the control thread --------------------------------------------------------
 
@@ -194,8 +201,9 @@ class RobotService:
             "heartbeat_age_s": round(self.heartbeat_age_s(), 3),
             "t": time.time(),
         }
+        encoded = json.dumps(snap)
         with self._lock:
-            self._snapshot = snap
+            self._snapshot, self._snapshot_json = snap, encoded
         if events and self.on_events is not None:
             self.on_events([e.to_dict() for e in events])
 

@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1)
     max_upload_bytes: int = Field(512 * 1024 * 1024, gt=0)
     log_level: str = "INFO"
+    warm_workers: bool = Field(
+        True, description="start the worker processes with the server, not with the first job"
+    )
 
     def database(self) -> str:
         """The database URL: ``database_url``, or the SQLite file in ``data``."""

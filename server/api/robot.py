@@ -12,7 +12,16 @@ import asyncio
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect, status
+from fastapi import (
+    APIRouter,
+    HTTPException,
+    Query,
+    Request,
+    Response,
+    WebSocket,
+    WebSocketDisconnect,
+    status,
+)
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlmodel import Session
 
@@ -109,9 +118,9 @@ def _event(session: Session, name: str, state: str, user: User, detail: str = ""
 
 
 @router.get("/state", response_model=RobotState)
-def robot_state(request: Request, user: CurrentUser) -> RobotState:
+async def robot_state(request: Request, user: CurrentUser) -> Response:
     """The latest state snapshot (refreshed at 50 Hz, 250 Hz during motions)."""
-    return RobotState(**_service(request).state())
+    return Response(_service(request).state_json(), media_type="application/json")
 
 
 @router.post("/estop", response_model=Ack)
@@ -320,7 +329,7 @@ async def state_stream(
     due = clock()
     try:
         while True:
-            await websocket.send_json(robot.state())
+            await websocket.send_text(robot.state_json())
             # on a schedule, not a sleep after each send (that ran at 1 / (period + send time));
             # a client that fell a whole period behind skips the missed messages
             due = max(due + period, clock() - period)
