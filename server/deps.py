@@ -147,11 +147,11 @@ ReadingDep = Annotated[Reading, Depends(_reading)]
 PlotDep = Annotated[Plot, Depends(_plot)]
 
 
-def _jobs(request: Request) -> JobManager:
+async def _jobs(request: Request) -> JobManager:
     return request.app.state.jobs  # type: ignore[no-any-return]
 
 
-def _settings(request: Request) -> Settings:
+async def _settings(request: Request) -> Settings:
     return request.app.state.settings  # type: ignore[no-any-return]
 
 
@@ -160,15 +160,9 @@ SettingsDep = Annotated[Settings, Depends(_settings)]
 
 
 class Paging:
-    """``?limit=`` (1-1000, default 100) and ``?offset=`` of a list route."""
+    """``?limit=`` and ``?offset=`` of a list route, and the page they select."""
 
-    def __init__(
-        self,
-        limit: Annotated[int, Query(ge=1, le=1000, description="at most this many items")] = 100,
-        offset: Annotated[
-            int, Query(ge=0, le=MAX_ID, description="skip this many items first")
-        ] = 0,
-    ) -> None:
+    def __init__(self, limit: int, offset: int) -> None:
         self.limit, self.offset = limit, offset
 
     def page(self, session: Session, query: Select[Any]) -> tuple[list[Any], int]:
@@ -180,4 +174,12 @@ class Paging:
         return list(rows), int(total)
 
 
-PagingDep = Annotated[Paging, Depends()]
+async def _paging(
+    limit: Annotated[int, Query(ge=1, le=1000, description="at most this many items")] = 100,
+    offset: Annotated[int, Query(ge=0, le=MAX_ID, description="skip this many items first")] = 0,
+) -> Paging:
+    # async: a plain function dependency would cost the request a thread hop.
+    return Paging(limit, offset)
+
+
+PagingDep = Annotated[Paging, Depends(_paging)]

@@ -9,12 +9,12 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/health", response_model=Health)
-def health() -> Health:
+async def health() -> Health:
     """The server is up."""
     return Health()
 
 
 @router.get("/me", response_model=Me)
-def me(user: CurrentUser) -> Me:
+async def me(user: CurrentUser) -> Me:
     """The user of the request's token and their role."""
     return Me(id=int(user.id or 0), name=user.name, role=user.role)
