@@ -21,6 +21,7 @@ from hardware.sim.stalks import upright_stalk
 from hardware.trajectory import plan_approach
 from pipeline.errors import StalkbotError
 
+
 class ArmBenchParams(BaseModel):
     """What ``bench arm`` runs: ``ik_batch`` targets per IK batch, ``loop_s`` seconds of the
     real-time loop (also under SCHED_FIFO at ``rt_priority`` when given), ``targets`` random
