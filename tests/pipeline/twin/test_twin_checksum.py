@@ -1,0 +1,83 @@
+"""Pinned twin output: the same seed must keep giving the same data, bit for bit.
+
+Speed work on the generator (rendering, texturing, writing, threading) must not change what it
+makes. These tests pin sha256 checksums of ``truth.json`` and of decoded data (cloud xyz/rgb
+arrays, image pixels), not of PLY/PNG files, so a writer change that keeps the data passes.
+The checksums were taken with the generator before the speed work (and are the same after);
+they hold for the pinned numpy/Open3D/OpenCV versions. If a dependency upgrade changes them,
+check the twin's quality figures (``stalkbot bench twin``) before re-pinning.
+"""
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.twin import generate_dataset
+from pipeline.twin.dataset import TwinDataset
+
+pytestmark = pytest.mark.slow
+
+
+def _sha(*arrays: np.ndarray) -> str:
+    """The first 16 hex digits of the sha256 of the arrays' dtypes, shapes and bytes."""
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _digest(ds: TwinDataset) -> dict[str, str]:
+    """Checksums of the truth and of one frame's decoded outputs."""
+    f = ds.frames[-1]
+    cloud, stereo = f.cloud(), f.stereo_cloud()
+    assert stereo is not None and cloud.rgb is not None and stereo.rgb is not None
+    return {
+        "truth": hashlib.sha256((ds.root / "truth.json").read_bytes()).hexdigest()[:16],
+        "cloud": _sha(cloud.xyz, cloud.rgb),
+        "labels": _sha(f.labels()),
+        "stereo": _sha(stereo.xyz, stereo.rgb),
+        "left": _sha(f.left_image()),
+    }
+
+
+FLASH = {
+    "truth": "dc8033309af5a022",
+    "cloud": "446438361149b922",
+    "labels": "e64ed7d055961634",
+    "stereo": "40e4d76eddf0e62d",
+    "left": "64e4074cfbb48121",
+}
+DUO3D = {
+    "truth": "7796eea0ecb5d5a1",
+    "cloud": "c2661e43b2ae600a",
+    "labels": "705626d57dfcde0c",
+    "stereo": "d8a319e47316332d",
+    "left": "6142ee1023753325",
+}
+
+
+def _flash(out: Path) -> TwinDataset:
+    return generate_dataset(out, "flash", 4, frames=2, scale=0.2)
+
+
+@pytest.fixture(scope="module")
+def flash(tmp_path_factory: pytest.TempPathFactory) -> TwinDataset:
+    return _flash(tmp_path_factory.mktemp("checksum") / "flash")
+
+
+def test_flash_output_is_pinned(flash: TwinDataset) -> None:
+    assert _digest(flash) == FLASH
+
+
+def test_duo3d_output_is_pinned(tmp_path: Path) -> None:
+    # Grey images and StereoBM: the other camera and matcher path.
+    ds = generate_dataset(tmp_path / "duo3d", "duo3d", 4, frames=1, scale=1.0)
+    assert _digest(ds) == DUO3D
+
+
+def test_generation_is_deterministic(flash: TwinDataset, tmp_path: Path) -> None:
+    assert _digest(_flash(tmp_path / "again")) == _digest(flash)
