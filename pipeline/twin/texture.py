@@ -19,29 +19,50 @@ F32 = NDArray[np.float32]
 
 _PERM = np.random.default_rng(20170817).permutation(1024).astype(np.int32)
 _VALUES = np.random.default_rng(61).random(1024).astype(np.float32)
-
-
-def _hash(ix: NDArray[np.int32], iy: NDArray[np.int32], seed: int) -> F32:
-    """A deterministic hash of integer lattice points to [0, 1) (permutation-table lookups;
-    the pattern repeats every 1024 cells, far beyond any view)."""
-    h = _PERM[(ix + seed) & 1023]
-    return _VALUES[(h + iy) & 1023]
+# The lattice hash, tabulated: _LATTICE[(x & 1023) << 10 | (y & 1023)] is
+# _VALUES[(_PERM[x & 1023] + y) & 1023] (the pattern repeats every 1024 cells, far beyond any
+# view), so a lattice point costs one lookup in a 4 MB table instead of two dependent ones.
+_LATTICE = _VALUES[(_PERM[:, None] + np.arange(1024, dtype=np.int32)[None, :]) & 1023].ravel()
 
 
 def value_noise(x: F32, y: F32, seed: int) -> F32:
     """Smooth value noise in [-1, 1] on the unit lattice."""
     fx, fy = np.floor(x), np.floor(y)
     ix, iy = fx.astype(np.int32), fy.astype(np.int32)
-    tx, ty = x - fx, y - fy
-    tx = tx * tx * (3.0 - 2.0 * tx)
-    ty = ty * ty * (3.0 - 2.0 * ty)
-    a = _hash(ix, iy, seed)
-    b = _hash(ix + 1, iy, seed)
-    c = _hash(ix, iy + 1, seed)
-    d = _hash(ix + 1, iy + 1, seed)
-    top = a + (b - a) * tx
-    bottom = c + (d - c) * tx
-    return 2.0 * (top + (bottom - top) * ty) - 1.0
+    row0 = ((ix + seed) & 1023) << 10
+    row1 = ((ix + (seed + 1)) & 1023) << 10
+    col0 = iy & 1023
+    col1 = (iy + 1) & 1023
+    a = _LATTICE.take(row0 | col0)
+    b = _LATTICE.take(row1 | col0)
+    c = _LATTICE.take(row0 | col1)
+    d = _LATTICE.take(row1 | col1)
+    tx = _smoothstep(np.subtract(x, fx, out=fx))
+    ty = _smoothstep(np.subtract(y, fy, out=fy))
+    # In place, in the same order of operations as a + (b - a) * t, so values are unchanged.
+    top = _lerp(a, b, tx)
+    bottom = _lerp(c, d, tx)
+    out = _lerp(top, bottom, ty)
+    out *= 2.0
+    out -= 1.0
+    return out
+
+
+def _smoothstep(t: F32) -> F32:
+    """t * t * (3 - 2 t), overwriting ``t``."""
+    tt = t * t
+    t *= 2.0
+    np.subtract(3.0, t, out=t)
+    tt *= t
+    return tt
+
+
+def _lerp(a: F32, b: F32, t: F32) -> F32:
+    """a + (b - a) * t, overwriting ``b``."""
+    b -= a
+    b *= t
+    b += a
+    return b
 
 
 def band_noise(
@@ -51,13 +72,18 @@ def band_noise(
     where it is finer than two pixel footprints; the result is roughly in [-1, 1]."""
     out = np.zeros_like(s)
     total = 0.0
+    twice_fp = 2.0 * footprint_m
     for i, (ws, wt) in enumerate(wavelengths):
         finest = min(ws, wt)
-        weight = np.clip(finest / (2.0 * footprint_m) - 1.0, 0.0, 1.0)
+        weight = np.clip(finest / twice_fp - 1.0, 0.0, 1.0)
         total += 1.0
-        if not weight.any():
-            continue
-        out += weight * value_noise(s / ws, t / wt, seed + 7919 * i)
+        live = np.flatnonzero(weight)
+        if len(live) == len(weight):
+            out += weight * value_noise(s / ws, t / wt, seed + 7919 * i)
+        elif len(live):
+            # Fine octaves are faded out over most of a view: evaluate them only where they
+            # count (elsewhere they would add zero).
+            out[live] += weight[live] * value_noise(s[live] / ws, t[live] / wt, seed + 7919 * i)
     return out * np.float32(1.6 / max(total, 1.0))
 
 
@@ -104,8 +130,9 @@ _TEXTURES = {
 def texture(material: NDArray[np.uint8], st: F32, footprint_m: F32) -> F32:
     """Brightness factor (>= 0) per point of the given materials and surface coordinates."""
     out = np.ones(len(material), dtype=np.float32)
+    s, t = st[:, 0], st[:, 1]
     for mat, fn in _TEXTURES.items():
-        m = material == mat
-        if m.any():
-            out[m] = fn(st[m, 0], st[m, 1], footprint_m[m])
+        idx = np.flatnonzero(material == mat)
+        if len(idx):
+            out[idx] = fn(s.take(idx), t.take(idx), footprint_m.take(idx))
     return np.maximum(out, 0.05)
