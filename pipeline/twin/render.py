@@ -76,9 +76,13 @@ class Scene:
     def __init__(self, mesh: FieldMesh, nthreads: int = 0) -> None:
         self.mesh = mesh
         self.nthreads = nthreads
-        # Per-triangle corner attributes (normal, st), so a hit gathers one contiguous row.
+        # Per-triangle corner attributes (normal, st) as (a, b - a, c - a), stacked (3, T, 5):
+        # a hit gathers three contiguous rows and interpolates with two multiply-adds (the
+        # differences are the ones a + u (b - a) + v (c - a) would take per hit).
         tri = mesh.triangles
-        self.corners = np.concatenate([mesh.normals[tri], mesh.st[tri]], axis=2)
+        corners = np.concatenate([mesh.normals[tri], mesh.st[tri]], axis=2)
+        a = corners[:, 0]
+        self.corners = np.stack([a, corners[:, 1] - a, corners[:, 2] - a])
         self._rc = o3d.t.geometry.RaycastingScene()
         if len(mesh.triangles):
             self._rc.add_triangles(
@@ -98,11 +102,15 @@ class Scene:
         return t, tri, out["primitive_uvs"].numpy()
 
 
-def _interp(corners: F32, uv: F32) -> F32:
-    """Barycentric interpolation of (N, 3, k) corner values at hits (Open3D's convention:
-    p = (1-u-v) a + u b + v c)."""
-    a = corners[:, 0]
-    return a + uv[:, :1] * (corners[:, 1] - a) + uv[:, 1:2] * (corners[:, 2] - a)
+def _interp(corners: F32, tr: NDArray[np.int64], uv: F32) -> F32:
+    """Barycentric interpolation at hits on triangles ``tr`` of (3, T, k) corner values
+    (a, b - a, c - a): a + u (b - a) + v (c - a), Open3D's convention p = (1-u-v) a + u b + v c."""
+    a, du, dv = corners.take(tr, axis=1)
+    du *= uv[:, :1]
+    du += a
+    dv *= uv[:, 1:2]
+    du += dv
+    return du
 
 
 def _shade(
@@ -118,7 +126,7 @@ def _shade(
     params: RenderParams,
 ) -> F32:
     """Linear RGB of hits on triangles ``tr`` at ray parameters ``t`` along directions ``d``."""
-    attr = _interp(scene.corners[tr], uv)
+    attr = _interp(scene.corners, tr, uv)
     n = attr[:, :3]
     n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
     to_light = light - origin - t[:, None] * d
