@@ -40,7 +40,15 @@ from pipeline.twin.dataset import (
 from pipeline.twin.field import FieldParams, generate_field, mesh_field
 from pipeline.twin.noise import NoiseParams, noisy_cloud
 from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
-from pipeline.twin.render import RenderParams, Scene, View, render_view, sensor, shrink
+from pipeline.twin.render import (
+    RenderParams,
+    Scene,
+    View,
+    render_view,
+    sensor,
+    sensor_noise,
+    shrink,
+)
 from pipeline.twin.specs import FieldGeometry
 
 F64 = NDArray[np.float64]
@@ -283,25 +291,27 @@ def _generate_into(
     (root / "frames").mkdir()
     entries: list[FrameModel] = []
     counts: list[dict[int, int]] = []
-    writer = partial(_write_frame, root, k, matcher, q_matrix(Kc, B), prof.max_range_m)
-    # Two workers: one renders the right view beside the main thread's left view, the other
-    # writes (and stereo-matches) the previous frame meanwhile; numpy, Open3D and OpenCV
-    # release the GIL. Randomness stays on the main thread, in frame order, so files do not
+    view = partial(_sensed_view, K, w, h, prof, params.render)
+    stereo_writer = partial(_write_stereo, root, k, matcher, q_matrix(Kc, B), prof.max_range_m)
+    # Three workers: one renders the right view beside the main thread's left view, two
+    # write and stereo-match the previous frame meanwhile; numpy, Open3D and OpenCV release
+    # the GIL. With two views always rendering at once, each casts its rays on one thread
+    # (Open3D's own threads on top only cost CPU). Randomness stays on the main thread, in
+    # frame order (sensor noise is drawn before the views are rendered), so files do not
     # depend on timing.
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        pending: Future[None] | None = None
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        pending: list[Future[None]] = []
         for i, (pose, odo_pose) in enumerate(zip(poses, odo, strict=True)):
             check(cancel)
             report(progress, 0.05 + 0.9 * i / n_frames, f"frame {i + 1} of {n_frames}")
             cx = pose[0, 3]
-            scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)))
+            scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)), nthreads=1)
             light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
-            args = (prof.distance_m, prof.max_range_m, params.render)
-            job = pool.submit(render_view, scene, K, w, h, pose @ _translate(B), light, *args)
-            left = render_view(scene, K, w, h, pose, light, *args)
-            right = job.result()
-            left_img = sensor(left.rgb, params.render, r_sensor, prof.grayscale)
-            right_img = sensor(right.rgb, params.render, r_sensor, prof.grayscale)
+            left_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
+            right_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
+            job = pool.submit(view, scene, pose @ _translate(B), light, right_noise)
+            left, left_img = view(scene, pose, light, left_noise)
+            right_img = job.result()[1]
             cloud, cloud_labels = _truth_cloud(left, left_img, K, k, B, prof, params, r_noise)
             counts.append(_count(cloud_labels))
             stem = f"frames/{i:04d}"
@@ -318,12 +328,16 @@ def _generate_into(
                 stereo_cloud=f"{stem}_stereo.ply" if stereo else None,
             )
             entries.append(e)
-            if pending is not None:
-                pending.result()  # at most one frame waits to be written
+            for done in pending:
+                done.result()  # at most one frame waits to be written
             check(cancel)
-            pending = pool.submit(writer, e, left_img, right_img, left, cloud, cloud_labels)
-        if pending is not None:
-            pending.result()
+            pending = [
+                pool.submit(_write_frame, root, e, left_img, right_img, left, cloud, cloud_labels)
+            ]
+            if stereo:
+                pending.append(pool.submit(stereo_writer, e, left_img, right_img))
+        for done in pending:
+            done.result()
 
     truth = _truth(field, counts, prof, x_start)
     truth.write(root / "truth.json")
@@ -418,7 +432,44 @@ def _truth_cloud(
     )
 
 
+def _sensed_view(
+    K: F64,
+    width: int,
+    height: int,
+    prof: CameraProfile,
+    render: RenderParams,
+    scene: Scene,
+    T_world_camera: F64,
+    light: F64,
+    noise: NDArray[np.float32] | None,
+) -> tuple[View, NDArray[np.uint8]]:
+    """One rendered view and its sensor image (with ``noise`` from :func:`sensor_noise`)."""
+    v = render_view(
+        scene, K, width, height, T_world_camera, light, prof.distance_m, prof.max_range_m, render
+    )
+    return v, sensor(v.rgb, render, noise, prof.grayscale)
+
+
 def _write_frame(
+    root: Path,
+    e: FrameModel,
+    left_img: NDArray[np.uint8],
+    right_img: NDArray[np.uint8],
+    left: View,
+    cloud: PointCloud,
+    cloud_labels: NDArray[np.int32],
+) -> None:
+    """Write one frame's images, truth cloud and labels."""
+    write_image(root / e.left, left_img)
+    write_image(root / e.right, right_img)
+    write_image(root / e.depth, _depth_png(left.depth))  # type: ignore[operator]
+    write_image(root / e.label_image, _label_png(left.labels))  # type: ignore[operator]
+    write_cloud(cloud, root / e.cloud)
+    with atomic_write(root / e.labels) as f:  # type: ignore[operator]
+        np.save(f, cloud_labels, allow_pickle=False)
+
+
+def _write_stereo(
     root: Path,
     k: int,
     matcher: SgbmParams | BmParams,
@@ -427,23 +478,12 @@ def _write_frame(
     e: FrameModel,
     left_img: NDArray[np.uint8],
     right_img: NDArray[np.uint8],
-    left: View,
-    cloud: PointCloud,
-    cloud_labels: NDArray[np.int32],
 ) -> None:
-    """Write one frame's files; with a stereo path in ``e``, match the shrunk pair too."""
-    write_image(root / e.left, left_img)
-    write_image(root / e.right, right_img)
-    write_image(root / e.depth, _depth_png(left.depth))  # type: ignore[operator]
-    write_image(root / e.label_image, _label_png(left.labels))  # type: ignore[operator]
-    write_cloud(cloud, root / e.cloud)
-    with atomic_write(root / e.labels) as f:  # type: ignore[operator]
-        np.save(f, cloud_labels, allow_pickle=False)
-    if e.stereo_cloud is not None:
-        left_small, right_small = shrink(left_img, k), shrink(right_img, k)
-        disp = compute_disparity(left_small, right_small, matcher)
-        sc = disparity_to_cloud(disp, left_small, Qc, max_depth_m=max_range_m)
-        write_cloud(sc, root / e.stereo_cloud)
+    """Match one frame's shrunk pair and write its stereo cloud."""
+    left_small, right_small = shrink(left_img, k), shrink(right_img, k)
+    disp = compute_disparity(left_small, right_small, matcher)
+    sc = disparity_to_cloud(disp, left_small, Qc, max_depth_m=max_range_m)
+    write_cloud(sc, root / e.stereo_cloud)  # type: ignore[operator]
 
 
 def _count(cloud_labels: NDArray[np.int32]) -> dict[int, int]:

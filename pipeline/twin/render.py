@@ -198,11 +198,22 @@ def render_view(
     )
 
 
-def sensor(
-    rgb: F32, params: RenderParams, rng: np.random.Generator, grayscale: bool
-) -> NDArray[np.uint8]:
-    """Roll off highlights, blur, add noise and quantise a linear view to an 8-bit RGB
-    (H, W, 3) or grey (H, W) image."""
+def sensor_noise(
+    height: int, width: int, params: RenderParams, rng: np.random.Generator, grayscale: bool
+) -> F32 | None:
+    """The sensor noise :func:`sensor` adds to a height x width view, in 8-bit levels (None
+    without noise). Drawn apart from the image so the caller can keep draws in a fixed order
+    while images are made on other threads."""
+    if params.noise_sd <= 0:
+        return None
+    noise = rng.standard_normal((height, width, 1 if grayscale else 3), dtype=np.float32)
+    noise *= np.float32(params.noise_sd)
+    return noise
+
+
+def sensor(rgb: F32, params: RenderParams, noise: F32 | None, grayscale: bool) -> NDArray[np.uint8]:
+    """Roll off highlights, blur, add ``noise`` (from :func:`sensor_noise`, which this
+    overwrites) and quantise a linear view to an 8-bit RGB (H, W, 3) or grey (H, W) image."""
     if grayscale:
         img = (0.299 * rgb[:, :, 0] + 0.587 * rgb[:, :, 1] + 0.114 * rgb[:, :, 2])[:, :, None]
     else:
@@ -216,9 +227,12 @@ def sensor(
         img = cv2.GaussianBlur(img, (0, 0), params.blur_sigma_px)
         if img.ndim == 2:
             img = img[:, :, None]
-    if params.noise_sd > 0:
-        img = img + np.float32(params.noise_sd) * rng.standard_normal(img.shape, dtype=np.float32)
-    out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    if noise is not None:
+        noise += img
+        img = noise
+    np.rint(img, out=img)
+    np.clip(img, 0, 255, out=img)
+    out = img.astype(np.uint8)
     return out[:, :, 0] if grayscale else out
 
 

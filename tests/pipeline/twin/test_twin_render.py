@@ -15,7 +15,7 @@ from pipeline.twin.poses import (
     rotation_camera_in_robot,
     trajectory,
 )
-from pipeline.twin.render import RenderParams, Scene, render_view, sensor
+from pipeline.twin.render import RenderParams, Scene, render_view, sensor, sensor_noise
 from pipeline.twin.specs import FieldGeometry, Ground, StalkSpec
 
 STALK_XY = (0.02, 0.40)
@@ -97,7 +97,9 @@ def test_labels_match_geometry(view: tuple) -> None:
 
 def test_shading_stalk_brighter_than_background_and_colour_rule(view: tuple) -> None:
     _, v = view
-    img = sensor(v.rgb, RenderParams(), np.random.default_rng(0), grayscale=False)
+    h, w = v.labels.shape
+    noise = sensor_noise(h, w, RenderParams(), np.random.default_rng(0), grayscale=False)
+    img = sensor(v.rgb, RenderParams(), noise, grayscale=False)
     stalk = v.labels == labels.stalk_label(7)
     centre = stalk & (np.abs(np.arange(v.labels.shape[1]) - np.median(np.nonzero(stalk)[1])) < 5)
     rgb = img[centre].astype(int)
