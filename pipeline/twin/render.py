@@ -136,7 +136,7 @@ def _shade(
     dlen = np.sqrt(np.einsum("ij,ij->i", d, d))
     # Pixel footprint on the surface, for band-limiting the texture.
     footprint = t * dlen / (fx * np.maximum(np.abs(n_dot_d) / dlen, 0.2))
-    tex = texture(scene.mesh.materials[tr], attr[:, 3:], footprint)
+    tex = texture(scene.mesh.materials.take(tr), attr[:, 3:], footprint)
     # The side of the surface the camera sees: flip normals facing away from the ray.
     up = np.where(n_dot_d > 0, -n[:, 2], n[:, 2])
     light_level = (
@@ -148,7 +148,9 @@ def _shade(
         # |d| = 1 / cos(off-axis angle), as d has unit z in the camera frame.
         * dlen ** (-params.flash_beam_power)
     )
-    return scene.mesh.tints[tr] * (tex * light_level)[:, None]
+    rgb = scene.mesh.tints.take(tr, axis=0)
+    rgb *= (tex * light_level)[:, None]
+    return rgb
 
 
 def render_view(
@@ -186,12 +188,14 @@ def render_view(
         idx = np.nonzero((tri >= 0) & (t <= max_range_m))[0]
         if not len(idx):
             continue
-        tr, th = tri[idx], t[idx]
+        # take, not fancy indexing: several times faster on these row gathers.
+        tr, th = tri.take(idx), t.take(idx)
         out = r0 * width + idx
-        lab[out] = scene.mesh.labels[tr]
+        lab[out] = scene.mesh.labels.take(tr)
         depth[out] = th
+        d = rays.take(idx, axis=0)[:, 3:]
         rgb[out] = _shade(
-            scene, tr, th, uv[idx], rays[idx, 3:], origin, light, fx, nominal_distance_m, params
+            scene, tr, th, uv.take(idx, axis=0), d, origin, light, fx, nominal_distance_m, params
         )
     return View(
         rgb.reshape(height, width, 3), depth.reshape(height, width), lab.reshape(height, width)

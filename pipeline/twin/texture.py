@@ -19,24 +19,27 @@ F32 = NDArray[np.float32]
 
 _PERM = np.random.default_rng(20170817).permutation(1024).astype(np.int32)
 _VALUES = np.random.default_rng(61).random(1024).astype(np.float32)
-# The lattice hash, tabulated: _LATTICE[(x & 1023) << 10 | (y & 1023)] is
-# _VALUES[(_PERM[x & 1023] + y) & 1023] (the pattern repeats every 1024 cells, far beyond any
-# view), so a lattice point costs one lookup in a 4 MB table instead of two dependent ones.
-_LATTICE = _VALUES[(_PERM[:, None] + np.arange(1024, dtype=np.int32)[None, :]) & 1023].ravel()
+# The lattice hash, tabulated with one row and column of wrap-around: _LATTICE[x * 1025 + y]
+# is _VALUES[(_PERM[x & 1023] + y) & 1023] for x, y in 0..1024 (the pattern repeats every
+# 1024 cells, far beyond any view). A cell's four corners are then one index and three fixed
+# offsets, one lookup each in a 4 MB table instead of two dependent ones.
+_SIDE = 1025
+_WRAP = np.arange(_SIDE, dtype=np.int32) & 1023
+_LATTICE = _VALUES[(_PERM[_WRAP][:, None] + _WRAP[None, :]) & 1023].ravel()
 
 
 def value_noise(x: F32, y: F32, seed: int) -> F32:
     """Smooth value noise in [-1, 1] on the unit lattice."""
     fx, fy = np.floor(x), np.floor(y)
     ix, iy = fx.astype(np.int32), fy.astype(np.int32)
-    row0 = ((ix + seed) & 1023) << 10
-    row1 = ((ix + (seed + 1)) & 1023) << 10
-    col0 = iy & 1023
-    col1 = (iy + 1) & 1023
-    a = _LATTICE.take(row0 | col0)
-    b = _LATTICE.take(row1 | col0)
-    c = _LATTICE.take(row0 | col1)
-    d = _LATTICE.take(row1 | col1)
+    corner = (ix + seed) & 1023
+    corner *= _SIDE
+    iy &= 1023
+    corner += iy
+    a = _LATTICE.take(corner)
+    c = _LATTICE.take(corner + 1)
+    b = _LATTICE.take(corner + _SIDE)
+    d = _LATTICE.take(corner + (_SIDE + 1))
     tx = _smoothstep(np.subtract(x, fx, out=fx))
     ty = _smoothstep(np.subtract(y, fy, out=fy))
     # In place, in the same order of operations as a + (b - a) * t, so values are unchanged.
@@ -75,15 +78,17 @@ def band_noise(
     twice_fp = 2.0 * footprint_m
     for i, (ws, wt) in enumerate(wavelengths):
         finest = min(ws, wt)
-        weight = np.clip(finest / twice_fp - 1.0, 0.0, 1.0)
         total += 1.0
-        live = np.flatnonzero(weight)
-        if len(live) == len(weight):
+        # Fine octaves are faded out over most of a view: evaluate them only where the
+        # weight can be positive (elsewhere they would add zero).
+        live = np.flatnonzero(twice_fp < finest)
+        if len(live) == len(s):
+            weight = np.clip(finest / twice_fp - 1.0, 0.0, 1.0)
             out += weight * value_noise(s / ws, t / wt, seed + 7919 * i)
         elif len(live):
-            # Fine octaves are faded out over most of a view: evaluate them only where they
-            # count (elsewhere they would add zero).
-            out[live] += weight[live] * value_noise(s[live] / ws, t[live] / wt, seed + 7919 * i)
+            weight = np.clip(finest / twice_fp.take(live) - 1.0, 0.0, 1.0)
+            noise = value_noise(s.take(live) / ws, t.take(live) / wt, seed + 7919 * i)
+            out[live] += weight * noise
     return out * np.float32(1.6 / max(total, 1.0))
 
 
