@@ -88,6 +88,11 @@ class Scene:
             self._rc.add_triangles(
                 o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
             )
+            # Open3D builds the BVH on the first cast without a lock; build it here, on the
+            # constructing thread, so views rendered on several threads never race for it.
+            self._rc.cast_rays(
+                o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)), nthreads=1
+            )
 
     def cast(self, rays: F32) -> tuple[F32, NDArray[np.int64], F32]:
         """For (N, 6) float32 rays (origin, direction): t (inf: miss; hit = origin + t * dir),
