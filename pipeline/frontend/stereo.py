@@ -17,6 +17,7 @@ depth; see :class:`SgbmParams`.
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Literal
 
@@ -55,8 +56,9 @@ class SgbmParams(BaseModel):
     OpenCV leaves unmatched, are searched too (on the Aloe pair coverage 69 -> 86 %).
     ``lr_check``: also match right-to-left and drop left pixels whose disparity disagrees with the
     right view by more than ``lr_max_diff_px``. It is off by default: on the Aloe pair it more
-    than doubles the time to remove about one point of the share of pixels off by more than
-    2 px, which is well inside the front end's 5 % without it. ``fill_max_px``: afterwards fill
+    than doubles the CPU time (the two matches run side by side, on two threads) to remove
+    about one point of the share of pixels off by more than 2 px, which is well inside the
+    front end's 5 % without it. ``fill_max_px``: afterwards fill
     holes of at most that width along a row when both ends agree within ``fill_max_jump_px``
     (0, the default, disables). Mode 3WAY is the default: on the Aloe pair it is as accurate
     as HH and about five times faster. Measured on the Aloe pair (full resolution, 1282x1110,
@@ -279,19 +281,25 @@ def compute_disparity(
             left_u, right_u = _grey(left_u), _grey(right_u)
         channels = 1 if left_u.ndim == 2 else 3
         matcher = _sgbm(params, min_d, num_d, channels)
-        disp = _match(matcher, left_u, right_u, min_d, num_d, params.pad_left)
         if params.lr_check:
-            # Right-view disparities: match the mirrored pair, then mirror back.
+            # Right-view disparities: match the mirrored pair, then mirror back. The two
+            # matches are independent and OpenCV releases the GIL, so they run side by side.
             right_matcher = _sgbm(params, min_d, num_d, channels)
-            disp_r = _match(
-                right_matcher,
-                np.ascontiguousarray(right_u[:, ::-1]),
-                np.ascontiguousarray(left_u[:, ::-1]),
-                min_d,
-                num_d,
-                params.pad_left,
-            )[:, ::-1]
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                right_job = pool.submit(
+                    _match,
+                    right_matcher,
+                    np.ascontiguousarray(right_u[:, ::-1]),
+                    np.ascontiguousarray(left_u[:, ::-1]),
+                    min_d,
+                    num_d,
+                    params.pad_left,
+                )
+                disp = _match(matcher, left_u, right_u, min_d, num_d, params.pad_left)
+                disp_r = right_job.result()[:, ::-1]
             disp = _lr_consistency(disp, disp_r, params.lr_max_diff_px / f)
+        else:
+            disp = _match(matcher, left_u, right_u, min_d, num_d, params.pad_left)
         if params.fill_max_px:
             disp = _fill_rows(disp, max(1, params.fill_max_px // f), params.fill_max_jump_px / f)
 
