@@ -294,18 +294,18 @@ def _generate_into(
     view = partial(_sensed_view, K, w, h, prof, params.render)
     stereo_writer = partial(_write_stereo, root, k, matcher, q_matrix(Kc, B), prof.max_range_m)
     # Three workers: one renders the right view beside the main thread's left view, two
-    # write and stereo-match the previous frame meanwhile; numpy, Open3D and OpenCV release
-    # the GIL. With two views always rendering at once, each casts its rays on one thread
-    # (Open3D's own threads on top only cost CPU). Randomness stays on the main thread, in
-    # frame order (sensor noise is drawn before the views are rendered), so files do not
-    # depend on timing.
+    # write and stereo-match the previous frame meanwhile; numpy and OpenCV release the GIL.
+    # Open3D's cast_rays holds it, so each cast uses Open3D's own threads (nthreads=0) to
+    # keep the cores busy meanwhile. Randomness stays on the main thread, in frame order
+    # (sensor noise is drawn before the views are rendered), so files do not depend on
+    # timing.
     with ThreadPoolExecutor(max_workers=3) as pool:
         pending: list[Future[None]] = []
         for i, (pose, odo_pose) in enumerate(zip(poses, odo, strict=True)):
             check(cancel)
             report(progress, 0.05 + 0.9 * i / n_frames, f"frame {i + 1} of {n_frames}")
             cx = pose[0, 3]
-            scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)), nthreads=1)
+            scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)))
             light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
             left_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
             right_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
