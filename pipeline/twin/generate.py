@@ -44,6 +44,7 @@ from pipeline.twin.render import (
     RenderParams,
     Scene,
     View,
+    corner_attributes,
     render_view,
     sensor,
     sensor_noise,
@@ -287,6 +288,7 @@ def _generate_into(
     )
     tri_x = mesh.vertices[mesh.triangles, 0]
     tri_lo, tri_hi = tri_x.min(axis=1), tri_x.max(axis=1)
+    corners = corner_attributes(mesh)  # once: each frame's scene takes its triangles' share
     half = prof.view_half_width(prof.max_range_m) + 0.1
     (root / "frames").mkdir()
     entries: list[FrameModel] = []
@@ -305,7 +307,8 @@ def _generate_into(
             check(cancel)
             report(progress, 0.05 + 0.9 * i / n_frames, f"frame {i + 1} of {n_frames}")
             cx = pose[0, 3]
-            scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)))
+            keep = (tri_hi >= cx - half) & (tri_lo <= cx + half)
+            scene = Scene(mesh.select(keep), corners=corners[:, keep])
             light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
             left_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
             right_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)

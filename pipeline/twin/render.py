@@ -70,19 +70,24 @@ class View:
     labels: NDArray[np.int32]
 
 
-class Scene:
-    """A :class:`FieldMesh` loaded into an Open3D ray-casting scene."""
+def corner_attributes(mesh: FieldMesh) -> F32:
+    """Per-triangle corner attributes (normal, st) as (a, b - a, c - a), stacked (3, T, 5):
+    a hit gathers three contiguous rows and interpolates with two multiply-adds (the
+    differences are the ones a + u (b - a) + v (c - a) would take per hit)."""
+    tri = mesh.triangles
+    corners = np.concatenate([mesh.normals[tri], mesh.st[tri]], axis=2)
+    a = corners[:, 0]
+    return np.stack([a, corners[:, 1] - a, corners[:, 2] - a])
 
-    def __init__(self, mesh: FieldMesh, nthreads: int = 0) -> None:
+
+class Scene:
+    """A :class:`FieldMesh` loaded into an Open3D ray-casting scene. ``corners``: the mesh's
+    :func:`corner_attributes` if already at hand (a selection of a bigger mesh's)."""
+
+    def __init__(self, mesh: FieldMesh, nthreads: int = 0, corners: F32 | None = None) -> None:
         self.mesh = mesh
         self.nthreads = nthreads
-        # Per-triangle corner attributes (normal, st) as (a, b - a, c - a), stacked (3, T, 5):
-        # a hit gathers three contiguous rows and interpolates with two multiply-adds (the
-        # differences are the ones a + u (b - a) + v (c - a) would take per hit).
-        tri = mesh.triangles
-        corners = np.concatenate([mesh.normals[tri], mesh.st[tri]], axis=2)
-        a = corners[:, 0]
-        self.corners = np.stack([a, corners[:, 1] - a, corners[:, 2] - a])
+        self.corners = corner_attributes(mesh) if corners is None else corners
         self._rc = o3d.t.geometry.RaycastingScene()
         if len(mesh.triangles):
             self._rc.add_triangles(
