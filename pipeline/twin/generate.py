@@ -308,7 +308,9 @@ def _generate_into(
             report(progress, 0.05 + 0.9 * i / n_frames, f"frame {i + 1} of {n_frames}")
             cx = pose[0, 3]
             keep = (tri_hi >= cx - half) & (tri_lo <= cx + half)
-            scene = Scene(mesh.select(keep), corners=corners[:, keep])
+            # take, not corners[:, keep], whose result is not C-contiguous (each hit's gather
+            # would then copy the whole array first).
+            scene = Scene(mesh.select(keep), corners=corners.take(np.flatnonzero(keep), axis=1))
             light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
             left_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
             right_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
