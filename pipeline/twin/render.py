@@ -116,11 +116,23 @@ def _interp(corners: F32, tr: NDArray[np.int64], uv: F32) -> F32:
     """Barycentric interpolation at hits on triangles ``tr`` of (3, T, k) corner values
     (a, b - a, c - a): a + u (b - a) + v (c - a), Open3D's convention p = (1-u-v) a + u b + v c."""
     a, du, dv = corners.take(tr, axis=1)
-    du *= uv[:, :1]
+    # u and v repeated across the k columns: multiplying by an (N, 1) column broadcasts
+    # through numpy's buffered iterator, slower than the copy.
+    k = corners.shape[2]
+    du *= np.repeat(uv[:, :1], k, axis=1)
     du += a
-    dv *= uv[:, 1:2]
+    dv *= np.repeat(uv[:, 1:2], k, axis=1)
     du += dv
     return du
+
+
+def _dot(a: F32, b: F32) -> F32:
+    """Dot products of 3-vectors given as (3, N) component rows, summed x, y, z in that
+    order (the values einsum("ij,ij->i") gives on (N, 3) rows)."""
+    out = a[0] * b[0]
+    out += a[1] * b[1]
+    out += a[2] * b[2]
+    return out
 
 
 def _shade(
@@ -135,20 +147,27 @@ def _shade(
     nominal_distance_m: float,
     params: RenderParams,
 ) -> F32:
-    """Linear RGB of hits on triangles ``tr`` at ray parameters ``t`` along directions ``d``."""
+    """Linear RGB (N, 3) of hits on triangles ``tr`` at ray parameters ``t`` along
+    directions ``d`` (3, N).
+
+    3-vectors are handled one component row at a time: numpy runs an (N, 3) array against
+    an (N, 1) one as N three-element loops, several times slower."""
     attr = _interp(scene.corners, tr, uv)
-    n = attr[:, :3]
-    n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
-    to_light = light - origin - t[:, None] * d
-    dist = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
-    cos = np.abs(np.einsum("ij,ij->i", n, to_light)) / np.maximum(dist, 1e-9)
-    n_dot_d = np.einsum("ij,ij->i", n, d)
-    dlen = np.sqrt(np.einsum("ij,ij->i", d, d))
+    n = attr[:, :3].T
+    norm = np.maximum(np.sqrt(_dot(n, n)), 1e-12)
+    for k in range(3):
+        n[k] /= norm
+    origin_to_light = light - origin
+    to_light = np.stack([origin_to_light[k] - t * d[k] for k in range(3)])
+    dist = np.sqrt(_dot(to_light, to_light))
+    cos = np.abs(_dot(n, to_light)) / np.maximum(dist, 1e-9)
+    n_dot_d = _dot(n, d)
+    dlen = np.sqrt(_dot(d, d))
     # Pixel footprint on the surface, for band-limiting the texture.
     footprint = t * dlen / (fx * np.maximum(np.abs(n_dot_d) / dlen, 0.2))
     tex = texture(scene.mesh.materials.take(tr), attr[:, 3:], footprint)
     # The side of the surface the camera sees: flip normals facing away from the ray.
-    up = np.where(n_dot_d > 0, -n[:, 2], n[:, 2])
+    up = np.where(n_dot_d > 0, -n[2], n[2])
     light_level = (
         params.ambient
         + params.sky * (0.5 + 0.5 * up)
@@ -159,7 +178,9 @@ def _shade(
         * dlen ** (-params.flash_beam_power)
     )
     rgb = scene.mesh.tints.take(tr, axis=0)
-    rgb *= (tex * light_level)[:, None]
+    level = tex * light_level
+    for k in range(3):
+        rgb[:, k] *= level
     return rgb
 
 
@@ -188,12 +209,15 @@ def render_view(
         r1 = min(height, r0 + rows_per_chunk)
         vs = ((np.arange(r0, r1) - cy) / fy).astype(np.float32)
         # Direction = R @ (u, v, 1): camera z component 1, so t is the z-depth. Written
-        # column by column (a thin matmul is slow in numpy).
-        rays = np.empty((r1 - r0, width, 6), np.float32)
-        rays[..., :3] = origin
+        # component by component (a thin matmul is slow in numpy), kept as rows for shading.
+        dirs = np.empty((3, r1 - r0, width), np.float32)
         for k in range(3):
-            rays[..., 3 + k] = R[k, 0] * us[None, :] + (R[k, 1] * vs + R[k, 2])[:, None]
-        rays = rays.reshape(-1, 6)
+            dirs[k] = R[k, 0] * us[None, :] + (R[k, 1] * vs + R[k, 2])[:, None]
+        dirs = dirs.reshape(3, -1)
+        rays = np.empty((dirs.shape[1], 6), np.float32)
+        for k in range(3):
+            rays[:, k] = origin[k]
+            rays[:, 3 + k] = dirs[k]
         t, tri, uv = scene.cast(rays)
         idx = np.nonzero((tri >= 0) & (t <= max_range_m))[0]
         if not len(idx):
@@ -203,10 +227,21 @@ def render_view(
         out = r0 * width + idx
         lab[out] = scene.mesh.labels.take(tr)
         depth[out] = th
-        d = rays.take(idx, axis=0)[:, 3:]
-        rgb[out] = _shade(
-            scene, tr, th, uv.take(idx, axis=0), d, origin, light, fx, nominal_distance_m, params
+        shaded = _shade(
+            scene,
+            tr,
+            th,
+            uv.take(idx, axis=0),
+            dirs.take(idx, axis=1),
+            origin,
+            light,
+            fx,
+            nominal_distance_m,
+            params,
         )
+        # Channel by channel: assigning (N, 3) rows through an index runs row by row.
+        for k in range(3):
+            rgb[out, k] = shaded[:, k]
     return View(
         rgb.reshape(height, width, 3), depth.reshape(height, width), lab.reshape(height, width)
     )

@@ -88,7 +88,9 @@ def band_noise(
         elif len(live):
             weight = np.clip(finest / twice_fp.take(live) - 1.0, 0.0, 1.0)
             noise = value_noise(s.take(live) / ws, t.take(live) / wt, seed + 7919 * i)
-            out[live] += weight * noise
+            # Cast before assigning: a fancy-indexed assignment that casts runs element by
+            # element (the same float32 rounding either way).
+            out[live] = (out.take(live) + weight * noise).astype(np.float32)
     return out * np.float32(1.6 / max(total, 1.0))
 
 
