@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from pipeline.cloud import PointCloud, atomic_write, write_cloud
+from pipeline.cloud import PointCloud, atomic_write
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk
-from pipeline.frontend.stereo import BmParams, SgbmParams, compute_disparity, disparity_to_cloud
+from pipeline.frontend.stereo import BmParams, SgbmParams
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.twin import labels as lab
 from pipeline.twin.cameras import PROFILES, CameraProfile, q_matrix, shrink_intrinsics
@@ -35,9 +35,9 @@ from pipeline.twin.dataset import (
     Manifest,
     TwinDataset,
     load_dataset,
-    write_image,
 )
 from pipeline.twin.field import FieldParams, generate_field, mesh_field
+from pipeline.twin.frames import DEPTH_SCALE_M, sensed_view, write_frame, write_stereo
 from pipeline.twin.noise import NoiseParams, noisy_cloud
 from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
 from pipeline.twin.render import (
@@ -45,15 +45,12 @@ from pipeline.twin.render import (
     Scene,
     View,
     corner_attributes,
-    render_view,
-    sensor,
     sensor_noise,
     shrink,
 )
 from pipeline.twin.specs import FieldGeometry
 
 F64 = NDArray[np.float64]
-DEPTH_SCALE_M = 1e-4
 MIN_VISIBLE_POINTS = 50
 
 
@@ -293,8 +290,8 @@ def _generate_into(
     (root / "frames").mkdir()
     entries: list[FrameModel] = []
     counts: list[dict[int, int]] = []
-    view = partial(_sensed_view, K, w, h, prof, params.render)
-    stereo_writer = partial(_write_stereo, root, k, matcher, q_matrix(Kc, B), prof.max_range_m)
+    view = partial(sensed_view, K, w, h, prof, params.render)
+    stereo_writer = partial(write_stereo, root, k, matcher, q_matrix(Kc, B), prof.max_range_m)
     # Three workers: one renders the right view beside the main thread's left view, two
     # write and stereo-match the previous frame meanwhile; numpy and OpenCV release the GIL.
     # Open3D's cast_rays holds it, so each cast uses Open3D's own threads (nthreads=0) to
@@ -337,7 +334,7 @@ def _generate_into(
                 done.result()  # at most one frame waits to be written
             check(cancel)
             pending = [
-                pool.submit(_write_frame, root, e, left_img, right_img, left, cloud, cloud_labels)
+                pool.submit(write_frame, root, e, left_img, right_img, left, cloud, cloud_labels)
             ]
             if stereo:
                 pending.append(pool.submit(stereo_writer, e, left_img, right_img))
@@ -437,74 +434,9 @@ def _truth_cloud(
     )
 
 
-def _sensed_view(
-    K: F64,
-    width: int,
-    height: int,
-    prof: CameraProfile,
-    render: RenderParams,
-    scene: Scene,
-    T_world_camera: F64,
-    light: F64,
-    noise: NDArray[np.float32] | None,
-) -> tuple[View, NDArray[np.uint8]]:
-    """One rendered view and its sensor image (with ``noise`` from :func:`sensor_noise`)."""
-    v = render_view(
-        scene, K, width, height, T_world_camera, light, prof.distance_m, prof.max_range_m, render
-    )
-    return v, sensor(v.rgb, render, noise, prof.grayscale)
-
-
-def _write_frame(
-    root: Path,
-    e: FrameModel,
-    left_img: NDArray[np.uint8],
-    right_img: NDArray[np.uint8],
-    left: View,
-    cloud: PointCloud,
-    cloud_labels: NDArray[np.int32],
-) -> None:
-    """Write one frame's images, truth cloud and labels."""
-    write_image(root / e.left, left_img)
-    write_image(root / e.right, right_img)
-    write_image(root / e.depth, _depth_png(left.depth))  # type: ignore[operator]
-    write_image(root / e.label_image, _label_png(left.labels))  # type: ignore[operator]
-    write_cloud(cloud, root / e.cloud)
-    with atomic_write(root / e.labels) as f:  # type: ignore[operator]
-        np.save(f, cloud_labels, allow_pickle=False)
-
-
-def _write_stereo(
-    root: Path,
-    k: int,
-    matcher: SgbmParams | BmParams,
-    Qc: F64,
-    max_range_m: float,
-    e: FrameModel,
-    left_img: NDArray[np.uint8],
-    right_img: NDArray[np.uint8],
-) -> None:
-    """Match one frame's shrunk pair and write its stereo cloud."""
-    left_small, right_small = shrink(left_img, k), shrink(right_img, k)
-    disp = compute_disparity(left_small, right_small, matcher)
-    sc = disparity_to_cloud(disp, left_small, Qc, max_depth_m=max_range_m)
-    write_cloud(sc, root / e.stereo_cloud)  # type: ignore[operator]
-
-
 def _count(cloud_labels: NDArray[np.int32]) -> dict[int, int]:
     sid = cloud_labels[cloud_labels >= lab.STALK_BASE] - lab.STALK_BASE
     if not len(sid):
         return {}
     c = np.bincount(sid)
     return {int(i): int(n) for i, n in enumerate(c) if n}
-
-
-def _depth_png(depth: NDArray[np.float32]) -> NDArray[np.uint16]:
-    q = np.rint(np.nan_to_num(depth, nan=0.0) / DEPTH_SCALE_M)
-    return np.where((q > 0) & (q < 65536), q, 0).astype(np.uint16)
-
-
-def _label_png(labels: NDArray[np.int32]) -> NDArray[np.uint16]:
-    if labels.max(initial=0) > 65535:
-        raise StalkbotError("too many stalks for the 16-bit label image (at most 64535)")
-    return labels.astype(np.uint16)
