@@ -137,7 +137,8 @@ _TEXTURES = {
 def texture(material: NDArray[np.uint8], st: F32, footprint_m: F32) -> F32:
     """Brightness factor (>= 0) per point of the given materials and surface coordinates."""
     out = np.ones(len(material), dtype=np.float32)
-    s, t = st[:, 0], st[:, 1]
+    # Contiguous copies once: take on a strided column copies the whole column each time.
+    s, t = np.ascontiguousarray(st[:, 0]), np.ascontiguousarray(st[:, 1])
     for mat, fn in _TEXTURES.items():
         idx = np.flatnonzero(material == mat)
         if len(idx):
