@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from pipeline.cloud import PointCloud, atomic_write, write_cloud
+from pipeline.cloud import PointCloud, atomic_write
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk
-from pipeline.frontend.stereo import BmParams, SgbmParams, compute_disparity, disparity_to_cloud
+from pipeline.frontend.stereo import BmParams, SgbmParams
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.twin import labels as lab
 from pipeline.twin.cameras import PROFILES, CameraProfile, q_matrix, shrink_intrinsics
@@ -35,17 +35,23 @@ from pipeline.twin.dataset import (
     Manifest,
     TwinDataset,
     load_dataset,
-    write_image,
 )
 from pipeline.twin.field import FieldParams, generate_field, mesh_field
+from pipeline.twin.frames import DEPTH_SCALE_M, sensed_view, write_frame, write_stereo
 from pipeline.twin.noise import NoiseParams, noisy_cloud
 from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
-from pipeline.twin.render import RenderParams, Scene, View, render_view, sensor, shrink
+from pipeline.twin.render import (
+    RenderParams,
+    Scene,
+    View,
+    corner_attributes,
+    sensor_noise,
+    shrink,
+)
 from pipeline.twin.request import TwinRequest
 from pipeline.twin.specs import FieldGeometry
 
 F64 = NDArray[np.float64]
-DEPTH_SCALE_M = 1e-4
 MIN_VISIBLE_POINTS = 50
 
 
@@ -277,29 +283,35 @@ def _generate_into(
     )
     tri_x = mesh.vertices[mesh.triangles, 0]
     tri_lo, tri_hi = tri_x.min(axis=1), tri_x.max(axis=1)
+    corners = corner_attributes(mesh)  # once: each frame's scene takes its triangles' share
     half = prof.view_half_width(prof.max_range_m) + 0.1
     (root / "frames").mkdir()
     entries: list[FrameModel] = []
     counts: list[dict[int, int]] = []
-    writer = partial(_write_frame, root, k, matcher, q_matrix(Kc, B), prof.max_range_m)
-    # Two workers: one renders the right view beside the main thread's left view, the other
-    # writes (and stereo-matches) the previous frame meanwhile; numpy, Open3D and OpenCV
-    # release the GIL. Randomness stays on the main thread, in frame order, so files do not
-    # depend on timing.
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        pending: Future[None] | None = None
+    view = partial(sensed_view, K, w, h, prof, params.render)
+    stereo_writer = partial(write_stereo, root, k, matcher, q_matrix(Kc, B), prof.max_range_m)
+    # Three workers: one renders the right view beside the main thread's left view, two
+    # write and stereo-match the previous frame meanwhile; numpy and OpenCV release the GIL.
+    # Open3D's cast_rays holds it, so each cast uses Open3D's own threads (nthreads=0) to
+    # keep the cores busy meanwhile. Randomness stays on the main thread, in frame order
+    # (sensor noise is drawn before the views are rendered), so files do not depend on
+    # timing.
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        pending: list[Future[None]] = []
         for i, (pose, odo_pose) in enumerate(zip(poses, odo, strict=True)):
             check(cancel)
             report(progress, 0.05 + 0.9 * i / n_frames, f"frame {i + 1} of {n_frames}")
             cx = pose[0, 3]
-            scene = Scene(mesh.select((tri_hi >= cx - half) & (tri_lo <= cx + half)))
+            keep = (tri_hi >= cx - half) & (tri_lo <= cx + half)
+            # take, not corners[:, keep], whose result is not C-contiguous (each hit's gather
+            # would then copy the whole array first).
+            scene = Scene(mesh.select(keep), corners=corners.take(np.flatnonzero(keep), axis=1))
             light = (pose @ np.array([B / 2.0, 0.0, 0.0, 1.0]))[:3]
-            args = (prof.distance_m, prof.max_range_m, params.render)
-            job = pool.submit(render_view, scene, K, w, h, pose @ _translate(B), light, *args)
-            left = render_view(scene, K, w, h, pose, light, *args)
-            right = job.result()
-            left_img = sensor(left.rgb, params.render, r_sensor, prof.grayscale)
-            right_img = sensor(right.rgb, params.render, r_sensor, prof.grayscale)
+            left_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
+            right_noise = sensor_noise(h, w, params.render, r_sensor, prof.grayscale)
+            job = pool.submit(view, scene, pose @ _translate(B), light, right_noise)
+            left, left_img = view(scene, pose, light, left_noise)
+            right_img = job.result()[1]
             cloud, cloud_labels = _truth_cloud(left, left_img, K, k, B, prof, params, r_noise)
             counts.append(_count(cloud_labels))
             stem = f"frames/{i:04d}"
@@ -316,12 +328,16 @@ def _generate_into(
                 stereo_cloud=f"{stem}_stereo.ply" if stereo else None,
             )
             entries.append(e)
-            if pending is not None:
-                pending.result()  # at most one frame waits to be written
+            for done in pending:
+                done.result()  # at most one frame waits to be written
             check(cancel)
-            pending = pool.submit(writer, e, left_img, right_img, left, cloud, cloud_labels)
-        if pending is not None:
-            pending.result()
+            pending = [
+                pool.submit(write_frame, root, e, left_img, right_img, left, cloud, cloud_labels)
+            ]
+            if stereo:
+                pending.append(pool.submit(stereo_writer, e, left_img, right_img))
+        for done in pending:
+            done.result()
 
     truth = _truth(field, counts, prof, x_start)
     truth.write(root / "truth.json")
@@ -416,48 +432,9 @@ def _truth_cloud(
     )
 
 
-def _write_frame(
-    root: Path,
-    k: int,
-    matcher: SgbmParams | BmParams,
-    Qc: F64,
-    max_range_m: float,
-    e: FrameModel,
-    left_img: NDArray[np.uint8],
-    right_img: NDArray[np.uint8],
-    left: View,
-    cloud: PointCloud,
-    cloud_labels: NDArray[np.int32],
-) -> None:
-    """Write one frame's files; with a stereo path in ``e``, match the shrunk pair too."""
-    write_image(root / e.left, left_img)
-    write_image(root / e.right, right_img)
-    write_image(root / e.depth, _depth_png(left.depth))  # type: ignore[operator]
-    write_image(root / e.label_image, _label_png(left.labels))  # type: ignore[operator]
-    write_cloud(cloud, root / e.cloud)
-    with atomic_write(root / e.labels) as f:  # type: ignore[operator]
-        np.save(f, cloud_labels, allow_pickle=False)
-    if e.stereo_cloud is not None:
-        left_small, right_small = shrink(left_img, k), shrink(right_img, k)
-        disp = compute_disparity(left_small, right_small, matcher)
-        sc = disparity_to_cloud(disp, left_small, Qc, max_depth_m=max_range_m)
-        write_cloud(sc, root / e.stereo_cloud)
-
-
 def _count(cloud_labels: NDArray[np.int32]) -> dict[int, int]:
     sid = cloud_labels[cloud_labels >= lab.STALK_BASE] - lab.STALK_BASE
     if not len(sid):
         return {}
     c = np.bincount(sid)
     return {int(i): int(n) for i, n in enumerate(c) if n}
-
-
-def _depth_png(depth: NDArray[np.float32]) -> NDArray[np.uint16]:
-    q = np.rint(np.nan_to_num(depth, nan=0.0) / DEPTH_SCALE_M)
-    return np.where((q > 0) & (q < 65536), q, 0).astype(np.uint16)
-
-
-def _label_png(labels: NDArray[np.int32]) -> NDArray[np.uint16]:
-    if labels.max(initial=0) > 65535:
-        raise StalkbotError("too many stalks for the 16-bit label image (at most 64535)")
-    return labels.astype(np.uint16)

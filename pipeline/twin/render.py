@@ -17,12 +17,14 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import open3d as o3d
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.o3d import open3d
 from pipeline.twin.mesh import FieldMesh
 from pipeline.twin.texture import texture
+
+o3d = open3d()  # ray casting; loaded without its web viewer (pipeline/o3d.py)
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -70,19 +72,33 @@ class View:
     labels: NDArray[np.int32]
 
 
-class Scene:
-    """A :class:`FieldMesh` loaded into an Open3D ray-casting scene."""
+def corner_attributes(mesh: FieldMesh) -> F32:
+    """Per-triangle corner attributes (normal, st) as (a, b - a, c - a), stacked (3, T, 5):
+    a hit gathers three contiguous rows and interpolates with two multiply-adds (the
+    differences are the ones a + u (b - a) + v (c - a) would take per hit)."""
+    tri = mesh.triangles
+    corners = np.concatenate([mesh.normals[tri], mesh.st[tri]], axis=2)
+    a = corners[:, 0]
+    return np.stack([a, corners[:, 1] - a, corners[:, 2] - a])
 
-    def __init__(self, mesh: FieldMesh, nthreads: int = 0) -> None:
+
+class Scene:
+    """A :class:`FieldMesh` loaded into an Open3D ray-casting scene. ``corners``: the mesh's
+    :func:`corner_attributes` if already at hand (a selection of a bigger mesh's)."""
+
+    def __init__(self, mesh: FieldMesh, nthreads: int = 0, corners: F32 | None = None) -> None:
         self.mesh = mesh
         self.nthreads = nthreads
-        # Per-triangle corner attributes (normal, st), so a hit gathers one contiguous row.
-        tri = mesh.triangles
-        self.corners = np.concatenate([mesh.normals[tri], mesh.st[tri]], axis=2)
+        self.corners = corner_attributes(mesh) if corners is None else corners
         self._rc = o3d.t.geometry.RaycastingScene()
         if len(mesh.triangles):
             self._rc.add_triangles(
                 o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
+            )
+            # Open3D builds the BVH on the first cast without a lock; build it here, on the
+            # constructing thread, so views rendered on several threads never race for it.
+            self._rc.cast_rays(
+                o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)), nthreads=1
             )
 
     def cast(self, rays: F32) -> tuple[F32, NDArray[np.int64], F32]:
@@ -98,11 +114,27 @@ class Scene:
         return t, tri, out["primitive_uvs"].numpy()
 
 
-def _interp(corners: F32, uv: F32) -> F32:
-    """Barycentric interpolation of (N, 3, k) corner values at hits (Open3D's convention:
-    p = (1-u-v) a + u b + v c)."""
-    a = corners[:, 0]
-    return a + uv[:, :1] * (corners[:, 1] - a) + uv[:, 1:2] * (corners[:, 2] - a)
+def _interp(corners: F32, tr: NDArray[np.int64], uv: F32) -> F32:
+    """Barycentric interpolation at hits on triangles ``tr`` of (3, T, k) corner values
+    (a, b - a, c - a): a + u (b - a) + v (c - a), Open3D's convention p = (1-u-v) a + u b + v c."""
+    a, du, dv = corners.take(tr, axis=1)
+    # u and v repeated across the k columns: multiplying by an (N, 1) column broadcasts
+    # through numpy's buffered iterator, slower than the copy.
+    k = corners.shape[2]
+    du *= np.repeat(uv[:, :1], k, axis=1)
+    du += a
+    dv *= np.repeat(uv[:, 1:2], k, axis=1)
+    du += dv
+    return du
+
+
+def _dot(a: F32, b: F32) -> F32:
+    """Dot products of 3-vectors given as (3, N) component rows, summed x, y, z in that
+    order (the values einsum("ij,ij->i") gives on (N, 3) rows)."""
+    out = a[0] * b[0]
+    out += a[1] * b[1]
+    out += a[2] * b[2]
+    return out
 
 
 def _shade(
@@ -117,20 +149,27 @@ def _shade(
     nominal_distance_m: float,
     params: RenderParams,
 ) -> F32:
-    """Linear RGB of hits on triangles ``tr`` at ray parameters ``t`` along directions ``d``."""
-    attr = _interp(scene.corners[tr], uv)
-    n = attr[:, :3]
-    n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
-    to_light = light - origin - t[:, None] * d
-    dist = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
-    cos = np.abs(np.einsum("ij,ij->i", n, to_light)) / np.maximum(dist, 1e-9)
-    n_dot_d = np.einsum("ij,ij->i", n, d)
-    dlen = np.sqrt(np.einsum("ij,ij->i", d, d))
+    """Linear RGB (N, 3) of hits on triangles ``tr`` at ray parameters ``t`` along
+    directions ``d`` (3, N).
+
+    3-vectors are handled one component row at a time: numpy runs an (N, 3) array against
+    an (N, 1) one as N three-element loops, several times slower."""
+    attr = _interp(scene.corners, tr, uv)
+    n = attr[:, :3].T
+    norm = np.maximum(np.sqrt(_dot(n, n)), 1e-12)
+    for k in range(3):
+        n[k] /= norm
+    origin_to_light = light - origin
+    to_light = np.stack([origin_to_light[k] - t * d[k] for k in range(3)])
+    dist = np.sqrt(_dot(to_light, to_light))
+    cos = np.abs(_dot(n, to_light)) / np.maximum(dist, 1e-9)
+    n_dot_d = _dot(n, d)
+    dlen = np.sqrt(_dot(d, d))
     # Pixel footprint on the surface, for band-limiting the texture.
     footprint = t * dlen / (fx * np.maximum(np.abs(n_dot_d) / dlen, 0.2))
-    tex = texture(scene.mesh.materials[tr], attr[:, 3:], footprint)
+    tex = texture(scene.mesh.materials.take(tr), attr[:, 3:], footprint)
     # The side of the surface the camera sees: flip normals facing away from the ray.
-    up = np.where(n_dot_d > 0, -n[:, 2], n[:, 2])
+    up = np.where(n_dot_d > 0, -n[2], n[2])
     light_level = (
         params.ambient
         + params.sky * (0.5 + 0.5 * up)
@@ -140,7 +179,11 @@ def _shade(
         # |d| = 1 / cos(off-axis angle), as d has unit z in the camera frame.
         * dlen ** (-params.flash_beam_power)
     )
-    return scene.mesh.tints[tr] * (tex * light_level)[:, None]
+    rgb = scene.mesh.tints.take(tr, axis=0)
+    level = tex * light_level
+    for k in range(3):
+        rgb[:, k] *= level
+    return rgb
 
 
 def render_view(
@@ -168,33 +211,60 @@ def render_view(
         r1 = min(height, r0 + rows_per_chunk)
         vs = ((np.arange(r0, r1) - cy) / fy).astype(np.float32)
         # Direction = R @ (u, v, 1): camera z component 1, so t is the z-depth. Written
-        # column by column (a thin matmul is slow in numpy).
-        rays = np.empty((r1 - r0, width, 6), np.float32)
-        rays[..., :3] = origin
+        # component by component (a thin matmul is slow in numpy), kept as rows for shading.
+        dirs = np.empty((3, r1 - r0, width), np.float32)
         for k in range(3):
-            rays[..., 3 + k] = R[k, 0] * us[None, :] + (R[k, 1] * vs + R[k, 2])[:, None]
-        rays = rays.reshape(-1, 6)
+            dirs[k] = R[k, 0] * us[None, :] + (R[k, 1] * vs + R[k, 2])[:, None]
+        dirs = dirs.reshape(3, -1)
+        rays = np.empty((dirs.shape[1], 6), np.float32)
+        for k in range(3):
+            rays[:, k] = origin[k]
+            rays[:, 3 + k] = dirs[k]
         t, tri, uv = scene.cast(rays)
         idx = np.nonzero((tri >= 0) & (t <= max_range_m))[0]
         if not len(idx):
             continue
-        tr, th = tri[idx], t[idx]
+        # take, not fancy indexing: several times faster on these row gathers.
+        tr, th = tri.take(idx), t.take(idx)
         out = r0 * width + idx
-        lab[out] = scene.mesh.labels[tr]
+        lab[out] = scene.mesh.labels.take(tr)
         depth[out] = th
-        rgb[out] = _shade(
-            scene, tr, th, uv[idx], rays[idx, 3:], origin, light, fx, nominal_distance_m, params
+        shaded = _shade(
+            scene,
+            tr,
+            th,
+            uv.take(idx, axis=0),
+            dirs.take(idx, axis=1),
+            origin,
+            light,
+            fx,
+            nominal_distance_m,
+            params,
         )
+        # Channel by channel: assigning (N, 3) rows through an index runs row by row.
+        for k in range(3):
+            rgb[out, k] = shaded[:, k]
     return View(
         rgb.reshape(height, width, 3), depth.reshape(height, width), lab.reshape(height, width)
     )
 
 
-def sensor(
-    rgb: F32, params: RenderParams, rng: np.random.Generator, grayscale: bool
-) -> NDArray[np.uint8]:
-    """Roll off highlights, blur, add noise and quantise a linear view to an 8-bit RGB
-    (H, W, 3) or grey (H, W) image."""
+def sensor_noise(
+    height: int, width: int, params: RenderParams, rng: np.random.Generator, grayscale: bool
+) -> F32 | None:
+    """The sensor noise :func:`sensor` adds to a height x width view, in 8-bit levels (None
+    without noise). Drawn apart from the image so the caller can keep draws in a fixed order
+    while images are made on other threads."""
+    if params.noise_sd <= 0:
+        return None
+    noise = rng.standard_normal((height, width, 1 if grayscale else 3), dtype=np.float32)
+    noise *= np.float32(params.noise_sd)
+    return noise
+
+
+def sensor(rgb: F32, params: RenderParams, noise: F32 | None, grayscale: bool) -> NDArray[np.uint8]:
+    """Roll off highlights, blur, add ``noise`` (from :func:`sensor_noise`, which this
+    overwrites) and quantise a linear view to an 8-bit RGB (H, W, 3) or grey (H, W) image."""
     if grayscale:
         img = (0.299 * rgb[:, :, 0] + 0.587 * rgb[:, :, 1] + 0.114 * rgb[:, :, 2])[:, :, None]
     else:
@@ -208,9 +278,12 @@ def sensor(
         img = cv2.GaussianBlur(img, (0, 0), params.blur_sigma_px)
         if img.ndim == 2:
             img = img[:, :, None]
-    if params.noise_sd > 0:
-        img = img + np.float32(params.noise_sd) * rng.standard_normal(img.shape, dtype=np.float32)
-    out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    if noise is not None:
+        noise += img
+        img = noise
+    np.rint(img, out=img)
+    np.clip(img, 0, 255, out=img)
+    out = img.astype(np.uint8)
     return out[:, :, 0] if grayscale else out
 
 
