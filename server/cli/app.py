@@ -142,7 +142,9 @@ class LazyGroup(TyperGroup):
     """A group whose commands (:data:`COMMANDS` under ``key``) are imported on first use.
 
     While the group prints its own help, a command not yet imported is listed from its entry
-    (name and one-line help) without being imported."""
+    (name and one-line help) without being imported. Groups print plain help (no rich
+    formatting): importing rich's renderer costs a group's ``--help`` 0.1 s; each command's own
+    help is rich."""
 
     key: ClassVar[str] = ""
     _listing = False
@@ -156,7 +158,7 @@ class LazyGroup(TyperGroup):
         if found is not None or entry is None:
             return found
         if self._listing:
-            return TyperCommand(cmd_name, help=entry[1])
+            return TyperCommand(cmd_name, help=entry[1], short_help=entry[1])
         command = load_command(cmd_name, entry)
         self.add_command(command, cmd_name)
         return command
@@ -180,6 +182,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
     cls=_group_class(""),
+    rich_markup_mode=None,
 )
 
 
@@ -190,7 +193,9 @@ def _root() -> None:
 
 for _key, _help in GROUP_HELP.items():
     app.add_typer(
-        typer.Typer(help=_help, no_args_is_help=True, cls=_group_class(_key)),
+        typer.Typer(
+            help=_help, no_args_is_help=True, cls=_group_class(_key), rich_markup_mode=None
+        ),
         name=_key,
     )
 
