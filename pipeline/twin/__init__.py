@@ -20,7 +20,13 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "cameras": ["PROFILES", "CameraProfile"],
         "dataset": ["Calibration", "Manifest", "TwinDataset", "TwinFrame", "load_dataset"],
         "field": ["FieldParams"],
-        "generate": ["TwinParams", "VariationParams", "generate_dataset"],
+        "generate": [
+            "TwinParams",
+            "VariationParams",
+            "first_frame_range_m",
+            "generate_dataset",
+            "regrow_field",
+        ],
         "labels": [
             "BACKGROUND",
             "DEAD_LEAF",

@@ -179,6 +179,7 @@ def generate_dataset(
     *,
     stereo: bool = TwinRequest.model_fields["stereo"].default,
     params: TwinParams | None = None,
+    first_frame_x_m: float | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> TwinDataset:
@@ -188,7 +189,10 @@ def generate_dataset(
     are taken every 0.1 m along the row; ``row_length_m`` (default: just what the frames see)
     makes a longer row for traversals; ``scale`` in (0, 1] multiplies the camera's full
     resolution; ``stereo`` adds OpenCV stereo clouds; ``params`` overrides any setting (with
-    its ``variation`` the field and lighting are re-drawn per seed). The format is that of
+    its ``variation`` the field and lighting are re-drawn per seed); ``first_frame_x_m``
+    (default: where the frames see the most) places the first frame along a ``row_length_m``
+    row, within :func:`first_frame_range_m`. The same seed, profile, row length and field
+    parameters grow the same field wherever its frames are taken. The format is that of
     :mod:`pipeline.twin.dataset`. Bad arguments raise :class:`StalkbotError` before anything
     is written; :class:`Cancelled` (or any failure) leaves no ``out`` behind.
     """
@@ -209,6 +213,7 @@ def generate_dataset(
             scale,
             stereo,
             params or TwinParams(),
+            first_frame_x_m,
             progress,
             cancel,
         )
@@ -231,21 +236,69 @@ def _translate(x: float) -> F64:
     return t
 
 
+def _far_m(prof: CameraProfile, fp: FieldParams) -> float:
+    """The farthest the frames see into the field (the far row, if there is one)."""
+    return min(prof.max_range_m, prof.distance_m + (fp.row_spacing_m if fp.far_row else 0.0) + 0.3)
+
+
+def first_frame_range_m(
+    prof: CameraProfile, frames: int, row_length_m: float
+) -> tuple[float, float]:
+    """Where the first of ``frames`` frames can be taken along a ``row_length_m`` row (x, m):
+    every frame keeps the imaged row in view."""
+    span = (frames - 1) * prof.step_m
+    half_near = prof.view_half_width(prof.distance_m) + 0.05
+    return half_near, row_length_m - span - half_near
+
+
 def _layout(
-    prof: CameraProfile, frames: int, row_length_m: float | None, far_m: float
+    prof: CameraProfile,
+    frames: int,
+    row_length_m: float | None,
+    far_m: float,
+    first_frame_x_m: float | None = None,
 ) -> tuple[float, float]:
     """(row length, x of the first frame)."""
     span = (frames - 1) * prof.step_m
     half_far = prof.view_half_width(far_m) + 0.1
-    half_near = prof.view_half_width(prof.distance_m) + 0.05
     if row_length_m is None:
+        if first_frame_x_m is not None:
+            raise StalkbotError("a first frame position needs a row length to place it in")
         return span + 2.0 * half_far, half_far
-    if row_length_m < span + 2.0 * half_near:
+    lo, hi = first_frame_range_m(prof, frames, row_length_m)
+    if hi < lo:
         raise StalkbotError(
             f"row length {row_length_m} m is too short for {frames} frames every "
-            f"{prof.step_m} m; it needs at least {span + 2.0 * half_near:.2f} m"
+            f"{prof.step_m} m; it needs at least {span + 2.0 * lo:.2f} m"
         )
-    return row_length_m, min(half_far, 0.5 * (row_length_m - span))
+    if first_frame_x_m is None:
+        return row_length_m, min(half_far, 0.5 * (row_length_m - span))
+    if not lo <= first_frame_x_m <= hi:
+        raise StalkbotError(
+            f"first frame at x {first_frame_x_m:.3f} m: {frames} frames of a {row_length_m} m "
+            f"row start between {lo:.3f} and {hi:.3f} m"
+        )
+    return row_length_m, first_frame_x_m
+
+
+def grow_field(
+    prof: CameraProfile, params: TwinParams, seed: int, row_length_m: float
+) -> FieldGeometry:
+    """The field of a generation with ``seed`` and (already varied) ``params`` over
+    ``row_length_m``: the same stalks and leaves whatever frames are taken of it."""
+    r_field = np.random.default_rng(np.random.SeedSequence(seed).spawn(6)[1])
+    z_cap = prof.view_heights(_far_m(prof, params.field))[1] + 0.15
+    return generate_field(params.field, r_field, (0.0, row_length_m), prof.distance_m, z_cap)
+
+
+def regrow_field(ds: TwinDataset) -> FieldGeometry:
+    """The field a twin dataset was generated in, grown again from its manifest (seed, row
+    length, the parameters it recorded)."""
+    gen = ds.manifest.generator or {}
+    if "params" not in gen or "row_length_m" not in gen:
+        raise StalkbotError(f"{ds.root}: not a twin dataset (its manifest names no generator)")
+    params = TwinParams.model_validate(gen["params"])
+    return grow_field(PROFILES[ds.manifest.profile], params, ds.manifest.seed, gen["row_length_m"])
 
 
 def _generate_into(
@@ -257,18 +310,19 @@ def _generate_into(
     scale: float,
     stereo: bool,
     base_params: TwinParams,
+    first_frame_x_m: float | None,
     progress: ProgressCallback | None,
     cancel: CancelToken | None,
 ) -> None:
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)]
-    r_var, r_field, r_motion, r_odo, r_noise, r_sensor = streams
+    r_var, _, r_motion, r_odo, r_noise, r_sensor = streams  # the field's: grow_field
     params = apply_variation(base_params, r_var)
     fp = params.field
-    far_m = min(prof.max_range_m, prof.distance_m + (fp.row_spacing_m if fp.far_row else 0.0) + 0.3)
-    length, x_start = _layout(prof, n_frames, row_length_m, far_m)
+    far_m = _far_m(prof, fp)
+    length, x_start = _layout(prof, n_frames, row_length_m, far_m, first_frame_x_m)
     z_cap = prof.view_heights(far_m)[1] + 0.15
     report(progress, 0.0, "growing the field")
-    field = generate_field(fp, r_field, (0.0, length), prof.distance_m, z_cap)
+    field = grow_field(prof, params, seed, length)
     mesh = mesh_field(field, fp, z_cap)
     check(cancel)
     poses, planar = trajectory(prof, n_frames, x_start, field.ground, params.motion, r_motion)

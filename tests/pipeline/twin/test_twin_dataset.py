@@ -13,10 +13,13 @@ from pipeline.evaluate import Truth, distance_to_segments
 from pipeline.frontend.stereo import SgbmParams
 from pipeline.progress import CancelToken
 from pipeline.twin import (
+    PROFILES,
     FieldParams,
     TwinParams,
+    first_frame_range_m,
     generate_dataset,
     load_dataset,
+    regrow_field,
     stalk_id_from_label,
 )
 from pipeline.twin.generate import apply_variation
@@ -228,3 +231,24 @@ def test_long_row_traversal(tmp_path: Path) -> None:
     odo = np.array([f.odometry[:3, 3] for f in ds.frames])
     true = np.array([f.pose[:3, 3] for f in ds.frames])
     assert 0 < np.linalg.norm(odo[-1] - true[-1]) < 0.05
+
+
+def test_frames_anywhere_along_one_field(tmp_path: Path) -> None:
+    """The same seed and row length grow the same field wherever its frames are taken, and
+    the field grows again from a dataset's manifest, leaves included."""
+    kw = {"frames": 2, "row_length_m": 3.0, "scale": 0.05, "stereo": False}
+    a = generate_dataset(tmp_path / "a", "s7", 4, **kw)  # type: ignore[arg-type]
+    b = generate_dataset(tmp_path / "b", "s7", 4, first_frame_x_m=0.7, **kw)  # type: ignore[arg-type]
+    assert b.frames[0].pose[0, 3] == pytest.approx(0.7, abs=0.01)
+    assert a.frames[0].pose[0, 3] > 1.0
+    assert [s.base for s in a.truth.stalks] == [s.base for s in b.truth.stalks]
+    again = regrow_field(b)
+    assert [tuple(s.base.tolist()) for s in again.stalks] == [s.base for s in b.truth.stalks]
+    assert again.leaves and again.x_range_m == (0.0, 3.0)
+    lo, hi = first_frame_range_m(PROFILES["s7"], 2, 3.0)
+    assert 0.0 < lo < 0.7 < hi < 3.0
+    for x, row in ((hi + 0.01, 3.0), (lo - 0.01, 3.0), (1.0, None)):
+        with pytest.raises(StalkbotError, match="first frame"):
+            generate_dataset(tmp_path / "c", "s7", 4, frames=2, row_length_m=row, scale=0.05,
+                             first_frame_x_m=x)  # fmt: skip
+    assert not (tmp_path / "c").exists()
