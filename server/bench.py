@@ -7,7 +7,9 @@ own, in a session of its own, and times it from the process start to the first 2
 :func:`server_bench` then measures, as clients on the same machine would see it:
 
 - ``GET /api/robot/state`` latency (p50, p99) with ``state_clients`` concurrent keep-alive
-  clients (asyncio and httpx, one connection each);
+  clients (asyncio, one connection each, :class:`RawHttp`), each polling at
+  ``state_rate_hz`` as a console does, then each asking as fast as it is answered (the
+  server's throughput; latency there is mostly the queue of the other clients' requests);
 - the state WebSocket's message rate per client with ``ws_clients`` clients;
 - reading inserts per second on SQLite, one client after the other and ``reading_clients`` at
   once (on PostgreSQL too with ``database_url``: a second server on that database);
@@ -23,6 +25,7 @@ load average is reported with the figures: the clients share the machine with th
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import re
 import signal
@@ -67,6 +70,9 @@ class ServerBenchParams(BaseModel):
 
     state_clients: int = Field(50, ge=1, description="concurrent GET /api/robot/state clients")
     state_requests: int = Field(5000, ge=1, description="state requests in all")
+    state_rate_hz: float = Field(
+        10.0, gt=0.0, le=100.0, description="each state client's poll rate (a console's)"
+    )
     ws_clients: int = Field(10, ge=0, description="state WebSocket clients (0: skip)")
     ws_duration_s: float = Field(5.0, gt=0.0, description="how long they listen (s)")
     ws_rate_hz: float = Field(50.0, ge=1.0, le=50.0, description="the rate they ask for")
@@ -220,24 +226,72 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, max(0, round(q * len(ordered)) - 1))]
 
 
-async def _state_latencies(url: str, token: str, clients: int, requests: int) -> dict[str, Any]:
-    headers = {"Authorization": f"Bearer {token}"}
+class RawHttp:
+    """A minimal HTTP/1.1 keep-alive client on one asyncio connection: a request's bytes out,
+    the status and body back (responses with a Content-Length only, as the server's are). The
+    load clients share the machine with the server; httpx spends about a millisecond of CPU per
+    request, which a bench of 50 clients would otherwise measure as the server's latency."""
+
+    def __init__(self, url: str, token: str) -> None:
+        host_port = url.removeprefix("http://").rstrip("/")
+        self.host, _, port = host_port.partition(":")
+        self.port = int(port or 80)
+        self.auth = f"Authorization: Bearer {token}\r\n"
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def __aenter__(self) -> RawHttp:
+        self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+    async def request(self, method: str, path: str, body: bytes = b"") -> tuple[int, bytes]:
+        assert self.reader is not None and self.writer is not None
+        head = f"{method} {path} HTTP/1.1\r\nHost: {self.host}\r\n{self.auth}"
+        if body:
+            head += f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n"
+        self.writer.write(head.encode() + b"\r\n" + body)
+        header = await self.reader.readuntil(b"\r\n\r\n")
+        lines = header.decode("latin-1").split("\r\n")
+        status = int(lines[0].split(" ", 2)[1])
+        length = 0
+        for line in lines[1:]:
+            name, _, value = line.partition(":")
+            if name.strip().lower() == "content-length":
+                length = int(value)
+        return status, await self.reader.readexactly(length)
+
+
+async def _state_latencies(
+    url: str, token: str, clients: int, requests: int, rate_hz: float | None
+) -> dict[str, Any]:
+    """``clients`` clients GET the state, each one request after the other (``rate_hz`` None:
+    as fast as the server answers, so latency is queueing) or at ``rate_hz`` each, as consoles
+    poll (latency is then counted from when the request was due, so a late send counts)."""
     per_client = [requests // clients + (i < requests % clients) for i in range(clients)]
     latencies: list[float] = []
 
-    async def client(n: int) -> None:
-        async with httpx.AsyncClient(base_url=url, headers=headers, timeout=30) as http:
-            await http.get("/api/robot/state")  # connect first: latencies are keep-alive ones
+    async def client(i: int, n: int) -> None:
+        async with RawHttp(url, token) as http:
+            await http.request("GET", "/api/robot/state")  # connected: keep-alive latencies
             await ready.wait()
+            period = 0.0 if rate_hz is None else 1.0 / rate_hz
+            due = time.perf_counter() + period * i / clients  # the clients spread over a period
             for _ in range(n):
-                t0 = time.perf_counter()
-                r = await http.get("/api/robot/state")
+                if period:
+                    await asyncio.sleep(max(0.0, due - time.perf_counter()))
+                t0 = due if period else time.perf_counter()
+                code, body = await http.request("GET", "/api/robot/state")
                 latencies.append(time.perf_counter() - t0)
-                if r.status_code != 200:
-                    raise StalkbotError(f"GET /api/robot/state: {r.status_code} {r.text}")
+                if code != 200:
+                    raise StalkbotError(f"GET /api/robot/state: {code} {body[:200]!r}")
+                due += period
 
     ready = asyncio.Event()
-    tasks = [asyncio.create_task(client(n)) for n in per_client]
+    tasks = [asyncio.create_task(client(i, n)) for i, n in enumerate(per_client)]
     await asyncio.sleep(0.5)
     t0 = time.perf_counter()
     ready.set()
@@ -245,6 +299,7 @@ async def _state_latencies(url: str, token: str, clients: int, requests: int) ->
     elapsed = time.perf_counter() - t0
     return {
         "clients": clients,
+        "rate_hz_each": rate_hz,
         "requests": len(latencies),
         "p50_ms": 1000 * percentile(latencies, 0.50),
         "p99_ms": 1000 * percentile(latencies, 0.99),
@@ -288,15 +343,14 @@ async def _post_readings(
 ) -> float:
     """``clients`` clients POST ``each`` readings at once (each client one after the other);
     readings stored per second."""
-    headers = {"Authorization": f"Bearer {token}"}
 
     async def client(i: int) -> None:
-        async with httpx.AsyncClient(base_url=url, headers=headers, timeout=60) as http:
+        async with RawHttp(url, token) as http:
             for j in range(each):
                 body = {"plot_id": plot_id, "force_n": 70.0, "request_id": f"{tag}-{i}-{j}"}
-                r = await http.post("/api/readings", json=body)
-                if r.status_code != 201:
-                    raise StalkbotError(f"POST /api/readings: {r.status_code} {r.text}")
+                code, text = await http.request("POST", "/api/readings", json.dumps(body).encode())
+                if code != 201:
+                    raise StalkbotError(f"POST /api/readings: {code} {text[:200]!r}")
 
     t0 = time.perf_counter()
     await asyncio.gather(*(client(i) for i in range(clients)))
@@ -416,7 +470,18 @@ def server_bench(params: ServerBenchParams, cache: Path | None = None) -> dict[s
             token = served.token
             figures["startup_s"] = served.startup_s
             figures["state"] = asyncio.run(
-                _state_latencies(served.url, token, params.state_clients, params.state_requests)
+                _state_latencies(
+                    served.url,
+                    token,
+                    params.state_clients,
+                    params.state_requests,
+                    params.state_rate_hz,
+                )
+            )
+            figures["state_saturated"] = asyncio.run(
+                _state_latencies(
+                    served.url, token, params.state_clients, params.state_requests, None
+                )
             )
             if params.ws_clients:
                 figures["websocket"] = asyncio.run(

@@ -146,6 +146,7 @@ class JobManager:
         self._lock = threading.Lock()
         self._progress: dict[int, tuple[float, str]] = {}
         self._stopping = threading.Event()
+        self._local = threading.local()
         self._drain = threading.Thread(
             target=self._drain_progress, name="stalkbot-progress", daemon=True
         )
@@ -216,7 +217,28 @@ class JobManager:
     ) -> Any:
         self._post(job_id, 0.0, "started")
         progress = _Reporter(self._post, job_id)
-        return fn(*args, progress=progress, cancel=CancelToken(flag))
+        self._local.job_id = job_id
+        try:
+            return fn(*args, progress=progress, cancel=CancelToken(flag))
+        finally:
+            self._local.job_id = None
+
+    def in_worker(self, fn: Callable[..., Any], args: tuple[Any, ...], cancel: CancelToken) -> Any:
+        """From a thread job: run ``fn(*args)`` in a worker process as part of that job (its
+        progress is the job's, ``cancel`` reaches it) and return its result. A capture drives the
+        robot on its thread, then renders its frames here."""
+        job_id = getattr(self._local, "job_id", None)
+        if job_id is None:
+            raise RuntimeError("in_worker is for a thread job's function")
+        pool = self._process_pool()
+        flag = self._manager.Event()
+        future = pool.submit(_in_worker, fn, job_id, args, flag)
+        while True:
+            try:
+                return future.result(timeout=0.1)
+            except TimeoutError:
+                if cancel.cancelled:
+                    flag.set()
 
     # -- progress ----------------------------------------------------------------------------
 

@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,7 @@ from hardware.robot import Robot
 from hardware.sim.stalks import LeafGeometry, StalkGeometry
 from hardware.supervisor import State
 from pipeline.errors import Cancelled, StalkbotError
-from pipeline.progress import CancelToken, ProgressCallback, check, report
+from pipeline.progress import CancelToken, ProgressCallback, report
 
 log = logging.getLogger("stalkbot.robot")
 
@@ -47,16 +48,44 @@ IDLE_RATE_HZ = 50.0
 """State refresh between motions: the state stream runs at up to 50 Hz."""
 
 
+FIELD_MARGIN_M = 1.5
+"""Stalks and leaves further than this along the row from the robot are left out of the
+simulation: the arm reaches about 0.6 m."""
+
+
 @dataclass
 class TwinField:
     """The field the simulated robot stands in (world frame, metres): the dataset it came from,
-    its stalks (with radius and rind strength), leaf centre lines, and the ground's height."""
+    its camera profile, its stalks (with radius and rind strength), leaf centre lines, the
+    ground's height and the row's length."""
 
     dataset_id: int
+    profile: str
     stalks: list[Any]
     leaves: list[F64] = field(default_factory=list)
     ground_z: Callable[[float, float], float] = lambda x, y: 0.0
     x_range_m: tuple[float, float] = (0.0, 0.0)
+
+
+def load_twin_field(dataset_id: int, root: Path) -> TwinField:
+    """The field of the twin dataset in ``root``: its truth stalks, and its leaves and ground
+    grown again from the manifest (the truth does not keep them)."""
+    from pipeline.twin.dataset import load_dataset
+    from pipeline.twin.generate import regrow_field
+
+    ds = load_dataset(root)
+    if ds.manifest.truth is None:
+        raise StalkbotError(f"dataset {dataset_id} has no truth: it is not a twin field")
+    grown = regrow_field(ds)
+    ground = grown.ground
+    return TwinField(
+        dataset_id=dataset_id,
+        profile=ds.manifest.profile,
+        stalks=list(ds.truth.stalks),
+        leaves=[np.asarray(leaf.centers, dtype=np.float64) for leaf in grown.leaves],
+        ground_z=lambda x, y: float(ground.height(x, y)),
+        x_range_m=(float(grown.x_range_m[0]), float(grown.x_range_m[1])),
+    )
 
 
 def planar_pose(x_m: float, y_m: float = 0.0, yaw_rad: float = 0.0, z_m: float = 0.0) -> F64:
@@ -211,67 +240,125 @@ class RobotService:
 
     def set_field(self, field_: TwinField, x_m: float | None = None) -> None:
         """Stand the simulated robot in ``field_`` at ``x_m`` along the row (default: where it
-        is, or the start of the field)."""
+        is, kept within the row); refused while a motion runs."""
         if self.sim is None:
             raise StalkbotError("only the simulated robot stands in a twin field")
-        self.field = field_
-        x = float(self.pose[0, 3]) if x_m is None else x_m
+        if self._busy is not None:
+            raise StalkbotError(f"the robot is busy ({self._busy}); wait for it or e-stop it")
         lo, hi = field_.x_range_m
-        self._place(min(max(x, lo), hi) if hi > lo else x)
+        x = float(self.pose[0, 3]) if x_m is None else x_m
+        if x_m is not None and not lo <= x_m <= hi:
+            raise StalkbotError(f"x {x_m:.2f} m is outside the field ({lo:.2f}-{hi:.2f} m)")
+        self.field = field_
+        x = min(max(x, lo), hi)
+        self.place(planar_pose(x, 0.0, 0.0, float(field_.ground_z(x, 0.0))))
 
-    def _place(self, x_m: float) -> None:
-        z = 0.0 if self.field is None else float(self.field.ground_z(x_m, 0.0))
-        self.pose = planar_pose(x_m, 0.0, 0.0, z)
+    def place(self, pose: F64) -> None:
+        """Put the robot at ``pose`` (T_world_robot) and the field's stalks and leaves near it
+        into the simulation, in the robot frame."""
+        self.pose = np.asarray(pose, dtype=np.float64)
         if self.sim is not None and self.field is not None:
             from hardware.sim.stalks import from_truth
 
+            x = float(self.pose[0, 3])
             inv = np.linalg.inv(self.pose)
-            stalks: list[StalkGeometry] = from_truth(self.field.stalks, inv)
+            near = [
+                s
+                for s in self.field.stalks
+                if abs(0.5 * (s.base[0] + s.top[0]) - x) < FIELD_MARGIN_M
+            ]
+            stalks: list[StalkGeometry] = from_truth(near, inv)
             leaves = [
                 LeafGeometry(tuple(map(tuple, (c @ inv[:3, :3].T + inv[:3, 3]).tolist())))
                 for c in self.field.leaves
-                if len(c) >= 2
+                if len(c) >= 2 and abs(float(c[:, 0].mean()) - x) < FIELD_MARGIN_M
             ]
             with self.sim._lock:
                 self.sim.stalks, self.sim.leaves = stalks, leaves
+        self._refresh()
 
-    def drive(
-        self, x_m: float, *, progress: ProgressCallback | None = None, cancel: CancelToken | None
+    def _drive_along(
+        self,
+        robot: Robot,
+        x_m: float,
+        progress: ProgressCallback | None,
+        cancel: CancelToken | None,
     ) -> float:
-        """Drive along the row to ``x_m`` (the arm stays home); returns where it stopped. An
-        e-stop, a fault or a silent operator stops the drive where it is."""
+        """On the control thread: drive along the row (the robot's heading and offset kept) to
+        ``x_m`` at the platform's speed and return it; an e-stop, a fault or a silent operator
+        stops it where it is, which raises, naming where and why."""
+        timeout = self.config.supervisor.heartbeat_timeout_s
+        start = self.pose.copy()
+        x0 = float(start[0, 3])
+        distance = x_m - x0
+        t0 = time.monotonic()
+        duration = abs(distance) / DRIVE_SPEED_M_S
+        x, stopped = x0, ""
+        while (elapsed := time.monotonic() - t0) < duration:
+            if robot.supervisor.state in (State.ESTOPPED, State.FAULT):
+                stopped = robot.supervisor.fault_name or robot.supervisor.state.value
+                break
+            if self.heartbeat_age_s() > timeout:
+                stopped = "operator heartbeat lost during the drive"
+                robot.estop(stopped)
+                break
+            if cancel is not None and cancel.cancelled:
+                stopped = "cancelled"
+                break
+            x = x0 + math.copysign(min(abs(distance), elapsed * DRIVE_SPEED_M_S), distance)
+            self.pose[0, 3] = x
+            report(progress, elapsed / max(duration, 1e-9), f"driving, x {x:.2f} m")
+            self._refresh()
+            time.sleep(1.0 / IDLE_RATE_HZ)
+        else:
+            x = x_m
+        pose = start.copy()
+        pose[0, 3] = x
+        if self.field is not None:
+            pose[2, 3] = float(self.field.ground_z(x, float(pose[1, 3])))
+        self.place(pose)
+        if stopped == "cancelled":
+            raise Cancelled(f"drive cancelled at x {x:.2f} m")
+        if stopped:
+            raise StalkbotError(f"the drive stopped at x {x:.2f} m: {stopped}")
+        return x
+
+    def _check_in_field(self, x_m: float) -> None:
         if not math.isfinite(x_m):
             raise StalkbotError(f"x must be a finite position along the row in metres, got {x_m}")
         if self.field is not None:
             lo, hi = self.field.x_range_m
             if not lo <= x_m <= hi:
                 raise StalkbotError(f"x {x_m:.2f} m is outside the field ({lo:.2f}-{hi:.2f} m)")
-        timeout = self.config.supervisor.heartbeat_timeout_s
 
-        def motion(robot: Robot) -> float:
-            x0 = float(self.pose[0, 3])
-            distance = x_m - x0
-            t0 = time.monotonic()
-            duration = abs(distance) / DRIVE_SPEED_M_S
-            x = x0
-            while (elapsed := time.monotonic() - t0) < duration:
-                if robot.supervisor.state in (State.ESTOPPED, State.FAULT):
-                    break
-                if self.heartbeat_age_s() > timeout:
-                    robot.estop("operator heartbeat lost during the drive")
-                    break
-                check(cancel)
-                x = x0 + math.copysign(min(abs(distance), elapsed * DRIVE_SPEED_M_S), distance)
-                self.pose = planar_pose(x, 0.0, 0.0, float(self.pose[2, 3]))
-                report(progress, elapsed / max(duration, 1e-9), f"driving, x {x:.2f} m")
-                self._refresh()
-                time.sleep(1.0 / IDLE_RATE_HZ)
-            else:
-                x = x_m
-            self._place(x)
-            return x
+    def drive(
+        self, x_m: float, *, progress: ProgressCallback | None, cancel: CancelToken | None
+    ) -> float:
+        """Drive along the row to ``x_m`` (the arm stays home); returns where it stopped. An
+        e-stop, a fault or a silent operator stops the drive where it is."""
+        self._check_in_field(x_m)
+        self.heartbeat()  # the watchdog starts from the request that asked for the drive
+        return float(
+            self.run(
+                f"drive to x {x_m:.2f} m",
+                lambda robot: self._drive_along(robot, x_m, progress, cancel),
+            )
+        )
 
-        return float(self.run(f"drive to x {x_m:.2f} m", motion))
+    def sweep(
+        self, distance_m: float, *, progress: ProgressCallback | None, cancel: CancelToken | None
+    ) -> tuple[float, float]:
+        """The mast camera's sweep: drive ``distance_m`` forward along the row, imaging on the
+        way (the frames are rendered afterwards, :func:`server.tasks.capture_sweep`). Returns
+        (x where it started, x where it ended); a sweep cut short raises."""
+        x0 = float(self.pose[0, 3])
+        self._check_in_field(x0 + distance_m)
+        self.heartbeat()
+        x1 = self.run(
+            f"capture sweep from x {x0:.2f} m",
+            lambda robot: self._drive_along(robot, x0 + distance_m, progress, cancel),
+        )
+        return x0, float(x1)
 
     def measure(
         self,

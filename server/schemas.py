@@ -70,7 +70,9 @@ class JobPublic(BaseModel):
 
 
 class CloudPublic(BaseModel):
-    """A stored cloud: its points, file format, checksum and bounding box (metres)."""
+    """A stored cloud: its points, file format, checksum and bounding box (metres), and where
+    its frame is: ``pose`` is T_world_cloud (4x4, metres), for a dataset's frame its camera's
+    true pose, for a stitched run cloud its first camera's; None when not known (an upload)."""
 
     model_config = ConfigDict(from_attributes=True)
 
@@ -86,6 +88,7 @@ class CloudPublic(BaseModel):
     bounds_max: list[float] | None
     dataset_id: int | None
     frame_index: int | None
+    pose: list[list[float]] | None
     created_at: datetime
 
 

@@ -243,3 +243,38 @@ def dataset_facts(root: Path, ds: Any) -> dict[str, Any]:
         "manifest_sha256": sha256_file(manifest),
         "generator": ds.manifest.generator,
     }
+
+
+def capture_sweep(
+    field_dir: str,
+    out_dir: str,
+    frames: int,
+    scale: float,
+    stereo: bool,
+    first_frame_x_m: float,
+    *,
+    progress: ProgressCallback,
+    cancel: CancelToken,
+) -> dict[str, Any]:
+    """The mast camera's frames of a sweep through the twin field in ``field_dir`` (same seed,
+    row and parameters, so the same field), the first at ``first_frame_x_m``, as a dataset in
+    ``out_dir``; what the store keeps of it."""
+    from pipeline.twin.dataset import load_dataset
+    from pipeline.twin.generate import TwinParams, generate_dataset
+
+    field = load_dataset(field_dir)
+    gen = field.manifest.generator or {}
+    ds = generate_dataset(
+        Path(out_dir),
+        field.manifest.profile,
+        field.manifest.seed,
+        frames=frames,
+        row_length_m=gen["row_length_m"],
+        scale=scale,
+        stereo=stereo,
+        params=TwinParams.model_validate(gen["params"]),
+        first_frame_x_m=first_frame_x_m,
+        progress=progress,
+        cancel=cancel,
+    )
+    return dataset_facts(Path(out_dir), ds)

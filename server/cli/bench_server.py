@@ -21,6 +21,9 @@ def bench_server(
     state_requests: Annotated[
         int, typer.Option(min=1, help="state requests in all, spread over the clients")
     ] = default(ServerBenchParams, "state_requests"),
+    state_rate: Annotated[
+        float, typer.Option(min=0.001, help="each state client's poll rate (Hz), as consoles")
+    ] = default(ServerBenchParams, "state_rate_hz"),
     ws_clients: Annotated[
         int, typer.Option(min=0, help="state WebSocket clients (0: skip)")
     ] = default(ServerBenchParams, "ws_clients"),
@@ -80,6 +83,7 @@ def bench_server(
         "benchmark settings",
         state_clients=state_clients,
         state_requests=state_requests,
+        state_rate_hz=state_rate,
         ws_clients=ws_clients,
         ws_duration_s=ws_seconds,
         sequential_readings=readings,
@@ -114,10 +118,16 @@ def report(figures: dict[str, Any]) -> list[str]:
     )
     st = figures["state"]
     lines.append(
-        f"GET /api/robot/state, {st['clients']} clients, {st['requests']} requests: p50 "
-        f"{st['p50_ms']:.1f} ms, p99 {st['p99_ms']:.1f} ms, max {st['max_ms']:.1f} ms, "
-        f"{st['per_s']:.0f}/s ({_verdict(st['p99_ms'] < t['state_p99_ms'])} p99 < "
-        f"{t['state_p99_ms']:g} ms)"
+        f"GET /api/robot/state, {st['clients']} clients polling at {st['rate_hz_each']:g} Hz "
+        f"each, {st['requests']} requests: p50 {st['p50_ms']:.1f} ms, p99 "
+        f"{st['p99_ms']:.1f} ms, max {st['max_ms']:.1f} ms, {st['per_s']:.0f}/s "
+        f"({_verdict(st['p99_ms'] < t['state_p99_ms'])} p99 < {t['state_p99_ms']:g} ms)"
+    )
+    sat = figures["state_saturated"]
+    lines.append(
+        f"GET /api/robot/state, {sat['clients']} clients each asking as soon as answered: "
+        f"{sat['per_s']:.0f}/s, p50 {sat['p50_ms']:.1f} ms, p99 {sat['p99_ms']:.1f} ms (the "
+        "server's throughput; the latency is the queue of the other clients' requests)"
     )
     if (ws := figures.get("websocket")) is not None:
         lines.append(

@@ -84,7 +84,7 @@ def test_an_estop_stops_a_drive(robot: Api) -> None:
     time.sleep(0.2)
     api.ok("POST", "/api/robot/estop", "labeller")
     job = api.wait(job_id, timeout_s=10)
-    assert job["status"] in ("done", "failed"), job
+    assert job["status"] == "failed" and "the drive stopped at x" in job["error"], job
     state = _state(api)
     assert state["state"] == "estopped" and state["busy"] is None
     assert x0 < float(state["x_m"]) < x0 + 1.0  # type: ignore[arg-type]
@@ -96,7 +96,8 @@ def test_a_silent_operator_stops_a_drive(robot: Api) -> None:
     api.ok("POST", "/api/robot/heartbeat")
     t0 = time.monotonic()
     job_id = api.ok("POST", "/api/robot/move", json={"x": x0 + 3.0})["id"]
-    api.wait(job_id, timeout_s=10)
+    job = api.wait(job_id, timeout_s=10)
+    assert job["status"] == "failed" and "heartbeat lost" in job["error"], job
     elapsed = time.monotonic() - t0
     state = _state(api)
     assert state["state"] == "estopped", state

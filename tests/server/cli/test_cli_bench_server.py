@@ -85,7 +85,8 @@ def test_bench_server_with_tiny_counts(tmp_path: Path) -> None:
     printed = result.output
     for words in (
         "first /api/health 200",
-        "GET /api/robot/state, 4 clients, 40 requests",
+        "GET /api/robot/state, 4 clients polling at 10 Hz each, 40 requests",
+        "4 clients each asking as soon as answered",
         "state WebSocket, 2 clients",
         "reading inserts on sqlite",
         "stalks run on 3,000 points",
@@ -95,6 +96,7 @@ def test_bench_server_with_tiny_counts(tmp_path: Path) -> None:
     figures = json.loads(out.read_text())
     assert 0 < figures["startup_s"] < 60
     assert figures["state"]["requests"] == 40 and figures["state"]["p99_ms"] > 0
+    assert figures["state_saturated"]["requests"] == 40
     assert figures["websocket"]["min_hz"] > 5
     sqlite = figures["readings"]["sqlite"]
     assert sqlite["sequential"] == 10 and sqlite["concurrent"] == 10
