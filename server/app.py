@@ -30,6 +30,7 @@ from server.robot import RobotService
 from server.settings import Settings
 from server.store.db import make_engine, migrate
 from server.store.models import RobotEvent
+from server.store.writer import ReadingWriter
 
 log = logging.getLogger("stalkbot.server")
 
@@ -150,6 +151,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.jobs = JobManager(engine, settings.workers)
     if settings.warm_workers:
         app.state.jobs.warm_up()
+    app.state.readings = readings = ReadingWriter(engine)
+    readings.start()
     app.state.robot = robot = start_robot(settings, engine)
     app.state.robot_plot = None
     try:
@@ -157,6 +160,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     finally:
         robot.close()
         app.state.jobs.close()
+        readings.close()
         engine.dispose()
 
 

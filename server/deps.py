@@ -10,7 +10,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, HTTPException, Query, Request, status
@@ -29,7 +29,11 @@ from server.store.models import Cloud, Dataset, Job, Label, Plot, Reading, Role,
 Table = TypeVar("Table", bound=SQLModel)
 
 
-def get_session(request: Request) -> Iterator[Session]:
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    # Async, though the session is used by sync handlers on worker threads: a plain generator
+    # dependency is entered and left on a thread of its own, two thread hops that cost a
+    # request about 2 ms here. Making a Session does no I/O (it connects on first use, in the
+    # handler), and closing one hands its connection back to the pool.
     # Rows keep their values after a commit, so a response is built without reloading them.
     with Session(request.app.state.engine, expire_on_commit=False) as session:
         yield session

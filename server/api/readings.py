@@ -7,12 +7,11 @@ a second one, so a client may retry after a dropped connection.
 
 import csv
 import io
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query, Response, UploadFile, status
+from fastapi import APIRouter, HTTPException, Query, Request, Response, UploadFile, status
 from pydantic import BaseModel, ValidationError
-from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, select
 
 from pipeline.results import first_validation_error
@@ -49,7 +48,7 @@ def _reading(body: ReadingCreate, user: User) -> Reading:
     return Reading(
         **values,
         taken_by=body.taken_by or user.name,
-        taken_at=body.taken_at or utcnow(),
+        taken_at=(body.taken_at or utcnow()).astimezone(UTC),  # as the database gives it back
         user_id=user.id,
     )
 
@@ -61,26 +60,14 @@ def _existing(session: Session, request_id: str | None) -> Reading | None:
 
 
 @router.post("", response_model=ReadingPublic, status_code=status.HTTP_201_CREATED)
-def create_reading(
-    body: ReadingCreate, response: Response, session: SessionDep, user: Labeller
+async def create_reading(
+    body: ReadingCreate, response: Response, request: Request, user: Labeller
 ) -> ReadingPublic:
-    """Store a reading; with a known ``request_id``, answer the stored one (200)."""
-    _check_links(session, body)
-    if (found := _existing(session, body.request_id)) is not None:
+    """Store a reading; with a known ``request_id``, answer the stored one (200). Readings
+    POSTed at once are committed together (:mod:`server.store.writer`)."""
+    reading, created = await request.app.state.readings.store(_reading(body, user))
+    if not created:
         response.status_code = status.HTTP_200_OK
-        return ReadingPublic.model_validate(found)
-    reading = _reading(body, user)
-    session.add(reading)
-    try:
-        session.commit()
-    except IntegrityError:  # the same request_id, committed by a concurrent retry
-        session.rollback()
-        found = _existing(session, body.request_id)
-        if found is None:
-            raise
-        response.status_code = status.HTTP_200_OK
-        return ReadingPublic.model_validate(found)
-    session.refresh(reading)
     return ReadingPublic.model_validate(reading)
 
 

@@ -68,6 +68,8 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("POST", "/api/robot/heartbeat"): "operator",
     ("POST", "/api/robot/move"): "operator",
     ("POST", "/api/robot/measure"): "operator",
+    ("POST", "/api/robot/field"): "operator",
+    ("POST", "/api/robot/capture"): "operator",
 }
 """The least role each route needs (issue 12: viewers read; labellers also write labels and
 readings; operators also run jobs, move the robot and reset e-stops; anyone may e-stop)."""
