@@ -45,6 +45,10 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "evaluate:evaluate",
             "Print precision, recall, F1 (and grasp-point correctness) as JSON.",
         ),
+        "serve": (
+            "serve:serve",
+            "Start the stalkbot server (the REST API; the console once it lands).",
+        ),
         "demo": (
             "demo:demo",
             "Generate a twin field, run every pipeline and a simulated reading, print a summary.",
@@ -104,10 +108,21 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "bench:bench_arm",
             "Print IK solves/s, real-time loop period error, time to target and e-stop stopping.",
         ),
+        "server": (
+            "bench_server:bench_server",
+            "Time a real stalkbot serve: start-up, state under load, WebSocket rate, inserts, a "
+            "run.",
+        ),
         "twin": (
             "bench:bench_twin",
             "Time twin generation (median of runs), dataset size, and stereo depth error on "
             "stalks.",
+        ),
+    },
+    "user": {
+        "add": (
+            "serve:user_add",
+            "Add a user with a role and print their token (shown once, stored hashed).",
         ),
     },
     "arm": {
@@ -124,6 +139,7 @@ GROUP_HELP = {
     "detect": "Run a detection pipeline on a cloud.",
     "bench": "Benchmarks that print measured figures.",
     "arm": "The arm, gripper and penetrometer.",
+    "user": "Users of the server and their tokens.",
 }
 
 

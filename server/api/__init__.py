@@ -1,0 +1,22 @@
+"""The REST API: one router per resource, all under ``/api``."""
+
+from fastapi import APIRouter
+
+from server.api import (
+    clouds,
+    datasets,
+    health,
+    jobs,
+    labels,
+    pipelines,
+    plots,
+    readings,
+    review,
+    robot,
+    runs,
+)
+
+api_router = APIRouter()
+for module in (health, jobs, clouds, datasets, runs, pipelines, labels, plots, readings, review):
+    api_router.include_router(module.router)
+api_router.include_router(robot.router)

@@ -1,0 +1,199 @@
+"""The FastAPI application: :func:`create_app` builds it from :class:`server.settings.Settings`.
+
+At start-up it creates the data directory, applies the database migrations, marks the jobs a
+previous process left running as failed, and starts the job manager (and the robot); at
+shutdown it stops them. A user's mistake (:class:`pipeline.errors.StalkbotError`) answers 400
+with its message; a request body larger than the settings allow is refused (413) from its
+declared size, before it is read.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DataError
+from sqlmodel import Session
+
+from pipeline.errors import StalkbotError
+from server.api import api_router
+from server.jobs import JobManager, recover
+from server.robot import RobotService
+from server.settings import Settings
+from server.store.db import make_engine, migrate
+from server.store.models import RobotEvent
+from server.store.writer import ReadingWriter
+
+log = logging.getLogger("stalkbot.server")
+
+ASGIApp = Callable[
+    [dict[str, Any], Callable[..., Awaitable[Any]], Callable[..., Awaitable[Any]]], Awaitable[None]
+]
+
+
+class BodyLimit:
+    """Refuse a request whose declared body is over ``limit_bytes`` (413), or an upload that
+    declares no size (411), before any of it is read."""
+
+    def __init__(self, app: ASGIApp, limit_bytes: int) -> None:
+        self.app, self.limit = app, limit_bytes
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "http" and scope["method"] in ("POST", "PUT", "PATCH"):
+            headers = dict(scope["headers"])
+            length = headers.get(b"content-length")
+            problem = None
+            if length is None:
+                if headers.get(b"transfer-encoding", b"").lower() == b"chunked":
+                    problem = (
+                        411,
+                        "send the body with a Content-Length (chunked uploads are refused)",
+                    )
+            elif not length.isdigit():
+                problem = (400, "Content-Length must be a number of bytes")
+            elif int(length) > self.limit:
+                problem = (
+                    413,
+                    f"the body is {int(length):,} bytes; the server takes at most "
+                    f"{self.limit:,} (STALKBOT_MAX_UPLOAD_BYTES)",
+                )
+            if problem is not None:
+                response = JSONResponse({"detail": problem[1]}, status_code=problem[0])
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def start_robot(settings: Settings, engine: Any) -> RobotService:
+    """The robot of ``settings.robot``, started, its supervisor's events stored as they come."""
+    if settings.robot == "hebi":
+        raise StalkbotError(
+            "--robot hebi: the HEBI backend drives the arm's two X5 modules, but the linear "
+            "stage, the gripper's plunger and the v-block have no drivers in stalkbot yet "
+            "(hardware/interfaces.py), so a whole robot cannot run on hardware; use --robot sim"
+        )
+    robot = RobotService.simulated()
+
+    def store_events(events: list[dict[str, Any]]) -> None:
+        with Session(engine) as session:
+            for e in events:
+                session.add(
+                    RobotEvent(
+                        name=str(e["name"]),
+                        state=str(e["to_state"]),
+                        detail=str(e.get("detail", "")),
+                    )
+                )
+            session.commit()
+
+    robot.on_events = store_events
+    robot.start()
+    return robot
+
+
+class RequestLog:
+    """One structured log line per HTTP request: method, path, status, milliseconds. Reads
+    (GET) log at debug level: the console polls the robot's state many times a second."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status_code = 500
+
+        async def send_and_note(message: dict[str, Any]) -> None:
+            nonlocal status_code
+            if message["type"] == "http.response.start":
+                status_code = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_note)
+        finally:
+            level = logging.DEBUG if scope["method"] in ("GET", "HEAD") else logging.INFO
+            if log.isEnabledFor(level):
+                ms = round(1000 * (time.perf_counter() - t0), 2)
+                log.log(
+                    level,
+                    "request",
+                    extra={
+                        "method": scope["method"],
+                        "path": scope["path"],
+                        "status": status_code,
+                        "ms": ms,
+                    },
+                )
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    settings.data.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(settings.database())
+    migrate(engine)
+    failed = recover(engine)
+    if failed:
+        log.warning("marked jobs of a previous server process failed", extra={"jobs": failed})
+    app.state.engine = engine
+    app.state.users = {}
+    app.state.jobs = JobManager(engine, settings.workers)
+    if settings.warm_workers:
+        app.state.jobs.warm_up()
+    app.state.readings = readings = ReadingWriter(engine)
+    readings.start()
+    app.state.robot = robot = start_robot(settings, engine)
+    app.state.robot_plot = None
+    try:
+        yield
+    finally:
+        robot.close()
+        app.state.jobs.close()
+        readings.close()
+        engine.dispose()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The stalkbot API, serving under ``/api``."""
+    app = FastAPI(
+        title="stalkbot",
+        version="0.1.0",
+        summary="Find sorghum stalks in stereo point clouds, grasp them, measure rind strength.",
+        lifespan=_lifespan,
+    )
+    app.state.settings = settings or Settings()
+    app.include_router(api_router, prefix="/api")
+
+    @app.exception_handler(StalkbotError)
+    async def _user_error(request: Request, exc: StalkbotError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=400)
+
+    @app.exception_handler(DataError)
+    async def _unstorable(request: Request, exc: DataError) -> JSONResponse:
+        # PostgreSQL refuses what SQLite keeps: a NUL character in a text, a text longer than
+        # its column (a file name), a number out of its column's range
+        reason = str(getattr(exc, "orig", None) or exc).splitlines()[0]
+        return JSONResponse({"detail": f"a value cannot be stored: {reason}"}, status_code=422)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        try:
+            return await request_validation_exception_handler(request, exc)
+        except ValueError:  # the input held NaN or an infinity, which JSON cannot echo back
+            errors = [{k: v for k, v in e.items() if k != "input"} for e in exc.errors()]
+            return JSONResponse({"detail": jsonable_encoder(errors)}, status_code=422)
+
+    app.add_middleware(BodyLimit, limit_bytes=app.state.settings.max_upload_bytes)
+    app.add_middleware(RequestLog)
+    return app
