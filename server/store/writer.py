@@ -39,13 +39,15 @@ class _Pending:
     future: asyncio.Future[tuple[Reading, bool]]
 
 
-def _settle(future: asyncio.Future[tuple[Reading, bool]], outcome: Any) -> None:
-    if future.done():  # the request went away
-        return
-    if isinstance(outcome, BaseException):
-        future.set_exception(outcome)
-    else:
-        future.set_result(outcome)
+def _settle_all(settled: list[tuple[asyncio.Future[Any], Any]]) -> None:
+    """On the event loop: answer each waiting request with its outcome."""
+    for future, outcome in settled:
+        if future.done():  # the request went away
+            continue
+        if isinstance(outcome, BaseException):
+            future.set_exception(outcome)
+        else:
+            future.set_result(outcome)
 
 
 def _fresh(reading: Reading) -> Reading:
@@ -103,8 +105,13 @@ class ReadingWriter:
                 outcomes = self._write_batch(batch)
             except Exception:  # refused as a whole: each reading on its own, with its reason
                 outcomes = [self._write_one(_fresh(p.reading)) for p in batch]
+            # one wake-up of each event loop per batch, not one per reading: each wake-up is a
+            # hand-over of the GIL between this thread and the loop's
+            by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future[Any], Any]]] = {}
             for pending, outcome in zip(batch, outcomes, strict=True):
-                pending.loop.call_soon_threadsafe(_settle, pending.future, outcome)
+                by_loop.setdefault(pending.loop, []).append((pending.future, outcome))
+            for loop, settled in by_loop.items():
+                loop.call_soon_threadsafe(_settle_all, settled)
 
     def _write_batch(self, batch: list[_Pending]) -> list[Any]:
         ids = [p.reading.request_id for p in batch if p.reading.request_id is not None]
