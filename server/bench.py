@@ -127,6 +127,8 @@ def _env(database_url: str | None) -> dict[str, str]:
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
     for key in ("DATABASE_URL", "STALKBOT_DATABASE_URL"):
         env.pop(key, None)
+    # no starter twin field: its generation would load the machine while it is measured
+    env["STALKBOT_STARTER_FIELD"] = "false"
     if database_url is not None:
         env["DATABASE_URL"] = database_url
     return env

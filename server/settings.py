@@ -41,6 +41,11 @@ class Settings(BaseSettings):
     warm_workers: bool = Field(
         True, description="start the worker processes with the server, not with the first job"
     )
+    starter_field: bool = Field(
+        True,
+        description="with no datasets yet, generate a small twin field on the first start and "
+        "stand the simulated robot in it, so the console has something to show",
+    )
 
     def database(self) -> str:
         """The database URL: ``database_url``, or the SQLite file in ``data``."""

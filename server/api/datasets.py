@@ -21,7 +21,9 @@ from server.deps import (
     SessionDep,
     SettingsDep,
 )
+from server.jobs import JobManager
 from server.schemas import DatasetDetail, DatasetPublic, FramePublic, JobStarted, Page, TwinCreate
+from server.settings import Settings
 from server.store.models import Cloud, Dataset, Job
 from server.tasks import generate_twin
 
@@ -63,6 +65,31 @@ def record_dataset(
     return ds
 
 
+def submit_twin(
+    jobs: JobManager,
+    settings: Settings,
+    body: TwinCreate,
+    user_id: int | None,
+) -> Job:
+    """Start generating the twin ``body`` asks for as a job (its result names the dataset)."""
+    rel = f"datasets/{uuid.uuid4().hex}"
+    (settings.data / "datasets").mkdir(parents=True, exist_ok=True)
+    name = f"twin {body.profile} seed {body.seed}"
+
+    def store(session: Session, job: Job, facts: dict[str, Any]) -> dict[str, Any]:
+        ds = record_dataset(session, job, facts, rel, name, "twin")
+        return {"dataset_id": ds.id}
+
+    return jobs.submit(
+        "twin",
+        generate_twin,
+        (body.model_dump(), str(settings.data / rel)),
+        store,
+        params=body.model_dump(),
+        user_id=user_id,
+    )
+
+
 @router.post("/twin", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
 def generate(body: TwinCreate, user: Operator, jobs: JobsDep, settings: SettingsDep) -> JobStarted:
     """Generate a digital-twin field as a job; its result names the new dataset."""
@@ -74,22 +101,7 @@ def generate(body: TwinCreate, user: Operator, jobs: JobsDep, settings: Settings
             status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"unknown profile {body.profile!r}; use one of {known}",
         )
-    rel = f"datasets/{uuid.uuid4().hex}"
-    (settings.data / "datasets").mkdir(parents=True, exist_ok=True)
-    name = f"twin {body.profile} seed {body.seed}"
-
-    def store(session: Session, job: Job, facts: dict[str, Any]) -> dict[str, Any]:
-        ds = record_dataset(session, job, facts, rel, name, "twin")
-        return {"dataset_id": ds.id}
-
-    job = jobs.submit(
-        "twin",
-        generate_twin,
-        (body.model_dump(), str(settings.data / rel)),
-        store,
-        params=body.model_dump(),
-        user_id=user.id,
-    )
+    job = submit_twin(jobs, settings, body, user.id)
     return JobStarted(id=int(job.id or 0), status=job.status)
 
 

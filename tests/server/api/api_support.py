@@ -91,6 +91,7 @@ def open_api(data: Path, database_url: str | None = None, **settings: Any) -> It
     """The app on ``database_url`` (default: SQLite in ``data``), started, with a user per role."""
     settings.setdefault("workers", 1)
     settings.setdefault("warm_workers", False)  # a test that runs jobs starts them itself
+    settings.setdefault("starter_field", False)  # tests make the datasets they need
     cfg = Settings(data=data, database_url=database_url, **settings)
     app = create_app(cfg)
     with TestClient(app) as client:
