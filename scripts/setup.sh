@@ -12,8 +12,9 @@ if ! "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null
 fi
 
 # Open3D's wheel links against these; on a fresh Debian machine 'import open3d' fails without
-# libusb-1.0-0 ("libusb-1.0.so.0: cannot open shared object file").
-debian_packages=(libusb-1.0-0 libgl1 libegl1 libgomp1)
+# libusb-1.0-0 ("libusb-1.0.so.0: cannot open shared object file"). chromium: the console's
+# browser tests drive Debian's (Playwright cannot download its own here).
+debian_packages=(libusb-1.0-0 libgl1 libegl1 libgomp1 chromium)
 missing=()
 if command -v dpkg-query >/dev/null; then
     for pkg in "${debian_packages[@]}"; do

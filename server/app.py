@@ -10,9 +10,11 @@ declared size, before it is read.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -20,6 +22,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import DataError
 from sqlmodel import Session
 
@@ -33,6 +36,9 @@ from server.store.models import RobotEvent
 from server.store.writer import ReadingWriter
 
 log = logging.getLogger("stalkbot.server")
+
+WEB = Path(__file__).resolve().parents[1] / "web"
+"""The console (``web/``): static files, served at ``/``."""
 
 ASGIApp = Callable[
     [dict[str, Any], Callable[..., Awaitable[Any]], Callable[..., Awaitable[Any]]], Awaitable[None]
@@ -137,6 +143,69 @@ class RequestLog:
                 )
 
 
+STARTER_FIELD = {
+    "profile": "s7",
+    "seed": 0,
+    "frames": 1,
+    "scale": 0.1,
+    "row_length_m": 4.0,
+    "stereo": False,
+}
+"""The first start's twin field: a 4 m row for the mast camera (S7), one small frame: the
+simulated robot needs the field, and its captures image it."""
+STARTER_X_M = 1.0
+
+
+def stand_in_starter_field(app: FastAPI) -> None:
+    """Stand the simulated robot in the newest S7 twin field; with no datasets at all, generate
+    the starter field first (a job) and stand it there once it is stored."""
+    from sqlmodel import select
+
+    from server.api.datasets import submit_twin
+    from server.robot import load_twin_field
+    from server.schemas import TwinCreate
+    from server.store.models import Dataset, JobStatus
+
+    robot, settings, engine = app.state.robot, app.state.settings, app.state.engine
+    if robot.sim is None:
+        return
+
+    def stand(dataset_id: int) -> None:
+        with Session(engine) as session:
+            ds = session.get(Dataset, dataset_id)
+            path = None if ds is None else settings.data / ds.path
+        if path is None:
+            return
+        try:
+            robot.set_field(load_twin_field(dataset_id, path), STARTER_X_M)
+        except StalkbotError as exc:
+            log.warning("the robot cannot stand in the starter field: %s", exc)
+
+    with Session(engine) as session:
+        field = session.exec(
+            select(Dataset)
+            .where(Dataset.kind == "twin", Dataset.profile == "s7", Dataset.has_truth)
+            .order_by(Dataset.id.desc())  # type: ignore[union-attr]
+        ).first()
+        anything = session.exec(select(Dataset.id)).first()
+    if field is not None:
+        stand(int(field.id or 0))
+        return
+    if anything is not None:
+        return
+    job = submit_twin(app.state.jobs, settings, TwinCreate(**STARTER_FIELD), None)
+
+    def when_ready() -> None:
+        try:
+            done = app.state.jobs.wait(int(job.id or 0), timeout_s=600)
+        except Exception:  # the server stopped first
+            return
+        if done.status == JobStatus.done and done.result:
+            stand(int(done.result["dataset_id"]))
+
+    threading.Thread(target=when_ready, name="stalkbot-starter-field", daemon=True).start()
+
+
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
@@ -155,6 +224,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     readings.start()
     app.state.robot = robot = start_robot(settings, engine)
     app.state.robot_plot = None
+    if settings.starter_field:
+        stand_in_starter_field(app)
     try:
         yield
     finally:
@@ -194,6 +265,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             errors = [{k: v for k, v in e.items() if k != "input"} for e in exc.errors()]
             return JSONResponse({"detail": jsonable_encoder(errors)}, status_code=422)
 
+    # the console's static files at /, after the API's routes so they never shadow one
+    app.mount("/", StaticFiles(directory=WEB, html=True), name="console")
     app.add_middleware(BodyLimit, limit_bytes=app.state.settings.max_upload_bytes)
     app.add_middleware(RequestLog)
     return app

@@ -35,7 +35,7 @@ def serve(
     data: Data = None,
     robot: Annotated[str | None, typer.Option(help="robot backend: sim or hebi [sim]")] = None,
 ) -> None:
-    """Start the stalkbot server (the REST API; the console once it lands)."""
+    """Start the stalkbot server: the operator console at / and the REST API under /api."""
     import uvicorn
     from sqlmodel import Session
 
@@ -55,6 +55,12 @@ def serve(
             print(
                 "No users yet: created the operator 'operator'. Log in with this URL (shown "
                 f"once):\n\n    http://{settings.host}:{settings.port}/?token={token}\n",
+                flush=True,
+            )
+        else:
+            print(
+                f"The console: http://{settings.host}:{settings.port}/ (log in with your token; "
+                "stalkbot user add NAME --role operator makes a new one)",
                 flush=True,
             )
     engine.dispose()

@@ -1,0 +1,191 @@
+"""The operator console end to end in headless Chromium (Debian's, driven by Playwright) against
+a real ``stalkbot serve``: log in (a wrong token first), generate a twin, run pipeline B and see
+the detections, accept one as a label; stand the robot in a field, move, capture, run pipeline
+C and measure a grasp point, and see the reading; e-stop and reset; a page closed during a
+motion stops it (no more heartbeats). Each step is screenshotted into a temporary folder."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from playwright.sync_api import sync_playwright
+
+from server.bench import Served, serve
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+JOB_S = 180_000  # ms: the longest a job of these tests may take
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    with serve(tmp_path_factory.mktemp("console") / "data") as s:
+        assert s.token is not None
+        yield s
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    if shutil.which(str(CHROMIUM)) is None:
+        pytest.fail(f"{CHROMIUM} is missing: scripts/setup.sh installs Debian's chromium")
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+class Shots:
+    """Numbered screenshots of each step."""
+
+    def __init__(self, page: Any, folder: Path) -> None:
+        self.page, self.folder, self.n = page, folder, 0
+
+    def __call__(self, step: str) -> None:
+        self.n += 1
+        self.page.screenshot(path=str(self.folder / f"{self.n:02d}-{step}.png"), full_page=True)
+
+
+def _api(served: Served, path: str) -> Any:
+    r = httpx.get(served.url + path, headers=served.headers(), timeout=10)
+    r.raise_for_status()
+    return r.json()
+
+
+def _login(page: Any, served: Served) -> None:
+    page.goto(served.url + "/")
+    page.get_by_test_id("login-token").fill("not-a-token")
+    page.get_by_test_id("login-submit").click()
+    page.locator("#login-error").get_by_text("not known").wait_for()
+    page.get_by_test_id("login-token").fill(str(served.token))
+    page.get_by_test_id("login-submit").click()
+    page.locator("#user").get_by_text("operator").wait_for()
+
+
+def _generate(page: Any, profile: str, frames: int, scale: float, row: str = "") -> None:
+    page.locator("button[data-tab=datasets]").click()
+    form = page.locator("#twin-form")
+    form.locator("select[name=profile]").select_option(profile)
+    form.locator("input[name=frames]").fill(str(frames))
+    form.locator("input[name=scale]").fill(str(scale))
+    form.locator("input[name=row_length_m]").fill(row)
+    before = page.locator("#twin-status").text_content()
+    page.get_by_test_id("dataset-generate").click()
+    page.wait_for_function(
+        "(before) => { const t = document.querySelector('#twin-status').textContent;"
+        " return t !== before && /ready|failed/.test(t); }",
+        arg=before,
+        timeout=JOB_S,
+    )
+    assert "ready" in (page.locator("#twin-status").text_content() or "")
+
+
+def _run(page: Any, dataset_id: int, pipeline: str) -> int:
+    page.locator("button[data-tab=run]").click()
+    page.locator("#run-dataset").select_option(str(dataset_id))
+    page.locator("#run-pipeline").select_option(pipeline)
+    page.get_by_test_id("run-start").click()
+    status = page.get_by_test_id("run-status")
+    page.wait_for_function(
+        "() => ['done', 'failed', 'cancelled'].includes("
+        "document.querySelector('[data-testid=run-status]').textContent)",
+        timeout=JOB_S,
+    )
+    assert status.text_content() == "done", page.locator("#run-error").text_content()
+    return int(page.get_by_test_id("detections-count").text_content() or "0")
+
+
+def _robot_job_done(page: Any, what: str) -> None:
+    """Wait for the robot panel's job line to show ``what`` ended; it must have succeeded."""
+    deadline = time.monotonic() + JOB_S / 1000
+    while True:
+        job = page.locator("#robot-job").text_content() or ""
+        error = page.locator("#robot-error").text_content() or ""
+        if error or any(job.startswith(f"{what}: {end}") for end in ("done", "failed", "cancel")):
+            break
+        assert time.monotonic() < deadline, (job, error)
+        time.sleep(0.1)
+    assert job.startswith(f"{what}: done") and not error, (job, error)
+
+
+def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None:
+    page = browser.new_page()
+    shot = Shots(page, tmp_path)
+    _login(page, served)
+    shot("logged-in")
+
+    _generate(page, "flash", 5, 0.25)
+    shot("twin")
+    flash = _api(served, "/api/datasets")["items"][0]
+    assert _run(page, flash["id"], "stalks") > 0
+    shot("pipeline-b")
+    page.get_by_test_id("detection-accept").first.click()
+    page.locator("#detection-table").get_by_text("label ").first.wait_for()
+    labels = _api(served, "/api/labels")["items"]
+    assert len(labels) == 1 and labels[0]["status"] == "accepted"
+
+    _generate(page, "s7", 1, 0.1, "3")
+    field = _api(served, "/api/datasets")["items"][0]
+    page.locator("button[data-tab=robot]").click()
+    page.locator("#field-dataset").select_option(str(field["id"]))
+    page.locator("#move-x").fill("0.6")
+    page.locator("#field-set").click()
+    page.locator("#robot-kv").get_by_text(str(field["id"]), exact=True).wait_for()
+    page.locator("#move-x").fill("1.0")
+    page.get_by_test_id("move").click()
+    _robot_job_done(page, "move")
+    page.get_by_test_id("capture").click()
+    _robot_job_done(page, "capture")
+    shot("captured")
+    capture = _api(served, "/api/datasets")["items"][0]
+    assert capture["kind"] == "capture"
+    assert _run(page, capture["id"], "grasp") > 0
+    page.locator("button[data-tab=robot]").click()
+    page.get_by_test_id("measure").click()
+    _robot_job_done(page, "measure")
+    latest = page.get_by_test_id("reading-latest")
+    assert latest.text_content().startswith("reading "), latest.text_content()
+    shot("measured")
+    assert _api(served, "/api/readings")["total"] == 1
+
+    page.get_by_test_id("estop").click()
+    page.wait_for_function(
+        "() => document.querySelector('[data-testid=robot-state]').textContent"
+        ".startsWith('estopped')"
+    )
+    shot("estopped")
+    page.get_by_test_id("estop-reset").click()
+    page.wait_for_function(
+        "() => document.querySelector('[data-testid=robot-state]').textContent"
+        ".startsWith('inactive')"
+    )
+    shot("reset")
+    page.close()
+
+
+def test_a_closed_page_stops_the_motion(served: Served, browser: Any) -> None:
+    page = browser.new_page()
+    _login(page, served)
+    page.locator("button[data-tab=robot]").click()
+    x0 = float(_api(served, "/api/robot/state")["x_m"])
+    target = 2.9 if x0 < 1.5 else 0.1  # a drive of 1.4 m or more: 2.8 s at 0.5 m/s
+    page.locator("#move-x").fill(f"{target:.2f}")
+    page.get_by_test_id("move").click()
+    page.locator("#robot-state").get_by_text("drive to").wait_for()
+    time.sleep(0.5)
+    assert _api(served, "/api/robot/state")["busy"] is not None  # the page's heartbeats keep it
+    page.close()
+    deadline = time.monotonic() + 3.0
+    while (state := _api(served, "/api/robot/state"))["state"] != "estopped":
+        assert time.monotonic() < deadline, state
+        time.sleep(0.05)
+    assert state["busy"] is None or "drive" in state["busy"]
+    assert abs(float(state["x_m"]) - x0) < abs(target - x0) - 0.2  # stopped on the way
+    httpx.post(served.url + "/api/robot/reset", headers=served.headers(), timeout=10)

@@ -1,0 +1,415 @@
+// The stalkbot operator console: plain JavaScript over the REST API and the robot's state
+// WebSocket. No library, nothing fetched from the network: the page works beside a field with
+// no internet. Every action goes through the API, which enforces roles whatever the page shows.
+"use strict";
+
+const $ = (sel) => document.querySelector(sel);
+const ENDED = new Set(["done", "failed", "cancelled"]);
+const RANK = { viewer: 0, labeller: 1, operator: 2 };
+const HEARTBEAT_MS = 150; // the supervisor stops a motion after 0.5 s of silence
+const WS_RATE_HZ = 25;
+
+const app = { token: null, user: null, robot: null, motion: 0, run: null, lost: false };
+
+// -- talking to the server ---------------------------------------------------------------------
+
+function banner(text) {
+  const el = $("#banner");
+  el.textContent = text || "";
+  el.hidden = !text;
+}
+
+async function api(method, path, body) {
+  const headers = {};
+  if (app.token) headers.Authorization = `Bearer ${app.token}`;
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  let r;
+  try {
+    r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  } catch (err) {
+    app.lost = true;
+    banner("The server cannot be reached; retrying. Nothing you saved is lost.");
+    throw new Error("the server cannot be reached");
+  }
+  if (app.lost) { app.lost = false; banner(""); }
+  const text = await r.text();
+  const data = text ? JSON.parse(text) : null;
+  if (r.status === 401 && path !== "/api/me") showLogin("Your token is no longer valid; log in again.");
+  if (!r.ok) throw new Error(explain(data) || `${method} ${path}: HTTP ${r.status}`);
+  return data;
+}
+
+function explain(data) {
+  if (!data || data.detail === undefined) return "";
+  if (typeof data.detail === "string") return data.detail;
+  return data.detail.map((e) => `${(e.loc || []).slice(1).join(".")}: ${e.msg}`).join("; ");
+}
+
+async function waitJob(id, onProgress) {
+  for (;;) {
+    let job;
+    try {
+      job = await api("GET", `/api/jobs/${id}`);
+    } catch (err) {
+      await sleep(1000); // a lost server: keep asking
+      continue;
+    }
+    if (onProgress) onProgress(job);
+    if (ENDED.has(job.status)) return job;
+    await sleep(200);
+  }
+}
+
+const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+// -- login ---------------------------------------------------------------------------------------
+
+function showLogin(message) {
+  $("#login").hidden = false;
+  $("#login-error").textContent = message || "";
+  $("#login-token").focus();
+}
+
+async function login(token) {
+  app.token = token;
+  try {
+    app.user = await api("GET", "/api/me");
+  } catch (err) {
+    app.token = null;
+    sessionStorage.removeItem("stalkbot-token");
+    showLogin(err.message.includes("reached") ? err.message : "That token is not known: check it, or ask an operator for one.");
+    return false;
+  }
+  sessionStorage.setItem("stalkbot-token", token);
+  $("#login").hidden = true;
+  $("#user").textContent = `${app.user.name} (${app.user.role})`;
+  for (const [role, rank] of Object.entries(RANK)) {
+    for (const el of document.querySelectorAll(`.${role}-only`)) el.hidden = RANK[app.user.role] < rank;
+  }
+  connectState();
+  await refreshAll();
+  return true;
+}
+
+// -- the e-stop, on every page -------------------------------------------------------------------
+
+async function estop() {
+  // straight to the API with no queueing behind other requests: it is always accepted
+  try {
+    await api("POST", "/api/robot/estop");
+  } catch (err) {
+    banner(`E-stop request failed: ${err.message}. Use the hardware e-stop.`);
+  }
+}
+
+document.addEventListener("keydown", (ev) => {
+  const typing = ["INPUT", "SELECT", "TEXTAREA"].includes(document.activeElement?.tagName);
+  if (ev.code === "Space" && !typing && app.token) {
+    ev.preventDefault();
+    estop();
+  }
+});
+
+// -- robot state over the WebSocket, heartbeats while a motion runs -----------------------------
+
+function connectState() {
+  if (app.ws) return;
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  const ws = new WebSocket(`${proto}://${location.host}/api/robot/ws?token=${encodeURIComponent(app.token)}&rate_hz=${WS_RATE_HZ}`);
+  app.ws = ws;
+  let count = 0;
+  let t0 = performance.now();
+  ws.onmessage = (ev) => {
+    app.robot = JSON.parse(ev.data);
+    count += 1;
+    const now = performance.now();
+    if (now - t0 > 1000) {
+      $("#robot-rate").textContent = `${((1000 * count) / (now - t0)).toFixed(0)} Hz`;
+      count = 0;
+      t0 = now;
+    }
+    showRobot(app.robot);
+  };
+  ws.onclose = () => {
+    app.ws = null;
+    $("#robot-state").textContent = "no connection";
+    if (app.token) setTimeout(connectState, 1000);
+  };
+}
+
+function showRobot(s) {
+  $("#robot-state").textContent = s.state + (s.busy ? ` (${s.busy})` : "");
+  const rows = [
+    ["supervisor", s.state + (s.fault ? `: ${s.fault}` : "")],
+    ["motion", s.busy || "none"],
+    ["stage height (m)", s.q[0].toFixed(3)],
+    ["shoulder, elbow (rad)", `${s.q[1].toFixed(3)}, ${s.q[2].toFixed(3)}`],
+    ["along the row x (m)", s.x_m.toFixed(3)],
+    ["plunger (mm)", s.plunger_m === null ? "-" : (1000 * s.plunger_m).toFixed(1)],
+    ["gripping", s.gripping === null ? "-" : String(s.gripping)],
+    ["field dataset", s.field_dataset_id ?? "none"],
+    ["heartbeat age (s)", s.heartbeat_age_s.toFixed(2)],
+  ];
+  $("#robot-kv").innerHTML = rows.map(([k, v]) => `<tr><th>${k}</th><td>${v}</td></tr>`).join("");
+}
+
+setInterval(() => {
+  const busy = app.motion > 0 || (app.robot && app.robot.busy);
+  if (busy && app.token && app.user && app.user.role === "operator") {
+    api("POST", "/api/robot/heartbeat").catch(() => {});
+  }
+}, HEARTBEAT_MS);
+
+async function motion(label, path, body) {
+  $("#robot-error").textContent = "";
+  $("#robot-job").textContent = `${label}: starting`;
+  $("#robot-progress").value = 0;
+  app.motion += 1;
+  try {
+    api("POST", "/api/robot/heartbeat").catch(() => {});
+    const started = await api("POST", path, body);
+    const job = await waitJob(started.id, (j) => {
+      $("#robot-job").textContent = `${label}: ${j.status} ${j.message || ""}`;
+      $("#robot-progress").value = j.progress;
+    });
+    if (job.status !== "done") throw new Error(job.error || job.status);
+    return job.result;
+  } catch (err) {
+    $("#robot-error").textContent = `${label}: ${err.message}`;
+    return null;
+  } finally {
+    app.motion -= 1;
+  }
+}
+
+// -- datasets ------------------------------------------------------------------------------------
+
+async function refreshDatasets() {
+  const page = await api("GET", "/api/datasets?limit=200");
+  $("#dataset-table tbody").innerHTML = page.items
+    .map((d) => `<tr><td>${d.id}</td><td>${esc(d.name)}</td><td>${d.kind}</td><td>${d.profile}</td><td>${d.frames}</td><td>${d.has_truth ? "yes" : "no"}</td></tr>`)
+    .join("");
+  const options = page.items.map((d) => `<option value="${d.id}">${d.id}: ${esc(d.name)}</option>`).join("");
+  $("#run-dataset").innerHTML = options;
+  $("#field-dataset").innerHTML = page.items.filter((d) => d.has_truth).map((d) => `<option value="${d.id}">${d.id}: ${esc(d.name)}</option>`).join("");
+}
+
+$("#twin-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const form = ev.target;
+  if (!form.reportValidity()) return;
+  const f = new FormData(form);
+  const body = { profile: f.get("profile"), seed: +f.get("seed"), frames: +f.get("frames"), scale: +f.get("scale") };
+  if (f.get("row_length_m")) body.row_length_m = +f.get("row_length_m");
+  const status = $("#twin-status");
+  const bar = $("#twin-progress");
+  bar.hidden = false;
+  bar.value = 0;
+  status.textContent = "starting";
+  try {
+    const started = await api("POST", "/api/datasets/twin", body);
+    const job = await waitJob(started.id, (j) => {
+      bar.value = j.progress;
+      status.textContent = `${j.status} ${j.message || ""}`;
+    });
+    status.textContent = job.status === "done" ? `dataset ${job.result.dataset_id} ready` : `failed: ${job.error}`;
+    await refreshDatasets();
+  } catch (err) {
+    status.textContent = err.message;
+  }
+});
+
+// -- runs ----------------------------------------------------------------------------------------
+
+async function loadParams() {
+  const name = $("#run-pipeline").value;
+  const schema = await api("GET", `/api/pipelines/${name}/params`);
+  const props = schema.json_schema.properties || {};
+  const fields = [];
+  for (const [key, spec] of Object.entries(props)) {
+    const p = { ...spec, default: schema.defaults[key] }; // the set a run uses unless told
+    const type = p.type || (p.anyOf && p.anyOf.find((a) => a.type !== "null")?.type);
+    if (!["number", "integer", "boolean"].includes(type)) continue; // nested models keep their defaults
+    const title = esc(p.description || p.title || key);
+    if (type === "boolean") {
+      fields.push(`<label title="${title}">${key} <input type="checkbox" name="${key}" ${p.default ? "checked" : ""}></label>`);
+    } else {
+      const min = p.minimum ?? p.exclusiveMinimum;
+      const max = p.maximum ?? p.exclusiveMaximum;
+      const step = type === "integer" ? "1" : "any";
+      fields.push(`<label title="${title}">${key} <input type="number" name="${key}" step="${step}" ${min !== undefined ? `min="${min}"` : ""} ${max !== undefined ? `max="${max}"` : ""} value="${p.default ?? ""}" data-default="${p.default ?? ""}"></label>`);
+    }
+  }
+  $("#param-fields").innerHTML = fields.join("") || '<span class="muted">no simple parameters</span>';
+}
+
+function changedParams() {
+  const params = {};
+  for (const input of $("#param-fields").querySelectorAll("input")) {
+    if (input.type === "checkbox") {
+      if (input.checked !== input.defaultChecked) params[input.name] = input.checked;
+    } else if (input.value !== input.dataset.default && input.value !== "") {
+      params[input.name] = Number(input.value);
+    }
+  }
+  return params;
+}
+
+$("#run-pipeline").addEventListener("change", () => loadParams().catch((e) => ($("#run-error").textContent = e.message)));
+
+$("#run-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  if (!ev.target.reportValidity()) return; // the model's bounds, before anything is sent
+  $("#run-error").textContent = "";
+  $("#run-status").textContent = "starting";
+  $("#run-progress").value = 0;
+  const body = { dataset_id: +$("#run-dataset").value, pipeline: $("#run-pipeline").value, params: changedParams() };
+  try {
+    const started = await api("POST", "/api/runs", body);
+    app.run = started.id;
+    $("#run-cancel").disabled = false;
+    const job = await waitJob(started.id, (j) => {
+      if (!ENDED.has(j.status)) $("#run-status").textContent = j.status;
+      $("#run-progress").value = j.progress;
+      $("#run-message").textContent = j.message || "";
+    });
+    $("#run-cancel").disabled = true;
+    if (job.status === "failed") $("#run-error").textContent = job.error;
+    await showRun(started.id);
+    await refreshRuns();
+    $("#run-status").textContent = job.status; // last: the run's results are on the page
+  } catch (err) {
+    $("#run-error").textContent = err.message;
+  }
+});
+
+$("#run-cancel").addEventListener("click", () => {
+  if (app.run) api("POST", `/api/jobs/${app.run}/cancel`).catch((e) => ($("#run-error").textContent = e.message));
+});
+
+async function showRun(id) {
+  const run = await api("GET", `/api/runs/${id}`);
+  const r = run.result || { stalks: [], grasp_points: [] };
+  const rows = [];
+  r.stalks.forEach((s, k) => {
+    const mid = s.base.map((v, i) => ((v + s.top[i]) / 2).toFixed(3)).join(", ");
+    rows.push(`<tr><td>${k}</td><td>stalk</td><td>${mid}</td><td>${s.radius ? (1000 * s.radius).toFixed(1) : "-"}</td><td><button class="labeller-only" data-testid="detection-accept" data-run="${id}" data-k="${k}">Accept as label</button></td></tr>`);
+  });
+  r.grasp_points.forEach((g, k) => {
+    rows.push(`<tr><td>${k}</td><td>grasp point</td><td>${g.position.map((v) => v.toFixed(3)).join(", ")}</td><td>-</td><td></td></tr>`);
+  });
+  $("#detection-table tbody").innerHTML = rows.join("");
+  $("#detections-count").textContent = String(r.stalks.length + r.grasp_points.length);
+  for (const el of document.querySelectorAll("#detection-table .labeller-only")) el.hidden = RANK[app.user.role] < RANK.labeller;
+}
+
+$("#detection-table").addEventListener("click", async (ev) => {
+  const b = ev.target.closest("button[data-k]");
+  if (!b) return;
+  try {
+    const label = await api("POST", `/api/runs/${b.dataset.run}/detections/${b.dataset.k}/accept`);
+    b.replaceWith(document.createTextNode(`label ${label.id}`));
+  } catch (err) {
+    $("#run-error").textContent = err.message;
+  }
+});
+
+async function refreshRuns() {
+  const page = await api("GET", "/api/runs?limit=50");
+  $("#measure-run").innerHTML = page.items
+    .filter((r) => r.pipeline === "grasp" && r.status === "done")
+    .map((r) => `<option value="${r.id}">run ${r.id} (${r.result ? r.result.grasp_points.length : 0} grasp points)</option>`)
+    .join("");
+}
+
+// -- the robot panel -----------------------------------------------------------------------------
+
+$("#estop").addEventListener("click", estop);
+$("#estop-reset").addEventListener("click", () => api("POST", "/api/robot/reset").catch((e) => banner(e.message)));
+
+$("#field-set").addEventListener("click", async () => {
+  $("#robot-error").textContent = "";
+  try {
+    await api("POST", "/api/robot/field", { dataset_id: +$("#field-dataset").value, x: +$("#move-x").value });
+  } catch (err) {
+    $("#robot-error").textContent = err.message;
+  }
+});
+$("#move").addEventListener("click", () => motion("move", "/api/robot/move", { x: +$("#move-x").value }));
+$("#capture").addEventListener("click", async () => {
+  const result = await motion("capture", "/api/robot/capture", { scale: 0.25 });
+  if (result) await refreshDatasets();
+});
+$("#measure").addEventListener("click", async () => {
+  const result = await motion("measure", "/api/robot/measure", { run_id: +$("#measure-run").value, grasp_index: +$("#measure-index").value });
+  if (result) {
+    showReading(result);
+    await refreshReadings();
+  }
+});
+
+function showReading(r) {
+  const d = r.diameter_m ? `${(1000 * r.diameter_m).toFixed(1)} mm` : "no diameter";
+  const f = r.peak_force_n !== undefined ? r.peak_force_n : r.force_n;
+  $("#reading-latest").textContent = `reading ${r.reading_id ?? r.id}: ${r.outcome || r.source}, ${f ? f.toFixed(1) : "-"} N, ${d}${r.reason ? ` (${r.reason})` : ""}`;
+}
+
+// -- readings ------------------------------------------------------------------------------------
+
+async function refreshReadings() {
+  const page = await api("GET", "/api/readings?limit=1");
+  const last = Math.max(0, page.total - 50);
+  const recent = await api("GET", `/api/readings?limit=50&offset=${last}`);
+  $("#reading-table tbody").innerHTML = recent.items
+    .reverse()
+    .map((r) => `<tr><td>${r.id}</td><td>${r.source}</td><td>${r.plot_id ?? "-"}</td><td>${r.label_id ?? "-"}</td><td>${r.force_n?.toFixed(1) ?? "-"}</td><td>${r.diameter_m ? (1000 * r.diameter_m).toFixed(1) : "-"}</td><td>${r.outcome ?? "-"}</td><td>${esc(r.taken_by)}</td><td>${r.taken_at}</td></tr>`)
+    .join("");
+}
+
+$("#reading-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  if (!ev.target.reportValidity()) return;
+  const f = new FormData(ev.target);
+  const body = { plot_id: +f.get("plot_id"), force_n: +f.get("force_n"), source: "manual", request_id: crypto.randomUUID() };
+  if (f.get("diameter_mm")) body.diameter_m = +f.get("diameter_mm") / 1000;
+  try {
+    await api("POST", "/api/readings", body);
+    $("#reading-error").textContent = "";
+    await refreshReadings();
+  } catch (err) {
+    $("#reading-error").textContent = err.message;
+  }
+});
+
+// -- tabs and start ------------------------------------------------------------------------------
+
+for (const tab of document.querySelectorAll("button.tab")) {
+  tab.addEventListener("click", () => {
+    for (const t of document.querySelectorAll("button.tab")) t.classList.toggle("active", t === tab);
+    for (const p of document.querySelectorAll("section.panel")) p.hidden = p.id !== tab.dataset.tab;
+  });
+}
+
+function esc(s) {
+  return String(s ?? "").replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
+}
+
+async function refreshAll() {
+  await Promise.all([refreshDatasets(), refreshRuns(), refreshReadings(), loadParams()]).catch((e) => banner(e.message));
+}
+
+$("#login-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  login($("#login-token").value.trim());
+});
+
+(async function start() {
+  const url = new URL(location.href);
+  const fromUrl = url.searchParams.get("token");
+  if (fromUrl) {
+    url.searchParams.delete("token"); // out of the address bar and the history
+    history.replaceState(null, "", url.pathname + url.search);
+  }
+  const token = fromUrl || sessionStorage.getItem("stalkbot-token");
+  if (!token || !(await login(token))) showLogin();
+})();
