@@ -224,6 +224,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     readings.start()
     app.state.robot = robot = start_robot(settings, engine)
     app.state.robot_plot = None
+    app.state.viewer = None  # the 3-D view starts on first use (server/api/viewer.py)
     if settings.starter_field:
         stand_in_starter_field(app)
     try:
@@ -232,6 +233,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         robot.close()
         app.state.jobs.close()
         readings.close()
+        if getattr(app.state, "viewer", None) is not None:
+            app.state.viewer.close()
         engine.dispose()
 
 

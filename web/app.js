@@ -277,6 +277,7 @@ $("#run-form").addEventListener("submit", async (ev) => {
     if (job.status === "failed") $("#run-error").textContent = job.error;
     await showRun(started.id);
     await refreshRuns();
+    if (job.status === "done") await show3d(started.id);
     $("#run-status").textContent = job.status; // last: the run's results are on the page
   } catch (err) {
     $("#run-error").textContent = err.message;
@@ -320,6 +321,27 @@ async function refreshRuns() {
     .filter((r) => r.pipeline === "grasp" && r.status === "done")
     .map((r) => `<option value="${r.id}">run ${r.id} (${r.result ? r.result.grasp_points.length : 0} grasp points)</option>`)
     .join("");
+}
+
+// -- the 3-D view (viser's own client, embedded) -------------------------------------------------
+
+async function show3d(runId) {
+  try {
+    const shown = await api("POST", "/api/viewer/show", { run_id: runId });
+    $("#view-shown").textContent = `Run ${shown.run_id}: ${shown.points_shown.toLocaleString()} points, ${shown.nodes.length - 1} detections and labels.`;
+  } catch (err) {
+    $("#view-shown").textContent = `The 3-D view could not show run ${runId}: ${err.message}`;
+  }
+}
+
+async function openViewer() {
+  const frame = $("#viewer");
+  if (frame.src) return;
+  try {
+    frame.src = (await api("GET", "/api/viewer")).url;
+  } catch (err) {
+    $("#view-shown").textContent = err.message;
+  }
 }
 
 // -- the robot panel -----------------------------------------------------------------------------
@@ -387,6 +409,7 @@ for (const tab of document.querySelectorAll("button.tab")) {
   tab.addEventListener("click", () => {
     for (const t of document.querySelectorAll("button.tab")) t.classList.toggle("active", t === tab);
     for (const p of document.querySelectorAll("section.panel")) p.hidden = p.id !== tab.dataset.tab;
+    if (tab.dataset.tab === "view") openViewer();
   });
 }
 

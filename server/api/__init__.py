@@ -14,9 +14,22 @@ from server.api import (
     review,
     robot,
     runs,
+    viewer,
 )
 
 api_router = APIRouter()
-for module in (health, jobs, clouds, datasets, runs, pipelines, labels, plots, readings, review):
+for module in (
+    health,
+    jobs,
+    clouds,
+    datasets,
+    runs,
+    pipelines,
+    labels,
+    plots,
+    readings,
+    review,
+    viewer,
+):
     api_router.include_router(module.router)
 api_router.include_router(robot.router)

@@ -124,8 +124,14 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     _generate(page, "flash", 5, 0.25)
     shot("twin")
     flash = _api(served, "/api/datasets")["items"][0]
-    assert _run(page, flash["id"], "stalks") > 0
+    detections = _run(page, flash["id"], "stalks")
+    assert detections > 0
     shot("pipeline-b")
+    page.locator("button[data-tab=view]").click()
+    page.locator("#view-shown").get_by_text("points").wait_for()
+    page.frame_locator("#viewer").locator("canvas").first.wait_for(timeout=30_000)
+    shot("3-d-view")
+    page.locator("button[data-tab=run]").click()
     page.get_by_test_id("detection-accept").first.click()
     page.locator("#detection-table").get_by_text("label ").first.wait_for()
     labels = _api(served, "/api/labels")["items"]

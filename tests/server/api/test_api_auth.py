@@ -70,6 +70,9 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("POST", "/api/robot/measure"): "operator",
     ("POST", "/api/robot/field"): "operator",
     ("POST", "/api/robot/capture"): "operator",
+    ("GET", "/api/viewer"): "viewer",
+    ("POST", "/api/viewer/show"): "viewer",
+    ("GET", "/api/viewer/pick"): "viewer",
 }
 """The least role each route needs (issue 12: viewers read; labellers also write labels and
 readings; operators also run jobs, move the robot and reset e-stops; anyone may e-stop)."""

@@ -1,0 +1,192 @@
+"""The 3-D view: a viser server beside the API that shows a run's cloud with its stalks, grasp
+points and labels, and picks points on the cloud where a browser clicks.
+
+viser serves its own client on its own port (bound to 127.0.0.1; it moves on to the next port
+when the one asked for is taken, so the real one is read back with ``get_port()``), and the
+console embeds that client. It starts on first use, so the API starts no slower for it.
+
+A shown scene hangs under one frame at the cloud's centroid, with every node in coordinates
+relative to it sent as float32: viser's default float16 is millimetres off a metre from the
+origin. A displayed cloud keeps at most ``max_points`` points (a seeded random subset; the run
+used them all). Point clouds are not clickable in viser, so a click's ray is intersected with
+the displayed points here; stalks (cylinders) and grasp points (spheres) are clickable handles.
+What is shown is on the shared scene (every browser sees the run last shown); what a click
+picked is the clicking client's own, marked on its own scene.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+MAX_POINTS = 2_000_000
+"""A displayed cloud's most points: a browser draws 2 M at interactive rates."""
+PICK_RADIUS_M = 0.004
+"""A point within this of a click's ray (at 1 m; it grows with distance) is on it."""
+STALK_RGB = (230, 160, 20)
+LABEL_RGB = (40, 120, 255)
+GRASP_RGB = (230, 30, 30)
+PICK_RGB = (255, 0, 255)
+
+
+def quaternion_z_to(direction: F64) -> tuple[float, float, float, float]:
+    """The rotation (w, x, y, z) turning +z onto ``direction`` (viser's cylinders stand on z)."""
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    axis = np.cross([0.0, 0.0, 1.0], d)
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return (1.0, 0.0, 0.0, 0.0) if d[2] > 0 else (0.0, 1.0, 0.0, 0.0)
+    angle = math.atan2(s, float(d[2]))
+    axis = axis / s * math.sin(angle / 2.0)
+    return (math.cos(angle / 2.0), float(axis[0]), float(axis[1]), float(axis[2]))
+
+
+def pick_on_ray(
+    points: F32, origin: F64, direction: F64, radius_m: float = PICK_RADIUS_M
+) -> int | None:
+    """The index of the point nearest the ray's origin among those within ``radius_m`` (scaled
+    by the distance along the ray, at least 1 m's worth) of the ray; None if none is."""
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    rel = points.astype(np.float64) - np.asarray(origin, dtype=np.float64)
+    t = rel @ d
+    off = np.linalg.norm(rel - t[:, None] * d, axis=1)
+    near = np.flatnonzero((t > 0) & (off <= radius_m * np.maximum(t, 1.0)))
+    if near.size == 0:
+        return None
+    return int(near[np.argmin(t[near])])
+
+
+@dataclass
+class Shown:
+    """What the scene shows: the run, the displayed points (relative to ``origin``) and the
+    names of its nodes."""
+
+    run_id: int
+    origin: F64
+    points: F32
+    nodes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Pick:
+    """A point a client's click picked on the shown cloud (the cloud's frame, metres)."""
+
+    client_id: int
+    run_id: int
+    point: tuple[float, float, float]
+
+
+class Viewer:
+    """The viser server and what it shows (module docstring)."""
+
+    def __init__(self, host: str, port: int, max_points: int = MAX_POINTS) -> None:
+        import viser
+
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.host = host
+        self.max_points = max_points
+        self.shown: Shown | None = None
+        self.picks: dict[int, Pick] = {}
+        self._lock = threading.Lock()
+        self.server.scene.on_click()(self._on_click)
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.server.get_port()}"
+
+    def close(self) -> None:
+        self.server.stop()
+
+    def show(
+        self,
+        run_id: int,
+        xyz: F64,
+        rgb: NDArray[np.uint8] | None,
+        result: dict[str, Any],
+        labels: list[dict[str, Any]],
+    ) -> Shown:
+        """Show a run: its cloud (``xyz`` metres, ``rgb`` or coloured by height), its stalks
+        (axis lines and cylinders), grasp points (spheres) and labels (lines in blue)."""
+        scene = self.server.scene
+        origin = np.asarray(xyz, dtype=np.float64).mean(axis=0)
+        keep = np.arange(len(xyz))
+        if len(xyz) > self.max_points:
+            keep = np.sort(np.random.default_rng(0).choice(len(xyz), self.max_points, False))
+        local = (np.asarray(xyz)[keep] - origin).astype(np.float32)
+        if rgb is not None:
+            colours = np.asarray(rgb)[keep]
+        else:  # by height along the cloud's widest-spread axis is not known: by z
+            z = local[:, 2]
+            f = (z - z.min()) / max(float(np.ptp(z)), 1e-9)
+            colours = (np.column_stack([f, 1.0 - np.abs(f - 0.5), 1.0 - f]) * 255).astype(np.uint8)
+        with self._lock:
+            if self.shown is not None:
+                scene.remove_by_name("/run")
+            scene.add_frame("/run", show_axes=False, position=tuple(origin))
+            nodes = ["/run/cloud"]
+            scene.add_point_cloud(
+                "/run/cloud", local, colours, point_size=0.002, precision="float32"
+            )
+            for k, s in enumerate(result.get("stalks") or []):
+                base = np.asarray(s["base"]) - origin
+                top = np.asarray(s["top"]) - origin
+                name = f"/run/stalk/{k}"
+                scene.add_line_segments(
+                    name, np.array([[base, top]], dtype=np.float32), STALK_RGB, thickness=0.003
+                )
+                radius = s.get("radius") or 0.01
+                handle = scene.add_cylinder(
+                    f"{name}/cylinder",
+                    radius=float(radius),
+                    height=float(np.linalg.norm(top - base)),
+                    color=STALK_RGB,
+                    opacity=0.35,
+                    wxyz=quaternion_z_to(top - base),
+                    position=tuple((base + top) / 2.0),
+                )
+                handle.on_click(lambda _e, k=k: None)  # clickable: a console selects stalk k
+                nodes.append(name)
+            for k, g in enumerate(result.get("grasp_points") or []):
+                name = f"/run/grasp/{k}"
+                handle = scene.add_icosphere(
+                    name,
+                    radius=0.008,
+                    color=GRASP_RGB,
+                    position=tuple(np.asarray(g["position"]) - origin),
+                )
+                handle.on_click(lambda _e, k=k: None)
+                nodes.append(name)
+            for label in labels:
+                name = f"/run/label/{label['id']}"
+                ends = np.array([[label["base"], label["top"]]], dtype=np.float64) - origin
+                scene.add_line_segments(name, ends.astype(np.float32), LABEL_RGB, thickness=0.004)
+                nodes.append(name)
+            self.shown = Shown(run_id, origin, local, nodes)
+            self.picks.clear()
+            return self.shown
+
+    def _on_click(self, event: Any) -> None:
+        with self._lock:
+            shown = self.shown
+        if shown is None:
+            return
+        origin = np.asarray(event.ray_origin, dtype=np.float64) - shown.origin
+        i = pick_on_ray(shown.points, origin, np.asarray(event.ray_direction))
+        if i is None:
+            return
+        point = shown.points[i].astype(np.float64) + shown.origin
+        pick = Pick(
+            event.client_id, shown.run_id, (float(point[0]), float(point[1]), float(point[2]))
+        )
+        self.picks[event.client_id] = pick
+        event.client.scene.add_icosphere("/pick", radius=0.005, color=PICK_RGB, position=pick.point)

@@ -1,0 +1,98 @@
+"""The 3-D view on a real viser server: a shown run has its cloud (recentred, float32) and one
+node per detection and label; a cloud over the display limit is thinned; a click's ray through
+a stalk picks a point on that stalk's surface, marked on the clicking client's scene."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server.viewer import Viewer, pick_on_ray, quaternion_z_to
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def viewer() -> Iterator[Viewer]:
+    v = Viewer("127.0.0.1", _free_port(), max_points=50_000)
+    yield v
+    v.close()
+
+
+def _stalk_field(offset_m: float) -> tuple[np.ndarray, dict[str, Any]]:
+    """Two upright 12 mm stalks 0.2 m apart, far from the origin; their surface points."""
+    rng = np.random.default_rng(0)
+    pts = []
+    stalks = []
+    for cx in (0.0, 0.2):
+        phi = rng.uniform(0, 2 * np.pi, 20_000)
+        z = rng.uniform(0.0, 0.5, 20_000)
+        c = np.array([offset_m + cx, 1.0, 0.0])
+        pts.append(np.column_stack([0.012 * np.cos(phi), 0.012 * np.sin(phi), z]) + c)
+        top = c + np.array([0.0, 0.0, 0.5])
+        stalks.append({"base": c.tolist(), "top": top.tolist(), "radius": 0.012})
+    grasp = [{"position": [offset_m, 1.0 - 0.012, 0.25]}]
+    return np.vstack(pts), {"stalks": stalks, "grasp_points": grasp}
+
+
+def test_quaternion_turns_z_onto_the_axis() -> None:
+    for d in ([0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 2.0, 3.0], [0.3, -0.1, 0.0]):
+        w, x, y, z = quaternion_z_to(np.asarray(d))
+        v = np.array([x, y, z])
+        zed = np.array([0.0, 0.0, 1.0])
+        turned = zed + 2 * w * np.cross(v, zed) + 2 * np.cross(v, np.cross(v, zed))
+        assert np.allclose(turned, np.asarray(d) / np.linalg.norm(d), atol=1e-9), d
+
+
+def test_pick_on_ray_takes_the_nearest_point_on_the_ray() -> None:
+    pts = np.array([[0, 0, 1.0], [0, 0, 2.0], [0.5, 0, 1.5]], dtype=np.float32)
+    assert pick_on_ray(pts, np.zeros(3), np.array([0, 0, 1.0])) == 0
+    assert pick_on_ray(pts, np.array([0, 0, 1.5]), np.array([0, 0, 1.0])) == 1
+    assert pick_on_ray(pts, np.zeros(3), np.array([1.0, 0, 0])) is None
+
+
+def test_a_shown_run_and_a_click_on_a_stalk(viewer: Viewer) -> None:
+    xyz, result = _stalk_field(offset_m=100.0)
+    labels = [{"id": 7, "base": result["stalks"][1]["base"], "top": result["stalks"][1]["top"]}]
+    shown = viewer.show(3, xyz, None, result, labels)
+    assert shown.nodes == [
+        "/run/cloud",
+        "/run/stalk/0",
+        "/run/stalk/1",
+        "/run/grasp/0",
+        "/run/label/7",
+    ]
+    assert shown.points.dtype == np.float32 and len(shown.points) == 40_000
+    # recentred float32: a metre-scale offset keeps sub-micrometre positions
+    assert np.abs(shown.points.astype(np.float64) + shown.origin - xyz).max() < 1e-5
+    assert viewer.url.startswith("http://127.0.0.1:")
+
+    @dataclass
+    class Click:  # what viser hands a click callback: the clicking client and its ray
+        client: Any
+        client_id: int
+        ray_origin: tuple[float, float, float]
+        ray_direction: tuple[float, float, float]
+
+    # from the camera's side (y < 1), straight at the first stalk's axis at 0.3 m up
+    viewer._on_click(Click(viewer.server, 5, (100.0, 0.0, 0.3), (0.0, 1.0, 0.0)))
+    pick = viewer.picks[5]
+    assert pick.run_id == 3
+    p = np.asarray(pick.point)
+    assert abs(np.hypot(p[0] - 100.0, p[1] - 1.0) - 0.012) < 0.002  # on the near surface
+    assert p[1] < 1.0 and abs(p[2] - 0.3) < 0.01
+
+
+def test_a_large_cloud_is_thinned_for_display(viewer: Viewer) -> None:
+    xyz = np.random.default_rng(1).uniform(-1, 1, (120_000, 3))
+    shown = viewer.show(1, xyz, None, {"stalks": [], "grasp_points": []}, [])
+    assert len(shown.points) == 50_000 and shown.nodes == ["/run/cloud"]
