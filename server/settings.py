@@ -41,6 +41,11 @@ class Settings(BaseSettings):
     warm_workers: bool = Field(
         True, description="start the worker processes with the server, not with the first job"
     )
+    viewer_max_points: int = Field(
+        2_000_000,
+        ge=1000,
+        description="most points of a cloud in the 3-D view (fewer for browsers without a GPU)",
+    )
     starter_field: bool = Field(
         True,
         description="with no datasets yet, generate a small twin field on the first start and "

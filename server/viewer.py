@@ -68,10 +68,12 @@ def pick_on_ray(
 
 @dataclass
 class Shown:
-    """What the scene shows: the run, the displayed points (relative to ``origin``) and the
-    names of its nodes."""
+    """What the scene shows: the cloud (``cloud_key`` names its file version) and the run on
+    it (None: the cloud alone), the displayed points (relative to ``origin``) and the names of
+    its nodes."""
 
-    run_id: int
+    cloud_key: str
+    run_id: int | None
     origin: F64
     points: F32
     nodes: list[str] = field(default_factory=list)
@@ -82,7 +84,7 @@ class Pick:
     """A point a client's click picked on the shown cloud (the cloud's frame, metres)."""
 
     client_id: int
-    run_id: int
+    run_id: int | None
     point: tuple[float, float, float]
 
 
@@ -109,15 +111,35 @@ class Viewer:
 
     def show(
         self,
-        run_id: int,
-        xyz: F64,
+        cloud_key: str,
+        run_id: int | None,
+        xyz: F64 | None,
         rgb: NDArray[np.uint8] | None,
         result: dict[str, Any],
         labels: list[dict[str, Any]],
     ) -> Shown:
-        """Show a run: its cloud (``xyz`` metres, ``rgb`` or coloured by height), its stalks
-        (axis lines and cylinders), grasp points (spheres) and labels (lines in blue)."""
+        """Show a cloud (``xyz`` metres, ``rgb`` or coloured by height) with a run's stalks
+        (axis lines and cylinders) and grasp points (spheres), and labels (lines in blue). The
+        cloud shown already (same ``cloud_key``) is not sent again: only what is on it is."""
         scene = self.server.scene
+        with self._lock:
+            shown = self.shown
+            if shown is None or shown.cloud_key != cloud_key:
+                if xyz is None:
+                    raise ValueError(f"cloud {cloud_key} is not shown yet: its points are needed")
+                if shown is not None:
+                    scene.remove_by_name("/run")
+                shown = self._show_cloud(cloud_key, xyz, rgb)
+            else:
+                for name in shown.nodes[1:]:
+                    scene.remove_by_name(name)
+            shown.run_id = run_id
+            shown.nodes = ["/run/cloud", *self._overlays(shown.origin, result, labels)]
+            self.shown = shown
+            self.picks.clear()
+            return shown
+
+    def _show_cloud(self, cloud_key: str, xyz: F64, rgb: NDArray[np.uint8] | None) -> Shown:
         origin = np.asarray(xyz, dtype=np.float64).mean(axis=0)
         keep = np.arange(len(xyz))
         if len(xyz) > self.max_points:
@@ -125,55 +147,56 @@ class Viewer:
         local = (np.asarray(xyz)[keep] - origin).astype(np.float32)
         if rgb is not None:
             colours = np.asarray(rgb)[keep]
-        else:  # by height along the cloud's widest-spread axis is not known: by z
+        else:  # coloured by height
             z = local[:, 2]
             f = (z - z.min()) / max(float(np.ptp(z)), 1e-9)
             colours = (np.column_stack([f, 1.0 - np.abs(f - 0.5), 1.0 - f]) * 255).astype(np.uint8)
-        with self._lock:
-            if self.shown is not None:
-                scene.remove_by_name("/run")
-            scene.add_frame("/run", show_axes=False, position=tuple(origin))
-            nodes = ["/run/cloud"]
-            scene.add_point_cloud(
-                "/run/cloud", local, colours, point_size=0.002, precision="float32"
+        scene = self.server.scene
+        scene.add_frame("/run", show_axes=False, position=tuple(origin))
+        scene.add_point_cloud("/run/cloud", local, colours, point_size=0.002, precision="float32")
+        return Shown(cloud_key, None, origin, local)
+
+    def _overlays(
+        self, origin: F64, result: dict[str, Any], labels: list[dict[str, Any]]
+    ) -> list[str]:
+        scene = self.server.scene
+        nodes = []
+        for k, s in enumerate(result.get("stalks") or []):
+            base = np.asarray(s["base"]) - origin
+            top = np.asarray(s["top"]) - origin
+            name = f"/run/stalk/{k}"
+            scene.add_line_segments(
+                name, np.array([[base, top]], dtype=np.float32), STALK_RGB, thickness=0.003
             )
-            for k, s in enumerate(result.get("stalks") or []):
-                base = np.asarray(s["base"]) - origin
-                top = np.asarray(s["top"]) - origin
-                name = f"/run/stalk/{k}"
-                scene.add_line_segments(
-                    name, np.array([[base, top]], dtype=np.float32), STALK_RGB, thickness=0.003
-                )
-                radius = s.get("radius") or 0.01
-                handle = scene.add_cylinder(
-                    f"{name}/cylinder",
-                    radius=float(radius),
-                    height=float(np.linalg.norm(top - base)),
-                    color=STALK_RGB,
-                    opacity=0.35,
-                    wxyz=quaternion_z_to(top - base),
-                    position=tuple((base + top) / 2.0),
-                )
-                handle.on_click(lambda _e, k=k: None)  # clickable: a console selects stalk k
-                nodes.append(name)
-            for k, g in enumerate(result.get("grasp_points") or []):
-                name = f"/run/grasp/{k}"
-                handle = scene.add_icosphere(
-                    name,
-                    radius=0.008,
-                    color=GRASP_RGB,
-                    position=tuple(np.asarray(g["position"]) - origin),
-                )
-                handle.on_click(lambda _e, k=k: None)
-                nodes.append(name)
-            for label in labels:
-                name = f"/run/label/{label['id']}"
-                ends = np.array([[label["base"], label["top"]]], dtype=np.float64) - origin
-                scene.add_line_segments(name, ends.astype(np.float32), LABEL_RGB, thickness=0.004)
-                nodes.append(name)
-            self.shown = Shown(run_id, origin, local, nodes)
-            self.picks.clear()
-            return self.shown
+            handle = scene.add_cylinder(
+                f"{name}/cylinder",
+                radius=float(s.get("radius") or 0.01),
+                height=float(np.linalg.norm(top - base)),
+                color=STALK_RGB,
+                opacity=0.35,
+                wxyz=quaternion_z_to(top - base),
+                position=tuple((base + top) / 2.0),
+            )
+            handle.on_click(
+                lambda _e: None
+            )  # a clickable handle, as viser offers no pick on clouds
+            nodes.append(name)
+        for k, g in enumerate(result.get("grasp_points") or []):
+            name = f"/run/grasp/{k}"
+            handle = scene.add_icosphere(
+                name,
+                radius=0.008,
+                color=GRASP_RGB,
+                position=tuple(np.asarray(g["position"]) - origin),
+            )
+            handle.on_click(lambda _e: None)
+            nodes.append(name)
+        for label in labels:
+            name = f"/run/label/{label['id']}"
+            ends = np.array([[label["base"], label["top"]]], dtype=np.float64) - origin
+            scene.add_line_segments(name, ends.astype(np.float32), LABEL_RGB, thickness=0.004)
+            nodes.append(name)
+        return nodes
 
     def _on_click(self, event: Any) -> None:
         with self._lock:

@@ -317,6 +317,10 @@ $("#detection-table").addEventListener("click", async (ev) => {
 
 async function refreshRuns() {
   const page = await api("GET", "/api/runs?limit=50");
+  $("#review-run").innerHTML = page.items
+    .filter((r) => r.status === "done")
+    .map((r) => `<option value="${r.id}">run ${r.id} (${r.pipeline})</option>`)
+    .join("");
   $("#measure-run").innerHTML = page.items
     .filter((r) => r.pipeline === "grasp" && r.status === "done")
     .map((r) => `<option value="${r.id}">run ${r.id} (${r.result ? r.result.grasp_points.length : 0} grasp points)</option>`)
@@ -334,8 +338,7 @@ async function show3d(runId) {
   }
 }
 
-async function openViewer() {
-  const frame = $("#viewer");
+async function openViewer(frame = $("#viewer")) {
   if (frame.src) return;
   try {
     frame.src = (await api("GET", "/api/viewer")).url;
@@ -343,6 +346,137 @@ async function openViewer() {
     $("#view-shown").textContent = err.message;
   }
 }
+
+// -- labelling ground truth ----------------------------------------------------------------------
+
+const labelling = { base: null, top: null, undo: [] };
+const fmt = (v) => v.map((x) => x.toFixed(3)).join(", ");
+
+async function refreshLabelClouds() {
+  const [clouds, labels] = await Promise.all([api("GET", "/api/clouds?limit=1000"), api("GET", "/api/labels?limit=1000")]);
+  const per = {};
+  for (const l of labels.items) {
+    per[l.cloud_id] = per[l.cloud_id] || { n: 0, proposed: 0 };
+    per[l.cloud_id].n += 1;
+    if (l.status === "proposed") per[l.cloud_id].proposed += 1;
+  }
+  const state = (c) => (!per[c.id] ? "not started" : per[c.id].proposed ? `${per[c.id].proposed} to review` : "done");
+  const current = $("#label-cloud").value;
+  $("#label-cloud").innerHTML = clouds.items.map((c) => `<option value="${c.id}">${c.id}: ${esc(c.name)} (${state(c)})</option>`).join("");
+  if (current) $("#label-cloud").value = current;
+  const done = clouds.items.filter((c) => state(c) === "done").length;
+  $("#label-clouds-done").textContent = `${done} of ${clouds.total} clouds done`;
+}
+
+async function refreshLabels() {
+  const cloud = +$("#label-cloud").value;
+  if (!cloud) return;
+  const page = await api("GET", `/api/labels?cloud_id=${cloud}&limit=1000`);
+  const canEdit = RANK[app.user.role] >= RANK.labeller;
+  $("#label-table tbody").innerHTML = page.items.map((l) => `<tr><td>${l.id}</td><td>${l.status}</td><td>${fmt(l.base)}</td><td>${fmt(l.top)}</td><td>${(1000 * l.radius).toFixed(1)}</td><td>${canEdit ? `<button data-label="${l.id}" data-do="accepted">Accept</button> <button data-label="${l.id}" data-do="rejected">Reject</button> <button data-label="${l.id}" data-do="delete">Delete</button>` : ""}</td></tr>`).join("");
+  labelling.items = Object.fromEntries(page.items.map((l) => [l.id, l]));
+}
+
+async function labelsChanged() {
+  await Promise.all([refreshLabels(), refreshLabelClouds()]);
+  await api("POST", "/api/viewer/show", { cloud_id: +$("#label-cloud").value }).catch(() => {});
+}
+
+async function fromPick(end) {
+  $("#label-error").textContent = "";
+  try {
+    const pick = await api("GET", "/api/viewer/pick");
+    labelling[end] = pick.point;
+    $(`#label-${end}`).textContent = fmt(pick.point);
+  } catch (err) {
+    $("#label-error").textContent = err.message;
+  }
+}
+
+async function labelDo(fn, undo) {
+  $("#label-error").textContent = "";
+  try {
+    await fn();
+    if (undo) labelling.undo.push(undo);
+    await labelsChanged();
+  } catch (err) {
+    $("#label-error").textContent = err.message;
+  }
+}
+
+function saveLabel() {
+  if (!labelling.base || !labelling.top) {
+    $("#label-error").textContent = "pick the base (B) and the top (T) first";
+    return;
+  }
+  const body = { cloud_id: +$("#label-cloud").value, base: labelling.base, top: labelling.top, radius: +$("#label-radius").value / 1000 };
+  const undo = {};
+  labelDo(async () => {
+    const label = await api("POST", "/api/labels", body);
+    undo.apply = () => api("DELETE", `/api/labels/${label.id}`);
+  }, undo);
+  labelling.base = labelling.top = null;
+  $("#label-base").textContent = $("#label-top").textContent = "-";
+}
+
+function undoLast() {
+  const last = labelling.undo.pop();
+  if (!last) {
+    $("#label-error").textContent = "nothing to undo";
+    return;
+  }
+  labelDo(last.apply, null);
+}
+
+// A click in the 3-D view gives keyboard focus to its frame (another origin), so picks are
+// taken as they come: the first is the base, the next the top.
+setInterval(async () => {
+  if ($("#labels").hidden || !app.token) return;
+  let pick;
+  try {
+    pick = await api("GET", "/api/viewer/pick");
+  } catch (err) {
+    return; // none yet
+  }
+  const key = pick.point.join(",");
+  if (key === labelling.lastPick) return;
+  labelling.lastPick = key;
+  const end = labelling.base && !labelling.top ? "top" : "base";
+  if (end === "base") labelling.top = null, ($("#label-top").textContent = "-");
+  labelling[end] = pick.point;
+  $(`#label-${end}`).textContent = fmt(pick.point);
+}, 300);
+
+$("#label-table").addEventListener("click", (ev) => {
+  const b = ev.target.closest("button[data-label]");
+  if (!b) return;
+  const before = labelling.items[b.dataset.label];
+  if (b.dataset.do === "delete") {
+    const again = { cloud_id: before.cloud_id, base: before.base, top: before.top, radius: before.radius, status: before.status };
+    labelDo(() => api("DELETE", `/api/labels/${before.id}`), { apply: () => api("POST", "/api/labels", again) });
+  } else {
+    labelDo(() => api("PATCH", `/api/labels/${before.id}`, { status: b.dataset.do }), { apply: () => api("PATCH", `/api/labels/${before.id}`, { status: before.status }) });
+  }
+});
+
+$("#label-cloud").addEventListener("change", () => refreshLabels().catch((e) => ($("#label-error").textContent = e.message)));
+$("#label-show").addEventListener("click", () => labelsChanged());
+$("#label-set-base").addEventListener("click", () => fromPick("base"));
+$("#label-set-top").addEventListener("click", () => fromPick("top"));
+$("#label-save").addEventListener("click", saveLabel);
+$("#label-undo").addEventListener("click", undoLast);
+$("#label-radius").addEventListener("input", () => ($("#label-radius-mm").textContent = `${(+$("#label-radius").value).toFixed(1)} mm`));
+
+document.addEventListener("keydown", (ev) => {
+  const typing = ["INPUT", "SELECT", "TEXTAREA"].includes(document.activeElement?.tagName);
+  if (typing || $("#labels").hidden || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  const keys = { b: () => fromPick("base"), t: () => fromPick("top"), s: saveLabel, z: undoLast };
+  const fn = keys[ev.key.toLowerCase()];
+  if (fn) {
+    ev.preventDefault();
+    fn();
+  }
+});
 
 // -- the robot panel -----------------------------------------------------------------------------
 
@@ -367,6 +501,9 @@ $("#measure").addEventListener("click", async () => {
   if (result) {
     showReading(result);
     await refreshReadings();
+    const r = await api("GET", `/api/readings/${result.reading_id}`);
+    $("#trace-title").textContent = `reading ${r.id}`;
+    drawTrace(r.trace_t_s, r.force_trace_n);
   }
 });
 
@@ -384,7 +521,7 @@ async function refreshReadings() {
   const recent = await api("GET", `/api/readings?limit=50&offset=${last}`);
   $("#reading-table tbody").innerHTML = recent.items
     .reverse()
-    .map((r) => `<tr><td>${r.id}</td><td>${r.source}</td><td>${r.plot_id ?? "-"}</td><td>${r.label_id ?? "-"}</td><td>${r.force_n?.toFixed(1) ?? "-"}</td><td>${r.diameter_m ? (1000 * r.diameter_m).toFixed(1) : "-"}</td><td>${r.outcome ?? "-"}</td><td>${esc(r.taken_by)}</td><td>${r.taken_at}</td></tr>`)
+    .map((r) => `<tr data-reading="${r.id}"><td>${r.id}</td><td>${r.source}</td><td>${r.plot_id ?? "-"}</td><td>${r.label_id ?? "-"}</td><td>${r.force_n?.toFixed(1) ?? "-"}</td><td>${r.diameter_m ? (1000 * r.diameter_m).toFixed(1) : "-"}</td><td>${r.outcome ?? "-"}</td><td>${esc(r.taken_by)}</td><td>${r.taken_at}</td></tr>`)
     .join("");
 }
 
@@ -403,6 +540,95 @@ $("#reading-form").addEventListener("submit", async (ev) => {
   }
 });
 
+// -- plots (SVG, drawn here: no plotting library to load) --------------------------------------
+
+function axes(xs, ys) {
+  const [x0, x1] = [Math.min(...xs), Math.max(...xs)];
+  const [y0, y1] = [Math.min(0, ...ys), Math.max(...ys)];
+  const sx = (x) => 40 + (350 * (x - x0)) / (x1 - x0 || 1);
+  const sy = (y) => 180 - (165 * (y - y0)) / (y1 - y0 || 1);
+  const frame = `<line x1="40" y1="180" x2="390" y2="180" stroke="#888"/><line x1="40" y1="15" x2="40" y2="180" stroke="#888"/>` +
+    `<text x="40" y="195">${x0.toFixed(2)}</text><text x="360" y="195">${x1.toFixed(2)}</text>` +
+    `<text x="2" y="20">${y1.toFixed(1)}</text><text x="2" y="180">${y0.toFixed(1)}</text>`;
+  return { sx, sy, frame };
+}
+
+function drawTrace(t, f) {
+  const svg = $("#trace");
+  if (!t || !t.length) {
+    svg.innerHTML = '<text x="120" y="100">no force trace (a manual reading)</text>';
+    return;
+  }
+  const { sx, sy, frame } = axes(t, f);
+  const line = t.map((ti, i) => `${sx(ti).toFixed(1)},${sy(f[i]).toFixed(1)}`).join(" ");
+  svg.innerHTML = `${frame}<polyline fill="none" stroke="#c00" stroke-width="1.5" points="${line}"/><text x="300" y="30">N against s</text>`;
+}
+
+function drawHistogram(values) {
+  const svg = $("#diff-hist");
+  if (!values.length) {
+    svg.innerHTML = "";
+    return;
+  }
+  const lo = Math.min(...values);
+  const hi = Math.max(...values);
+  const bins = 10;
+  const width = (hi - lo || 1) / bins;
+  const counts = new Array(bins).fill(0);
+  for (const v of values) counts[Math.min(bins - 1, Math.floor((v - lo) / width))] += 1;
+  const edges = counts.map((_, i) => lo + i * width);
+  const { sx, sy, frame } = axes([lo, hi], counts);
+  const bars = counts.map((c, i) => `<rect x="${sx(edges[i]).toFixed(1)}" y="${sy(c).toFixed(1)}" width="${(sx(edges[i] + width) - sx(edges[i]) - 1).toFixed(1)}" height="${(180 - sy(c)).toFixed(1)}" fill="#1d3b2a"/>`).join("");
+  svg.innerHTML = `${frame}${bars}<text x="200" y="30">automated - manual (N)</text>`;
+}
+
+$("#reading-table").addEventListener("click", async (ev) => {
+  const row = ev.target.closest("tr[data-reading]");
+  if (!row) return;
+  const r = await api("GET", `/api/readings/${row.dataset.reading}`);
+  $("#trace-title").textContent = `reading ${r.id}`;
+  drawTrace(r.trace_t_s, r.force_trace_n);
+});
+
+async function refreshTost() {
+  try {
+    const t = await api("GET", "/api/review/penetrometer");
+    const res = t.result;
+    $("#tost").textContent = `${t.stalks} stalks, ${t.automated} automated and ${t.manual} manual readings (mean manual ${t.mean_manual_n.toFixed(1)} N): ` +
+      `${t.equivalent ? "equivalent" : "not shown equivalent"} (${Object.entries(res).filter(([, v]) => typeof v === "number").map(([k, v]) => `${k} ${v.toPrecision(3)}`).join(", ")})`;
+    drawHistogram(t.differences_n);
+  } catch (err) {
+    $("#tost").textContent = err.message;
+    drawHistogram([]);
+  }
+}
+$("#tost-refresh").addEventListener("click", refreshTost);
+
+$("#review-go").addEventListener("click", async () => {
+  try {
+    const r = await api("GET", `/api/review/runs/${$("#review-run").value}`);
+    const sc = r.stalks.scores;
+    const rows = [["accepted labels", r.labels], ["detections", r.detections], ["true positives", sc.tp], ["false positives", sc.fp], ["missed (false negatives)", sc.fn], ["precision", sc.precision], ["recall", sc.recall], ["F1", sc.f1]];
+    $("#review-kv").innerHTML = rows.map(([k, v]) => `<tr><th>${k}</th><td>${typeof v === "number" && !Number.isInteger(v) ? v.toFixed(3) : v}</td></tr>`).join("");
+  } catch (err) {
+    $("#review-kv").innerHTML = `<tr><td class="error">${esc(err.message)}</td></tr>`;
+  }
+});
+
+$("#import-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const data = new FormData(ev.target);
+  try {
+    const r = await fetch("/api/readings/import", { method: "POST", body: data, headers: { Authorization: `Bearer ${app.token}` } });
+    const report = await r.json();
+    if (!r.ok) throw new Error(explain(report));
+    $("#import-report").textContent = `${report.taken} taken; ` + (report.refused.map((x) => `line ${x.line}: ${x.reason}`).join("; ") || "none refused");
+    await refreshReadings();
+  } catch (err) {
+    $("#import-report").textContent = err.message;
+  }
+});
+
 // -- tabs and start ------------------------------------------------------------------------------
 
 for (const tab of document.querySelectorAll("button.tab")) {
@@ -410,6 +636,11 @@ for (const tab of document.querySelectorAll("button.tab")) {
     for (const t of document.querySelectorAll("button.tab")) t.classList.toggle("active", t === tab);
     for (const p of document.querySelectorAll("section.panel")) p.hidden = p.id !== tab.dataset.tab;
     if (tab.dataset.tab === "view") openViewer();
+    if (tab.dataset.tab === "readings") refreshTost();
+    if (tab.dataset.tab === "labels") {
+      openViewer($("#label-viewer"));
+      refreshLabelClouds().then(refreshLabels).catch((e) => banner(e.message));
+    }
   });
 }
 

@@ -87,6 +87,8 @@ class PenetrometerReview(BaseModel):
     automated: int
     manual: int
     mean_manual_n: float
+    differences_n: list[float]
+    """Per stalk, its automated reading minus the mean of its manual ones (thesis Figure 4.9)."""
     result: dict[str, Any]
     equivalent: bool
 
@@ -117,6 +119,7 @@ def review_penetrometer(session: SessionDep, user: CurrentUser) -> PenetrometerR
         automated=sum(len(auto[k]) for k in both),
         manual=len(m),
         mean_manual_n=float(np.mean(m)),
+        differences_n=[float(np.mean(auto[k]) - np.mean(manual[k])) for k in both],
         result=test.model_dump(),
         equivalent=test.equivalent,
     )

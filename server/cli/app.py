@@ -47,7 +47,7 @@ COMMANDS: dict[str, dict[str, Entry]] = {
         ),
         "serve": (
             "serve:serve",
-            "Start the stalkbot server (the REST API; the console once it lands).",
+            "Start the stalkbot server: the operator console at / and the REST API under /api.",
         ),
         "demo": (
             "demo:demo",
@@ -112,6 +112,11 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "bench_server:bench_server",
             "Time a real stalkbot serve: start-up, state under load, WebSocket rate, inserts, a "
             "run.",
+        ),
+        "console": (
+            "bench_console:bench_console",
+            "Time the console in headless Chromium: first paint, robot panel rate, e-stop, 3-D "
+            "view.",
         ),
         "twin": (
             "bench:bench_twin",

@@ -63,7 +63,7 @@ def test_pick_on_ray_takes_the_nearest_point_on_the_ray() -> None:
 def test_a_shown_run_and_a_click_on_a_stalk(viewer: Viewer) -> None:
     xyz, result = _stalk_field(offset_m=100.0)
     labels = [{"id": 7, "base": result["stalks"][1]["base"], "top": result["stalks"][1]["top"]}]
-    shown = viewer.show(3, xyz, None, result, labels)
+    shown = viewer.show("cloud-a", 3, xyz, None, result, labels)
     assert shown.nodes == [
         "/run/cloud",
         "/run/stalk/0",
@@ -91,8 +91,12 @@ def test_a_shown_run_and_a_click_on_a_stalk(viewer: Viewer) -> None:
     assert abs(np.hypot(p[0] - 100.0, p[1] - 1.0) - 0.012) < 0.002  # on the near surface
     assert p[1] < 1.0 and abs(p[2] - 0.3) < 0.01
 
+    # the same cloud again with one label less: the points stay, the overlays are redrawn
+    again = viewer.show("cloud-a", None, xyz, None, {}, [])
+    assert again.nodes == ["/run/cloud"] and again.points is shown.points
+
 
 def test_a_large_cloud_is_thinned_for_display(viewer: Viewer) -> None:
     xyz = np.random.default_rng(1).uniform(-1, 1, (120_000, 3))
-    shown = viewer.show(1, xyz, None, {"stalks": [], "grasp_points": []}, [])
+    shown = viewer.show("cloud-b", 1, xyz, None, {"stalks": [], "grasp_points": []}, [])
     assert len(shown.points) == 50_000 and shown.nodes == ["/run/cloud"]

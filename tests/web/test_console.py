@@ -27,9 +27,12 @@ JOB_S = 180_000  # ms: the longest a job of these tests may take
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
-    with serve(tmp_path_factory.mktemp("console") / "data") as s:
-        assert s.token is not None
-        yield s
+    with pytest.MonkeyPatch.context() as env:
+        # Chromium renders WebGL in software here: 2 M points take seconds a frame
+        env.setenv("STALKBOT_VIEWER_MAX_POINTS", "100000")
+        with serve(tmp_path_factory.mktemp("console") / "data") as s:
+            assert s.token is not None
+            yield s
 
 
 @pytest.fixture(scope="module")
@@ -115,6 +118,36 @@ def _robot_job_done(page: Any, what: str) -> None:
     assert job.startswith(f"{what}: done") and not error, (job, error)
 
 
+def _label_edits(page: Any, served: Served, label: dict[str, Any]) -> None:
+    """Reject a label, undo, delete it, undo: each change is stored at once."""
+    page.locator("button[data-tab=labels]").click()
+    page.locator("#label-cloud").select_option(str(label["cloud_id"]))
+    rows = page.locator("#label-table tbody tr")
+    rows.first.get_by_text("accepted").wait_for()
+    page.get_by_test_id("label-save").click()  # nothing picked yet
+    page.locator("#label-error").get_by_text("pick the base").wait_for()
+
+    def status() -> list[str]:
+        page_ = _api(served, f"/api/labels?cloud_id={label['cloud_id']}")
+        return [x["status"] for x in page_["items"]]
+
+    def settle(want: list[str]) -> None:
+        deadline = time.monotonic() + 10
+        while (got := status()) != want:
+            assert time.monotonic() < deadline, (got, want)
+            time.sleep(0.05)
+
+    rows.first.get_by_role("button", name="Reject").click()
+    settle(["rejected"])
+    page.locator("#label-undo").click()
+    settle(["accepted"])
+    rows.first.get_by_role("button", name="Delete").click()
+    settle([])
+    page.locator("#label-undo").click()
+    settle(["accepted"])
+    page.locator("#label-clouds-done").get_by_text("1 of").wait_for()
+
+
 def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None:
     page = browser.new_page()
     shot = Shots(page, tmp_path)
@@ -136,6 +169,8 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     page.locator("#detection-table").get_by_text("label ").first.wait_for()
     labels = _api(served, "/api/labels")["items"]
     assert len(labels) == 1 and labels[0]["status"] == "accepted"
+    _label_edits(page, served, labels[0])
+    shot("labels")
 
     _generate(page, "s7", 1, 0.1, "3")
     field = _api(served, "/api/datasets")["items"][0]
@@ -160,6 +195,17 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     assert latest.text_content().startswith("reading "), latest.text_content()
     shot("measured")
     assert _api(served, "/api/readings")["total"] == 1
+    page.locator("#trace polyline").wait_for(state="attached")  # the measured trace, drawn
+    page.locator("button[data-tab=readings]").click()
+    page.locator("#reading-table tbody tr").first.click()
+    page.locator("#trace-title").get_by_text("reading ").wait_for()
+    page.locator("#tost").get_by_text("needs stalks with both").wait_for()  # one reading only
+    page.locator("#review-run").select_option(
+        str(_api(served, "/api/runs?pipeline=stalks")["items"][0]["id"])
+    )
+    page.locator("#review-go").click()
+    page.locator("#review-kv").get_by_text("precision").wait_for()
+    shot("readings")
 
     page.get_by_test_id("estop").click()
     page.wait_for_function(

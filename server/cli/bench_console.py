@@ -1,0 +1,66 @@
+"""``stalkbot bench console``: the console's figures against issue 13's targets (the benchmark
+itself is :mod:`server.bench_console`; every option's default comes from
+:class:`ConsoleBenchParams`)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import typer
+
+from server.bench_console import TARGETS, ConsoleBenchParams
+from server.cli.common import build_model, default
+
+
+def bench_console(
+    loads: Annotated[int, typer.Option(min=1, help="fresh page loads timed for first paint")] = (
+        default(ConsoleBenchParams, "loads")
+    ),
+    estops: Annotated[int, typer.Option(min=1, help="e-stops timed (each reset after)")] = (
+        default(ConsoleBenchParams, "estops")
+    ),
+    cloud_points: Annotated[
+        int, typer.Option(min=0, help="points of the cloud shown in the 3-D view (0: skip)")
+    ] = default(ConsoleBenchParams, "cloud_points"),
+) -> None:
+    """Time the console in headless Chromium: first paint, robot panel rate, e-stop, 3-D view.
+
+    Starts ``stalkbot serve`` with a temporary data folder and drives Debian's chromium
+    through Playwright, as an operator's browser on the same machine."""
+    from server.bench_console import console_bench
+
+    params = build_model(
+        ConsoleBenchParams,
+        "benchmark settings",
+        loads=loads,
+        estops=estops,
+        cloud_points=cloud_points,
+    )
+    for line in report(console_bench(params)):
+        print(line)
+
+
+def _verdict(ok: bool) -> str:
+    return "meets" if ok else "MISSES"
+
+
+def report(figures: dict[str, Any]) -> list[str]:
+    """One line per figure, each with its target."""
+    t = TARGETS
+    fp, es = figures["first_paint_s"], figures["estop_s"]
+    lines = [
+        f"first paint: median {fp['median']:.3f} s of {len(fp['all'])} fresh loads "
+        f"({_verdict(fp['median'] < t['first_paint_s'])} < {t['first_paint_s']:g} s)",
+        f"robot panel: {figures['robot_hz']:.1f} updates/s "
+        f"({_verdict(figures['robot_hz'] >= t['robot_hz'])} >= {t['robot_hz']:g} Hz)",
+        f"e-stop button to e-stopped on the page: median {1000 * es['median']:.0f} ms, max "
+        f"{1000 * es['max']:.0f} ms ({_verdict(es['max'] < t['estop_s'])} < "
+        f"{1000 * t['estop_s']:g} ms)",
+    ]
+    if (c := figures.get("cloud")) is not None:
+        lines.append(
+            f"3-D view: a {c['points']:,}-point cloud shown ({c['shown_points']:,} sent) in "
+            f"{c['show_s']:.2f} s ({_verdict(c['show_s'] < t['cloud_shown_s'])} < "
+            f"{t['cloud_shown_s']:g} s; the browser's drawing after that is not counted)"
+        )
+    return lines
