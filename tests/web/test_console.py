@@ -241,3 +241,44 @@ def test_a_closed_page_stops_the_motion(served: Served, browser: Any) -> None:
     assert state["busy"] is None or "drive" in state["busy"]
     assert abs(float(state["x_m"]) - x0) < abs(target - x0) - 0.2  # stopped on the way
     httpx.post(served.url + "/api/robot/reset", headers=served.headers(), timeout=10)
+
+
+def test_a_value_out_of_range_is_refused_before_it_is_sent(served: Served, browser: Any) -> None:
+    page = browser.new_page()
+    _login(page, served)
+    page.locator("button[data-tab=run]").click()
+    page.locator("#run-pipeline").select_option("cylinder")
+    field = page.locator("#param-fields input[type=number][max]").first
+    field.wait_for(state="attached")
+    page.locator("#run-form details").evaluate("d => d.open = true")
+    name, top = field.get_attribute("name"), float(field.get_attribute("max") or 0)
+    field.fill(str(top * 10 + 1))
+    runs = _api(served, "/api/runs")["total"]
+    page.get_by_test_id("run-start").click()
+    assert field.evaluate("f => f.validationMessage"), name  # the browser says why
+    time.sleep(0.5)
+    assert _api(served, "/api/runs")["total"] == runs  # nothing was sent
+    page.close()
+
+
+def test_a_lost_server_is_said_and_the_console_comes_back(
+    browser: Any, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    data = tmp_path_factory.mktemp("lost") / "data"
+    with serve(data) as first:
+        page = browser.new_page()
+        _login(page, first)
+        page.wait_for_function(
+            "() => document.querySelector('[data-testid=robot-state]').textContent === 'inactive'"
+        )
+        port = first.url.rsplit(":", 1)[1]
+    page.locator("#robot-state").get_by_text("no connection").wait_for()
+    page.locator("button[data-tab=datasets]").click()
+    page.get_by_test_id("dataset-generate").click()  # tried while the server is away
+    page.locator("#banner").get_by_text("cannot be reached").wait_for()
+    with serve(data, port=int(port)):
+        page.wait_for_function(
+            "() => document.querySelector('[data-testid=robot-state]').textContent === 'inactive'",
+            timeout=30_000,
+        )
+    page.close()
