@@ -11,18 +11,24 @@ origin. A displayed cloud keeps at most ``max_points`` points (a seeded random s
 used them all). Point clouds are not clickable in viser, so a click's ray is intersected with
 the displayed points here; stalks (cylinders) and grasp points (spheres) are clickable handles.
 What is shown is on the shared scene (every browser sees the run last shown); what a click
-picked is the clicking client's own, marked on its own scene.
+picked is the clicking client's own, marked on its own scene. Labels' ends can be dragged
+(transform controls); the moves wait in :attr:`Viewer.moved` until a labeller saves them
+through the API.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+log = logging.getLogger("stalkbot.viewer")
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -35,6 +41,7 @@ STALK_RGB = (230, 160, 20)
 LABEL_RGB = (40, 120, 255)
 GRASP_RGB = (230, 30, 30)
 PICK_RGB = (255, 0, 255)
+ARM_RGB = (60, 60, 60)
 
 
 def quaternion_z_to(direction: F64) -> tuple[float, float, float, float]:
@@ -48,6 +55,26 @@ def quaternion_z_to(direction: F64) -> tuple[float, float, float, float]:
     angle = math.atan2(s, float(d[2]))
     axis = axis / s * math.sin(angle / 2.0)
     return (math.cos(angle / 2.0), float(axis[0]), float(axis[1]), float(axis[2]))
+
+
+def _quaternion(r: F64) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(r).as_quat()
+    return (float(w), float(x), float(y), float(z))
+
+
+def arm_polyline(q: F64, config: Any) -> F64:
+    """The arm drawn as points in the robot frame (m): the stage's foot, the carriage at the
+    stage height, the elbow, the tool (:mod:`hardware.kinematics`)."""
+    from hardware.kinematics import elbow_position, forward
+
+    q = np.asarray(q, dtype=np.float64)
+    h = float(q[0]) + config.stage.tool_offset_m
+    elbow = elbow_position(config.arm, q)
+    tool = forward(config.arm, config.stage, q)
+    return np.array([[0.0, 0.0, 0.0], [0.0, 0.0, h], [elbow[0], elbow[1], h], tool])
 
 
 def pick_on_ray(
@@ -77,6 +104,8 @@ class Shown:
     origin: F64
     points: F32
     nodes: list[str] = field(default_factory=list)
+    pose: F64 | None = None
+    """T_world_cloud, when the cloud's frame is known (then the arm is drawn in it)."""
 
 
 @dataclass
@@ -99,7 +128,9 @@ class Viewer:
         self.max_points = max_points
         self.shown: Shown | None = None
         self.picks: dict[int, Pick] = {}
+        self.moved: dict[int, dict[str, tuple[float, float, float]]] = {}
         self._lock = threading.Lock()
+        self._stop = threading.Event()
         self.server.scene.on_click()(self._on_click)
 
     @property
@@ -107,7 +138,23 @@ class Viewer:
         return f"http://{self.host}:{self.server.get_port()}"
 
     def close(self) -> None:
+        self._stop.set()
         self.server.stop()
+
+    def follow_arm(
+        self, source: Callable[[], tuple[F64, F64]], config: Any, rate_hz: float = 10.0
+    ) -> None:
+        """Redraw the arm from ``source() -> (T_world_robot, q)`` at ``rate_hz`` until
+        closed."""
+
+        def loop() -> None:
+            while not self._stop.wait(1.0 / rate_hz):
+                try:
+                    self.draw_arm(*source(), config)
+                except Exception:  # a frame missed is redrawn at the next tick
+                    log.debug("drawing the arm failed", exc_info=True)
+
+        threading.Thread(target=loop, name="stalkbot-viewer-arm", daemon=True).start()
 
     def show(
         self,
@@ -117,6 +164,11 @@ class Viewer:
         rgb: NDArray[np.uint8] | None,
         result: dict[str, Any],
         labels: list[dict[str, Any]],
+        *,
+        pose: F64 | None = None,
+        frusta: list[F64] | None = None,
+        fov_rad: float = 0.8,
+        aspect: float = 1.6,
     ) -> Shown:
         """Show a cloud (``xyz`` metres, ``rgb`` or coloured by height) with a run's stalks
         (axis lines and cylinders) and grasp points (spheres), and labels (lines in blue). The
@@ -134,9 +186,24 @@ class Viewer:
                 for name in shown.nodes[1:]:
                     scene.remove_by_name(name)
             shown.run_id = run_id
+            shown.pose = None if pose is None else np.asarray(pose, dtype=np.float64)
             shown.nodes = ["/run/cloud", *self._overlays(shown.origin, result, labels)]
+            for i, t in enumerate(frusta or []):
+                name = f"/run/frustum/{i}"
+                t = np.asarray(t, dtype=np.float64)
+                scene.add_camera_frustum(
+                    name,
+                    fov=fov_rad,
+                    aspect=aspect,
+                    scale=0.05,
+                    color=(90, 90, 90),
+                    wxyz=_quaternion(t[:3, :3]),
+                    position=tuple(t[:3, 3] - shown.origin),
+                )
+                shown.nodes.append(name)
             self.shown = shown
             self.picks.clear()
+            self.moved.clear()
             return shown
 
     def _show_cloud(self, cloud_key: str, xyz: F64, rgb: NDArray[np.uint8] | None) -> Shown:
@@ -194,9 +261,60 @@ class Viewer:
         for label in labels:
             name = f"/run/label/{label['id']}"
             ends = np.array([[label["base"], label["top"]]], dtype=np.float64) - origin
-            scene.add_line_segments(name, ends.astype(np.float32), LABEL_RGB, thickness=0.004)
+            line = scene.add_line_segments(
+                name, ends.astype(np.float32), LABEL_RGB, thickness=0.004
+            )
+            for i, end in enumerate(("base", "top")):
+                # a label's ends drag in the view; a labeller saves them through the API (the
+                # view's own client has no login, so it changes nothing stored by itself)
+                grip = scene.add_transform_controls(
+                    f"{name}/{end}",  # under the line: removed with it
+                    scale=0.05,
+                    disable_rotations=True,
+                    position=tuple(ends[0, i]),
+                )
+                grip.on_update(self._mover(int(label["id"]), end, line, origin))
             nodes.append(name)
         return nodes
+
+    def _mover(self, label_id: int, end: str, line: Any, origin: F64) -> Any:
+        def moved(event: Any) -> None:
+            local = np.asarray(event.target.position, dtype=np.float64)
+            points = np.array(line.points, dtype=np.float32)
+            points[0, 0 if end == "base" else 1] = local
+            line.points = points
+            world = local + origin
+            self.moved.setdefault(label_id, {})[end] = (
+                float(world[0]),
+                float(world[1]),
+                float(world[2]),
+            )
+
+        return moved
+
+    def draw_arm(self, T_world_robot: F64, q: F64, config: Any) -> bool:
+        """The arm in its pose, in the shown cloud's frame (when that frame is known): line
+        segments from the stage's foot to the tool. False when nothing could be drawn."""
+        shown = self.shown
+        if shown is None or shown.pose is None:
+            return False
+        T_cloud_robot = np.linalg.inv(shown.pose) @ np.asarray(T_world_robot, dtype=np.float64)
+        pts = arm_polyline(q, config) @ T_cloud_robot[:3, :3].T + T_cloud_robot[:3, 3]
+        segments = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
+        self.server.scene.add_line_segments("/arm", segments, ARM_RGB, thickness=0.01)
+        return True
+
+    def focus(self, point: tuple[float, float, float], distance_m: float = 0.6) -> None:
+        """Turn every browser's camera to look at ``point`` (the cloud's frame) from
+        ``distance_m`` away, along the way it looked before."""
+        target = np.asarray(point, dtype=np.float64)
+        for client in self.server.get_clients().values():
+            cam = client.camera
+            away = np.asarray(cam.position) - np.asarray(cam.look_at)
+            n = float(np.linalg.norm(away))
+            away = away / n if n > 1e-9 else np.array([0.0, -1.0, 0.0])
+            cam.look_at = target
+            cam.position = target + distance_m * away
 
     def _on_click(self, event: Any) -> None:
         with self._lock:

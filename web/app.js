@@ -219,6 +219,20 @@ $("#twin-form").addEventListener("submit", async (ev) => {
   }
 });
 
+$("#upload-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const status = $("#upload-status");
+  status.textContent = "uploading";
+  try {
+    const r = await fetch("/api/clouds", { method: "POST", body: new FormData(ev.target), headers: { Authorization: `Bearer ${app.token}` } });
+    const body = await r.json();
+    if (!r.ok) throw new Error(explain(body));
+    status.textContent = `cloud ${body.id}: ${body.points.toLocaleString()} points stored`;
+  } catch (err) {
+    status.textContent = err.message;
+  }
+});
+
 // -- runs ----------------------------------------------------------------------------------------
 
 async function loadParams() {
@@ -294,10 +308,10 @@ async function showRun(id) {
   const rows = [];
   r.stalks.forEach((s, k) => {
     const mid = s.base.map((v, i) => ((v + s.top[i]) / 2).toFixed(3)).join(", ");
-    rows.push(`<tr><td>${k}</td><td>stalk</td><td>${mid}</td><td>${s.radius ? (1000 * s.radius).toFixed(1) : "-"}</td><td><button class="labeller-only" data-testid="detection-accept" data-run="${id}" data-k="${k}">Accept as label</button></td></tr>`);
+    rows.push(`<tr data-at="${mid}" title="click: focus the 3-D view here"><td>${k}</td><td>stalk</td><td>${mid}</td><td>${s.radius ? (1000 * s.radius).toFixed(1) : "-"}</td><td><button class="labeller-only" data-testid="detection-accept" data-run="${id}" data-k="${k}">Accept as label</button></td></tr>`);
   });
   r.grasp_points.forEach((g, k) => {
-    rows.push(`<tr><td>${k}</td><td>grasp point</td><td>${g.position.map((v) => v.toFixed(3)).join(", ")}</td><td>-</td><td></td></tr>`);
+    rows.push(`<tr data-at="${g.position.join(",")}" title="click: focus the 3-D view here"><td>${k}</td><td>grasp point</td><td>${g.position.map((v) => v.toFixed(3)).join(", ")}</td><td>-</td><td></td></tr>`);
   });
   $("#detection-table tbody").innerHTML = rows.join("");
   $("#detections-count").textContent = String(r.stalks.length + r.grasp_points.length);
@@ -306,6 +320,12 @@ async function showRun(id) {
 
 $("#detection-table").addEventListener("click", async (ev) => {
   const b = ev.target.closest("button[data-k]");
+  const row = ev.target.closest("tr[data-at]");
+  if (!b && row) {
+    // focus the 3-D view on it
+    api("POST", "/api/viewer/focus", { point: row.dataset.at.split(",").map(Number) }).catch((e) => ($("#run-error").textContent = e.message));
+    return;
+  }
   if (!b) return;
   try {
     const label = await api("POST", `/api/runs/${b.dataset.run}/detections/${b.dataset.k}/accept`);
@@ -438,6 +458,7 @@ setInterval(async () => {
   } catch (err) {
     return; // none yet
   }
+  refreshMoved();
   const key = pick.point.join(",");
   if (key === labelling.lastPick) return;
   labelling.lastPick = key;
@@ -446,6 +467,30 @@ setInterval(async () => {
   labelling[end] = pick.point;
   $(`#label-${end}`).textContent = fmt(pick.point);
 }, 300);
+
+async function refreshMoved() {
+  const moved = await api("GET", "/api/viewer/moved").catch(() => []);
+  labelling.moved = moved;
+  const b = $("#label-save-moved");
+  b.hidden = !moved.length || RANK[app.user.role] < RANK.labeller;
+  b.textContent = `Save moved ends (${moved.length})`;
+}
+
+$("#label-save-moved").addEventListener("click", () => {
+  const moved = labelling.moved || [];
+  const before = moved.map((m) => labelling.items[m.label_id]).filter(Boolean);
+  labelDo(
+    async () => {
+      for (const m of moved) {
+        const body = {};
+        if (m.base) body.base = m.base;
+        if (m.top) body.top = m.top;
+        await api("PATCH", `/api/labels/${m.label_id}`, body);
+      }
+    },
+    { apply: async () => { for (const l of before) await api("PATCH", `/api/labels/${l.id}`, { base: l.base, top: l.top }); } },
+  );
+});
 
 $("#label-table").addEventListener("click", (ev) => {
   const b = ev.target.closest("button[data-label]");
@@ -504,6 +549,14 @@ $("#measure").addEventListener("click", async () => {
     const r = await api("GET", `/api/readings/${result.reading_id}`);
     $("#trace-title").textContent = `reading ${r.id}`;
     drawTrace(r.trace_t_s, r.force_trace_n);
+  }
+});
+
+$("#measure-label-go").addEventListener("click", async () => {
+  const result = await motion("measure", "/api/robot/measure", { label_id: +$("#measure-label").value });
+  if (result) {
+    showReading(result);
+    await refreshReadings();
   }
 });
 

@@ -6,12 +6,13 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Request, status
 from pydantic import BaseModel, ConfigDict, model_validator
 from sqlmodel import select
 
 from server.deps import CurrentUser, SessionDep, SettingsDep, one_or_404
-from server.schemas import Id
+from server.schemas import Id, Vec3
 from server.store.models import Cloud, Job, JobStatus, Label, LabelStatus, Run
 
 router = APIRouter(prefix="/viewer", tags=["viewer"])
@@ -56,9 +57,10 @@ def viewer(request: Request, settings: Any) -> Any:
         if getattr(request.app.state, "viewer", None) is None:
             from server.viewer import Viewer
 
-            request.app.state.viewer = Viewer(
-                "127.0.0.1", settings.viewer_port, max_points=settings.viewer_max_points
-            )
+            v = Viewer("127.0.0.1", settings.viewer_port, max_points=settings.viewer_max_points)
+            robot = request.app.state.robot
+            v.follow_arm(lambda: (robot.pose, np.asarray(robot.state()["q"])), robot.config)
+            request.app.state.viewer = v
         return request.app.state.viewer
 
 
@@ -96,19 +98,76 @@ def show(
     key = f"{cloud.id}:{cloud.sha256}"
     run_id = None if run is None else int(run.id or 0)
     overlays = [{"id": lb.id, "base": lb.base, "top": lb.top} for lb in labels]
+    extra = _frames(session, settings, cloud, run)
     try:  # the cloud shown already: only what is on it is sent
         if v.shown is None or v.shown.cloud_key != key:
             raise ValueError("another cloud is shown")
-        shown = v.show(key, run_id, None, None, result, overlays)
+        shown = v.show(key, run_id, None, None, result, overlays, **extra)
     except ValueError:
         points = read_cloud(settings.data / cloud.path)
-        shown = v.show(key, run_id, points.xyz, points.rgb, result, overlays)
+        shown = v.show(key, run_id, points.xyz, points.rgb, result, overlays, **extra)
     return ShownPublic(
         cloud_id=int(cloud.id or 0),
         run_id=shown.run_id,
         points_shown=len(shown.points),
         nodes=shown.nodes,
     )
+
+
+def _frames(session: Any, settings: Any, cloud: Cloud, run: Run | None) -> dict[str, Any]:
+    """The cloud's pose and, for a run on a dataset, its cameras as frusta in the cloud's
+    frame with the field of view of the dataset's calibration."""
+    import json
+
+    from server.store.models import Dataset
+
+    out: dict[str, Any] = {"pose": None if cloud.pose is None else np.asarray(cloud.pose)}
+    dataset_id = cloud.dataset_id if run is None else run.dataset_id
+    ds = None if dataset_id is None else session.get(Dataset, dataset_id)
+    if ds is None or cloud.pose is None:
+        return out
+    frames = session.exec(
+        select(Cloud).where(Cloud.dataset_id == ds.id, Cloud.frame_index.is_not(None))  # type: ignore[union-attr]
+    ).all()
+    inv = np.linalg.inv(np.asarray(cloud.pose))
+    out["frusta"] = [inv @ np.asarray(f.pose) for f in frames if f.pose is not None]
+    try:
+        cal = json.loads((settings.data / ds.path / "manifest.json").read_text())["calibration"]
+        fy, h, w = float(cal["K"][1][1]), float(cal["height"]), float(cal["width"])
+        out["fov_rad"], out["aspect"] = 2.0 * float(np.arctan(h / (2.0 * fy))), w / h
+    except (OSError, KeyError, ValueError, TypeError, IndexError):
+        pass  # drawn with the default field of view
+    return out
+
+
+class FocusRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    point: Vec3
+
+
+@router.post("/focus", response_model=ViewerUrl)
+def focus(
+    body: FocusRequest, request: Request, user: CurrentUser, settings: SettingsDep
+) -> ViewerUrl:
+    """Turn the 3-D view's cameras to a point of the shown cloud (e.g. a detection)."""
+    v = viewer(request, settings)
+    v.focus(tuple(body.point))
+    return ViewerUrl(url=v.url)
+
+
+class MovedEnd(BaseModel):
+    label_id: int
+    base: tuple[float, float, float] | None
+    top: tuple[float, float, float] | None
+
+
+@router.get("/moved", response_model=list[MovedEnd])
+def moved_ends(request: Request, user: CurrentUser) -> list[MovedEnd]:
+    """Label ends dragged in the 3-D view and not saved yet (PATCH /api/labels/{id} saves)."""
+    v = getattr(request.app.state, "viewer", None)
+    moved = {} if v is None else dict(v.moved)
+    return [MovedEnd(label_id=k, base=m.get("base"), top=m.get("top")) for k, m in moved.items()]
 
 
 @router.get("/pick", response_model=PickPublic)

@@ -100,3 +100,26 @@ def test_a_large_cloud_is_thinned_for_display(viewer: Viewer) -> None:
     xyz = np.random.default_rng(1).uniform(-1, 1, (120_000, 3))
     shown = viewer.show("cloud-b", 1, xyz, None, {"stalks": [], "grasp_points": []}, [])
     assert len(shown.points) == 50_000 and shown.nodes == ["/run/cloud"]
+
+
+def test_frusta_and_the_arm_in_the_clouds_frame(viewer: Viewer) -> None:
+    from hardware.config import RobotConfig
+
+    xyz, result = _stalk_field(offset_m=0.0)
+    pose = np.eye(4)
+    pose[:3, 3] = (2.0, 0.0, 1.0)  # the cloud's frame, 2 m along the row and 1 m up
+    frame = np.eye(4)
+    frame[0, 3] = 0.1
+    shown = viewer.show("c", 1, xyz, None, result, [], pose=pose, frusta=[np.eye(4), frame])
+    assert shown.nodes[-2:] == ["/run/frustum/0", "/run/frustum/1"]
+    robot = np.eye(4)
+    robot[:3, 3] = (2.0, 0.0, 0.0)  # standing under the cloud's origin
+    cfg = RobotConfig()
+    assert viewer.draw_arm(robot, np.array([0.6, 0.0, 0.0]), cfg)
+    # the arm straight out along robot x: its tool 1 m below the cloud's origin height
+    from server.viewer import arm_polyline
+
+    pts = arm_polyline(np.array([0.6, 0.0, 0.0]), cfg)
+    assert pts[-1][0] == pytest.approx(cfg.arm.link1_length_m + cfg.arm.link2_length_m)
+    viewer.show("d", None, xyz, None, {}, [])  # a cloud of no known frame: no arm
+    assert not viewer.draw_arm(robot, np.zeros(3), cfg)

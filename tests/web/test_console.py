@@ -247,8 +247,7 @@ def test_a_value_out_of_range_is_refused_before_it_is_sent(served: Served, brows
     page = browser.new_page()
     _login(page, served)
     page.locator("button[data-tab=run]").click()
-    page.locator("#run-pipeline").select_option("cylinder")
-    field = page.locator("#param-fields input[type=number][max]").first
+    field = page.locator("#param-fields input[type=number][max]").first  # pipeline B's
     field.wait_for(state="attached")
     page.locator("#run-form details").evaluate("d => d.open = true")
     name, top = field.get_attribute("name"), float(field.get_attribute("max") or 0)

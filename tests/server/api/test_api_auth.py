@@ -73,6 +73,8 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("GET", "/api/viewer"): "viewer",
     ("POST", "/api/viewer/show"): "viewer",
     ("GET", "/api/viewer/pick"): "viewer",
+    ("POST", "/api/viewer/focus"): "viewer",
+    ("GET", "/api/viewer/moved"): "viewer",
 }
 """The least role each route needs (issue 12: viewers read; labellers also write labels and
 readings; operators also run jobs, move the robot and reset e-stops; anyone may e-stop)."""
