@@ -225,6 +225,7 @@ class RobotService:
             "y_m": y,
             "yaw_rad": float(math.atan2(self.pose[1, 0], self.pose[0, 0])),
             "plunger_m": None if self.sim is None else float(self.sim.p),
+            "force_n": None if self.sim is None else float(self.sim.needle_force),
             "gripping": None if self.sim is None else bool(self.sim.gripping),
             "field_dataset_id": None if self.field is None else self.field.dataset_id,
             "heartbeat_age_s": round(self.heartbeat_age_s(), 3),
@@ -359,6 +360,52 @@ class RobotService:
             lambda robot: self._drive_along(robot, x0 + distance_m, progress, cancel),
         )
         return x0, float(x1)
+
+    def check_jog(self, joint: int, delta: float) -> None:
+        """Refuse a jog that leaves the joint's limits (or is not one)."""
+        if joint not in (0, 1, 2) or not math.isfinite(delta):
+            raise StalkbotError("jog a joint 0 (stage, m), 1 or 2 (rad) by a finite amount")
+        arm, stage = self.config.arm, self.config.stage
+        lo = (stage.min_z_m, arm.theta1_min_rad, arm.theta2_min_rad)[joint]
+        hi = (stage.max_z_m, arm.theta1_max_rad, arm.theta2_max_rad)[joint]
+        now = float(self.robot.read_state()[joint])
+        if not lo <= now + delta <= hi:
+            unit = "m" if joint == 0 else "rad"
+            raise StalkbotError(
+                f"joint {joint} would go to {now + delta:.3f} {unit}, outside {lo:.3f}-{hi:.3f}"
+            )
+
+    def jog(
+        self,
+        joint: int,
+        delta: float,
+        *,
+        progress: ProgressCallback | None = None,
+        cancel: CancelToken | None = None,
+    ) -> list[float]:
+        """Move one joint (0 the stage in m, 1 the shoulder, 2 the elbow in rad) by ``delta``
+        within its limits; returns the joints where the move ended."""
+        from hardware.trajectory import joint_move
+
+        self.check_jog(joint, delta)
+        self.heartbeat()
+
+        def motion(robot: Robot) -> list[float]:
+            robot.activate()
+            q0 = robot.read_state()
+            q1 = q0.copy()
+            q1[joint] += delta
+            try:
+                ok = robot.follow(joint_move("jog", self.config, q0, q1), progress=progress,
+                                  cancel=cancel)  # fmt: skip
+            finally:
+                robot.stop()
+            if not ok:
+                why = robot.supervisor.fault_name or robot.supervisor.state.value
+                raise StalkbotError(f"the jog stopped: {why}")
+            return [float(v) for v in robot.read_state()]
+
+        return list(self.run(f"jog joint {joint}", motion))
 
     def measure(
         self,

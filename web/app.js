@@ -146,11 +146,30 @@ function showRobot(s) {
     ["shoulder, elbow (rad)", `${s.q[1].toFixed(3)}, ${s.q[2].toFixed(3)}`],
     ["along the row x (m)", s.x_m.toFixed(3)],
     ["plunger (mm)", s.plunger_m === null ? "-" : (1000 * s.plunger_m).toFixed(1)],
+    ["needle force, load cell (N)", s.force_n === null || s.force_n === undefined ? "-" : s.force_n.toFixed(1)],
     ["gripping", s.gripping === null ? "-" : String(s.gripping)],
     ["field dataset", s.field_dataset_id ?? "none"],
     ["heartbeat age (s)", s.heartbeat_age_s.toFixed(2)],
   ];
   $("#robot-kv").innerHTML = rows.map(([k, v]) => `<tr><th>${k}</th><td>${v}</td></tr>`).join("");
+  liveForce(s);
+}
+
+// The needle force as it comes during a routine: the state stream's samples, the last 10 s.
+const live = { t: [], f: [], drawn: 0 };
+function liveForce(s) {
+  if (s.force_n === null || s.force_n === undefined) return;
+  if (!s.busy && live.t.length && s.t - live.t[live.t.length - 1] > 10) return; // idle: keep the last trace
+  live.t.push(s.t);
+  live.f.push(s.force_n);
+  while (live.t.length && s.t - live.t[0] > 10) { live.t.shift(); live.f.shift(); }
+  const now = performance.now();
+  if (now - live.drawn < 100 || $("#robot").hidden) return; // 10 redraws a second are enough
+  live.drawn = now;
+  const t0 = live.t[0];
+  const { sx, sy, frame } = axes(live.t.map((t) => t - t0), live.f);
+  const line = live.t.map((t, i) => `${sx(t - t0).toFixed(1)},${sy(live.f[i]).toFixed(1)}`).join(" ");
+  $("#live-force").innerHTML = `${frame}<polyline fill="none" stroke="#c00" stroke-width="1.2" points="${line}"/><text x="300" y="30">N, last 10 s</text>`;
 }
 
 setInterval(() => {
@@ -308,7 +327,7 @@ async function showRun(id) {
   const rows = [];
   r.stalks.forEach((s, k) => {
     const mid = s.base.map((v, i) => ((v + s.top[i]) / 2).toFixed(3)).join(", ");
-    rows.push(`<tr data-at="${mid}" title="click: focus the 3-D view here"><td>${k}</td><td>stalk</td><td>${mid}</td><td>${s.radius ? (1000 * s.radius).toFixed(1) : "-"}</td><td><button class="labeller-only" data-testid="detection-accept" data-run="${id}" data-k="${k}">Accept as label</button></td></tr>`);
+    rows.push(`<tr data-at="${mid}" title="click: focus the 3-D view here"><td>${k}</td><td>stalk</td><td>${mid}</td><td>${s.radius ? (1000 * s.radius).toFixed(1) : "-"}</td><td><button class="labeller-only" data-testid="detection-accept" data-run="${id}" data-k="${k}" data-do="accept">Accept as label</button> <button class="labeller-only" data-run="${id}" data-k="${k}" data-do="reject">Reject</button> <button class="operator-only" data-run="${id}" data-k="${k}" data-do="measure">Measure</button></td></tr>`);
   });
   r.grasp_points.forEach((g, k) => {
     rows.push(`<tr data-at="${g.position.join(",")}" title="click: focus the 3-D view here"><td>${k}</td><td>grasp point</td><td>${g.position.map((v) => v.toFixed(3)).join(", ")}</td><td>-</td><td></td></tr>`);
@@ -316,6 +335,7 @@ async function showRun(id) {
   $("#detection-table tbody").innerHTML = rows.join("");
   $("#detections-count").textContent = String(r.stalks.length + r.grasp_points.length);
   for (const el of document.querySelectorAll("#detection-table .labeller-only")) el.hidden = RANK[app.user.role] < RANK.labeller;
+  for (const el of document.querySelectorAll("#detection-table .operator-only")) el.hidden = RANK[app.user.role] < RANK.operator;
 }
 
 $("#detection-table").addEventListener("click", async (ev) => {
@@ -328,8 +348,18 @@ $("#detection-table").addEventListener("click", async (ev) => {
   }
   if (!b) return;
   try {
-    const label = await api("POST", `/api/runs/${b.dataset.run}/detections/${b.dataset.k}/accept`);
-    b.replaceWith(document.createTextNode(`label ${label.id}`));
+    // measuring a stalk accepts it first: the reading then belongs to its label
+    const verb = b.dataset.do === "reject" ? "reject" : "accept";
+    const label = await api("POST", `/api/runs/${b.dataset.run}/detections/${b.dataset.k}/${verb}`);
+    const cell = b.parentElement;
+    cell.textContent = `label ${label.id} (${label.status})`;
+    if (b.dataset.do === "measure") {
+      const result = await motion("measure", "/api/robot/measure", { label_id: label.id });
+      if (result) {
+        showReading(result);
+        await refreshReadings();
+      }
+    }
   } catch (err) {
     $("#run-error").textContent = err.message;
   }
@@ -537,6 +567,9 @@ $("#field-set").addEventListener("click", async () => {
   }
 });
 $("#move").addEventListener("click", () => motion("move", "/api/robot/move", { x: +$("#move-x").value }));
+for (const b of document.querySelectorAll("button.jog")) {
+  b.addEventListener("click", () => motion("jog", "/api/robot/jog", { joint: +$("#jog-joint").value, delta: +b.dataset.delta }));
+}
 $("#capture").addEventListener("click", async () => {
   const result = await motion("capture", "/api/robot/capture", { scale: 0.25 });
   if (result) await refreshDatasets();

@@ -13,6 +13,7 @@ from server.api import (
     readings,
     review,
     robot,
+    robot_field,
     runs,
     viewer,
 )
@@ -33,3 +34,4 @@ for module in (
 ):
     api_router.include_router(module.router)
 api_router.include_router(robot.router)
+api_router.include_router(robot_field.router)

@@ -29,6 +29,7 @@ from server.store.models import (
     LabelStatus,
     Plot,
     Reading,
+    Run,
     User,
     utcnow,
 )
@@ -196,24 +197,13 @@ def delete_label(label: LabelDep, session: SessionDep, user: Labeller) -> None:
     session.commit()
 
 
-@router.post(
-    "/runs/{run_id}/detections/{k}/accept",
-    response_model=LabelPublic,
-    status_code=status.HTTP_201_CREATED,
-    tags=["runs"],
-)
-def accept_detection(
-    run: RunDep,
-    k: Annotated[int, Path(ge=0, le=MAX_ID, description="the stalk's index in the result")],
-    session: SessionDep,
-    user: Labeller,
+def _review_detection(
+    run: Run, k: int, session: Session, user: User, status_: LabelStatus
 ) -> LabelPublic:
-    """Make stalk ``k`` of a finished run an accepted label of the run's cloud."""
+    """Detection ``k`` of a finished run as a label of the run's cloud with ``status_``."""
     job = session.get(Job, run.id)
     if job is None or job.status != JobStatus.done or run.cloud_id is None:
-        raise HTTPException(
-            status.HTTP_409_CONFLICT, f"run {run.id} has no result to accept from yet"
-        )
+        raise HTTPException(status.HTTP_409_CONFLICT, f"run {run.id} has no result to review yet")
     detection = session.exec(
         select(Detection).where(Detection.run_id == run.id, Detection.k == k)
     ).first()
@@ -225,7 +215,7 @@ def accept_detection(
         base=detection.base,
         top=detection.top,
         radius_m=detection.radius_m or TYPICAL_RADIUS_M,
-        status=LabelStatus.accepted,
+        status=status_,
         detection_id=detection.id,
         author_id=user.id,
     )
@@ -233,3 +223,35 @@ def accept_detection(
     session.commit()
     session.refresh(label)
     return label_public(session, label)
+
+
+DetectionIndex = Annotated[
+    int, Path(ge=0, le=MAX_ID, description="the stalk's index in the result")
+]
+
+
+@router.post(
+    "/runs/{run_id}/detections/{k}/accept",
+    response_model=LabelPublic,
+    status_code=status.HTTP_201_CREATED,
+    tags=["runs"],
+)
+def accept_detection(
+    run: RunDep, k: DetectionIndex, session: SessionDep, user: Labeller
+) -> LabelPublic:
+    """Make stalk ``k`` of a finished run an accepted label of the run's cloud."""
+    return _review_detection(run, k, session, user, LabelStatus.accepted)
+
+
+@router.post(
+    "/runs/{run_id}/detections/{k}/reject",
+    response_model=LabelPublic,
+    status_code=status.HTTP_201_CREATED,
+    tags=["runs"],
+)
+def reject_detection(
+    run: RunDep, k: DetectionIndex, session: SessionDep, user: Labeller
+) -> LabelPublic:
+    """Record stalk ``k`` of a finished run as not a stalk: a rejected label of its cloud (a
+    reviewed false positive, left out of the review's truth)."""
+    return _review_detection(run, k, session, user, LabelStatus.rejected)

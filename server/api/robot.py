@@ -1,11 +1,6 @@
 """``/api/robot``: the state (and its WebSocket stream), the e-stop (anyone, always), reset,
-heartbeat, the twin field the simulated robot stands in, and the motions as jobs: drive along
-the row, capture a sweep, measure a stalk.
-
-``POST /api/robot/capture`` drives the mast camera's sweep (five frames 0.1 m apart, as
-pipeline C takes them), then renders the frames the simulated S7 saw of the field at those
-poses as a new dataset (with odometry); the robot stands at the last frame, where pipeline C
-prunes grasp points by the arm's reach.
+heartbeat, and the motions as jobs: drive along the row, jog a joint, measure a stalk (the
+field and the capture are in :mod:`server.api.robot_field`).
 
 ``POST /api/robot/measure`` takes a target in the robot frame, a run's grasp point, or a
 label; the routine's reading is stored (automated, with its force trace) with the stalk's label
@@ -33,15 +28,12 @@ from sqlmodel import Session
 
 from hardware.reach import to_robot
 from pipeline.errors import StalkbotError
-from pipeline.twin.request import TwinRequest
-from server.api.datasets import record_dataset
 from server.api.labels import TYPICAL_RADIUS_M
-from server.deps import CurrentUser, JobsDep, Operator, SessionDep, SettingsDep, one_or_404
+from server.deps import CurrentUser, JobsDep, Operator, SessionDep, one_or_404
 from server.schemas import MAX_ID, Finite, Id, JobStarted, Vec3
 from server.security import hash_token
 from server.store.models import (
     Cloud,
-    Dataset,
     Job,
     JobStatus,
     Label,
@@ -73,6 +65,7 @@ class RobotState(BaseModel):
     y_m: float
     yaw_rad: float
     plunger_m: float | None
+    force_n: float | None
     gripping: bool | None
     field_dataset_id: int | None
     heartbeat_age_s: float
@@ -91,25 +84,11 @@ class MoveRequest(BaseModel):
     plot_id: Id | None = Field(None, description="the plot the robot is in (for readings)")
 
 
-class FieldRequest(BaseModel):
+class JogRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    dataset_id: Id = Field(description="a twin dataset: the field the simulated robot stands in")
-    x: Finite | None = Field(None, description="where along the row (m); default: where it is")
-
-
-MAX_SWEEP_FRAMES = 20
-
-
-class CaptureRequest(BaseModel):
-    """A sweep of the mast camera: ``frames`` frames 0.1 m apart at image ``scale`` (a
-    fraction of the camera's full resolution), with OpenCV ``stereo`` clouds if asked."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    frames: int = Field(TwinRequest.model_fields["frames"].default, ge=1, le=MAX_SWEEP_FRAMES)
-    scale: float = Field(TwinRequest.model_fields["scale"].default, gt=0.0, le=1.0)
-    stereo: bool = False
+    joint: int = Field(ge=0, le=2, description="0 the stage (m), 1 the shoulder, 2 the elbow (rad)")
+    delta: Finite = Field(ge=-0.5, le=0.5, description="how far: m for the stage, rad otherwise")
 
 
 class MeasureRequest(BaseModel):
@@ -216,114 +195,26 @@ def move(
     return JobStarted(id=int(job.id or 0), status=job.status)
 
 
-@router.post("/field", response_model=RobotState)
-def stand_in_field(
-    body: FieldRequest,
-    request: Request,
-    session: SessionDep,
-    user: Operator,
-    settings: SettingsDep,
-) -> Response:
-    """Stand the simulated robot in the twin field of a dataset (its stalks to grip, its leaves
-    to miss), at ``x`` along the row; captures then image that field."""
-    from server.robot import load_twin_field
-
-    dataset = one_or_404(session, Dataset, body.dataset_id, "dataset")
-    robot = _service(request)
-    if robot.sim is None:
-        raise HTTPException(status.HTTP_409_CONFLICT, "only the simulated robot stands in a field")
-    if not dataset.has_truth:
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"dataset {dataset.id} ({dataset.kind}) has no truth: stand the robot in a twin field",
-        )
-    try:
-        field = load_twin_field(int(dataset.id or 0), settings.data / dataset.path)
-        robot.set_field(field, body.x)
-    except StalkbotError as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    _event(session, "field", robot.state()["state"], user, f"dataset {dataset.id}")
-    return Response(robot.state_json(), media_type="application/json")
-
-
-@router.post("/capture", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
-def capture(
-    body: CaptureRequest,
-    request: Request,
-    session: SessionDep,
-    user: Operator,
-    jobs: JobsDep,
-    settings: SettingsDep,
-) -> JobStarted:
-    """Sweep the mast camera along the row from where the robot is and store the frames as a
-    dataset (a job whose result names it). Refused while the robot is e-stopped, faulted or
-    busy, outside a twin field, or too near the row's end for the sweep."""
-    import uuid
-
-    from hardware.reach import MAST_CAMERA_IN_ROBOT, robot_pose
-    from pipeline.twin.cameras import PROFILES
-    from pipeline.twin.generate import first_frame_range_m
-    from server.tasks import capture_sweep
-
+@router.post("/jog", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+def jog(body: JogRequest, request: Request, user: Operator, jobs: JobsDep) -> JobStarted:
+    """Move one joint a little (a job); refused while e-stopped, faulted or busy."""
     _refuse_if_stopped(request)
     robot = _service(request)
-    field = robot.field
-    if field is None:
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            "the robot stands in no field: POST /api/robot/field with a twin dataset first",
-        )
-    if field.profile != "s7":
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"the robot's mast camera is the S7 (thesis 7.2); its field was generated with "
-            f"the {field.profile} camera: stand it in a field of profile s7",
-        )
-    source = one_or_404(session, Dataset, field.dataset_id, "dataset")
-    prof = PROFILES[field.profile]
-    span = (body.frames - 1) * prof.step_m
-    x_robot = float(robot.pose[0, 3])
-    first_x = x_robot + float(MAST_CAMERA_IN_ROBOT[0, 3])
-    lo, hi = first_frame_range_m(prof, body.frames, field.x_range_m[1])
-    if not lo <= first_x <= hi:
-        offset = float(MAST_CAMERA_IN_ROBOT[0, 3])
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"a {body.frames}-frame sweep from x {x_robot:.2f} m leaves the row: move the robot "
-            f"to between {lo - offset:.2f} and {hi - offset:.2f} m first",
-        )
-    rel = f"datasets/{uuid.uuid4().hex}"
-    (settings.data / "datasets").mkdir(parents=True, exist_ok=True)
-    field_dir = str(settings.data / source.path)
+    try:
+        robot.check_jog(body.joint, body.delta)
+    except StalkbotError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
-    def sweep(*, progress: Any, cancel: Any) -> dict[str, Any]:
-        x0, x1 = robot.sweep(span, progress=None, cancel=cancel)
-        facts: dict[str, Any] = jobs.in_worker(
-            capture_sweep,
-            (field_dir, str(settings.data / rel), body.frames, body.scale, body.stereo, first_x),
-            cancel,
-        )
-        if abs(float(robot.pose[0, 3]) - x1) < 1e-6 and robot.state()["busy"] is None:
-            # the twin's true path wanders a little: the robot stands where its last frame was
-            robot.place(robot_pose(np.asarray(facts["frames"][-1]["pose"])))
-        facts["x_m"] = (x0, x1)
-        return facts
+    def move(joint: int, delta: float, *, progress: Any, cancel: Any) -> dict[str, Any]:
+        return {"q": robot.jog(joint, delta, progress=progress, cancel=cancel)}
 
-    def store(s: Session, job: Job, facts: dict[str, Any]) -> dict[str, Any]:
-        x0, x1 = facts["x_m"]
-        name = f"capture x {x0:.2f}-{x1:.2f} m in dataset {source.id}"
-        ds = record_dataset(s, job, facts, rel, name, "capture")
-        return {"dataset_id": ds.id, "x_m": [x0, x1]}
+    def store(s: Session, job: Job, where: dict[str, Any]) -> dict[str, Any]:
+        return where
 
     job = jobs.submit(
-        "capture",
-        sweep,
-        (),
-        store,
-        where="thread",
-        params={**body.model_dump(), "field_dataset_id": source.id, "x_m": x_robot},
+        "jog", move, (body.joint, body.delta), store, where="thread", params=body.model_dump(),
         user_id=user.id,
-    )
+    )  # fmt: skip
     return JobStarted(id=int(job.id or 0), status=job.status)
 
 

@@ -193,6 +193,7 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     _robot_job_done(page, "measure")
     latest = page.get_by_test_id("reading-latest")
     assert latest.text_content().startswith("reading "), latest.text_content()
+    page.locator("#live-force polyline").wait_for(state="attached")  # drawn as it came
     shot("measured")
     assert _api(served, "/api/readings")["total"] == 1
     page.locator("#trace polyline").wait_for(state="attached")  # the measured trace, drawn
@@ -219,6 +220,10 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
         ".startsWith('inactive')"
     )
     shot("reset")
+    page.locator("button[data-tab=robot]").click()
+    page.locator("#jog-joint").select_option("0")
+    page.locator("button.jog[data-delta='0.01']").click()
+    _robot_job_done(page, "jog")
     page.close()
 
 

@@ -75,6 +75,8 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("GET", "/api/viewer/pick"): "viewer",
     ("POST", "/api/viewer/focus"): "viewer",
     ("GET", "/api/viewer/moved"): "viewer",
+    ("POST", "/api/robot/jog"): "operator",
+    ("POST", "/api/runs/{run_id}/detections/{k}/reject"): "labeller",
 }
 """The least role each route needs (issue 12: viewers read; labellers also write labels and
 readings; operators also run jobs, move the robot and reset e-stops; anyone may e-stop)."""
@@ -89,6 +91,7 @@ NO_BODY = {
     ("POST", "/api/robot/heartbeat"),
     ("POST", "/api/jobs/{job_id}/cancel"),  # on a finished job: a 409
     ("POST", "/api/runs/{run_id}/detections/{k}/accept"),  # a label of the run's cloud
+    ("POST", "/api/runs/{run_id}/detections/{k}/reject"),
 }
 PROBE_BODY = {"__probe__": "a key no request model takes: 422 once the role check passes"}
 

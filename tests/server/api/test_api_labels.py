@@ -123,6 +123,10 @@ def test_accept_a_detection_and_review_the_run(api: Api, tmp_path: Path) -> None
     assert label["radius"] == stalk["radius"]
     r = api.client.post(f"/api/runs/{run_id}/detections/7/accept", headers=api.auth("labeller"))
     assert r.status_code == 404 and "no stalk 7" in r.text
+    # rejected: a reviewed false positive, a label the review leaves out of its truth
+    r = api.client.post(f"/api/runs/{run_id}/detections/0/reject", headers=api.auth("labeller"))
+    assert r.status_code == 201 and r.json()["status"] == "rejected", r.text
+    assert api.ok("GET", f"/api/review/runs/{run_id}", "viewer")["labels"] == 1
     r = api.client.post("/api/runs/999999/detections/0/accept", headers=api.auth("labeller"))
     assert r.status_code == 404
 

@@ -10,6 +10,8 @@ from collections.abc import Iterator
 import pytest
 from api_support import Api
 
+from pipeline.errors import StalkbotError
+
 
 @pytest.fixture
 def robot(api: Api) -> Iterator[Api]:
@@ -102,3 +104,17 @@ def test_a_silent_operator_stops_a_drive(robot: Api) -> None:
     state = _state(api)
     assert state["state"] == "estopped", state
     assert elapsed < 3.0 and float(state["x_m"]) < x0 + 1.0, (elapsed, state)  # type: ignore[arg-type]
+
+
+def test_jog_a_joint_within_its_limits(robot: Api) -> None:
+    api = robot
+    q0 = _state(api)["q"]
+    api.ok("POST", "/api/robot/heartbeat")
+    job = api.wait(api.ok("POST", "/api/robot/jog", json={"joint": 0, "delta": 0.02})["id"], 20)
+    assert job["status"] == "done" and job["kind"] == "jog", job
+    assert job["result"]["q"][0] == pytest.approx(q0[0] + 0.02, abs=0.002)  # type: ignore[index]
+    with pytest.raises(StalkbotError, match="outside"):  # past the stage's 1.5 m
+        api.app.state.robot.check_jog(0, 1.0)
+    r = api.client.post("/api/robot/jog", json={"joint": 3, "delta": 0.1}, headers=api.auth())
+    assert r.status_code == 422
+    _wait_idle(api)
