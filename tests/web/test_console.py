@@ -280,9 +280,15 @@ def test_a_lost_server_is_said_and_the_console_comes_back(
     page.locator("button[data-tab=datasets]").click()
     page.get_by_test_id("dataset-generate").click()  # tried while the server is away
     page.locator("#banner").get_by_text("cannot be reached").wait_for()
+    assert "retrying" in (page.locator("#banner").text_content() or "")
+    assert page.get_by_test_id("robot-state").text_content() == "no connection"
     with serve(data, port=int(port)):
         page.wait_for_function(
             "() => document.querySelector('[data-testid=robot-state]').textContent === 'inactive'",
             timeout=30_000,
         )
+        assert page.get_by_test_id("robot-state").text_content() == "inactive"
+        page.locator("button[data-tab=readings]").click()  # its next request clears the banner
+        page.wait_for_function("() => document.querySelector('#banner').hidden")
+        assert page.locator("#banner").is_hidden()
     page.close()

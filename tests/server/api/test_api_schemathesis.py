@@ -78,6 +78,7 @@ def test_no_operation_answers_a_server_error(case: Any, fuzzed: tuple[Api, str])
     response = case.call_and_validate(
         base_url=url, headers=api.auth("operator"), checks=[not_a_server_error], timeout=30
     )
+    assert response.status_code < 500, (case.method, case.path, response.text[:300])
     if (case.method.upper(), case.path) in JOB_ROUTES and response.status_code == 202:
         job_id = response.json()["id"]
         api.client.post(f"/api/jobs/{job_id}/cancel", headers=api.auth())
