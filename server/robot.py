@@ -333,15 +333,21 @@ class RobotService:
                 raise StalkbotError(f"x {x_m:.2f} m is outside the field ({lo:.2f}-{hi:.2f} m)")
 
     def drive(
-        self, x_m: float, *, progress: ProgressCallback | None, cancel: CancelToken | None
+        self,
+        x_m: float,
+        *,
+        progress: ProgressCallback | None,
+        cancel: CancelToken | None,
+        name: str | None = None,
     ) -> float:
-        """Drive along the row to ``x_m`` (the arm stays home); returns where it stopped. An
-        e-stop, a fault or a silent operator stops the drive where it is."""
+        """Drive along the row to ``x_m`` (the arm stays home) as the motion ``name``; returns
+        where it ended. An e-stop, a fault or a silent operator stops the drive where it is,
+        which raises."""
         self._check_in_field(x_m)
         self.heartbeat()  # the watchdog starts from the request that asked for the drive
         return float(
             self.run(
-                f"drive to x {x_m:.2f} m",
+                name or f"drive to x {x_m:.2f} m",
                 lambda robot: self._drive_along(robot, x_m, progress, cancel),
             )
         )
@@ -351,15 +357,10 @@ class RobotService:
     ) -> tuple[float, float]:
         """The mast camera's sweep: drive ``distance_m`` forward along the row, imaging on the
         way (the frames are rendered afterwards, :func:`server.tasks.capture_sweep`). Returns
-        (x where it started, x where it ended); a sweep cut short raises."""
+        (x where it started, x where it ended)."""
         x0 = float(self.pose[0, 3])
-        self._check_in_field(x0 + distance_m)
-        self.heartbeat()
-        x1 = self.run(
-            f"capture sweep from x {x0:.2f} m",
-            lambda robot: self._drive_along(robot, x0 + distance_m, progress, cancel),
-        )
-        return x0, float(x1)
+        name = f"capture sweep from x {x0:.2f} m"
+        return x0, self.drive(x0 + distance_m, progress=progress, cancel=cancel, name=name)
 
     def check_jog(self, joint: int, delta: float) -> None:
         """Refuse a jog that leaves the joint's limits (or is not one)."""

@@ -353,13 +353,7 @@ $("#detection-table").addEventListener("click", async (ev) => {
     const label = await api("POST", `/api/runs/${b.dataset.run}/detections/${b.dataset.k}/${verb}`);
     const cell = b.parentElement;
     cell.textContent = `label ${label.id} (${label.status})`;
-    if (b.dataset.do === "measure") {
-      const result = await motion("measure", "/api/robot/measure", { label_id: label.id });
-      if (result) {
-        showReading(result);
-        await refreshReadings();
-      }
-    }
+    if (b.dataset.do === "measure") await measure({ label_id: label.id });
   } catch (err) {
     $("#run-error").textContent = err.message;
   }
@@ -574,24 +568,19 @@ $("#capture").addEventListener("click", async () => {
   const result = await motion("capture", "/api/robot/capture", { scale: 0.25 });
   if (result) await refreshDatasets();
 });
-$("#measure").addEventListener("click", async () => {
-  const result = await motion("measure", "/api/robot/measure", { run_id: +$("#measure-run").value, grasp_index: +$("#measure-index").value });
-  if (result) {
-    showReading(result);
-    await refreshReadings();
-    const r = await api("GET", `/api/readings/${result.reading_id}`);
-    $("#trace-title").textContent = `reading ${r.id}`;
-    drawTrace(r.trace_t_s, r.force_trace_n);
-  }
-});
+// The penetrometer routine on a target (a grasp point or a label); the reading, its trace.
+async function measure(body) {
+  const result = await motion("measure", "/api/robot/measure", body);
+  if (!result) return;
+  showReading(result);
+  await refreshReadings();
+  const r = await api("GET", `/api/readings/${result.reading_id}`);
+  $("#trace-title").textContent = `reading ${r.id}`;
+  drawTrace(r.trace_t_s, r.force_trace_n);
+}
 
-$("#measure-label-go").addEventListener("click", async () => {
-  const result = await motion("measure", "/api/robot/measure", { label_id: +$("#measure-label").value });
-  if (result) {
-    showReading(result);
-    await refreshReadings();
-  }
-});
+$("#measure").addEventListener("click", () => measure({ run_id: +$("#measure-run").value, grasp_index: +$("#measure-index").value }));
+$("#measure-label-go").addEventListener("click", () => measure({ label_id: +$("#measure-label").value }));
 
 function showReading(r) {
   const d = r.diameter_m ? `${(1000 * r.diameter_m).toFixed(1)} mm` : "no diameter";

@@ -9,7 +9,7 @@ import json
 import uuid
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, status
 from sqlmodel import Session, select
 
 from server.deps import (
@@ -92,15 +92,8 @@ def submit_twin(
 
 @router.post("/twin", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
 def generate(body: TwinCreate, user: Operator, jobs: JobsDep, settings: SettingsDep) -> JobStarted:
-    """Generate a digital-twin field as a job; its result names the new dataset."""
-    from pipeline.twin.cameras import PROFILES
-
-    if body.profile not in PROFILES:
-        known = ", ".join(PROFILES)
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT,
-            f"unknown profile {body.profile!r}; use one of {known}",
-        )
+    """Generate a digital-twin field as a job; its result names the new dataset (an unknown
+    profile is refused by :class:`TwinCreate`)."""
     job = submit_twin(jobs, settings, body, user.id)
     return JobStarted(id=int(job.id or 0), status=job.status)
 

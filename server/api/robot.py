@@ -113,15 +113,15 @@ class MeasureRequest(BaseModel):
         return self
 
 
-def _service(request: Request) -> Any:
+def robot_service(request: Request) -> Any:
     return request.app.state.robot
 
 
 def _ack(request: Request) -> Ack:
-    return Ack(state=_service(request).state()["state"])
+    return Ack(state=robot_service(request).state()["state"])
 
 
-def _event(session: Session, name: str, state: str, user: User, detail: str = "") -> None:
+def record_event(session: Session, name: str, state: str, user: User, detail: str = "") -> None:
     session.add(RobotEvent(name=name, state=state, detail=detail, user_id=user.id))
     session.commit()
 
@@ -129,15 +129,15 @@ def _event(session: Session, name: str, state: str, user: User, detail: str = ""
 @router.get("/state", response_model=RobotState)
 async def robot_state(request: Request, user: CurrentUser) -> Response:
     """The latest state snapshot (refreshed at 50 Hz, 250 Hz during motions)."""
-    return Response(_service(request).state_json(), media_type="application/json")
+    return Response(robot_service(request).state_json(), media_type="application/json")
 
 
 @router.post("/estop", response_model=Ack)
 def estop(request: Request, session: SessionDep, user: CurrentUser) -> Ack:
     """Stop now: zero velocity is commanded at once and the e-stop latches. Any user, always."""
-    _service(request).estop(f"e-stop by {user.name}")
+    robot_service(request).estop(f"e-stop by {user.name}")
     ack = _ack(request)
-    _event(session, "estop", ack.state, user, "api")
+    record_event(session, "estop", ack.state, user, "api")
     return ack
 
 
@@ -145,11 +145,11 @@ def estop(request: Request, session: SessionDep, user: CurrentUser) -> Ack:
 def reset(request: Request, session: SessionDep, user: Operator) -> Ack:
     """Leave an e-stop or a fault (the robot is then inactive until a motion activates it)."""
     try:
-        _service(request).reset()
+        robot_service(request).reset()
     except StalkbotError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     ack = _ack(request)
-    _event(session, "reset", ack.state, user)
+    record_event(session, "reset", ack.state, user)
     return ack
 
 
@@ -157,12 +157,12 @@ def reset(request: Request, session: SessionDep, user: Operator) -> Ack:
 def heartbeat(request: Request, user: Operator) -> Ack:
     """The operator is watching: a motion stops if these stop for longer than the
     supervisor's heartbeat timeout (0.5 s)."""
-    _service(request).heartbeat()
+    robot_service(request).heartbeat()
     return _ack(request)
 
 
-def _refuse_if_stopped(request: Request) -> None:
-    snap = _service(request).state()
+def refuse_if_stopped(request: Request) -> None:
+    snap = robot_service(request).state()
     if snap["state"] in ("estopped", "fault"):
         raise HTTPException(
             status.HTTP_409_CONFLICT,
@@ -177,10 +177,10 @@ def move(
     body: MoveRequest, request: Request, session: SessionDep, user: Operator, jobs: JobsDep
 ) -> JobStarted:
     """Drive along the row to ``x`` (a job; the arm stays home)."""
-    _refuse_if_stopped(request)
+    refuse_if_stopped(request)
     if body.plot_id is not None:
         one_or_404(session, Plot, body.plot_id, "plot")
-    robot = _service(request)
+    robot = robot_service(request)
     request.app.state.robot_plot = body.plot_id
 
     def drive(x: float, *, progress: Any, cancel: Any) -> dict[str, float]:
@@ -198,8 +198,8 @@ def move(
 @router.post("/jog", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
 def jog(body: JogRequest, request: Request, user: Operator, jobs: JobsDep) -> JobStarted:
     """Move one joint a little (a job); refused while e-stopped, faulted or busy."""
-    _refuse_if_stopped(request)
-    robot = _service(request)
+    refuse_if_stopped(request)
+    robot = robot_service(request)
     try:
         robot.check_jog(body.joint, body.delta)
     except StalkbotError as exc:
@@ -259,8 +259,8 @@ def measure(
 ) -> JobStarted:
     """Grip the stalk at the target and take a penetrometer reading (a job whose result is
     the stored reading). Refused while the robot is e-stopped, faulted or busy."""
-    _refuse_if_stopped(request)
-    robot = _service(request)
+    refuse_if_stopped(request)
+    robot = robot_service(request)
     target, label_id = _target(session, body, robot)
     plot_id = body.plot_id if body.plot_id is not None else request.app.state.robot_plot
     if plot_id is not None:

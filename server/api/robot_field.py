@@ -19,7 +19,7 @@ from sqlmodel import Session
 from pipeline.errors import StalkbotError
 from pipeline.twin.request import TwinRequest
 from server.api.datasets import record_dataset
-from server.api.robot import RobotState, _event, _refuse_if_stopped, _service
+from server.api.robot import RobotState, record_event, refuse_if_stopped, robot_service
 from server.deps import JobsDep, Operator, SessionDep, SettingsDep, one_or_404
 from server.schemas import Finite, Id, JobStarted
 from server.store.models import Dataset, Job
@@ -61,7 +61,7 @@ def stand_in_field(
     from server.robot import load_twin_field
 
     dataset = one_or_404(session, Dataset, body.dataset_id, "dataset")
-    robot = _service(request)
+    robot = robot_service(request)
     if robot.sim is None:
         raise HTTPException(status.HTTP_409_CONFLICT, "only the simulated robot stands in a field")
     if not dataset.has_truth:
@@ -74,7 +74,7 @@ def stand_in_field(
         robot.set_field(field, body.x)
     except StalkbotError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    _event(session, "field", robot.state()["state"], user, f"dataset {dataset.id}")
+    record_event(session, "field", robot.state()["state"], user, f"dataset {dataset.id}")
     return Response(robot.state_json(), media_type="application/json")
 
 
@@ -97,8 +97,8 @@ def capture(
     from pipeline.twin.generate import first_frame_range_m
     from server.tasks import capture_sweep
 
-    _refuse_if_stopped(request)
-    robot = _service(request)
+    refuse_if_stopped(request)
+    robot = robot_service(request)
     field = robot.field
     if field is None:
         raise HTTPException(

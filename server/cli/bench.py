@@ -15,11 +15,12 @@ from pipeline.cloud import atomic_write
 from pipeline.cylinder.bench import CylinderBenchParams
 from pipeline.frontend.bench import FrontendBenchParams
 from pipeline.grasp.bench import GraspBenchParams
-from pipeline.grasp.params import DEFAULT_PRESET, PRESETS
+from pipeline.grasp.params import DEFAULT_PRESET
 from pipeline.stalks.bench import StalkBenchParams
 from pipeline.twin.bench import TwinBenchParams
 from server.cli.common import build_model, default, fail
 from server.cli.cylinder import ParamsOption, load_params
+from server.cli.grasp import GraspParamsOption, PresetOption
 
 REPO_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 """The real data folder beside the repository, where ``bench frontend`` looks for the Aloe
@@ -235,12 +236,8 @@ def bench_grasp(
     scale: Annotated[
         float, typer.Option(help="twin image scale (1 = full S7 resolution)")
     ] = default(GraspBenchParams, "scale"),
-    preset_name: Annotated[
-        str, typer.Option("--preset", help=f"parameter set: {' or '.join(PRESETS)}")
-    ] = DEFAULT_PRESET,
-    params_file: Annotated[
-        Path | None, typer.Option("--params", help="GraspParams JSON (overrides --preset)")
-    ] = None,
+    preset_name: PresetOption = DEFAULT_PRESET,
+    params_file: GraspParamsOption = None,
     data_dir: Annotated[
         Path | None, typer.Option(help="keep/reuse the generated datasets here (default: temp)")
     ] = None,

@@ -37,6 +37,13 @@ from pipeline.grasp.params import (
 )
 from server.cli.common import fail, read_model, vector_text
 
+PresetOption = Annotated[
+    str, typer.Option("--preset", help=f"parameter set: {' or '.join(PRESETS)}")
+]
+GraspParamsOption = Annotated[
+    Path | None, typer.Option("--params", help="GraspParams JSON (overrides --preset)")
+]
+
 
 def parse_vec3(text: str, option: str) -> tuple[float, float, float]:
     """``"x,y,z"`` as three floats, or a one-line error naming ``option``."""
@@ -104,12 +111,8 @@ def detect_grasp(
     reach_height: Annotated[
         str | None, typer.Option(help="LO,HI: cylinder reach heights above the centre, m")
     ] = None,
-    preset_name: Annotated[
-        str, typer.Option("--preset", help=f"parameter set: {' or '.join(PRESETS)}")
-    ] = DEFAULT_PRESET,
-    params_file: Annotated[
-        Path | None, typer.Option("--params", help="GraspParams JSON (overrides --preset)")
-    ] = None,
+    preset_name: PresetOption = DEFAULT_PRESET,
+    params_file: GraspParamsOption = None,
     arm_ik: Annotated[
         bool, typer.Option("--arm-ik", help="reach = the arm's IK, robot at the last frame")
     ] = False,

@@ -17,11 +17,10 @@ import pytest
 from playwright.sync_api import sync_playwright
 
 from server.bench import Served, serve
+from server.bench_console import CHROMIUM, CHROMIUM_ARGS
 
 pytestmark = pytest.mark.slow
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking"]
 JOB_S = 180_000  # ms: the longest a job of these tests may take
 
 
