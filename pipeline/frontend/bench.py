@@ -4,9 +4,10 @@ Stages: SGBM on the Aloe pair's 1.1 MP top with its accuracy against the pair's 
 (several matcher settings side by side) and on a twin flash frame; statistical outlier removal
 plus normals on 300k points; levelling of a flash frame (and optionally of many, one per seed,
 with the tilt left in the twin's soil); stitching of five s7 frames with and without odometry,
-with the worst pair's error against the true poses. Every figure is a median over ``runs``
-calls, wall-clock and process CPU seconds (CPU time is the fairer figure when other jobs share
-the cores: wall time then inflates).
+with the worst pair's error against the true poses; optionally stitching on S7 scenes with
+real-stereo noise and rough odometry, against the true poses and the odometry. Every figure
+is a median over ``runs`` calls, wall-clock and process CPU seconds (CPU time is the fairer
+figure when other jobs share the cores: wall time then inflates).
 """
 
 from __future__ import annotations
@@ -32,7 +33,9 @@ from pipeline.frontend.stitch import stitch_clouds
 class FrontendBenchParams(BaseModel):
     """What ``bench frontend`` runs: ``runs`` per stage (the median is reported), the twin
     ``seed``, and ``level_frames`` more flash frames to level from ``level_seed`` on (levelling
-    was tuned on seeds 0-23, so 100 and up are held out)."""
+    was tuned on seeds 0-23, so 100 and up are held out); ``noisy_scenes`` five-frame S7
+    scenes with what real stereo carries and rough odometry, stitched with default parameters
+    from ``noisy_seed`` on."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -40,6 +43,8 @@ class FrontendBenchParams(BaseModel):
     seed: int = Field(0, ge=0)
     level_frames: int = Field(0, ge=0)
     level_seed: int = Field(100, ge=0)
+    noisy_scenes: int = Field(0, ge=0, description="S7 scenes with real-stereo noise to stitch")
+    noisy_seed: int = Field(2000, ge=0, description="seed of the first (the tests use 4)")
 
 
 @dataclass
@@ -148,6 +153,51 @@ def worst_pair_error(est: NDArray[np.float64], truth: NDArray[np.float64]) -> tu
     return worst_t, worst_r
 
 
+def _relative_errors(
+    est: NDArray[np.float64], truth: NDArray[np.float64], i: int, j: int
+) -> tuple[float, float]:
+    """Error of frame ``j`` relative to frame ``i`` in ``est`` against ``truth``: (mm, deg)."""
+    d = np.linalg.inv(np.linalg.inv(truth[i]) @ truth[j]) @ (np.linalg.inv(est[i]) @ est[j])
+    angle = np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))
+    return 1000 * float(np.linalg.norm(d[:3, 3])), float(np.degrees(angle))
+
+
+def noisy_stitch_figures(tmp: Path, scenes: int, first_seed: int) -> StageFigure:
+    """Stitching on ``scenes`` five-frame S7 scenes with real-stereo noise (0.35 px, 2 %
+    mismatches, dark background) and rough odometry, default parameters: the consecutive
+    pairs' and the fifth frame's errors against the true poses, next to the odometry's."""
+    from pipeline.twin import generate_dataset
+    from pipeline.twin.generate import TwinParams
+    from pipeline.twin.noise import NoiseParams
+    from pipeline.twin.poses import OdometryParams
+
+    twin = TwinParams(noise=NoiseParams.real_stereo(), odometry=OdometryParams.rough())
+    pairs, fifth, odo_fifth, kept, wall, cpu = [], [], [], 0, 0.0, 0.0
+    for seed in range(first_seed, first_seed + scenes):
+        ds = generate_dataset(tmp / f"s7-noisy-{seed}", "s7", seed, frames=5, scale=0.5,
+                              stereo=False, params=twin)  # fmt: skip
+        clouds = [f.cloud() for f in ds.frames]
+        odo = np.array([f.odometry for f in ds.frames])
+        truth = np.array([f.pose for f in ds.frames])
+        w, c = time.perf_counter(), time.process_time()
+        res = stitch_clouds(clouds, odo)
+        wall, cpu = wall + time.perf_counter() - w, cpu + time.process_time() - c
+        est = res.pose_arrays()
+        kept += sum(not p.accepted for p in res.pairs)
+        pairs += [_relative_errors(est, truth, i - 1, i) for i in range(1, len(truth))]
+        fifth.append(_relative_errors(est, truth, 0, len(truth) - 1))
+        odo_fifth.append(_relative_errors(odo, truth, 0, len(truth) - 1))
+    pe, fe, oe = np.array(pairs), np.array(fifth), np.array(odo_fifth)
+    note = (
+        f"pairs median {np.median(pe[:, 0]):.2f} mm / {np.median(pe[:, 1]):.3f} deg, max "
+        f"{pe[:, 0].max():.2f} mm / {pe[:, 1].max():.3f} deg; frame 5 against 1 max "
+        f"{fe[:, 0].max():.2f} mm / {fe[:, 1].max():.3f} deg (odometry alone max "
+        f"{oe[:, 0].max():.1f} mm / {oe[:, 1].max():.2f} deg); {kept} pairs kept their start"
+    )
+    name = f"stitch real-stereo noise, {scenes} S7 scenes x 5 frames (per scene)"
+    return StageFigure(name, wall / scenes, cpu / scenes, note)
+
+
 def frontend_bench(params: FrontendBenchParams, aloe_dir: Path) -> list[StageFigure]:
     """Every stage's figures (module docstring), on twin data in a temporary directory."""
     from pipeline.twin import generate_dataset
@@ -201,4 +251,6 @@ def frontend_bench(params: FrontendBenchParams, aloe_dir: Path) -> list[StageFig
             rows.append(
                 StageFigure(f"stitch 5 x {len(clouds[0]) // 1000}k, {name}", wall, cpu, note)
             )
+        if params.noisy_scenes:
+            rows.append(noisy_stitch_figures(Path(tmp), params.noisy_scenes, params.noisy_seed))
     return rows

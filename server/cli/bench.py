@@ -46,12 +46,19 @@ def bench_frontend(
     level_seed: Annotated[
         int, typer.Option(help="seed of the first of them (levelling was tuned on 0-23)")
     ] = default(FrontendBenchParams, "level_seed"),
+    noisy_scenes: Annotated[
+        int, typer.Option(min=0, help="also stitch this many S7 scenes with real-stereo noise")
+    ] = default(FrontendBenchParams, "noisy_scenes"),
+    noisy_seed: Annotated[
+        int, typer.Option(min=0, help="seed of the first of them (the tests use 4)")
+    ] = default(FrontendBenchParams, "noisy_seed"),
 ) -> None:
     """Time each front-end stage on twin data (and the real aloe pair); print medians."""
     from pipeline.frontend.bench import frontend_bench
 
     params = build_model(FrontendBenchParams, "benchmark settings", runs=runs, seed=seed,
-                         level_frames=level_frames, level_seed=level_seed)  # fmt: skip
+                         level_frames=level_frames, level_seed=level_seed,
+                         noisy_scenes=noisy_scenes, noisy_seed=noisy_seed)  # fmt: skip
     rows = frontend_bench(params, REPO_DATA / "stereo_aloe")
     width = max(len(r.stage) for r in rows)
     print(f"{'stage':<{width}}  wall s   CPU s  notes   (medians of {runs} runs)")

@@ -214,8 +214,10 @@ def test_level(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_bench_frontend_prints_every_stage() -> None:
-    proc = run("bench", "frontend", "--runs", "1", "--level-frames", "1")
+    proc = run("bench", "frontend", "--runs", "1", "--level-frames", "1", "--noisy-scenes", "1")
     assert proc.returncode == 0, proc.stderr
+    assert "stitch real-stereo noise, 1 S7 scenes" in proc.stdout
+    assert "odometry alone" in proc.stdout
     for stage in (
         "SGBM default, twin flash",
         "SOR (k 10, 1 std)",
