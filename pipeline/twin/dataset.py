@@ -1,4 +1,4 @@
-"""The on-disk dataset format (twin output and, later, ingested real recordings) and its loader.
+"""The on-disk dataset format (twin output, robot captures and ingested recordings) and its loader.
 
 Layout (format_version 1; every path in the manifest is relative to ``OUT``)::
 
@@ -12,17 +12,31 @@ Layout (format_version 1; every path in the manifest is relative to ``OUT``)::
     OUT/frames/0000_label.png        16-bit label image (twin only)
     OUT/frames/0000_stereo.ply       cloud reconstructed by OpenCV stereo (optional)
 
-``manifest.json``: ``format_version``, ``profile``, ``seed`` (null for real data),
-``calibration`` (``K`` 3x3 and ``Q`` 4x4 as nested lists for the left/right images,
-``baseline_m``, ``width``, ``height``, ``grayscale``), ``cloud_downsample`` (the clouds were
-made from images shrunk that many times), ``frames`` (``index``, ``left``, ``right``, ``cloud``,
-``pose`` and ``odometry`` as 4x4 row-major T_world_camera, and the optional ``labels``,
-``depth``, ``label_image``, ``stereo_cloud``), ``truth`` (path or null) and ``generator``
-(free-form: the twin's parameters). Label codes are those of :mod:`pipeline.twin.labels`.
+    OUT/joint_states.npz             joint states over time (ingested recordings, optional)
+
+``manifest.json``: ``format_version``, ``profile`` (a twin camera, or ``recorded``), ``seed``
+(null for real data), ``calibration`` (``K`` 3x3 and ``Q`` 4x4 as nested lists for the
+left/right images, ``baseline_m``, ``width``, ``height``, ``grayscale``; null for a recording
+without stereo images), ``cloud_downsample`` (the clouds were made from images shrunk that many
+times), ``frames`` (``index``, ``cloud``, ``pose`` and ``odometry`` as 4x4 row-major
+T_world_sensor, and the optional ``left``, ``right`` (null for a lidar recording),
+``labels``, ``depth``, ``label_image``, ``stereo_cloud`` and ``stamp_ns``, the recording's
+time of the frame in nanoseconds), ``sensor_frame`` (the recording's frame id of the clouds,
+null for the twin), ``joint_states`` (path or null), ``truth`` (path or null) and ``generator``
+(free-form: the twin's parameters, or where a recording came from). Label codes are those of
+:mod:`pipeline.twin.labels`.
+
+A cloud is in its sensor's frame: for the twin and stereo recordings the camera's (OpenCV: x
+right, y down, z forward); for a lidar recording the lidar's (ROS: x forward, z up). ``pose``
+maps it to the world either way, so the world's +z in a cloud's frame is its rough vertical.
 """
 
 from __future__ import annotations
 
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -34,7 +48,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pipeline.cloud import PointCloud, atomic_write, read_cloud
-from pipeline.errors import InputFileError
+from pipeline.errors import InputFileError, StalkbotError
 from pipeline.evaluate import Truth
 from pipeline.results import first_validation_error, read_json
 
@@ -78,15 +92,16 @@ class FrameModel(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     index: int = Field(ge=0)
-    left: str
-    right: str
     cloud: str
+    left: str | None = None
+    right: str | None = None
     pose: Matrix
     odometry: Matrix | None = None
     labels: str | None = None
     depth: str | None = None
     label_image: str | None = None
     stereo_cloud: str | None = None
+    stamp_ns: int | None = Field(None, ge=0)
 
     @field_validator("pose", "odometry")
     @classmethod
@@ -100,11 +115,13 @@ class Manifest(BaseModel):
     format_version: int = FORMAT_VERSION
     profile: str
     seed: int | None = None
-    calibration: CalibrationModel
+    calibration: CalibrationModel | None = None
     cloud_downsample: int = Field(1, ge=1)
     depth_scale_m: float = Field(1e-4, gt=0.0)
     frames: list[FrameModel] = Field(min_length=1)
     truth: str | None = None
+    sensor_frame: str | None = None
+    joint_states: str | None = None
     generator: dict[str, Any] | None = None
 
     @field_validator("format_version")
@@ -127,6 +144,31 @@ class Calibration:
     width: int
     height: int
     grayscale: bool
+
+
+@contextmanager
+def staged_dataset_dir(out: Path) -> Iterator[Path]:
+    """A fresh temporary folder beside ``out`` to write a dataset into; renamed onto ``out``
+    (which must not exist or be an empty folder) only if the block succeeds, removed otherwise,
+    so a dataset appears whole or not at all."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise StalkbotError(f"{out} already exists and is not an empty folder; choose a new one")
+    parent = out.resolve().parent
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
+    except OSError as exc:
+        raise StalkbotError(f"{out}: cannot create the dataset there ({exc.strerror})") from exc
+    try:
+        yield tmp
+        if out.exists():
+            out.rmdir()
+        tmp.rename(out)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise StalkbotError(f"{out}: could not write the dataset ({exc})") from exc
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def _read_png(path: Path, flags: int) -> NDArray[np.generic]:
@@ -157,6 +199,58 @@ def write_image(path: Path, image: NDArray[np.generic]) -> None:
 
 
 @dataclass(frozen=True)
+class JointStates:
+    """Joint states over time, as a recording's sensor_msgs/JointState gave them.
+
+    Attributes:
+        stamp_ns: (T,) int64 times, nanoseconds.
+        names: the J joint names, in column order.
+        position: (T, J) float64, rad (or m for a prismatic joint); NaN where not given.
+        velocity: (T, J) float64, rad/s (or m/s); NaN where not given.
+        effort: (T, J) float64, N m (or N); NaN where not given.
+    """
+
+    stamp_ns: NDArray[np.int64]
+    names: tuple[str, ...]
+    position: NDArray[np.float64]
+    velocity: NDArray[np.float64]
+    effort: NDArray[np.float64]
+
+
+def write_joint_states(path: Path, js: JointStates) -> None:
+    """Write joint states as an NPZ (arrays ``stamp_ns``, ``names``, ``position``,
+    ``velocity``, ``effort``), atomically."""
+    with atomic_write(path) as f:
+        np.savez(
+            f,
+            stamp_ns=js.stamp_ns,
+            names=np.array(js.names, dtype=str),
+            position=js.position,
+            velocity=js.velocity,
+            effort=js.effort,
+        )
+
+
+def read_joint_states(path: Path) -> JointStates:
+    """Joint states from :func:`write_joint_states`'s NPZ; a malformed file is an error."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            js = JointStates(
+                z["stamp_ns"].astype(np.int64),
+                tuple(str(n) for n in z["names"]),
+                z["position"].astype(np.float64),
+                z["velocity"].astype(np.float64),
+                z["effort"].astype(np.float64),
+            )
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputFileError(path, f"not a joint states NPZ ({exc})") from exc
+    shape = (len(js.stamp_ns), len(js.names))
+    if any(a.shape != shape for a in (js.position, js.velocity, js.effort)):
+        raise InputFileError(path, f"joint state arrays are not all {shape[0]}x{shape[1]}")
+    return js
+
+
+@dataclass(frozen=True)
 class TwinFrame:
     """One stereo frame: its files, true pose and odometry (4x4 T_world_camera)."""
 
@@ -180,11 +274,16 @@ class TwinFrame:
     def _path(self, rel: str) -> Path:
         return self.root / rel
 
+    def _image(self, rel: str | None, side: str) -> NDArray[np.uint8]:
+        if rel is None:
+            raise InputFileError(self.root / MANIFEST, f"frame {self.index} has no {side} image")
+        return read_image(self._path(rel))
+
     def left_image(self) -> NDArray[np.uint8]:
-        return read_image(self._path(self.entry.left))
+        return self._image(self.entry.left, "left")
 
     def right_image(self) -> NDArray[np.uint8]:
-        return read_image(self._path(self.entry.right))
+        return self._image(self.entry.right, "right")
 
     def cloud(self) -> PointCloud:
         """The cloud in the camera frame (OpenCV axes), coloured from the left image."""
@@ -242,7 +341,10 @@ class TwinDataset:
 
     @cached_property
     def calibration(self) -> Calibration:
+        """The stereo calibration; an error if the dataset has none (a lidar recording)."""
         c = self.manifest.calibration
+        if c is None:
+            raise InputFileError(self.root / MANIFEST, "this dataset has no stereo calibration")
         return Calibration(
             np.asarray(c.K, dtype=np.float64),
             np.asarray(c.Q, dtype=np.float64),
@@ -262,6 +364,12 @@ class TwinDataset:
         if self.manifest.truth is None:
             raise InputFileError(self.root / MANIFEST, "this dataset has no truth file")
         return Truth.read(self.root / self.manifest.truth)
+
+    def joint_states(self) -> JointStates | None:
+        """The recorded joint states, or None if the dataset has none."""
+        if self.manifest.joint_states is None:
+            return None
+        return read_joint_states(self.root / self.manifest.joint_states)
 
 
 def load_dataset(path: Path | str) -> TwinDataset:
@@ -286,6 +394,8 @@ def load_dataset(path: Path | str) -> TwinDataset:
                 raise InputFileError(
                     manifest_path, f"frame {f.index} lists {key} {rel!r}, which does not exist"
                 )
-    if manifest.truth is not None and not (root / manifest.truth).is_file():
-        raise InputFileError(manifest_path, f"truth file {manifest.truth!r} does not exist")
+    for key in ("truth", "joint_states"):
+        rel = getattr(manifest, key)
+        if rel is not None and not (root / rel).is_file():
+            raise InputFileError(manifest_path, f"{key} file {rel!r} does not exist")
     return TwinDataset(root, manifest)

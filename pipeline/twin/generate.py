@@ -10,8 +10,6 @@ removed, so ``out`` is either complete or absent.
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 from pathlib import Path
@@ -35,6 +33,7 @@ from pipeline.twin.dataset import (
     Manifest,
     TwinDataset,
     load_dataset,
+    staged_dataset_dir,
 )
 from pipeline.twin.field import FieldParams, generate_field, mesh_field
 from pipeline.twin.frames import DEPTH_SCALE_M, sensed_view, write_frame, write_stereo
@@ -198,12 +197,7 @@ def generate_dataset(
     """
     out = Path(out)
     _check_args(out, profile, seed, frames, scale)
-    parent = out.resolve().parent
-    try:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
-    except OSError as exc:
-        raise StalkbotError(f"{out}: cannot create the dataset there ({exc.strerror})") from exc
-    try:
+    with staged_dataset_dir(out) as tmp:
         _generate_into(
             tmp,
             PROFILES[profile],
@@ -217,15 +211,6 @@ def generate_dataset(
             progress,
             cancel,
         )
-        if out.exists():
-            out.rmdir()
-        tmp.rename(out)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise StalkbotError(f"{out}: could not write the dataset ({exc})") from exc
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     report(progress, 1.0, "done")
     return load_dataset(out)
 
