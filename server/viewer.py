@@ -134,8 +134,12 @@ class Viewer:
         self.server.scene.on_click()(self._on_click)
 
     @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.server.get_port()}"
+        return f"http://{self.host}:{self.port}"
 
     def close(self) -> None:
         self._stop.set()

@@ -57,17 +57,27 @@ def viewer(request: Request, settings: Any) -> Any:
         if getattr(request.app.state, "viewer", None) is None:
             from server.viewer import Viewer
 
-            v = Viewer("127.0.0.1", settings.viewer_port, max_points=settings.viewer_max_points)
+            # On the API's own address: a container publishes both ports from 0.0.0.0.
+            v = Viewer(settings.host, settings.viewer_port, max_points=settings.viewer_max_points)
             robot = request.app.state.robot
             v.follow_arm(lambda: (robot.pose, np.asarray(robot.state()["q"])), robot.config)
             request.app.state.viewer = v
         return request.app.state.viewer
 
 
+def viewer_url(request: Request, settings: Any) -> ViewerUrl:
+    """The viewer's address as the client can reach it: the host name the client reached the
+    API by (the server may listen on 0.0.0.0, which no browser can open) and the viewer's
+    port."""
+    host = request.url.hostname or settings.host
+    host = f"[{host}]" if ":" in host else host
+    return ViewerUrl(url=f"{request.url.scheme}://{host}:{viewer(request, settings).port}")
+
+
 @router.get("", response_model=ViewerUrl)
 def where(request: Request, user: CurrentUser, settings: SettingsDep) -> ViewerUrl:
-    """The 3-D view's address (viser's client, on 127.0.0.1; the console embeds it)."""
-    return ViewerUrl(url=viewer(request, settings).url)
+    """The 3-D view's address (viser's client, on the API's host; the console embeds it)."""
+    return viewer_url(request, settings)
 
 
 @router.post("/show", response_model=ShownPublic)
@@ -153,7 +163,7 @@ def focus(
     """Turn the 3-D view's cameras to a point of the shown cloud (e.g. a detection)."""
     v = viewer(request, settings)
     v.focus(tuple(body.point))
-    return ViewerUrl(url=v.url)
+    return viewer_url(request, settings)
 
 
 class MovedEnd(BaseModel):
