@@ -49,17 +49,19 @@ def serve(
     settings.data.mkdir(parents=True, exist_ok=True)
     engine = make_engine(settings.database())
     migrate(engine)
+    # No browser opens 0.0.0.0 (a container listens there): name this machine instead.
+    shown_host = "localhost" if settings.host in ("0.0.0.0", "::", "") else settings.host
     with Session(engine) as session:
         if not has_users(session):
             _, token = add_user(session, "operator", "operator")
             print(
                 "No users yet: created the operator 'operator'. Log in with this URL (shown "
-                f"once):\n\n    http://{settings.host}:{settings.port}/?token={token}\n",
+                f"once):\n\n    http://{shown_host}:{settings.port}/?token={token}\n",
                 flush=True,
             )
         else:
             print(
-                f"The console: http://{settings.host}:{settings.port}/ (log in with your token; "
+                f"The console: http://{shown_host}:{settings.port}/ (log in with your token; "
                 "stalkbot user add NAME --role operator makes a new one)",
                 flush=True,
             )
