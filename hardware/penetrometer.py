@@ -38,6 +38,12 @@ class Reading(BaseModel):
     time_s: float = 0.0
     time_to_target_s: float | None = None
     arm_pose: list[float] = Field(default_factory=list, description="(z, theta1, theta2)")
+    joint_t_s: list[float] = Field(
+        default_factory=list, description="control-period times, on the trace's clock"
+    )
+    joint_q: list[list[float]] = Field(
+        default_factory=list, description="measured (z m, theta1 rad, theta2 rad) per time"
+    )
     phases: list[dict[str, object]] = Field(default_factory=list)
     events: list[dict[str, object]] = Field(default_factory=list)
     final_state: dict[str, list[float]] = Field(default_factory=dict)
@@ -219,11 +225,14 @@ def run_routine(
     run = _Run(robot, t)
     first_phase, first_event = len(robot.phases), len(robot.supervisor.events)
     robot.activate()
+    robot.start_joint_recording()
     try:
         outcome, time_to_target = _sequence(run, approach, back, progress, cancel)
     except Cancelled:
         robot.stop()
         raise
+    finally:
+        joint_t, joint_q = robot.stop_joint_recording()
     if outcome == "fault":
         run.reason = run.reason or (robot.supervisor.fault_name or "fault")
         robot.wind_down(WIND_DOWN_S)
@@ -243,6 +252,8 @@ def run_routine(
         time_s=robot.clock.now() - run.t0,
         time_to_target_s=time_to_target,
         arm_pose=[float(v) for v in q_target],
+        joint_t_s=joint_t.tolist(),
+        joint_q=joint_q.tolist(),
         phases=[
             {"name": p.name, "t_start": p.t_start - run.t0, "t_end": p.t_end - run.t0}
             for p in robot.phases[first_phase:]

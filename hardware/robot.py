@@ -72,6 +72,7 @@ class Robot:
         self.v_cmd = np.zeros(3)
         self.plunger_velocity_m_s = 0.0
         self._recording: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._joint_recording: list[tuple[float, np.ndarray]] | None = None
         self.phases: list[Phase] = []
         self.log = TickLog() if log else None
         self._lock = threading.RLock()
@@ -123,6 +124,18 @@ class Robot:
             return np.zeros(0), np.zeros(0)
         return np.concatenate([c[0] for c in chunks]), np.concatenate([c[1] for c in chunks])
 
+    def start_joint_recording(self) -> None:
+        """Keep the measured joint vector of every control period from now on."""
+        self._joint_recording = []
+
+    def stop_joint_recording(self) -> tuple[np.ndarray, np.ndarray]:
+        """Stop keeping joint states; all of them as (times s (T,), joint vectors (T, 3):
+        stage z m, theta1 rad, theta2 rad), on the clock the load-cell times use."""
+        rows, self._joint_recording = self._joint_recording or [], None
+        if not rows:
+            return np.zeros(0), np.zeros((0, 3))
+        return np.array([t for t, _ in rows]), np.stack([q for _, q in rows])
+
     def heartbeat(self) -> None:
         self.supervisor.heartbeat()
 
@@ -155,6 +168,8 @@ class Robot:
                 if self._recording is not None:
                     self._recording.append((samples.t_s, samples.force_n))
                 self.supervisor.check_force(float(np.max(np.abs(samples.force_n))))
+            if self._joint_recording is not None:
+                self._joint_recording.append((now, self.q.copy()))
             allowed = self.supervisor.motion_allowed
             if allowed:
                 self.v_cmd = self.controller.update(

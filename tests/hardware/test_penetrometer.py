@@ -42,6 +42,22 @@ def test_full_routine_reading() -> None:
                                 "events", "final_state"}  # fmt: skip
 
 
+def test_the_reading_keeps_the_joint_states_of_every_control_period() -> None:
+    cfg = RobotConfig()
+    robot, _ = make_sim_robot(cfg, [upright_stalk(TARGET)], seed=2)
+    r = run_routine(robot, TARGET)
+    t, q = np.array(r.joint_t_s), np.array(r.joint_q)
+    assert q.shape == (len(t), 3) and len(t) > 100
+    assert np.all(np.diff(t) > 0) and np.isfinite(q).all()
+    assert np.median(np.diff(t)) == pytest.approx(cfg.period_s, rel=0.05)
+    # on the force trace's clock, and spanning it (the needle moves mid-routine)
+    assert t[0] < r.trace_t_s[0] and r.trace_t_s[-1] < t[-1]
+    # the arm stood at its grasp pose while the needle was in the stalk
+    during = (t >= r.trace_t_s[0]) & (t <= r.trace_t_s[-1])
+    assert np.allclose(q[during], r.arm_pose, atol=5e-3)
+    assert robot.stop_joint_recording()[0].size == 0  # recording stopped with the routine
+
+
 def test_cancel_stops_the_robot() -> None:
     token = CancelToken()
     robot, sim = make_sim_robot(RobotConfig(), [upright_stalk(TARGET)])
