@@ -18,6 +18,12 @@ class InputFileError(StalkbotError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self) -> tuple[type["InputFileError"], tuple[str, str]]:
+        # Pickled with its two arguments (an exception pickles its message alone): a worker
+        # process sends it back to the server, which would otherwise fail to rebuild it and
+        # lose the worker pool.
+        return type(self), (self.path, self.problem)
+
 
 class Cancelled(StalkbotError):
     """A long operation was cancelled through its :class:`pipeline.progress.CancelToken`."""

@@ -11,6 +11,7 @@ Layout (format_version 1; every path in the manifest is relative to ``OUT``)::
     OUT/frames/0000_depth.png        16-bit truth z-depth, ``depth_scale_m`` per unit, 0 = none
     OUT/frames/0000_label.png        16-bit label image (twin only)
     OUT/frames/0000_stereo.ply       cloud reconstructed by OpenCV stereo (optional)
+    OUT/frames/0000_fields.npz       a recording's other point fields per cloud point (ingest)
 
     OUT/joint_states.npz             joint states over time (ingested recordings, optional)
 
