@@ -22,6 +22,9 @@ from pipeline.progress import CancelToken, ProgressCallback, check, report
 
 Outcome = Literal["measured", "missed", "fault"]
 WIND_DOWN_S = 0.5
+JOINT_NAMES = ("stage_z", "theta1", "theta2")
+"""The arm's joints in the order of a joint vector: the linear stage (m) and the two revolute
+joints (rad)."""
 
 
 class Reading(BaseModel):

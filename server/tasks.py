@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pipeline.errors import StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback
@@ -127,6 +128,30 @@ def detect_on_cloud(
     return {"result": result.model_dump(mode="json")}
 
 
+def dataset_frames(ds: Any) -> tuple[list[Any], NDArray[np.float64], list[float]]:
+    """A loaded dataset's clouds, each frame's odometry (its pose where it has none: the
+    stitching start) and the world's +z in the first frame's sensor frame (the up of a run on
+    the dataset, whose results are in that frame)."""
+    clouds = [f.cloud() for f in ds.frames]
+    odometry = np.stack([f.odometry if f.odometry is not None else f.pose for f in ds.frames])
+    first = ds.frames[0].pose
+    return clouds, odometry, (first[:3, :3].T @ np.array([0.0, 0.0, 1.0])).tolist()
+
+
+def stitch_frames(
+    clouds: list[Any], odometry: NDArray[np.float64], cancel: CancelToken | None = None
+) -> tuple[Any, float]:
+    """Pipeline B's input: the frames stitched by ICP from their odometry, in the first frame;
+    and the seconds it took."""
+    import time
+
+    from pipeline.frontend.stitch import stitch_clouds
+
+    t0 = time.perf_counter()
+    stitched = stitch_clouds(clouds, odometry, cancel=cancel).cloud
+    return stitched, time.perf_counter() - t0
+
+
 def detect_on_dataset(
     pipeline: str,
     preset: str | None,
@@ -150,12 +175,10 @@ def detect_on_dataset(
     params = pipeline_params(pipeline, preset, overrides)
     t0 = time.perf_counter()
     ds = load_dataset(dataset_dir)
-    frames = ds.frames
-    clouds = [f.cloud() for f in frames]
+    clouds, odometry, world_up = dataset_frames(ds)
     load_s = time.perf_counter() - t0
-    first = frames[0].pose
-    up_first = up or (first[:3, :3].T @ np.array([0.0, 0.0, 1.0])).tolist()
-    odometry = np.stack([f.odometry if f.odometry is not None else f.pose for f in frames])
+    first = ds.frames[0].pose
+    up_first = up or world_up
     stitched: PointCloud | None = None
     if pipeline == "cylinder":
         from pipeline.cylinder.detect import detect_cylinders
@@ -164,12 +187,9 @@ def detect_on_dataset(
             clouds[0], up=up_first, params=params, seed=0, progress=progress, cancel=cancel
         ).result
     elif pipeline == "stalks":
-        from pipeline.frontend.stitch import stitch_clouds
         from pipeline.stalks.detect import detect_stalks
 
-        t1 = time.perf_counter()
-        stitched = stitch_clouds(clouds, odometry, cancel=cancel).cloud
-        stitch_s = time.perf_counter() - t1
+        stitched, stitch_s = stitch_frames(clouds, odometry, cancel)
         result = detect_stalks(stitched, params, up=up_first, progress=progress, cancel=cancel)
         result.timings_s = {"stitch": stitch_s, **result.timings_s}
     else:
@@ -278,3 +298,45 @@ def capture_sweep(
         cancel=cancel,
     )
     return dataset_facts(Path(out_dir), ds)
+
+
+MAX_JOB_WARNINGS = 50
+"""An ingest job's result keeps this many of its warnings' texts (and the count of all)."""
+
+
+def ingest_recording(
+    bag: str,
+    out_dir: str,
+    name: str,
+    topics: dict[str, Any],
+    params: dict[str, Any],
+    *,
+    progress: ProgressCallback,
+    cancel: CancelToken,
+) -> dict[str, Any]:
+    """An uploaded recording at ``bag`` (called ``name`` in messages) ingested into ``out_dir``;
+    what the store keeps of the dataset, and the warnings. If it fails, the recording is
+    removed: only a recording that became a dataset is kept."""
+    import warnings
+
+    from pipeline.recorded.ingest import IngestParams, ingest_bag
+    from pipeline.recorded.topics import IngestTopics
+
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ds = ingest_bag(
+                Path(bag),
+                Path(out_dir),
+                IngestTopics.model_validate(topics),
+                IngestParams.model_validate(params),
+                name=name,
+                progress=progress,
+                cancel=cancel,
+            )
+    except BaseException:
+        Path(bag).unlink(missing_ok=True)
+        raise
+    texts = [str(w.message) for w in caught]
+    return {**dataset_facts(Path(out_dir), ds), "warnings": texts[:MAX_JOB_WARNINGS],
+            "warning_count": len(texts)}  # fmt: skip

@@ -238,6 +238,40 @@ $("#twin-form").addEventListener("submit", async (ev) => {
   }
 });
 
+$("#ingest-form").addEventListener("submit", async (ev) => {
+  // A recording is uploaded as multipart (the file and the non-empty fields), then ingested as
+  // a job whose progress is shown like a twin's.
+  ev.preventDefault();
+  const form = ev.target;
+  if (!form.reportValidity()) return;
+  const body = new FormData();
+  for (const [key, value] of new FormData(form)) if (value !== "") body.append(key, value);
+  const status = $("#ingest-status");
+  const bar = $("#ingest-progress");
+  bar.hidden = false;
+  bar.value = 0;
+  status.textContent = "uploading";
+  try {
+    const r = await fetch("/api/datasets/ingest", { method: "POST", body, headers: { Authorization: `Bearer ${app.token}` } });
+    const started = await r.json();
+    if (!r.ok) throw new Error(explain(started) || `HTTP ${r.status}`);
+    const job = await waitJob(started.id, (j) => {
+      bar.value = j.progress;
+      status.textContent = `${j.status} ${j.message || ""}`;
+    });
+    if (job.status === "done") {
+      const res = job.result;
+      const warned = res.warning_count ? `, ${res.warning_count} warning(s): ${res.warnings[0]}` : "";
+      status.textContent = `dataset ${res.dataset_id}: ${res.frames} frames, ${res.points.toLocaleString()} points${warned}`;
+    } else {
+      status.textContent = `failed: ${job.error}`;
+    }
+    await refreshDatasets();
+  } catch (err) {
+    status.textContent = err.message;
+  }
+});
+
 $("#upload-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
   const status = $("#upload-status");

@@ -5,7 +5,9 @@ from fastapi import APIRouter
 from server.api import (
     clouds,
     datasets,
+    export,
     health,
+    ingest,
     jobs,
     labels,
     pipelines,
@@ -24,6 +26,7 @@ for module in (
     jobs,
     clouds,
     datasets,
+    ingest,
     runs,
     pipelines,
     labels,
@@ -31,6 +34,7 @@ for module in (
     readings,
     review,
     viewer,
+    export,
 ):
     api_router.include_router(module.router)
 api_router.include_router(robot.router)

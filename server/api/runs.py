@@ -5,11 +5,16 @@ then queues the run; its id is its job's. When the run ends, its result JSON, it
 detection rows and, for a dataset, the stitched cloud it ran on are stored in one transaction.
 """
 
+import shutil
+import tempfile
 import uuid
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, status
+from fastapi.responses import FileResponse
 from sqlmodel import Session, select
+from starlette.background import BackgroundTask
 
 from pipeline.errors import StalkbotError
 from server.deps import (
@@ -176,3 +181,31 @@ def get_run(run: RunDep, session: SessionDep, user: CurrentUser) -> RunPublic:
     job = session.get(Job, run.id)
     assert job is not None
     return run_public(run, job)
+
+
+@router.get("/{run_id}/mcap", response_class=FileResponse)
+def run_mcap(
+    run: RunDep, session: SessionDep, user: CurrentUser, settings: SettingsDep
+) -> FileResponse:
+    """The run as an MCAP file for Foxglove: its clouds and poses, detections, grasp points,
+    labels and readings (409 if it has no result yet)."""
+    from server.export.mcap_run import export_run_mcap
+
+    run_id = int(run.id)
+    # A folder of the request's own: the file is sent after the handler returns, then removed.
+    tmp = Path(tempfile.mkdtemp(prefix=f"stalkbot-run-{run_id}-"))
+    out = tmp / f"run-{run_id}.mcap"
+    try:
+        export_run_mcap(session, settings.data, run_id, out)
+    except StalkbotError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return FileResponse(
+        out,
+        filename=out.name,
+        media_type="application/octet-stream",
+        background=BackgroundTask(shutil.rmtree, tmp, ignore_errors=True),
+    )

@@ -53,6 +53,10 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "demo:demo",
             "Generate a twin field, run every pipeline and a simulated reading, print a summary.",
         ),
+        "ingest": (
+            "ingest:ingest",
+            "Ingest a ROS 1 bag, ROS 2 bag or MCAP into a dataset (or --list its topics).",
+        ),
     },
     "twin": {
         "generate": (
@@ -123,11 +127,32 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "Time twin generation (median of runs), dataset size, and stereo depth error on "
             "stalks.",
         ),
+        "mcap": (
+            "export:bench_mcap",
+            "Time the MCAP export of a twin s7 dataset with its run: median, min, max s, size "
+            "(< 2 s).",
+        ),
+        "ingest": (
+            "ingest:bench_ingest",
+            "Time ingest of synthetic lidar PointCloud2 bags (ROS 1, MCAP); print median MB/s.",
+        ),
     },
     "user": {
         "add": (
             "serve:user_add",
             "Add a user with a role and print their token (shown once, stored hashed).",
+        ),
+    },
+    "export": {
+        "brapi": (
+            "export:export_brapi",
+            "Export penetrometer readings and stalk counts as BrAPI v2.1 JSON (a folder, a "
+            "server).",
+        ),
+        "mcap": (
+            "export:export_mcap",
+            "Write a dataset or a stored run as MCAP for Foxglove: clouds, poses, stalks, "
+            "readings.",
         ),
     },
     "arm": {
@@ -145,6 +170,7 @@ GROUP_HELP = {
     "bench": "Benchmarks that print measured figures.",
     "arm": "The arm, gripper and penetrometer.",
     "user": "Users of the server and their tokens.",
+    "export": "Datasets, runs and readings in other tools' formats: MCAP (Foxglove), BrAPI.",
 }
 
 

@@ -4,6 +4,9 @@ It takes a stitched cloud in any frame: the ground is found (RANSAC on the brown
 camera at the origin above it) and levelled, and the stalks are reported in the input frame.
 ``--up`` gives the cloud's rough vertical: a plane far from it is not taken for the ground, and
 if no ground is found the lowest points along ``--up`` are (without ``--up`` that is an error).
+Given a dataset folder (a twin, a capture, an ingested recording), its frames are stitched by
+ICP from their odometry (as a run on a dataset is, :func:`server.tasks.stitch_frames`) and
+``--up`` defaults to the world's +z in the first frame, where the result is.
 ``--set published`` runs the thesis's method and values (Table 6.1), ``--set default`` (the
 default) our improved one; ``--params FILE`` reads a StalkParams JSON.
 """
@@ -31,7 +34,10 @@ def load_stalk_params(set_name: str, params_file: Path | None) -> StalkParams:
 
 
 def detect_stalks(
-    cloud: Annotated[Path, typer.Argument(help="stitched cloud (PLY, PCD or NPZ), metres")],
+    cloud: Annotated[
+        Path,
+        typer.Argument(help="stitched cloud (PLY, PCD or NPZ), metres, or a dataset folder"),
+    ],
     json_out: Annotated[Path, typer.Option("--json", help="write the result JSON here")],
     up: Annotated[
         str | None, typer.Option(help="the cloud's rough vertical x,y,z (see the module doc)")
@@ -47,17 +53,37 @@ def detect_stalks(
     ] = False,
 ) -> None:
     """Find the stalks of a stitched cloud; print a summary, write the result JSON."""
+    import numpy as np
+
     from pipeline.cloud import parse_vector, read_cloud
     from pipeline.stalks.detect import detect_stalks as detect
+    from pipeline.twin.dataset import MANIFEST
 
     p = load_stalk_params(set_name, params)
     up_vec = None if up is None else parse_vector(up, "--up")
     t0 = time.perf_counter()
-    pc = read_cloud(cloud)
-    load_s = time.perf_counter() - t0
+    frames = None
+    stitch: dict[str, float] = {}
+    if cloud.is_dir() and (cloud / MANIFEST).is_file():
+        from pipeline.twin.dataset import load_dataset
+        from server.tasks import dataset_frames, stitch_frames
+
+        ds = load_dataset(cloud)
+        clouds, odometry, world_up = dataset_frames(ds)
+        frames = len(clouds)
+        load_s = time.perf_counter() - t0
+        pc, stitch_s = stitch_frames(clouds, odometry)
+        stitch = {"stitch": stitch_s}
+        if up_vec is None:
+            up_vec = np.asarray(world_up)
+    else:
+        pc = read_cloud(cloud)
+        load_s = time.perf_counter() - t0
     result = detect(pc, p, up=up_vec, levelled=levelled)
-    result.timings_s = {"load": load_s, **result.timings_s}
+    result.timings_s = {"load": load_s, **stitch, **result.timings_s}
     result.write(json_out)
     total = sum(result.timings_s.values())
     summary = {"stalks": len(result.stalks), "points": len(pc), "time_s": round(total, 3)}
+    if frames is not None:
+        summary["frames"] = frames
     print(json.dumps({**summary, "json": str(json_out)}))

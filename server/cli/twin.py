@@ -55,13 +55,17 @@ def info(path: Annotated[Path, typer.Argument(help="dataset directory")]) -> Non
 
     ds = load_dataset(path)
     m = ds.manifest
-    c = ds.calibration
     print(f"format {m.format_version}, profile {m.profile}, seed {m.seed}")
-    print(
-        f"images {c.width}x{c.height} {'grey' if c.grayscale else 'colour'}, "
-        f"f {c.K[0, 0]:.1f} px, baseline {c.baseline_m * 1000:.0f} mm, "
-        f"clouds shrunk {m.cloud_downsample}x"
-    )
+    if m.calibration is not None:
+        c = ds.calibration
+        print(
+            f"images {c.width}x{c.height} {'grey' if c.grayscale else 'colour'}, "
+            f"f {c.K[0, 0]:.1f} px, baseline {c.baseline_m * 1000:.0f} mm, "
+            f"clouds shrunk {m.cloud_downsample}x"
+        )
+    else:  # a lidar recording: clouds only
+        source = (m.generator or {}).get("source", {})
+        print(f"no stereo images; clouds in {m.sensor_frame!r} from {source.get('bag', '?')}")
     xs = [f.pose[0, 3] for f in ds.frames]
     drift = [
         np.linalg.norm(f.pose[:3, 3] - f.odometry[:3, 3])

@@ -291,3 +291,25 @@ def test_a_lost_server_is_said_and_the_console_comes_back(
         page.wait_for_function("() => document.querySelector('#banner').hidden")
         assert page.locator("#banner").is_hidden()
     page.close()
+
+
+def test_a_recording_is_ingested_from_the_datasets_tab(
+    served: Served, browser: Any, shared_data: Path
+) -> None:
+    page = browser.new_page()
+    _login(page, served)
+    page.locator("button[data-tab=datasets]").click()
+    form = page.get_by_test_id("ingest-form")
+    form.locator("input[name=file]").set_input_files(
+        str(shared_data / "rosbag_luminar" / "test.bag")
+    )
+    form.locator("input[name=max_range_m]").fill("30")
+    form.locator("#ingest-start").click()
+    status = page.locator("#ingest-status")
+    status.get_by_text("5 frames").wait_for(timeout=JOB_S)
+    dataset_id = int((status.text_content() or "").split(":")[0].split()[1])
+    assert "another clock" in (status.text_content() or "")  # the job's warning is shown
+    page.locator("#dataset-table").get_by_text("ingest test.bag").first.wait_for()
+    ds = _api(served, f"/api/datasets/{dataset_id}")
+    assert ds["kind"] == "ingest" and ds["frames"] == 5
+    page.close()

@@ -38,11 +38,13 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("GET", "/api/clouds/{cloud_id}/file"): "viewer",
     ("DELETE", "/api/clouds/{cloud_id}"): "labeller",
     ("POST", "/api/datasets/twin"): "operator",
+    ("POST", "/api/datasets/ingest"): "operator",
     ("GET", "/api/datasets"): "viewer",
     ("GET", "/api/datasets/{dataset_id}"): "viewer",
     ("POST", "/api/runs"): "operator",
     ("GET", "/api/runs"): "viewer",
     ("GET", "/api/runs/{run_id}"): "viewer",
+    ("GET", "/api/runs/{run_id}/mcap"): "viewer",
     ("POST", "/api/runs/{run_id}/detections/{k}/accept"): "labeller",
     ("GET", "/api/pipelines"): "viewer",
     ("GET", "/api/pipelines/{name}/params"): "viewer",
@@ -59,6 +61,7 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("GET", "/api/readings"): "viewer",
     ("POST", "/api/readings/import"): "labeller",
     ("GET", "/api/readings/export.csv"): "viewer",
+    ("GET", "/api/export/brapi"): "viewer",
     ("GET", "/api/readings/{reading_id}"): "viewer",
     ("GET", "/api/review/runs/{run_id}"): "viewer",
     ("GET", "/api/review/penetrometer"): "viewer",
@@ -86,6 +89,7 @@ RANK = {role: i for i, role in enumerate(ROLES)}
 NO_BODY = {
     ("POST", "/api/clouds"),  # multipart: no file, a 422
     ("POST", "/api/readings/import"),
+    ("POST", "/api/datasets/ingest"),  # multipart: no file, a 422
     ("POST", "/api/robot/estop"),
     ("POST", "/api/robot/reset"),
     ("POST", "/api/robot/heartbeat"),

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 from api_support import Api, open_api
+from mcap_support import read_back
 
 pytestmark = pytest.mark.slow
 
@@ -113,6 +114,18 @@ def test_move_capture_detect_measure(field_api: tuple[Api, int], tmp_path: Path)
     assert stored["force_n"] > 0 and stored["label_id"] is not None
     label = api.ok("GET", f"/api/labels/{stored['label_id']}", "viewer")
     assert label["status"] == "proposed" and label["cloud_id"] == run["cloud_id"]
+
+    # The session as Foxglove reads it: the reading's force trace and the arm's joint states
+    # during the routine, on one clock.
+    answer = api.client.get(f"/api/runs/{run['id']}/mcap", headers=api.auth("viewer"))
+    assert answer.status_code == 200
+    (tmp_path / "session.mcap").write_bytes(answer.content)
+    back = read_back(tmp_path / "session.mcap")
+    joints = back.decoded("/stalkbot/joint_states")
+    force = back.decoded("/stalkbot/force")
+    assert len(joints) > 100 and len(force) == len(stored["force_trace_n"])
+    assert [j["name"] for j in joints[0][1]["joints"]] == ["stage_z", "theta1", "theta2"]
+    assert joints[0][0] < force[0][0] and force[-1][0] < joints[-1][0]
 
 
 def test_capture_refuses_the_end_of_the_row(field_api: tuple[Api, int]) -> None:

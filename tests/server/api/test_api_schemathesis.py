@@ -93,6 +93,6 @@ def test_the_document_has_every_operation(fuzzed: tuple[Api, str]) -> None:
         for method, op in ops.items():
             ok = [code for code in op["responses"] if code.startswith("2")]
             assert ok, (method, path)
-            if method != "delete" and not path.endswith((".csv", "/file")):
+            if method != "delete" and not path.endswith((".csv", "/file", "/mcap")):
                 schema_of = op["responses"][ok[0]].get("content", {}).get("application/json", {})
                 assert schema_of.get("schema"), (method, path, "no response model")

@@ -1,0 +1,137 @@
+"""``POST /api/datasets/ingest``: a recording (a ROS 1 ``.bag`` or an ``.mcap`` file) uploaded
+and ingested as a job into a dataset (:mod:`pipeline.recorded.ingest`).
+
+The upload is streamed to ``recordings/<uuid>.<suffix>`` in the data directory (the raw record,
+kept with the dataset it became), then a worker ingests it into ``datasets/<uuid>`` and the
+dataset is recorded like a twin's. A recording that cannot be ingested fails the job with the
+one-line reason; no dataset is recorded, its folder never appears, and the recording is removed.
+"""
+
+import os
+import shutil
+import tempfile
+import uuid
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Form, HTTPException, UploadFile, status
+from pydantic import ValidationError
+from sqlmodel import Session
+
+from pipeline.recorded.ingest import IngestParams
+from pipeline.recorded.topics import IngestTopics
+from pipeline.results import first_validation_error
+from server.api.datasets import record_dataset
+from server.deps import JobsDep, Operator, SettingsDep
+from server.schemas import JobStarted
+from server.store.models import Job
+from server.tasks import ingest_recording
+
+router = APIRouter(prefix="/datasets", tags=["datasets"])
+
+UPLOAD_SUFFIXES = (".bag", ".mcap")
+"""Single-file recordings an upload may be (a ROS 2 bag folder is not one file)."""
+
+Topic = Annotated[str | None, Form(max_length=256)]
+
+
+def _store_upload(file: UploadFile, folder: Path, suffix: str) -> Path:
+    """The upload streamed to a fresh ``<uuid><suffix>`` in ``folder`` (a temporary name until
+    it is whole)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".upload-", suffix=suffix, dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as out:
+            shutil.copyfileobj(file.file, out, 1 << 20)
+        path = folder / f"{uuid.uuid4().hex}{suffix}"
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+@router.post("/ingest", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+def ingest(
+    file: UploadFile,
+    user: Operator,
+    jobs: JobsDep,
+    settings: SettingsDep,
+    cloud_topic: Topic = None,
+    left_topic: Topic = None,
+    right_topic: Topic = None,
+    camera_info_topic: Annotated[list[str] | None, Form()] = None,
+    odometry_topic: Topic = None,
+    joint_topic: Topic = None,
+    tolerance_s: Annotated[float | None, Form()] = None,
+    max_range_m: Annotated[float | None, Form()] = None,
+) -> JobStarted:
+    """Ingest a recording (multipart ``file``: a ROS 1 .bag or an .mcap) into a dataset as a
+    job; topics are picked from the recording unless named (``camera_info_topic`` twice: the
+    left camera's, then the right's); the job's result names the dataset."""
+    name = Path(file.filename or "").name
+    suffix = Path(name).suffix.lower()
+    if suffix not in UPLOAD_SUFFIXES:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"{name or 'the upload'}: a recording to ingest ends in "
+            f"{' or '.join(UPLOAD_SUFFIXES)} (a ROS 2 bag folder: upload its .mcap file)",
+        )
+    infos = [t for t in (camera_info_topic or []) if t]
+    if len(infos) > 2:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"camera_info_topic: at most two (left, right), got {len(infos)}",
+        )
+    values: dict[str, Any] = {"sync_tolerance_s": tolerance_s, "max_range_m": max_range_m}
+    try:
+        params = IngestParams(**{k: v for k, v in values.items() if v is not None})
+    except ValidationError as exc:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, first_validation_error(exc)
+        ) from exc
+    topics = IngestTopics(
+        cloud=cloud_topic or None,
+        left=left_topic or None,
+        right=right_topic or None,
+        left_info=infos[0] if infos else None,
+        right_info=infos[1] if len(infos) > 1 else None,
+        odometry=odometry_topic or None,
+        joints=joint_topic or None,
+    )
+    bag = _store_upload(file, settings.data / "recordings", suffix)
+    rel = f"datasets/{uuid.uuid4().hex}"
+    (settings.data / "datasets").mkdir(parents=True, exist_ok=True)
+    label = f"ingest {name}"[:200]
+    record = {
+        "recording": str(bag.relative_to(settings.data)),
+        "name": name,
+        "topics": topics.model_dump(exclude_none=True),
+        "params": params.model_dump(mode="json", exclude={"stereo"}),
+    }
+
+    def store(session: Session, job: Job, facts: dict[str, Any]) -> dict[str, Any]:
+        ds = record_dataset(session, job, facts, rel, label, "ingest")
+        return {
+            "dataset_id": ds.id,
+            "frames": len(facts["frames"]),
+            "points": sum(f["points"] for f in facts["frames"]),
+            "warnings": facts["warnings"],
+            "warning_count": facts["warning_count"],
+        }
+
+    job = jobs.submit(
+        "ingest",
+        ingest_recording,
+        (
+            str(bag),
+            str(settings.data / rel),
+            name,
+            topics.model_dump(),
+            params.model_dump(mode="json"),
+        ),
+        store,
+        params=record,
+        user_id=user.id,
+    )
+    return JobStarted(id=int(job.id or 0), status=job.status)
