@@ -26,13 +26,16 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def cloud_facts(path: Path) -> dict[str, Any]:
-    """What the store keeps of a cloud file: points, colour and normals, bounds, checksum."""
+def cloud_facts(path: Path, cloud: Any = None) -> dict[str, Any]:
+    """What the store keeps of a cloud file: points, colour and normals, bounds, checksum;
+    ``cloud`` is the file's cloud when the caller has read it already."""
     from pipeline.cloud import read_cloud
 
-    cloud = read_cloud(path)
-    lo = cloud.xyz.min(axis=0).tolist() if len(cloud) else None
-    hi = cloud.xyz.max(axis=0).tolist() if len(cloud) else None
+    cloud = read_cloud(path) if cloud is None else cloud
+    # Column by column: NumPy reduces an (N, 3) array along axis 0 seven times slower.
+    cols = [cloud.xyz[:, k] for k in range(3)] if len(cloud) else None
+    lo = None if cols is None else [float(c.min()) for c in cols]
+    hi = None if cols is None else [float(c.max()) for c in cols]
     return {
         "points": len(cloud),
         "has_rgb": cloud.rgb is not None,
@@ -162,11 +165,13 @@ def detect_on_dataset(
     *,
     progress: ProgressCallback,
     cancel: CancelToken,
+    with_facts: bool = False,
 ) -> dict[str, Any]:
     """A pipeline on a dataset's frames: pipeline A on the first frame, B on the frames
     stitched from odometry, C on the frames with the arm's reach (the robot at the last
     frame). The stitched cloud (B, C) is written to ``stitched_path``; the result is in the
-    first frame's camera frame."""
+    first frame's camera frame. ``with_facts`` adds the dataset's :func:`dataset_facts` (from
+    the clouds already read) as ``facts``, and the seconds they took as ``facts_s``."""
     import time
 
     from pipeline.cloud import PointCloud, write_cloud
@@ -217,6 +222,10 @@ def detect_on_dataset(
         out["stitched"] = {"path": stitched_path, **cloud_facts(path)}
     else:
         out["frame_cloud"] = 0
+    if with_facts:
+        t0 = time.perf_counter()
+        out["facts"] = dataset_facts(Path(dataset_dir), ds, clouds)
+        out["facts_s"] = time.perf_counter() - t0
     return out
 
 
@@ -240,18 +249,18 @@ def generate_twin(
     return dataset_facts(Path(out_dir), ds)
 
 
-def dataset_facts(root: Path, ds: Any) -> dict[str, Any]:
+def dataset_facts(root: Path, ds: Any, clouds: list[Any] | None = None) -> dict[str, Any]:
     """A loaded dataset's manifest facts and each frame's cloud facts (paths relative to
-    ``root``)."""
+    ``root``); ``clouds`` are its frames' clouds when the caller has read them already."""
     frames = []
-    for f in ds.frames:
+    for k, f in enumerate(ds.frames):
         cloud_path = root / f.entry.cloud
         frames.append(
             {
                 "index": f.entry.index,
                 "cloud": f.entry.cloud,
                 "pose": f.pose.tolist(),
-                **cloud_facts(cloud_path),
+                **cloud_facts(cloud_path, None if clouds is None else clouds[k]),
             }
         )
     manifest = root / "manifest.json"
@@ -340,3 +349,23 @@ def ingest_recording(
     texts = [str(w.message) for w in caught]
     return {**dataset_facts(Path(out_dir), ds), "warnings": texts[:MAX_JOB_WARNINGS],
             "warning_count": len(texts)}  # fmt: skip
+
+
+def row_map_job(
+    dataset_dirs: list[str],
+    params: dict[str, Any],
+    plot_path: str,
+    *,
+    progress: ProgressCallback,
+    cancel: CancelToken,
+) -> dict[str, Any]:
+    """The stalk map of a row from the datasets in ``dataset_dirs`` (in order along it), its
+    plot written to ``plot_path``; the map JSON and its summary."""
+    from pipeline.stalks.rowmap import RowMapParams, row_map
+    from pipeline.stalks.rowmap_plot import plot_png
+    from pipeline.twin.dataset import load_dataset
+
+    datasets = [load_dataset(d) for d in dataset_dirs]
+    m = row_map(datasets, RowMapParams.model_validate(params), progress=progress, cancel=cancel)
+    plot_png(m, plot_path)
+    return {"map": m.model_dump(mode="json"), "summary": m.summary()}

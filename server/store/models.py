@@ -169,6 +169,13 @@ class Run(SQLModel, table=True):
     cloud_id: int | None = Field(default=None, foreign_key="cloud.id", index=True)
     dataset_id: int | None = Field(default=None, foreign_key="dataset.id", index=True)
     timings_s: dict[str, float] | None = _json()
+    run_key: str | None = Field(
+        default=None,
+        max_length=64,
+        index=True,
+        description="dataset checksum + pipeline + parameters hashed (pipeline/batch.py): a "
+        "batch finds the runs it has already done by it",
+    )
 
 
 class Detection(SQLModel, table=True):
@@ -249,3 +256,36 @@ class RobotEvent(SQLModel, table=True):
     detail: str = ""
     user_id: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
     job_id: int | None = Field(default=None, foreign_key="job.id", ondelete="SET NULL")
+
+
+class Batch(SQLModel, table=True):
+    """A batch of detection runs over many datasets (``stalkbot batch``, ``POST /api/batches``):
+    its pipeline and validated parameters, where it ran, and its summary when it ended."""
+
+    id: int | None = Field(default=None, primary_key=True)
+    job_id: int | None = Field(default=None, foreign_key="job.id", ondelete="SET NULL")
+    pipeline: str = Field(max_length=16)
+    params: dict[str, Any] | None = _json()
+    engine: str = Field(max_length=16, description="local or ray")
+    workers: int
+    status: str = Field(default="running", max_length=16, description="running, done, ...")
+    summary: dict[str, Any] | None = _json()
+    user_id: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
+    created_at: datetime = _time()
+    finished_at: datetime | None = Field(default=None, sa_column=Column(UTCDateTime()))
+
+
+class BatchItem(SQLModel, table=True):
+    """One dataset of a batch: done (its run), skipped (an earlier run with the same key),
+    or failed (the reason); the pipeline's seconds and the run's score when it has truth."""
+
+    id: int | None = Field(default=None, primary_key=True)
+    batch_id: int = Field(foreign_key="batch.id", ondelete="CASCADE", index=True)
+    position: int
+    name: str = Field(max_length=500, description="the dataset as the batch was given it")
+    dataset_id: int | None = Field(default=None, foreign_key="dataset.id", ondelete="SET NULL")
+    run_id: int | None = Field(default=None, foreign_key="run.id", ondelete="SET NULL")
+    status: str = Field(max_length=16, description="done, skipped, failed")
+    error: str | None = None
+    seconds: float | None = None
+    score: dict[str, Any] | None = _json()
