@@ -3,8 +3,8 @@
 :func:`detect_stalks` with :class:`StalkParams` in :mod:`.detect` (levelling with fallbacks in
 :mod:`.level`, slices and histograms in :mod:`.slices`, shared with pipeline C, the cylinder
 check in :mod:`.fit`); stalks tracked along a row and the row's stalk map in :mod:`.tracking`
-(6.2.2); the twin benchmark in :mod:`.bench`. Names are imported on first use
-(:mod:`pipeline.lazy`).
+(6.2.2), the row map of a traversal's datasets in :mod:`.rowmap`; the twin benchmark in
+:mod:`.bench`. Names are imported on first use (:mod:`pipeline.lazy`).
 """
 
 from pipeline.lazy import lazy_exports
@@ -15,5 +15,6 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "detect": ["PARAMETER_SETS", "StalkParams", "detect_stalks", "extract_stalks"],
         "slices": ["SliceParams", "slice_histograms"],
         "tracking": ["StalkMap", "TrackParams", "stalk_map", "track_stalks"],
+        "rowmap": ["RowMap", "RowMapParams", "row_map"],
     },
 )

@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, Field, model_validator
-from scipy.optimize import linear_sum_assignment
 
 from pipeline.results import Stalk
 
@@ -104,6 +103,10 @@ def track_stalks(
     detections: Sequence[Sequence[Stalk]], params: TrackParams | None = None
 ) -> list[Track]:
     """Merge per-cloud detections (world frame, clouds in driving order) into tracks."""
+    # Imported here: SciPy's optimiser costs 0.4 s, and the server imports TrackParams (the
+    # row map's request model) at start-up without tracking anything.
+    from scipy.optimize import linear_sum_assignment
+
     p = params or TrackParams()
     tracks: list[Track] = []
     for ci, dets in enumerate(detections):
