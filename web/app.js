@@ -39,6 +39,25 @@ async function api(method, path, body) {
   return data;
 }
 
+// A file from the API saved by the browser: a plain link cannot carry the bearer token.
+async function download(path, filename) {
+  const r = await fetch(path, { headers: { Authorization: `Bearer ${app.token}` } });
+  if (!r.ok) {
+    const text = await r.text();
+    let why = `HTTP ${r.status}`;
+    try { why = explain(JSON.parse(text)) || why; } catch (_) { /* not JSON */ }
+    throw new Error(why);
+  }
+  const url = URL.createObjectURL(await r.blob());
+  const a = document.createElement("a");
+  a.href = url;
+  a.download = filename;
+  document.body.append(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10000);
+}
+
 function explain(data) {
   if (!data || data.detail === undefined) return "";
   if (typeof data.detail === "string") return data.detail;
@@ -331,6 +350,8 @@ $("#run-form").addEventListener("submit", async (ev) => {
   $("#run-status").textContent = "starting";
   $("#run-progress").value = 0;
   const body = { dataset_id: +$("#run-dataset").value, pipeline: $("#run-pipeline").value, params: changedParams() };
+  // A study's best set (the full parameter set) under the fields changed by hand.
+  if (app.tuned && app.tuned.pipeline === body.pipeline) body.params = { ...app.tuned.params, ...body.params };
   try {
     const started = await api("POST", "/api/runs", body);
     app.run = started.id;
@@ -368,6 +389,9 @@ async function showRun(id) {
   });
   $("#detection-table tbody").innerHTML = rows.join("");
   $("#detections-count").textContent = String(r.stalks.length + r.grasp_points.length);
+  const mcap = $("#run-mcap");
+  mcap.hidden = !run.result;
+  mcap.dataset.run = String(id);
   for (const el of document.querySelectorAll("#detection-table .labeller-only")) el.hidden = RANK[app.user.role] < RANK.labeller;
   for (const el of document.querySelectorAll("#detection-table .operator-only")) el.hidden = RANK[app.user.role] < RANK.operator;
 }
@@ -391,6 +415,22 @@ $("#detection-table").addEventListener("click", async (ev) => {
   } catch (err) {
     $("#run-error").textContent = err.message;
   }
+});
+
+$("#run-mcap").addEventListener("click", (ev) => {
+  const id = ev.target.dataset.run;
+  $("#run-error").textContent = "";
+  download(`/api/runs/${id}/mcap`, `run-${id}.mcap`).catch((e) => ($("#run-error").textContent = `MCAP export: ${e.message}`));
+});
+
+$("#readings-csv").addEventListener("click", () => {
+  $("#export-error").textContent = "";
+  download("/api/readings/export.csv", "readings.csv").catch((e) => ($("#export-error").textContent = e.message));
+});
+
+$("#readings-brapi").addEventListener("click", () => {
+  $("#export-error").textContent = "";
+  download("/api/export/brapi", "stalkbot-brapi-v2.1.json").catch((e) => ($("#export-error").textContent = e.message));
 });
 
 async function refreshRuns() {
@@ -724,6 +764,151 @@ $("#review-go").addEventListener("click", async () => {
   }
 });
 
+// -- tuning studies (issue 15): score against trial, the best set, the held-out scores --------
+
+async function refreshStudies(select) {
+  const page = await api("GET", "/api/studies?limit=50");
+  const held = (s) => (s.held_out_after == null ? "" : `, held-out ${s.held_out_after.toFixed(3)}`);
+  $("#study-pick").innerHTML = page.items.map((s) => `<option value="${s.id}">study ${s.id}: ${esc(s.pipeline)}, ${esc(s.status)}${held(s)}</option>`).join("");
+  if (select) $("#study-pick").value = String(select);
+}
+
+function drawStudy(trials) {
+  const svg = $("#study-plot");
+  const done = trials.filter((t) => t.score != null);
+  if (!done.length) {
+    svg.innerHTML = '<text x="130" y="100">no finished trial yet</text>';
+    return;
+  }
+  const xs = done.map((t) => t.number);
+  const { sx, sy, frame } = axes([0, Math.max(1, ...xs)], [1, ...done.map((t) => t.score)]);
+  let best = -Infinity;
+  const line = done.map((t) => { best = Math.max(best, t.score); return `${sx(t.number).toFixed(1)},${sy(best).toFixed(1)}`; }).join(" ");
+  const dots = done.map((t) => `<circle cx="${sx(t.number).toFixed(1)}" cy="${sy(t.score).toFixed(1)}" r="3" fill="#1d3b2a"><title>trial ${t.number}: ${t.score.toFixed(3)}</title></circle>`).join("");
+  svg.innerHTML = `${frame}<polyline fill="none" stroke="#c00" stroke-width="1.5" points="${line}"/>${dots}<text x="230" y="30">score against trial (red: best so far)</text>`;
+}
+
+async function showStudy(id) {
+  if (!id) return;
+  const st = await api("GET", `/api/studies/${id}`);
+  drawStudy(st.trial_log);
+  const fmt = (v) => (v == null ? "-" : v.toFixed(3));
+  const before = Object.entries(st.held_out_before || {}).map(([k, v]) => `${esc(k)} ${fmt(v)}`).join(", ");
+  $("#study-info").textContent = st.status === "done"
+    ? `${st.pipeline}, ${st.metric}: ${st.trial_log.length} trials; held-out clouds ${(st.held_out_cloud_ids || []).join(", ")} before: ${before}; after: ${fmt(st.held_out_after)}`
+    : `${st.status} ${Math.round(100 * st.progress)} % ${st.message || ""} ${st.error || ""}`;
+  const values = (st.best && st.best.values) || {};
+  $("#study-best").innerHTML = Object.entries(values).map(([k, v]) => `<tr><th>${esc(k)}</th><td>${typeof v === "number" && !Number.isInteger(v) ? v.toPrecision(4) : esc(v)}</td></tr>`).join("");
+  if (!ENDED.has(st.status)) setTimeout(() => { if ($("#study-pick").value === String(id)) showStudy(id).catch(() => {}); }, 2000);
+}
+
+$("#study-show").addEventListener("click", () => showStudy($("#study-pick").value).catch((e) => ($("#study-info").textContent = e.message)));
+
+$("#tune-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  if (!ev.target.reportValidity()) return;
+  const f = new FormData(ev.target);
+  const body = { pipeline: f.get("pipeline"), trials: Number(f.get("trials")), metric: f.get("metric") || null, preset: f.get("preset") || null };
+  try {
+    const started = await api("POST", "/api/studies", body);
+    await refreshStudies(started.id);
+    await showStudy(started.id);
+  } catch (err) {
+    $("#study-info").textContent = err.message;
+  }
+});
+
+$("#study-use").addEventListener("click", async () => {
+  try {
+    const best = await api("GET", `/api/studies/${$("#study-pick").value}/best`);
+    app.tuned = { pipeline: best.pipeline, params: best.params };
+    $("#run-pipeline").value = best.pipeline;
+    await loadParams();
+    $("#run-tuned-name").textContent = `study ${best.id} (score ${best.score.toFixed(3)})`;
+    $("#run-tuned").hidden = false;
+    $("#study-info").textContent = `the Run page's next ${best.pipeline} run takes study ${best.id}'s best set`;
+  } catch (err) {
+    $("#study-info").textContent = err.message;
+  }
+});
+
+$("#run-tuned-clear").addEventListener("click", () => {
+  app.tuned = null;
+  $("#run-tuned").hidden = true;
+});
+
+// -- row maps (issue 15): a row's stalks from its datasets, as a job; the plot is fetched with
+// the token (an <img> cannot send it) and shown from a blob URL ---------------------------------
+
+async function refreshMaps(select) {
+  const [maps, datasets] = await Promise.all([api("GET", "/api/jobs?kind=map&limit=50"), api("GET", "/api/datasets?limit=200")]);
+  const stalks = (j) => (j.result && j.result.summary ? `, ${j.result.summary.stalks} stalks` : "");
+  $("#rowmap-pick").innerHTML = maps.items.map((j) => `<option value="${j.id}">map ${j.id}: ${esc(j.status)}${stalks(j)}</option>`).join("");
+  if (select) $("#rowmap-pick").value = String(select);
+  const picked = new Set([...$("#rowmap-datasets").selectedOptions].map((o) => o.value));
+  $("#rowmap-datasets").innerHTML = datasets.items
+    .map((d) => `<option value="${d.id}"${picked.has(String(d.id)) ? " selected" : ""}>${d.id}: ${esc(d.name)} (${d.frames} frames)</option>`)
+    .join("");
+}
+
+async function showMap(id) {
+  if (!id) return;
+  const m = await api("GET", `/api/maps/${id}`);
+  const img = $("#rowmap-plot");
+  if (m.status !== "done") {
+    $("#rowmap-status").textContent = `map ${id} ${m.status}${m.error ? `: ${m.error}` : ""}`;
+    img.hidden = true;
+    $("#rowmap-kv").innerHTML = "";
+    return;
+  }
+  const s = m.summary;
+  const rows = [["datasets", m.dataset_ids.join(", ")], ["row covered (m)", s.length_m], ["stalks", s.stalks], ["stalks per metre", s.stalks_per_metre],
+    ["mean diameter (mm)", s.mean_diameter_mm ?? "-"], ["gaps", s.gaps ? `${s.gaps} (longest ${s.longest_gap_m} m)` : "none"]];
+  $("#rowmap-kv").innerHTML = rows.map(([k, v]) => `<tr><th>${k}</th><td>${esc(v)}</td></tr>`).join("");
+  const r = await fetch(`/api/maps/${id}/plot.png`, { headers: { Authorization: `Bearer ${app.token}` } });
+  if (!r.ok) throw new Error(`map ${id}: its plot: HTTP ${r.status}`);
+  if (img.src.startsWith("blob:")) URL.revokeObjectURL(img.src);
+  img.src = URL.createObjectURL(await r.blob());
+  img.hidden = false;
+  $("#rowmap-status").textContent = `map ${id}`;
+}
+
+$("#rowmap-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const status = $("#rowmap-status");
+  const bar = $("#rowmap-progress");
+  const ids = [...$("#rowmap-datasets").selectedOptions].map((o) => +o.value).sort((a, b) => a - b);
+  if (!ids.length) {
+    status.textContent = "pick the row's datasets first";
+    return;
+  }
+  bar.hidden = false;
+  bar.value = 0;
+  status.textContent = "starting";
+  try {
+    const started = await api("POST", "/api/maps", { dataset_ids: ids });
+    await waitJob(started.id, (j) => {
+      bar.value = j.progress;
+      status.textContent = `${j.status} ${j.message || ""}`;
+    });
+    await refreshMaps(started.id);
+    await showMap(started.id);
+  } catch (err) {
+    status.textContent = err.message;
+  } finally {
+    bar.hidden = true;
+  }
+});
+
+$("#rowmap-show").addEventListener("click", () => showMap($("#rowmap-pick").value).catch((e) => ($("#rowmap-status").textContent = e.message)));
+
+$("#rowmap-csv").addEventListener("click", () => {
+  const id = $("#rowmap-pick").value;
+  if (id) download(`/api/maps/${id}/map.csv`, `map-${id}.csv`).catch((e) => ($("#rowmap-status").textContent = e.message));
+});
+
+$("button.tab[data-tab=readings]").addEventListener("click", () => refreshMaps().catch((e) => ($("#rowmap-status").textContent = e.message)));
+
 $("#import-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
   const data = new FormData(ev.target);
@@ -745,7 +930,7 @@ for (const tab of document.querySelectorAll("button.tab")) {
     for (const t of document.querySelectorAll("button.tab")) t.classList.toggle("active", t === tab);
     for (const p of document.querySelectorAll("section.panel")) p.hidden = p.id !== tab.dataset.tab;
     if (tab.dataset.tab === "view") openViewer();
-    if (tab.dataset.tab === "readings") refreshTost();
+    if (tab.dataset.tab === "readings") { refreshTost(); refreshStudies().catch((e) => ($("#study-info").textContent = e.message)); }
     if (tab.dataset.tab === "labels") {
       openViewer($("#label-viewer"));
       refreshLabelClouds().then(refreshLabels).catch((e) => banner(e.message));

@@ -3,6 +3,7 @@
 from fastapi import APIRouter
 
 from server.api import (
+    batches,
     clouds,
     datasets,
     export,
@@ -10,6 +11,7 @@ from server.api import (
     ingest,
     jobs,
     labels,
+    maps,
     pipelines,
     plots,
     readings,
@@ -17,6 +19,7 @@ from server.api import (
     robot,
     robot_field,
     runs,
+    studies,
     viewer,
 )
 
@@ -28,11 +31,14 @@ for module in (
     datasets,
     ingest,
     runs,
+    batches,
     pipelines,
     labels,
     plots,
     readings,
     review,
+    studies,
+    maps,
     viewer,
     export,
 ):

@@ -57,6 +57,18 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "ingest:ingest",
             "Ingest a ROS 1 bag, ROS 2 bag or MCAP into a dataset (or --list its topics).",
         ),
+        "map": (
+            "map:map_row",
+            "Map a row's stalks from its datasets: positions, diameters, counts per metre, gaps.",
+        ),
+        "batch": (
+            "batch:batch",
+            "Run a pipeline over many datasets; store and score each run, resume where it stopped.",
+        ),
+        "tune": (
+            "tune:tune",
+            "Tune a pipeline's parameters on the labelled clouds (Optuna); write the best set.",
+        ),
     },
     "twin": {
         "generate": (
@@ -135,6 +147,14 @@ COMMANDS: dict[str, dict[str, Entry]] = {
         "ingest": (
             "ingest:bench_ingest",
             "Time ingest of synthetic lidar PointCloud2 bags (ROS 1, MCAP); print median MB/s.",
+        ),
+        "batch": (
+            "batch:bench_batch",
+            "Time batches on local Ray (1 and 2 workers) and the process pool; print throughput.",
+        ),
+        "tune": (
+            "tune:bench_tune",
+            "Time a tuning study of pipeline B on labelled twin clouds; print minutes and s/trial.",
         ),
     },
     "user": {

@@ -6,6 +6,7 @@ motion stops it (no more heartbeats). Each step is screenshotted into a temporar
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from collections.abc import Iterator
@@ -14,6 +15,7 @@ from typing import Any
 
 import httpx
 import pytest
+from mcap_support import read_back
 from playwright.sync_api import sync_playwright
 
 from server.bench import Served, serve
@@ -187,6 +189,11 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     capture = _api(served, "/api/datasets")["items"][0]
     assert capture["kind"] == "capture"
     assert _run(page, capture["id"], "grasp") > 0
+    with page.expect_download() as got:  # the run for Foxglove, through the page's token
+        page.get_by_test_id("run-mcap").click()
+    got.value.save_as(tmp_path / "run.mcap")
+    topics = {topic for topic, *_ in read_back(tmp_path / "run.mcap").messages}
+    assert {"/tf", "/stalkbot/cloud", "/stalkbot/grasp_points"} <= topics
     page.locator("button[data-tab=robot]").click()
     page.get_by_test_id("measure").click()
     _robot_job_done(page, "measure")
@@ -206,6 +213,14 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     page.locator("#review-go").click()
     page.locator("#review-kv").get_by_text("precision").wait_for()
     shot("readings")
+    with page.expect_download() as got:  # the reading for a breeding database
+        page.get_by_test_id("readings-brapi").click()
+    brapi = json.loads(Path(got.value.path()).read_text())
+    (observation,) = [
+        o for o in brapi["observations"]["result"]["data"] if o["value"] and "force" in
+        o["observationDbId"]
+    ]  # fmt: skip
+    assert observation["collector"] == _api(served, "/api/me")["name"]
 
     page.get_by_test_id("estop").click()
     page.wait_for_function(
@@ -312,4 +327,29 @@ def test_a_recording_is_ingested_from_the_datasets_tab(
     page.locator("#dataset-table").get_by_text("ingest test.bag").first.wait_for()
     ds = _api(served, f"/api/datasets/{dataset_id}")
     assert ds["kind"] == "ingest" and ds["frames"] == 5
+    page.close()
+
+
+def test_a_row_map_from_the_review_page(served: Served, browser: Any, tmp_path: Path) -> None:
+    twin = {"profile": "flash", "seed": 4, "frames": 3, "scale": 0.1}  # seconds, not minutes
+    r = httpx.post(served.url + "/api/datasets/twin", json=twin, headers=served.headers())
+    job_id = r.json()["id"]
+    deadline = time.monotonic() + JOB_S / 1000
+    while (job := _api(served, f"/api/jobs/{job_id}"))["status"] not in ("done", "failed"):
+        assert time.monotonic() < deadline, job
+        time.sleep(0.1)
+    assert job["status"] == "done", job
+    page = browser.new_page()
+    _login(page, served)
+    page.locator("button[data-tab=readings]").click()
+    page.locator("#rowmap-datasets").select_option([str(job["result"]["dataset_id"])])
+    page.get_by_test_id("rowmap-go").click()
+    page.locator("#rowmap-kv").get_by_text("stalks per metre").wait_for(timeout=JOB_S)
+    plot = page.get_by_test_id("rowmap-plot")
+    plot.wait_for()
+    page.wait_for_function("() => document.querySelector('#rowmap-plot').naturalWidth > 600")
+    assert (page.get_by_test_id("rowmap-status").text_content() or "").startswith("map ")
+    with page.expect_download() as got:  # the table, through the page's token
+        page.get_by_test_id("rowmap-csv").click()
+    assert Path(got.value.path()).read_text().startswith("id,along_m,lateral_m,")
     page.close()

@@ -65,6 +65,17 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("GET", "/api/readings/{reading_id}"): "viewer",
     ("GET", "/api/review/runs/{run_id}"): "viewer",
     ("GET", "/api/review/penetrometer"): "viewer",
+    ("POST", "/api/studies"): "operator",
+    ("GET", "/api/studies"): "viewer",
+    ("GET", "/api/studies/{job_id}"): "viewer",
+    ("GET", "/api/studies/{job_id}/best"): "viewer",
+    ("POST", "/api/batches"): "operator",
+    ("GET", "/api/batches"): "viewer",
+    ("GET", "/api/batches/{batch_id}"): "viewer",
+    ("POST", "/api/maps"): "operator",
+    ("GET", "/api/maps/{job_id}"): "viewer",
+    ("GET", "/api/maps/{job_id}/plot.png"): "viewer",
+    ("GET", "/api/maps/{job_id}/map.csv"): "viewer",
     ("GET", "/api/robot/state"): "viewer",
     ("POST", "/api/robot/estop"): "viewer",
     ("POST", "/api/robot/reset"): "operator",
@@ -167,6 +178,17 @@ class Objects:
             s.commit()
             return int(ds.id or 0)
 
+    def batch(self) -> int:
+        from sqlmodel import Session
+
+        from server.store.models import Batch
+
+        with Session(self.api.app.state.engine) as s:
+            batch = Batch(pipeline="cylinder", engine="local", workers=1, status="done")
+            s.add(batch)
+            s.commit()
+            return int(batch.id or 0)
+
     def value(self, name: str) -> Any:
         """A value for the path parameter ``name`` that exists."""
         makers: dict[str, Callable[[], Any]] = {
@@ -175,6 +197,7 @@ class Objects:
             "plot_id": self.plot,
             "reading_id": self.reading,
             "dataset_id": self.dataset,
+            "batch_id": self.batch,
             "run_id": lambda: self.run["id"],
             "job_id": lambda: self.run["id"],  # a run's job id is its run id; it is done
             "k": lambda: 0,

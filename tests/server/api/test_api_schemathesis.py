@@ -33,6 +33,8 @@ JOB_ROUTES = {
     ("POST", "/api/runs"),
     ("POST", "/api/robot/move"),
     ("POST", "/api/robot/measure"),
+    ("POST", "/api/maps"),
+    ("POST", "/api/batches"),
 }
 
 
@@ -93,6 +95,6 @@ def test_the_document_has_every_operation(fuzzed: tuple[Api, str]) -> None:
         for method, op in ops.items():
             ok = [code for code in op["responses"] if code.startswith("2")]
             assert ok, (method, path)
-            if method != "delete" and not path.endswith((".csv", "/file", "/mcap")):
+            if method != "delete" and not path.endswith((".csv", ".png", "/file", "/mcap")):
                 schema_of = op["responses"][ok[0]].get("content", {}).get("application/json", {})
                 assert schema_of.get("schema"), (method, path, "no response model")
