@@ -31,12 +31,21 @@ def generate(
     stereo: Annotated[
         bool, typer.Option(help="also reconstruct clouds by OpenCV stereo")
     ] = default(TwinRequest, "stereo"),
+    first_frame_x: Annotated[
+        float | None,
+        typer.Option(
+            help="where the first frame is along a --row-length row, m (default: where the "
+            "frames see the most); captures of one field share its seed and row length"
+        ),
+    ] = None,
 ) -> None:
     """Render a twin row: stereo pairs, truth depth and labels, clouds, poses, odometry, truth."""
     from pipeline.twin.generate import generate_dataset
 
     start = time.perf_counter()
-    ds = generate_dataset(out, profile, seed, frames, row_length, scale, stereo=stereo)
+    ds = generate_dataset(
+        out, profile, seed, frames, row_length, scale, stereo=stereo, first_frame_x_m=first_frame_x
+    )
     seconds = time.perf_counter() - start
     points = sum(len(f.cloud()) for f in ds.frames)
     seen = sum(1 for s in ds.truth.stalks if s.visible_points >= ds.truth.min_visible_points)
