@@ -10,13 +10,15 @@ header promises, a cloud without x/y/z, or an empty cloud raise :class:`InputFil
 the file and the problem. Points with NaN or infinite coordinates are dropped with a
 :class:`NonFinitePointsWarning` that gives the count; if nothing is left, that is an error.
 Writing goes to a temporary file beside the target which is renamed into place, so a crash
-never leaves half a file behind.
+never leaves half a file behind (:func:`atomic_write`; :func:`atomic_directory` does the same
+for a folder of files).
 """
 
 from __future__ import annotations
 
 import os
 import re
+import shutil
 import tempfile
 import warnings
 from collections.abc import Iterator, Sequence
@@ -226,6 +228,34 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[Bin
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_directory(out: str | os.PathLike[str], what: str = "folder") -> Iterator[Path]:
+    """A fresh temporary folder beside ``out`` to write ``what`` (a dataset, an export) into;
+    renamed onto ``out`` (which must not exist or be an empty folder) only if the block
+    succeeds, removed otherwise, so the folder appears whole or not at all."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise StalkbotError(f"{out} already exists and is not an empty folder; choose a new one")
+    parent = out.absolute().parent
+    if not parent.is_dir():
+        raise StalkbotError(f"{out}: its parent folder {parent} does not exist")
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
+    except OSError as exc:
+        raise StalkbotError(f"{out}: cannot create the {what} there ({exc.strerror})") from exc
+    try:
+        yield tmp
+        tmp.chmod(0o755)  # mkdtemp's folder is private; data folders are meant to be shared
+        # rename(2) replaces an empty folder, so an empty OUT is taken over in one step
+        tmp.rename(out)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise StalkbotError(f"{out}: could not write the {what} ({exc})") from exc
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

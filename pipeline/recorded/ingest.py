@@ -20,7 +20,7 @@ Bad input is refused with a one-line error naming the bag and the message, or sk
 :class:`~pipeline.recorded.sync.RecordingWarning` naming it (a stamp that goes backwards, a
 cloud with no finite point, a left image with no right one); NaN points are dropped with a
 :class:`~pipeline.cloud.NonFinitePointsWarning`. The dataset is written into a staged folder
-(:func:`~pipeline.twin.dataset.staged_dataset_dir`): it appears whole or not at all.
+(:func:`~pipeline.cloud.atomic_directory`): it appears whole or not at all.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from pipeline.cloud import PointCloud, atomic_write, write_cloud
+from pipeline.cloud import PointCloud, atomic_directory, atomic_write, write_cloud
 from pipeline.errors import Cancelled, InputFileError, StalkbotError
 from pipeline.frontend.stereo import SgbmParams
 from pipeline.progress import CancelToken, ProgressCallback, check, report
@@ -56,7 +56,6 @@ from pipeline.twin.dataset import (
     Manifest,
     TwinDataset,
     load_dataset,
-    staged_dataset_dir,
     write_image,
     write_joint_states,
 )
@@ -373,7 +372,7 @@ def _ingest(
     cancel: CancelToken | None,
 ) -> TwinDataset:
     chosen = resolve_topics(b, topics or IngestTopics())
-    with staged_dataset_dir(out_path) as root:
+    with atomic_directory(out_path, "dataset") as root:
         report(progress, 0.0, "reading odometry and joint states")
         monotonic = Monotonic()
         track, joints, infos = _read_side_topics(b, chosen, monotonic, cancel)

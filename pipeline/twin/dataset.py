@@ -34,10 +34,6 @@ maps it to the world either way, so the world's +z in a cloud's frame is its rou
 
 from __future__ import annotations
 
-import shutil
-import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -49,7 +45,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pipeline.cloud import PointCloud, atomic_write, read_cloud
-from pipeline.errors import InputFileError, StalkbotError
+from pipeline.errors import InputFileError
 from pipeline.evaluate import Truth
 from pipeline.results import first_validation_error, read_json
 
@@ -145,31 +141,6 @@ class Calibration:
     width: int
     height: int
     grayscale: bool
-
-
-@contextmanager
-def staged_dataset_dir(out: Path) -> Iterator[Path]:
-    """A fresh temporary folder beside ``out`` to write a dataset into; renamed onto ``out``
-    (which must not exist or be an empty folder) only if the block succeeds, removed otherwise,
-    so a dataset appears whole or not at all."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise StalkbotError(f"{out} already exists and is not an empty folder; choose a new one")
-    parent = out.resolve().parent
-    try:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
-    except OSError as exc:
-        raise StalkbotError(f"{out}: cannot create the dataset there ({exc.strerror})") from exc
-    try:
-        yield tmp
-        if out.exists():
-            out.rmdir()
-        tmp.rename(out)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise StalkbotError(f"{out}: could not write the dataset ({exc})") from exc
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _read_png(path: Path, flags: int) -> NDArray[np.generic]:

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from pipeline.cloud import PointCloud, atomic_write
+from pipeline.cloud import PointCloud, atomic_directory, atomic_write
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk
 from pipeline.frontend.stereo import BmParams, SgbmParams
@@ -33,7 +33,6 @@ from pipeline.twin.dataset import (
     Manifest,
     TwinDataset,
     load_dataset,
-    staged_dataset_dir,
 )
 from pipeline.twin.field import FieldParams, generate_field, mesh_field
 from pipeline.twin.frames import DEPTH_SCALE_M, sensed_view, write_frame, write_stereo
@@ -197,7 +196,7 @@ def generate_dataset(
     """
     out = Path(out)
     _check_args(out, profile, seed, frames, scale)
-    with staged_dataset_dir(out) as tmp:
+    with atomic_directory(out, "dataset") as tmp:
         _generate_into(
             tmp,
             PROFILES[profile],

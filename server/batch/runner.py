@@ -29,6 +29,7 @@ from sqlalchemy import Engine
 from sqlmodel import Session, select
 
 from pipeline.batch import Eta, run_key
+from pipeline.cloud import atomic_directory
 from pipeline.progress import CancelToken, ProgressCallback, report
 from server.api.datasets import record_dataset
 from server.api.runs import _store_detections
@@ -198,7 +199,6 @@ def _copy_dataset(folder: Path, data: Path) -> str:
     """``folder`` copied into the data directory (hard links where the disk allows: the files
     are not rewritten in place); its path relative to it."""
     rel = f"datasets/{uuid.uuid4().hex}"
-    target, staged = data / rel, data / f"{rel}.partial"
 
     def link(src: str, dst: str) -> None:
         try:
@@ -206,8 +206,9 @@ def _copy_dataset(folder: Path, data: Path) -> str:
         except OSError:
             shutil.copy2(src, dst)
 
-    shutil.copytree(folder, staged, copy_function=link)
-    staged.rename(target)
+    (data / "datasets").mkdir(parents=True, exist_ok=True)
+    with atomic_directory(data / rel, "dataset") as staged:
+        shutil.copytree(folder, staged, copy_function=link, dirs_exist_ok=True)
     return rel
 
 

@@ -29,8 +29,6 @@ gives the same ids, and every object carries it as an external reference (source
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -41,6 +39,7 @@ from typing import Any
 from sqlalchemy.orm import defer
 from sqlmodel import Session, select
 
+from pipeline.cloud import atomic_directory
 from pipeline.errors import StalkbotError
 from server.export.brapi import (
     ListResponse,
@@ -348,27 +347,9 @@ def write_folder(export: BrapiExport, out: Path) -> list[Path]:
 
     ``out`` must not exist or be an empty folder. The files are written into a temporary
     folder beside it, which is renamed onto ``out`` once all are written, so the folder
-    appears whole or not at all."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise StalkbotError(f"{out} already exists and is not an empty folder; choose a new one")
-    parent = out.absolute().parent
-    if not parent.is_dir():
-        raise StalkbotError(f"{out}: its parent folder {parent} does not exist")
-    try:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
-    except OSError as exc:
-        raise StalkbotError(f"{out}: cannot write there ({exc.strerror})") from exc
-    try:
+    appears whole or not at all (:func:`pipeline.cloud.atomic_directory`)."""
+    with atomic_directory(out, "export") as tmp:
         for resource in RESOURCES:
             text = json.dumps(dump(export.envelope(resource)), indent=1, ensure_ascii=False)
             (tmp / f"{resource}.json").write_text(text + "\n", encoding="utf-8")
-        tmp.chmod(0o755)  # mkdtemp's folder is private; an export is meant to be shared
-        # rename(2) replaces an empty folder, so an empty OUT is taken over in one step
-        tmp.rename(out)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise StalkbotError(f"{out}: could not write the export ({exc})") from exc
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return [out / f"{r}.json" for r in RESOURCES]
