@@ -22,11 +22,7 @@ import typer
 from pipeline.results import read_json
 from server.batch.bench import BatchBenchParams
 from server.batch.engines import EngineParams
-from server.cli.common import build_model, default, fail
-
-Data = Annotated[
-    Path | None, typer.Option(help="data directory [STALKBOT_DATA, or the user's data folder]")
-]
+from server.cli.common import Data, build_model, default, fail, open_store
 
 
 class ProgressBar:
@@ -94,13 +90,7 @@ def batch(
     spec = BatchSpec(pipeline=pipeline, preset=preset, params=overrides, engine=engine_params)
     from sqlmodel import Session
 
-    from server.cli.serve import _settings
-    from server.store.db import make_engine, migrate
-
-    settings = _settings(data=data)
-    settings.data.mkdir(parents=True, exist_ok=True)
-    db = make_engine(settings.database())
-    migrate(db)
+    settings, db = open_store(data, create=True)
     inputs = [BatchInput(name=str(p), folder=p.resolve()) for p in datasets]
     from server.batch.engines import open_engine
 

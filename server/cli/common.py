@@ -1,11 +1,13 @@
-"""What the command modules share: the one-line failure, parameter files, and option defaults
-read from the library's parameter models (so no number is written twice)."""
+"""What the command modules share: the one-line failure, parameter files, option defaults
+read from the library's parameter models (so no number is written twice), and the server's
+settings and store for the commands that work on it."""
 
 import inspect
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NoReturn, TypeVar
+from typing import Annotated, Any, NoReturn, TypeVar
 
+import typer
 from pydantic import BaseModel, ValidationError
 
 from pipeline.errors import StalkbotError
@@ -55,3 +57,45 @@ def argument_default(function: Callable[..., Any], name: str) -> Any:
 def vector_text(values: Any) -> str:
     """A vector as the ``x,y,z`` text a command-line option takes."""
     return ",".join(f"{float(v):g}" for v in values)
+
+
+Data = Annotated[
+    Path | None, typer.Option(help="data directory [STALKBOT_DATA, or the user's data folder]")
+]
+"""The ``--data`` option of every command that works on the server's store."""
+
+
+def server_settings(**given: Any) -> Any:
+    """The server's settings: the options given (None: not given), then the environment's
+    ``STALKBOT_*`` / ``DATABASE_URL``, then the defaults."""
+    from server.settings import Settings
+
+    return build_model(
+        Settings, "server settings", **{k: v for k, v in given.items() if v is not None}
+    )
+
+
+def open_store(data: Path | None, *, create: bool = False) -> tuple[Any, Any]:
+    """The server's settings and its store's engine, migrated to the newest revision. Without
+    ``create`` a SQLite store that does not exist yet is a one-line error (a command that
+    reads the store has nothing to read); with it the data folder and the store are made."""
+    from sqlalchemy.engine import make_url
+
+    from server.store.db import make_engine, migrate
+
+    settings = server_settings(data=data)
+    url = settings.database()
+    if create:
+        settings.data.mkdir(parents=True, exist_ok=True)
+    else:
+        try:
+            parsed = make_url(url)
+        except Exception:  # SQLAlchemy's ArgumentError; make_engine says what is wrong with it
+            parsed = None
+        if parsed is not None and parsed.get_backend_name() == "sqlite":
+            path = Path(parsed.database or "")
+            if not path.is_file():
+                fail(f"no stalkbot store at {path} (stalkbot serve --data DIR makes one)")
+    engine = make_engine(url)
+    migrate(engine)
+    return settings, engine

@@ -15,43 +15,14 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 
 from pipeline.recorded.mcap_bench import McapBenchParams
 from pipeline.recorded.mcap_export import McapParams, McapSummary
-from server.cli.common import build_model, default, fail
+from server.cli.common import Data, build_model, default, fail, open_store
 from server.export.brapi_push import PushParams
-
-if TYPE_CHECKING:
-    from sqlalchemy import Engine
-
-Data = Annotated[
-    Path | None, typer.Option(help="data directory [STALKBOT_DATA, or the user's data folder]")
-]
-
-
-def _open_store(data: Path | None) -> Engine:
-    """The store's engine (migrated to the newest revision); a clear error when there is none."""
-    from sqlalchemy.engine import make_url
-
-    from server.settings import Settings
-    from server.store.db import make_engine, migrate
-
-    settings = build_model(Settings, "server settings", **({"data": data} if data else {}))
-    url = settings.database()
-    try:
-        parsed = make_url(url)
-    except Exception:  # SQLAlchemy's ArgumentError; make_engine says what is wrong with it
-        parsed = None
-    if parsed is not None and parsed.get_backend_name() == "sqlite":
-        path = Path(parsed.database or "")
-        if not path.is_file():
-            fail(f"no stalkbot store at {path} (stalkbot serve --data DIR makes one)")
-    engine = make_engine(url)
-    migrate(engine)
-    return engine
 
 
 def export_brapi(
@@ -101,7 +72,7 @@ def export_brapi(
     if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())):
         fail(f"{out} already exists and is not an empty folder; choose a new one")
 
-    engine = _open_store(data)
+    _, engine = open_store(data)
     try:
         with Session(engine) as session:
             export = export_store(session, study_db_id=study)
@@ -177,12 +148,10 @@ def export_mcap(
         from sqlmodel import Session
 
         from server.export.mcap_run import export_run_mcap
-        from server.settings import Settings
 
         if result is not None or result_frame is not None:
             fail("--result and --result-frame go with DATASET; a run brings its own result")
-        engine = _open_store(data)
-        settings = build_model(Settings, "server settings", **({"data": data} if data else {}))
+        settings, engine = open_store(data)
         try:
             with Session(engine) as session:
                 summary = export_run_mcap(session, settings.data, run, out, params=params)

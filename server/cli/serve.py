@@ -7,26 +7,14 @@ settings' defaults (:class:`server.settings.Settings`): the user's data folder, 
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
-from server.cli.common import build_model
+from server.cli.common import Data, open_store, server_settings
 
 Host = Annotated[str | None, typer.Option(help="address to listen on [127.0.0.1]")]
 Port = Annotated[int | None, typer.Option(help="port to listen on [8000]")]
-Data = Annotated[
-    Path | None, typer.Option(help="data directory [STALKBOT_DATA, or the user's data folder]")
-]
-
-
-def _settings(**given: Any) -> Any:
-    from server.settings import Settings
-
-    return build_model(
-        Settings, "server settings", **{k: v for k, v in given.items() if v is not None}
-    )
 
 
 def serve(
@@ -44,7 +32,7 @@ def serve(
     from server.security import add_user, has_users
     from server.store.db import make_engine, migrate
 
-    settings = _settings(host=host, port=port, data=data, robot=robot)
+    settings = server_settings(host=host, port=port, data=data, robot=robot)
     configure(settings.log_level)
     settings.data.mkdir(parents=True, exist_ok=True)
     engine = make_engine(settings.database())
@@ -84,11 +72,8 @@ def user_add(
     from sqlmodel import Session
 
     from server.security import add_user
-    from server.store.db import make_engine, migrate
 
-    settings = _settings(data=data)
-    engine = make_engine(settings.database())
-    migrate(engine)
+    _, engine = open_store(data, create=True)
     with Session(engine) as session:
         user, token = add_user(session, name, role)
     print(f"added {user.role} {user.name!r}; token (shown once): {token}")

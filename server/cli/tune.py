@@ -23,33 +23,9 @@ from typing import Annotated, Any
 
 import typer
 
-from server.cli.common import build_model, default, fail, read_model
+from server.cli.common import Data, build_model, default, fail, open_store, read_model
 from server.tuning.bench import TuneBenchParams
 from server.tuning.space import TuneParams
-
-Data = Annotated[
-    Path | None, typer.Option(help="data directory [STALKBOT_DATA, or the user's data folder]")
-]
-
-
-def open_store(data: Path | None) -> tuple[Any, Any]:
-    """The server's settings and its store's engine (migrated); a one-line error when the
-    SQLite store does not exist yet."""
-    from sqlalchemy.engine import make_url
-
-    from server.settings import Settings
-    from server.store.db import make_engine, migrate
-
-    settings = build_model(Settings, "server settings", **({"data": data} if data else {}))
-    url = settings.database()
-    parsed = make_url(url) if "://" in url else None
-    if parsed is not None and parsed.get_backend_name() == "sqlite":
-        path = Path(parsed.database or "")
-        if not path.is_file():
-            fail(f"no stalkbot store at {path} (stalkbot serve --data DIR makes one)")
-    engine = make_engine(url)
-    migrate(engine)
-    return settings, engine
 
 
 def start_params(pipeline: str, params_file: Path | None, set_name: str | None) -> tuple[Any, str]:
