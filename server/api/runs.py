@@ -28,7 +28,8 @@ from server.deps import (
     one_or_404,
 )
 from server.schemas import Id, JobStarted, Page, RunCreate, RunPublic
-from server.store.models import Cloud, Dataset, Detection, Job, JobStatus, Run
+from server.store.models import Cloud, Dataset, Job, JobStatus, Run
+from server.store.runs import store_run_output
 from server.tasks import detect_on_cloud, detect_on_dataset, pipeline_params
 
 router = APIRouter(prefix="/runs", tags=["runs"])
@@ -51,20 +52,6 @@ def run_public(run: Run, job: Job) -> RunPublic:
         created_at=job.created_at,  # type: ignore[arg-type]
         finished_at=job.finished_at,
     )
-
-
-def _store_detections(session: Session, run: Run, result: dict[str, Any]) -> None:
-    for k, s in enumerate(result.get("stalks", [])):
-        session.add(
-            Detection(
-                run_id=run.id,
-                k=k,
-                base=list(s["base"]),
-                top=list(s["top"]),
-                radius_m=s.get("radius"),
-                score=s.get("score"),
-            )
-        )
 
 
 @router.post("", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
@@ -114,32 +101,12 @@ def start_run(
     def store(s: Session, job: Job, value: dict[str, Any]) -> dict[str, Any]:
         run = s.get(Run, job.id)
         assert run is not None
-        result = value["result"]
-        if "stitched" in value:
-            facts = {k: v for k, v in value["stitched"].items() if k != "path"}
-            path = value["stitched"]["path"]
-            rel = str(settings.data.joinpath(path).relative_to(settings.data))
-            cloud = Cloud(
-                name=f"run {run.id} stitched",
-                path=rel,
-                dataset_id=run.dataset_id,
-                pose=value["pose"],
-                user_id=job.user_id,
-                **facts,
-            )
-            s.add(cloud)
-            s.flush()
-            run.cloud_id = cloud.id
-        elif "frame_cloud" in value:
-            query = select(Cloud).where(
-                Cloud.dataset_id == run.dataset_id, Cloud.frame_index == value["frame_cloud"]
-            )
-            first = s.exec(query).first()
-            run.cloud_id = None if first is None else first.id
-        run.timings_s = result.get("timings_s")
-        s.add(run)
-        _store_detections(s, run, result)
-        return result  # type: ignore[no-any-return]
+        stitched = value.get("stitched")
+        rel = None
+        if stitched is not None:
+            rel = str(settings.data.joinpath(stitched["path"]).relative_to(settings.data))
+        store_run_output(s, run, value, stitched_path=rel, user_id=job.user_id)
+        return value["result"]  # type: ignore[no-any-return]
 
     job = jobs.submit(
         "run",

@@ -29,10 +29,9 @@ from sqlalchemy import Engine
 from sqlmodel import Session, select
 
 from pipeline.batch import Eta, run_key
-from pipeline.cloud import atomic_directory
+from pipeline.cloud import atomic_directory, atomic_write
 from pipeline.progress import CancelToken, ProgressCallback, report
 from server.api.datasets import record_dataset
-from server.api.runs import _store_detections
 from server.batch.engines import BatchEngine, EngineParams, error_text, open_engine
 from server.batch.task import pack_dataset, run_dataset
 from server.store.models import (
@@ -47,6 +46,7 @@ from server.store.models import (
     Run,
     utcnow,
 )
+from server.store.runs import store_run_output
 from server.tasks import pipeline_params, sha256_file
 
 
@@ -242,36 +242,15 @@ def _store(
         params=ctx["record"],
         dataset_id=item.dataset_id,
         run_key=item.key,
-        timings_s=result.get("timings_s"),
     )
-    if value.get("stitched_bytes") is not None or value.get("stitched_path"):
-        if value.get("stitched_path"):  # written in place by a worker on this disk
-            rel = Path(value["stitched_path"]).relative_to(data).as_posix()
-        else:
-            rel = f"clouds/{uuid.uuid4().hex}.ply"
-            tmp = data / f"{rel}.partial"
-            np.asarray(value["stitched_bytes"], dtype=np.uint8).tofile(tmp)
-            tmp.rename(data / rel)
-        cloud = Cloud(
-            name=f"run {run.id} stitched",
-            path=rel,
-            dataset_id=item.dataset_id,
-            pose=value["pose"],
-            user_id=ctx["user_id"],
-            **value["stitched"],
-        )
-        session.add(cloud)
-        session.flush()
-        run.cloud_id = cloud.id
-    elif "frame_cloud" in value:
-        query = select(Cloud).where(
-            Cloud.dataset_id == item.dataset_id, Cloud.frame_index == value["frame_cloud"]
-        )
-        first = session.exec(query).first()
-        run.cloud_id = None if first is None else first.id
-    session.add(run)
-    session.flush()
-    _store_detections(session, run, result)
+    rel = None
+    if value.get("stitched_path"):  # written in place by a worker on this disk
+        rel = Path(value["stitched_path"]).relative_to(data).as_posix()
+    elif value.get("stitched_bytes") is not None:  # shipped back from a worker elsewhere
+        rel = f"clouds/{uuid.uuid4().hex}.ply"
+        with atomic_write(data / rel) as f:
+            f.write(np.asarray(value["stitched_bytes"], dtype=np.uint8).tobytes())
+    store_run_output(session, run, value, stitched_path=rel, user_id=ctx["user_id"])
     item.status, item.run_id, item.seconds = "done", run.id, float(value["seconds"])
     item.score = _score(session, item, run)
 
