@@ -100,24 +100,20 @@ def _routine_joints(job: Job | None) -> JointStates | None:
 def _readings(session: Session, run_id: int, label_ids: set[int]) -> list[ForceTrace]:
     """Readings of the labels, and the robot's readings of the run's grasp points (with the
     arm's joint states during them)."""
-    found: dict[int, Reading] = {}
+    found: dict[int, tuple[Reading, Job | None]] = {}
+    with_job = select(Reading, Job).join(Job, col(Reading.job_id) == col(Job.id), isouter=True)
+    queries = [
+        with_job.where(Job.kind == "measure", col(Job.params)["run_id"].as_integer() == run_id)
+    ]
     if label_ids:
-        query = select(Reading).where(col(Reading.label_id).in_(sorted(label_ids)))
-        found |= {int(r.id or 0): r for r in session.exec(query).all()}
-    measured = session.exec(
-        select(Reading, Job)
-        .join(Job, col(Reading.job_id) == col(Job.id))
-        .where(Job.kind == "measure")
-    ).all()
-    for reading, job in measured:
-        if (job.params or {}).get("run_id") == run_id:
-            found[int(reading.id or 0)] = reading
+        queries.append(with_job.where(col(Reading.label_id).in_(sorted(label_ids))))
+    for query in queries:
+        found |= {int(r.id or 0): (r, job) for r, job in session.exec(query).all()}
     traces = []
-    for r in sorted(found.values(), key=lambda r: (r.taken_at, r.id or 0)):
+    for r, job in sorted(found.values(), key=lambda rj: (rj[0].taken_at, rj[0].id or 0)):
         force, t_s = r.force_trace_n or [], r.trace_t_s or []
         if len(force) != len(t_s):  # a trace without its times cannot be placed in time
             force, t_s = [], []
-        job = session.get(Job, r.job_id) if r.job_id is not None else None
         traces.append(
             ForceTrace(
                 r.id, force, t_s, _ns(r.taken_at), r.label_id, r.force_n, r.diameter_m, r.outcome,
