@@ -95,6 +95,11 @@ def test_the_document_has_every_operation(fuzzed: tuple[Api, str]) -> None:
         for method, op in ops.items():
             ok = [code for code in op["responses"] if code.startswith("2")]
             assert ok, (method, path)
-            if method != "delete" and not path.endswith((".csv", ".png", "/file", "/mcap")):
-                schema_of = op["responses"][ok[0]].get("content", {}).get("application/json", {})
-                assert schema_of.get("schema"), (method, path, "no response model")
+            if method == "delete":
+                continue
+            content = op["responses"][ok[0]].get("content") or {}
+            if "application/json" in content:
+                # FastAPI documents an empty schema for a JSON answer without a model
+                assert content["application/json"].get("schema"), (method, path, "no model")
+            else:  # a file (CSV, PNG, a cloud, an MCAP): only downloaded
+                assert method == "get", (method, path, "answers no JSON")
