@@ -5,12 +5,8 @@ that is not a cloud, or a truncated one, is refused with the reader's message an
 kept), then renamed into place and recorded in one step.
 """
 
-import os
-import shutil
-import tempfile
-import uuid
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, UploadFile, status
 from fastapi.responses import FileResponse
@@ -18,6 +14,7 @@ from sqlmodel import select
 
 from pipeline.cloud import CLOUD_SUFFIXES
 from pipeline.errors import InputFileError
+from server.api.uploads import save_upload
 from server.deps import CloudDep, CurrentUser, Labeller, PagingDep, SessionDep, SettingsDep
 from server.schemas import CloudCreated, CloudPublic, Id, Page
 from server.store.models import Cloud, utcnow
@@ -38,21 +35,15 @@ def upload_cloud(
             status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
             f"{name}: a cloud file ends in {', '.join(CLOUD_SUFFIXES)}",
         )
-    folder = settings.data / "clouds"
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".upload-", suffix=suffix, dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as out:
-            shutil.copyfileobj(file.file, out, 1 << 20)
+
+    def check(tmp: Path) -> dict[str, Any]:
         try:
-            facts = cloud_facts(Path(tmp))
+            return cloud_facts(tmp)
         except InputFileError as exc:  # it names the temporary file: name the upload instead
             raise InputFileError(name, exc.problem) from None
-        rel = f"clouds/{uuid.uuid4().hex}{suffix}"
-        os.replace(tmp, settings.data / rel)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    path, facts = save_upload(file, settings.data / "clouds", suffix, check)
+    rel = path.relative_to(settings.data).as_posix()
     cloud = Cloud(name=name, path=rel, user_id=user.id, **facts)
     session.add(cloud)
     try:

@@ -7,9 +7,6 @@ dataset is recorded like a twin's. A recording that cannot be ingested fails the
 one-line reason; no dataset is recorded, its folder never appears, and the recording is removed.
 """
 
-import os
-import shutil
-import tempfile
 import uuid
 from pathlib import Path
 from typing import Annotated, Any
@@ -22,6 +19,7 @@ from pipeline.recorded.ingest import IngestParams
 from pipeline.recorded.topics import IngestTopics
 from pipeline.results import first_validation_error
 from server.api.datasets import record_dataset
+from server.api.uploads import save_upload
 from server.deps import JobsDep, Operator, SettingsDep
 from server.schemas import JobStarted
 from server.store.models import Job
@@ -33,22 +31,6 @@ UPLOAD_SUFFIXES = (".bag", ".mcap")
 """Single-file recordings an upload may be (a ROS 2 bag folder is not one file)."""
 
 Topic = Annotated[str | None, Form(max_length=256)]
-
-
-def _store_upload(file: UploadFile, folder: Path, suffix: str) -> Path:
-    """The upload streamed to a fresh ``<uuid><suffix>`` in ``folder`` (a temporary name until
-    it is whole)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".upload-", suffix=suffix, dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as out:
-            shutil.copyfileobj(file.file, out, 1 << 20)
-        path = folder / f"{uuid.uuid4().hex}{suffix}"
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 @router.post("/ingest", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
@@ -99,7 +81,7 @@ def ingest(
         odometry=odometry_topic or None,
         joints=joint_topic or None,
     )
-    bag = _store_upload(file, settings.data / "recordings", suffix)
+    bag, _ = save_upload(file, settings.data / "recordings", suffix, lambda tmp: None)
     rel = f"datasets/{uuid.uuid4().hex}"
     (settings.data / "datasets").mkdir(parents=True, exist_ok=True)
     label = f"ingest {name}"[:200]
