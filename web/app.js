@@ -39,16 +39,26 @@ async function api(method, path, body) {
   return data;
 }
 
-// A file from the API saved by the browser: a plain link cannot carry the bearer token.
-async function download(path, filename) {
-  const r = await fetch(path, { headers: { Authorization: `Bearer ${app.token}` } });
+// A request whose body or answer is not JSON (a form upload, a file) with the token; a refusal
+// becomes an Error in the server's words.
+async function fetchAuthed(path, init = {}) {
+  const r = await fetch(path, { ...init, headers: { Authorization: `Bearer ${app.token}` } });
   if (!r.ok) {
     const text = await r.text();
     let why = `HTTP ${r.status}`;
     try { why = explain(JSON.parse(text)) || why; } catch (_) { /* not JSON */ }
     throw new Error(why);
   }
-  const url = URL.createObjectURL(await r.blob());
+  return r;
+}
+
+async function postForm(path, form) {
+  return (await fetchAuthed(path, { method: "POST", body: form })).json();
+}
+
+// A file from the API saved by the browser: a plain link cannot carry the bearer token.
+async function download(path, filename) {
+  const url = URL.createObjectURL(await (await fetchAuthed(path)).blob());
   const a = document.createElement("a");
   a.href = url;
   a.download = filename;
@@ -271,9 +281,7 @@ $("#ingest-form").addEventListener("submit", async (ev) => {
   bar.value = 0;
   status.textContent = "uploading";
   try {
-    const r = await fetch("/api/datasets/ingest", { method: "POST", body, headers: { Authorization: `Bearer ${app.token}` } });
-    const started = await r.json();
-    if (!r.ok) throw new Error(explain(started) || `HTTP ${r.status}`);
+    const started = await postForm("/api/datasets/ingest", body);
     const job = await waitJob(started.id, (j) => {
       bar.value = j.progress;
       status.textContent = `${j.status} ${j.message || ""}`;
@@ -296,9 +304,7 @@ $("#upload-form").addEventListener("submit", async (ev) => {
   const status = $("#upload-status");
   status.textContent = "uploading";
   try {
-    const r = await fetch("/api/clouds", { method: "POST", body: new FormData(ev.target), headers: { Authorization: `Bearer ${app.token}` } });
-    const body = await r.json();
-    if (!r.ok) throw new Error(explain(body));
+    const body = await postForm("/api/clouds", new FormData(ev.target));
     status.textContent = `cloud ${body.id}: ${body.points.toLocaleString()} points stored`;
   } catch (err) {
     status.textContent = err.message;
@@ -865,10 +871,9 @@ async function showMap(id) {
   const rows = [["datasets", m.dataset_ids.join(", ")], ["row covered (m)", s.length_m], ["stalks", s.stalks], ["stalks per metre", s.stalks_per_metre],
     ["mean diameter (mm)", s.mean_diameter_mm ?? "-"], ["gaps", s.gaps ? `${s.gaps} (longest ${s.longest_gap_m} m)` : "none"]];
   $("#rowmap-kv").innerHTML = rows.map(([k, v]) => `<tr><th>${k}</th><td>${esc(v)}</td></tr>`).join("");
-  const r = await fetch(`/api/maps/${id}/plot.png`, { headers: { Authorization: `Bearer ${app.token}` } });
-  if (!r.ok) throw new Error(`map ${id}: its plot: HTTP ${r.status}`);
+  const plot = await fetchAuthed(`/api/maps/${id}/plot.png`).catch((e) => { throw new Error(`map ${id}: its plot: ${e.message}`); });
   if (img.src.startsWith("blob:")) URL.revokeObjectURL(img.src);
-  img.src = URL.createObjectURL(await r.blob());
+  img.src = URL.createObjectURL(await plot.blob());
   img.hidden = false;
   $("#rowmap-status").textContent = `map ${id}`;
 }
@@ -913,9 +918,7 @@ $("#import-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
   const data = new FormData(ev.target);
   try {
-    const r = await fetch("/api/readings/import", { method: "POST", body: data, headers: { Authorization: `Bearer ${app.token}` } });
-    const report = await r.json();
-    if (!r.ok) throw new Error(explain(report));
+    const report = await postForm("/api/readings/import", data);
     $("#import-report").textContent = `${report.taken} taken; ` + (report.refused.map((x) => `line ${x.line}: ${x.reason}`).join("; ") || "none refused");
     await refreshReadings();
   } catch (err) {
