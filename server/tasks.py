@@ -289,7 +289,7 @@ def capture_sweep(
     row and parameters, so the same field), the first at ``first_frame_x_m``, as a dataset in
     ``out_dir``; what the store keeps of it."""
     from pipeline.twin.dataset import load_dataset
-    from pipeline.twin.generate import TwinParams, generate_dataset
+    from pipeline.twin.generate import generate_dataset, recorded_params
 
     field = load_dataset(field_dir)
     gen = field.manifest.generator or {}
@@ -301,7 +301,7 @@ def capture_sweep(
         row_length_m=gen["row_length_m"],
         scale=scale,
         stereo=stereo,
-        params=TwinParams.model_validate(gen["params"]),
+        params=recorded_params(gen),
         first_frame_x_m=first_frame_x_m,
         progress=progress,
         cancel=cancel,

@@ -9,7 +9,8 @@ model (:mod:`.noise`), OpenCV stereo reconstructions, true poses and drifting od
 Per-point and per-pixel labels are int32: 0 background, 1 ground, 2 leaf, 3 dead (brown,
 necrotic) leaf, 4 vine, and 1000 + id for the stalk with truth id ``id``, leaf sheaths that
 wrap it included; :func:`stalk_id_from_label` gives -1 where a label is not a stalk.
-Names are imported on first use (:mod:`pipeline.lazy`): the renderer loads Open3D.
+Named fields (the hard cases of issue 16 alone or mixed) are in :mod:`.variants`. Names are
+imported on first use (:mod:`pipeline.lazy`): the renderer loads Open3D.
 """
 
 from pipeline.lazy import lazy_exports
@@ -40,5 +41,6 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "poses": ["MotionParams", "OdometryParams"],
         "render": ["RenderParams"],
         "request": ["TwinRequest"],
+        "variants": ["VARIANTS", "variant_params"],
     },
 )

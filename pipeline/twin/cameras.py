@@ -28,6 +28,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.twin.specs import CameraView
+
 F64 = NDArray[np.float64]
 
 
@@ -81,6 +83,16 @@ class CameraProfile(BaseModel):
     def view_half_width(self, distance_m: float) -> float:
         """Half the width along the row seen at ``distance_m``."""
         return float(distance_m * self.width_px / 2.0 / self.focal_px)
+
+    def field_view(self) -> CameraView:
+        """Where these cameras see the field from (the twin's hard cases are placed in it)."""
+        hh, hv = self.view_half_angles()
+        return CameraView(
+            height_m=self.mount_height_m,
+            tan_low=float(np.tan(self.pitch_rad - hv)),
+            tan_high=float(np.tan(self.pitch_rad + hv)),
+            tan_half_width=float(np.tan(hh)),
+        )
 
 
 def q_matrix(K: F64, baseline_m: float) -> F64:

@@ -10,7 +10,13 @@ tapered tube (its truth is a segment from ``base`` at the ground to ``top``) wit
 10-20 cm; each node may carry a leaf blade: an arched, drooping, twisted strip leaving at a
 random azimuth. Low nodes carry brown necrotic leaves; some plants have a near-vertical leaf
 near the ground (the false positive of thesis Figure 6.7). Vines optionally spiral up stalks.
-The ground is an uneven, slightly tilted heightfield with low ridges along the rows.
+The ground is an uneven, slightly tilted heightfield with low ridges along the rows. The parts
+of a plant are drawn in :mod:`pipeline.twin.organs`.
+
+Three hard cases (issue 16, :mod:`pipeline.twin.hard_cases`), each from its own random stream:
+blades standing near-vertical a few centimetres from a stalk at any height, tight clumps of
+2-3 near-parallel stalks 2-4 cm apart, and row-0 stalks that leaves hide from the cameras but
+for a 10-25 cm window. :mod:`pipeline.twin.variants` names mixes of them.
 
 :func:`generate_field` draws all of that from a seed; :func:`mesh_field` turns it into one
 :class:`pipeline.twin.mesh.FieldMesh`, only over the x span and up to the height the cameras
@@ -26,9 +32,10 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from pipeline.twin import labels
+from pipeline.twin import hard_cases, labels, organs
 from pipeline.twin.mesh import FieldMesh, Material, MeshBuilder, heightfield, strip, tube
-from pipeline.twin.specs import FieldGeometry, Ground, LeafSpec, SheathSpec, StalkSpec, VineSpec
+from pipeline.twin.organs import Organs
+from pipeline.twin.specs import CameraView, ClumpSpec, FieldGeometry, Ground, LeafSpec, StalkSpec
 
 F64 = NDArray[np.float64]
 Stage = Literal["young", "mature"]
@@ -38,7 +45,10 @@ STAGE_DIAMETER_M: dict[str, tuple[float, float]] = {
     "young": (0.010, 0.025),
     "mature": (0.020, 0.035),
 }
-STAGE_HEIGHT_M: dict[str, tuple[float, float]] = {"young": (0.8, 1.6), "mature": (2.5, 4.0)}
+
+
+HARD_CASES = ("standing_leaf_probability", "clump_probability", "hidden_stalk_probability")
+"""The probabilities of the hard cases (issue 16); all 0: the field from before them."""
 
 
 class FieldParams(BaseModel):
@@ -50,6 +60,14 @@ class FieldParams(BaseModel):
     chosen to resemble the thesis's field images (Figure 6.7: a near-vertical leaf) and so
     that about 70 % of the brown points a flash frame sees are ground, the rest dead leaves
     (6.1.2).
+
+    The hard cases' defaults are the default mix (the variant ``mixed`` of
+    :mod:`pipeline.twin.variants`) at rates chosen to be realistic, not measured (the thesis
+    has no values): a standing leaf beside 15 % of the plants, a tight clump for a third of
+    them (issue 16's rate), and 5 % of the row-0 stalks hidden but for a window (the blades
+    hiding one span about 0.26 m of the row and half-hide its neighbours, so about 12 % of the
+    row loses most of its points); half the standing leaves are as pale as a stalk. With the three
+    probabilities at 0 (variant ``baseline``) the field is the one grown before they existed.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -105,6 +123,50 @@ class FieldParams(BaseModel):
         description="no leaf reaches into this band beside the cameras' line of travel "
         "(the robot's side brushes them away)",
     )
+    standing_leaf_probability: float = Field(
+        0.15,
+        ge=0.0,
+        le=1.0,
+        description="per plant: a blade standing near-vertical beside one of its stalks, at a "
+        "height from the ground up to the top of the view",
+    )
+    standing_leaf_gap_min_m: float = Field(
+        0.02, ge=0.0, le=0.3, description="from the stalk's surface to the blade's foot"
+    )
+    standing_leaf_gap_max_m: float = Field(0.05, ge=0.0, le=0.3)
+    standing_leaf_tilt_max_rad: float = Field(
+        0.3, ge=0.02, le=1.0, description="from vertical, where the standing blade starts"
+    )
+    standing_leaf_pale_fraction: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="of the standing blades, those pale as a stalk (drying, or bleached by the "
+        "flash): the ones a colour test cannot tell from a stalk",
+    )
+    clump_probability: float = Field(
+        1.0 / 3.0,
+        ge=0.0,
+        le=1.0,
+        description="per plant: 2-3 near-parallel stalks on one root area instead (no tillers)",
+    )
+    clump_gap_min_m: float = Field(
+        0.02, ge=0.0, le=0.3, description="clear gap between neighbouring clump stalks' surfaces"
+    )
+    clump_gap_max_m: float = Field(0.04, ge=0.0, le=0.3)
+    clump_splay_max_rad: float = Field(
+        0.01, ge=0.0, le=0.2, description="each clump stalk's tilt from the clump's common lean"
+    )
+    hidden_stalk_probability: float = Field(
+        0.05,
+        ge=0.0,
+        le=1.0,
+        description="per row-0 stalk: leaves across it hide it from the cameras but for a window",
+    )
+    hidden_window_min_m: float = Field(
+        0.10, gt=0.0, le=1.0, description="height of a hidden stalk's open window"
+    )
+    hidden_window_max_m: float = Field(0.25, gt=0.0, le=1.0)
     rind_strength_mean_n: float = Field(76.0, gt=0.0)
     rind_strength_sd_n: float = Field(10.0, ge=0.0)
     stalk_sides: int = Field(24, ge=6, le=256, description="tessellation around a stalk")
@@ -121,6 +183,9 @@ class FieldParams(BaseModel):
             ("leaf_elevation_min_rad", "leaf_elevation_max_rad"),
             ("vertical_leaf_elevation_min_rad", "vertical_leaf_elevation_max_rad"),
             ("vine_height_min_m", "vine_height_max_m"),
+            ("standing_leaf_gap_min_m", "standing_leaf_gap_max_m"),
+            ("clump_gap_min_m", "clump_gap_max_m"),
+            ("hidden_window_min_m", "hidden_window_max_m"),
         ):
             a, b = getattr(self, lo), getattr(self, hi)
             if a is not None and b is not None and a > b:
@@ -132,17 +197,7 @@ class FieldParams(BaseModel):
         return (self.diameter_min_m or lo, self.diameter_max_m or hi)
 
 
-STALK_RGB = np.array([0.62, 0.72, 0.45])
-LEAF_RGB = np.array([0.24, 0.42, 0.16])
-DEAD_RGB = np.array([0.50, 0.37, 0.22])
-VINE_RGB = np.array([0.26, 0.42, 0.16])
 SOIL_RGB = np.array([0.55, 0.40, 0.27])
-
-
-def _jitter(rng: np.random.Generator, rgb: F64, amount: float) -> F64:
-    return np.clip(
-        rgb * (1.0 + amount * rng.uniform(-1.0, 1.0, 3)) * rng.uniform(0.9, 1.1), 0.0, 1.0
-    )
 
 
 def make_ground(
@@ -170,144 +225,82 @@ def make_ground(
     )
 
 
-def _leaf(
-    rng: np.random.Generator,
-    ground: Ground,
-    attach: F64,
-    azimuth: float,
-    length: float,
-    width: float,
-    elevation: float,
-    droop: float,
-    twist: float,
-    label: int,
-    tint: F64,
-) -> LeafSpec:
-    n = 14
-    s = np.linspace(0.0, length, n)
-    ds = length / (n - 1)
-    theta = elevation - droop * s
-    phi = azimuth + rng.normal(0.0, 0.4) * s
-    d = np.stack([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), np.sin(theta)], 1)
-    centers = attach + np.vstack([np.zeros(3), np.cumsum(d[:-1] * ds, axis=0)])
-    floor = ground.height(centers[:, 0], centers[:, 1]) + 0.004
-    centers[:, 2] = np.maximum(centers[:, 2], floor)
-    horiz = np.stack([-np.sin(phi), np.cos(phi), np.zeros(n)], 1)
-    # Twist the across-vector about the blade direction (Rodrigues, axis d perpendicular to it).
-    tau = twist * s / length
-    sides = horiz * np.cos(tau)[:, None] + np.cross(d, horiz) * np.sin(tau)[:, None]
-    u = s / length
-    widths = width * np.sin(np.pi * np.clip(0.08 + 0.92 * u, 0.0, 1.0)) ** 0.6
-    fold = 0.12 * widths
-    return LeafSpec(label, centers, sides, widths, fold, tint)
-
-
 def generate_field(
     params: FieldParams,
     rng: np.random.Generator,
     x_range_m: tuple[float, float],
     row_y_m: float,
     max_height_m: float,
+    view: CameraView | None = None,
 ) -> FieldGeometry:
     """Draw a field over ``x_range_m`` with row 0 at ``row_y_m``.
 
     Leaves are only grown on nodes up to ``max_height_m`` above the ground plus a margin
-    (higher ones cannot droop into any view), so tall mature stalks stay cheap.
+    (higher ones cannot droop into any view), so tall mature stalks stay cheap. ``view`` is
+    where the cameras see from (default: from the ground up to ``max_height_m`` at row 0); the
+    hard cases are placed in it.
     """
-    # Sheaths and weeds draw from their own stream, so adding them never reshuffles the plants.
+    # Sheaths and weeds draw from their own stream, so adding them never reshuffles the plants;
+    # so does each hard case (spawned after it: with their probabilities at 0 the field is the
+    # one grown before they existed).
     extra = rng.spawn(1)[0]
+    r_standing, r_clump, r_hidden = rng.spawn(3)
+    view = view or CameraView.spanning(row_y_m, max_height_m)
     rows_y = (row_y_m, row_y_m + params.row_spacing_m) if params.far_row else (row_y_m,)
     y_range = (-0.3, rows_y[-1] + 0.8)
     ground = make_ground(params, rows_y, (x_range_m[0], row_y_m), rng)
-    dmin, dmax = params.diameter_range_m()
-    hmin, hmax = STAGE_HEIGHT_M[params.stage]
     leaf_scale = 1.0 if params.stage == "mature" else 0.7
-    stalks: list[StalkSpec] = []
-    leaves: list[LeafSpec] = []
-    vines: list[VineSpec] = []
-    sheaths: list[SheathSpec] = []
+    grown = Organs()
+    clumps: list[ClumpSpec] = []
     plant = 0
     for row, ry in enumerate(rows_y):
         x = x_range_m[0] + rng.uniform(0.0, params.plant_spacing_max_m)
         while x < x_range_m[1]:
+            clump = r_clump.random() < params.clump_probability
             py = ry + rng.normal(0.0, params.lateral_scatter_m)
-            n_stalks = 1
-            if rng.random() < params.tiller_probability:
-                n_stalks = int(rng.integers(2, 4))
-            out_az = rng.uniform(0.0, 2.0 * np.pi)
-            for k in range(n_stalks):
-                az = out_az + 2.0 * np.pi * k / n_stalks
-                # Tillers stand around the root base and lean outwards.
-                off = params.tiller_spread_m if n_stalks > 1 else 0.0
-                bx, by = x + off * np.cos(az), py + off * np.sin(az)
-                lean = min(abs(rng.normal(0.0, params.lean_max_rad / 2.0)), params.lean_max_rad)
-                lean_az = az if n_stalks > 1 else rng.uniform(0.0, 2.0 * np.pi)
-                axis = np.array(
-                    [np.sin(lean) * np.cos(lean_az), np.sin(lean) * np.sin(lean_az), np.cos(lean)]
+            ids = (len(grown.stalks), plant, row)
+            # A clump plant still draws the plant it replaces from the field's stream, so the
+            # other plants stay where they were.
+            new = organs.plant(params, rng, extra, ground, (x, py), ids, max_height_m, leaf_scale)
+            if clump:
+                new, spec = hard_cases.clump(
+                    params, r_clump, ground, view, (x, py), ids, max_height_m, leaf_scale
                 )
-                base = np.array([bx, by, float(ground.height(bx, by))])
-                height = rng.uniform(hmin, hmax) * (0.85 if k else 1.0)
-                gaps = rng.uniform(params.node_spacing_min_m, params.node_spacing_max_m, 64)
-                nodes = params.first_node_m + np.concatenate([[0.0], np.cumsum(gaps)])
-                nodes = nodes[nodes < height]
-                sid = len(stalks)
-                spec = StalkSpec(
-                    id=sid,
-                    plant=plant,
-                    row=row,
-                    base=base,
-                    axis=axis,
-                    height_m=float(height),
-                    radius_base_m=0.5 * rng.uniform(dmin, dmax),
-                    taper=params.taper,
-                    nodes_m=nodes,
-                    rind_strength_n=float(
-                        max(
-                            10.0, rng.normal(params.rind_strength_mean_n, params.rind_strength_sd_n)
-                        )
-                    ),
-                    tint=_jitter(rng, STALK_RGB, 0.06),
-                )
-                stalks.append(spec)
-                new_leaves, new_sheaths = _stalk_leaves(
-                    params, rng, extra, ground, spec, max_height_m, leaf_scale
-                )
-                leaves += new_leaves
-                sheaths += new_sheaths
-                if rng.random() < params.vine_probability:
-                    vines.append(_vine(rng, spec, params))
-            if rng.random() < params.vertical_leaf_probability:
-                s0 = stalks[-1]
-                h = rng.uniform(0.02, 0.12)
-                attach = s0.base + h * s0.axis
-                leaves.append(
-                    _leaf(
-                        rng,
-                        ground,
-                        attach,
-                        rng.uniform(0, 2 * np.pi),
-                        rng.uniform(0.3, 0.6),
-                        rng.uniform(0.03, 0.06),
-                        rng.uniform(
-                            params.vertical_leaf_elevation_min_rad,
-                            params.vertical_leaf_elevation_max_rad,
-                        ),
-                        rng.uniform(0.2, 0.8),
-                        rng.uniform(0.0, 0.4),
-                        labels.LEAF,
-                        _jitter(rng, LEAF_RGB, 0.08),
-                    )
-                )
+                clumps.append(spec)
+            grown.stalks += new.stalks
+            grown.leaves += new.leaves
+            grown.sheaths += new.sheaths
+            grown.vines += new.vines
             plant += 1
             x += rng.uniform(params.plant_spacing_min_m, params.plant_spacing_max_m)
-    leaves += _weeds(params, extra, ground, x_range_m, (params.robot_clearance_m, y_range[1]))
-    # The row runs at row_y_m from the cameras' line y = 0. Blades reaching into the robot's
-    # band end before it, with a pointed tip (flattening them against it would make bright
-    # vertical sheets no real row has).
+    leaves = grown.leaves
+    leaves += organs.weeds(params, extra, ground, x_range_m, (params.robot_clearance_m, y_range[1]))
+    leaves += hard_cases.standing_leaves(params, r_standing, ground, view, grown.stalks)
+    hiding, hidden = hard_cases.hide_stalks(
+        params, r_hidden, ground, view, grown.stalks, max_height_m
+    )
+    leaves += hiding
+    return FieldGeometry(
+        grown.stalks,
+        _clear_band(leaves, params.robot_clearance_m),
+        grown.vines,
+        ground,
+        x_range_m,
+        y_range,
+        grown.sheaths,
+        clumps,
+        hidden,
+    )
+
+
+def _clear_band(leaves: list[LeafSpec], clearance_m: float) -> list[LeafSpec]:
+    """The row runs at row_y_m from the cameras' line y = 0. Blades reaching into the robot's
+    band end before it, with a pointed tip (flattening them against it would make bright
+    vertical sheets no real row has)."""
     pushed = []
     for leaf in leaves:
         edge = 0.5 * leaf.widths * np.abs(leaf.sides[:, 1])
-        inside = leaf.centers[:, 1] < params.robot_clearance_m + edge
+        inside = leaf.centers[:, 1] < clearance_m + edge
         if not inside.any():
             pushed.append(leaf)
             continue
@@ -325,130 +318,7 @@ def generate_field(
                 fold_m=leaf.fold_m[:n],
             )
         )
-    return FieldGeometry(stalks, pushed, vines, ground, x_range_m, y_range, sheaths)
-
-
-def _stalk_leaves(
-    params: FieldParams,
-    rng: np.random.Generator,
-    extra: np.random.Generator,
-    ground: Ground,
-    s: StalkSpec,
-    max_height_m: float,
-    scale: float,
-) -> tuple[list[LeafSpec], list[SheathSpec]]:
-    out = []
-    sheaths = []
-    az = rng.uniform(0.0, 2.0 * np.pi)
-    for node_i, node in enumerate(s.nodes_m):
-        if node * s.axis[2] > max_height_m + 0.6:
-            break
-        az += np.pi + rng.normal(0.0, 0.8)  # roughly alternating, scattered azimuths
-        dead = node < params.dead_leaf_max_height_m and rng.random() < params.dead_leaf_probability
-        if not dead and rng.random() >= params.leaf_probability:
-            continue
-        r = float(s.radius_at(node))
-        dir_h = np.array([np.cos(az), np.sin(az), 0.0])
-        attach = s.base + node * s.axis + r * dir_h
-        length = scale * rng.uniform(params.leaf_length_min_m, params.leaf_length_max_m)
-        width = scale * rng.uniform(params.leaf_width_min_m, params.leaf_width_max_m)
-        droop = rng.uniform(params.leaf_droop_min_rad_per_m, params.leaf_droop_max_rad_per_m)
-        twist = rng.uniform(-params.leaf_twist_max_rad, params.leaf_twist_max_rad)
-        if dead:
-            out.append(
-                _leaf(
-                    rng,
-                    ground,
-                    attach,
-                    az,
-                    length * params.dead_leaf_size,
-                    width * params.dead_leaf_size,
-                    rng.uniform(-0.2, 0.5),
-                    droop * 1.8,
-                    twist * 1.5,
-                    labels.DEAD_LEAF,
-                    _jitter(rng, DEAD_RGB, 0.1),
-                )
-            )
-        else:
-            out.append(
-                _leaf(
-                    rng,
-                    ground,
-                    attach,
-                    az,
-                    length,
-                    width,
-                    rng.uniform(params.leaf_elevation_min_rad, params.leaf_elevation_max_rad),
-                    droop,
-                    twist,
-                    labels.LEAF,
-                    _jitter(rng, LEAF_RGB, 0.1),
-                )
-            )
-            if extra.random() < params.sheath_probability:
-                sheaths.append(_sheath(extra, s, params, node_i))
-    return out, sheaths
-
-
-def _sheath(rng: np.random.Generator, s: StalkSpec, params: FieldParams, i: int) -> SheathSpec:
-    """The sheath of the leaf at node ``i``: from the node most of the way to the next."""
-    node = s.nodes_m[i]
-    gap = s.nodes_m[i + 1] - node if i + 1 < len(s.nodes_m) else params.node_spacing_min_m
-    h = node + np.linspace(-0.004, rng.uniform(0.5, 0.85) * gap, 4)
-    # Clear the node swelling, and hug the stalk more tightly towards the sheath's top.
-    r = s.radius_at(h) * (1.0 + params.node_bulge * np.linspace(1.0, 0.3, 4)) + 0.0012
-    return SheathSpec(s.id, s.base + h[:, None] * s.axis, r, _jitter(rng, LEAF_RGB * 1.5, 0.1))
-
-
-def _weeds(
-    params: FieldParams,
-    rng: np.random.Generator,
-    ground: Ground,
-    x: tuple[float, float],
-    y: tuple[float, float],
-) -> list[LeafSpec]:
-    """Short grass blades scattered on the soil."""
-    n = rng.poisson(params.weeds_per_m2 * (x[1] - x[0]) * (y[1] - y[0]))
-    out = []
-    for wx, wy in zip(rng.uniform(*x, n), rng.uniform(*y, n), strict=True):
-        base = np.array([wx, wy, float(ground.height(wx, wy)) - 0.005])
-        out.append(
-            _leaf(
-                rng,
-                ground,
-                base,
-                rng.uniform(0, 2 * np.pi),
-                rng.uniform(0.05, 0.2),
-                rng.uniform(0.004, 0.012),
-                rng.uniform(0.8, 1.5),
-                rng.uniform(2.0, 6.0),
-                rng.uniform(-0.5, 0.5),
-                labels.LEAF,
-                _jitter(rng, LEAF_RGB * 1.2, 0.15),
-            )
-        )
-    return out
-
-
-def _vine(rng: np.random.Generator, s: StalkSpec, params: FieldParams) -> VineSpec:
-    top = rng.uniform(params.vine_height_min_m, params.vine_height_max_m)
-    pitch = rng.uniform(0.1, 0.2)
-    radius = rng.uniform(0.0015, 0.0025)
-    h = np.arange(-0.02, top, 0.01)
-    ang = rng.uniform(0, 2 * np.pi) + 2.0 * np.pi * h / pitch
-    ref = np.array([1.0, 0.0, 0.0])
-    u = np.cross(s.axis, ref)
-    u /= np.linalg.norm(u)
-    v = np.cross(s.axis, u)
-    # Clear the node swellings so the vine never sinks into the stalk.
-    r = s.radius_at(h) * (1.0 + params.node_bulge) + radius
-    centers = (
-        s.base
-        + h[:, None] * s.axis
-        + r[:, None] * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v)
-    )
-    return VineSpec(centers, radius, _jitter(rng, VINE_RGB, 0.1))
+    return pushed
 
 
 def _stalk_stations(s: StalkSpec, bulge: float, top_s: float) -> tuple[F64, F64]:

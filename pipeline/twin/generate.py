@@ -13,6 +13,7 @@ import os
 from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,7 +35,7 @@ from pipeline.twin.dataset import (
     TwinDataset,
     load_dataset,
 )
-from pipeline.twin.field import FieldParams, generate_field, mesh_field
+from pipeline.twin.field import HARD_CASES, FieldParams, generate_field, mesh_field
 from pipeline.twin.frames import DEPTH_SCALE_M, sensed_view, write_frame, write_stereo
 from pipeline.twin.noise import NoiseParams, noisy_cloud
 from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
@@ -272,7 +273,9 @@ def grow_field(
     ``row_length_m``: the same stalks and leaves whatever frames are taken of it."""
     r_field = np.random.default_rng(np.random.SeedSequence(seed).spawn(6)[1])
     z_cap = prof.view_heights(_far_m(prof, params.field))[1] + 0.15
-    return generate_field(params.field, r_field, (0.0, row_length_m), prof.distance_m, z_cap)
+    return generate_field(
+        params.field, r_field, (0.0, row_length_m), prof.distance_m, z_cap, prof.field_view()
+    )
 
 
 def regrow_field(ds: TwinDataset) -> FieldGeometry:
@@ -281,8 +284,17 @@ def regrow_field(ds: TwinDataset) -> FieldGeometry:
     gen = ds.manifest.generator or {}
     if "params" not in gen or "row_length_m" not in gen:
         raise StalkbotError(f"{ds.root}: not a twin dataset (its manifest names no generator)")
-    params = TwinParams.model_validate(gen["params"])
+    params = recorded_params(gen)
     return grow_field(PROFILES[ds.manifest.profile], params, ds.manifest.seed, gen["row_length_m"])
+
+
+def recorded_params(generator: dict[str, Any]) -> TwinParams:
+    """The parameters a twin dataset's manifest (its ``generator``) records. One generated
+    before the hard cases (issue 16) records none of their probabilities: they were off in its
+    field, so they are 0 here, not the default mix."""
+    raw = dict(generator["params"])
+    raw["field"] = {**dict.fromkeys(HARD_CASES, 0.0), **raw.get("field", {})}
+    return TwinParams.model_validate(raw)
 
 
 def _generate_into(

@@ -94,8 +94,44 @@ class SheathSpec:
 
 
 @dataclass(frozen=True)
+class CameraView:
+    """Where the cameras see the field from: their optical centres ``height_m`` above the
+    ground on the line y = 0 (they look towards +y), the slopes (tangents) of their lowest and
+    highest rays and the tangent of half their horizontal field of view."""
+
+    height_m: float
+    tan_low: float
+    tan_high: float
+    tan_half_width: float
+
+    @classmethod
+    def spanning(cls, distance_m: float, top_m: float) -> CameraView:
+        """A view that sees from the ground up to ``top_m`` at ``distance_m``."""
+        d = max(distance_m, 0.05)
+        return cls(0.5 * top_m, -0.5 * top_m / d, 0.5 * top_m / d, 1.0)
+
+    def heights(self, distance_m: float | F64) -> tuple[F64, F64]:
+        """Lowest and highest heights above the cameras' ground seen at ``distance_m``."""
+        d = np.asarray(distance_m, dtype=np.float64)
+        return self.height_m + d * self.tan_low, self.height_m + d * self.tan_high
+
+
+@dataclass(frozen=True)
+class ClumpSpec:
+    """A tight clump: its stalks' ids, each set beside the one before it, and the height
+    (world z) at which their surface gaps were drawn (they are near-parallel, so the gaps
+    change only a little with height)."""
+
+    stalks: tuple[int, ...]
+    z_m: float
+
+
+@dataclass(frozen=True)
 class FieldGeometry:
-    """All objects of a field; the truth is ``stalks``."""
+    """All objects of a field; the truth is ``stalks``. ``clumps`` and ``hidden_m`` record
+    two of the hard cases (:mod:`pipeline.twin.hard_cases`): the tight clumps, and the stalks
+    leaves hide from the cameras but for a window (stalk id: the window's lowest and highest
+    world z)."""
 
     stalks: list[StalkSpec]
     leaves: list[LeafSpec]
@@ -104,3 +140,5 @@ class FieldGeometry:
     x_range_m: tuple[float, float]
     y_range_m: tuple[float, float]
     sheaths: list[SheathSpec] = field(default_factory=list)
+    clumps: list[ClumpSpec] = field(default_factory=list)
+    hidden_m: dict[int, tuple[float, float]] = field(default_factory=dict)

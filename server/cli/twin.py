@@ -8,6 +8,7 @@ import typer
 
 from pipeline.twin.cameras import PROFILES
 from pipeline.twin.request import TwinRequest
+from pipeline.twin.variants import DEFAULT_VARIANT, VARIANTS
 from server.cli.common import default
 
 
@@ -38,13 +39,30 @@ def generate(
             "frames see the most); captures of one field share its seed and row length"
         ),
     ] = None,
+    variant: Annotated[
+        str,
+        typer.Option(
+            help="the field's hard cases: "
+            + "; ".join(f"{name}: {text}" for name, text in VARIANTS.items())
+        ),
+    ] = DEFAULT_VARIANT,
 ) -> None:
     """Render a twin row: stereo pairs, truth depth and labels, clouds, poses, odometry, truth."""
     from pipeline.twin.generate import generate_dataset
+    from pipeline.twin.variants import variant_params
 
+    params = variant_params(variant)
     start = time.perf_counter()
     ds = generate_dataset(
-        out, profile, seed, frames, row_length, scale, stereo=stereo, first_frame_x_m=first_frame_x
+        out,
+        profile,
+        seed,
+        frames,
+        row_length,
+        scale,
+        stereo=stereo,
+        params=params,
+        first_frame_x_m=first_frame_x,
     )
     seconds = time.perf_counter() - start
     points = sum(len(f.cloud()) for f in ds.frames)

@@ -6,6 +6,10 @@ arrays, image pixels), not of PLY/PNG files, so a writer change that keeps the d
 The checksums were taken with the generator before the speed work (and are the same after);
 they hold for the pinned numpy/Open3D/OpenCV versions. If a dependency upgrade changes them,
 check the twin's quality figures (``stalkbot bench twin``) before re-pinning.
+
+``FLASH`` and ``DUO3D`` are the field before the hard cases of issue 16 (variant ``baseline``):
+the hard cases draw from their own streams, so with them off the output is still the one pinned
+before they existed. ``FLASH_MIXED`` pins the default mix.
 """
 
 import hashlib
@@ -14,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.twin import generate_dataset
+from pipeline.twin import generate_dataset, variant_params
 from pipeline.twin.dataset import TwinDataset
 
 pytestmark = pytest.mark.slow
@@ -60,8 +64,17 @@ DUO3D = {
 }
 
 
+FLASH_MIXED = {
+    "truth": "c399a3d7c48b0217",
+    "cloud": "1ed6278f99fdef3c",
+    "labels": "11b8168a0cc354c2",
+    "stereo": "719306b67bbbaa9f",
+    "left": "c19937518eadb16e",
+}
+
+
 def _flash(out: Path) -> TwinDataset:
-    return generate_dataset(out, "flash", 4, frames=2, scale=0.2)
+    return generate_dataset(out, "flash", 4, frames=2, scale=0.2, params=variant_params("baseline"))
 
 
 @pytest.fixture(scope="module")
@@ -75,8 +88,15 @@ def test_flash_output_is_pinned(flash: TwinDataset) -> None:
 
 def test_duo3d_output_is_pinned(tmp_path: Path) -> None:
     # Grey images and StereoBM: the other camera and matcher path.
-    ds = generate_dataset(tmp_path / "duo3d", "duo3d", 4, frames=1, scale=1.0)
+    ds = generate_dataset(
+        tmp_path / "duo3d", "duo3d", 4, frames=1, scale=1.0, params=variant_params("baseline")
+    )
     assert _digest(ds) == DUO3D
+
+
+def test_default_mix_output_is_pinned(tmp_path: Path) -> None:
+    ds = generate_dataset(tmp_path / "mixed", "flash", 4, frames=2, scale=0.2)  # no params
+    assert _digest(ds) == FLASH_MIXED
 
 
 def test_generation_is_deterministic(flash: TwinDataset, tmp_path: Path) -> None:

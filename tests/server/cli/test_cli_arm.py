@@ -79,8 +79,10 @@ def test_bad_input_is_one_line_and_no_motion(tmp_path: Path, args: list[str], me
 @pytest.mark.slow
 def test_simulate_on_a_twin_field(tmp_path: Path) -> None:
     twin = tmp_path / "twin"
+    # Today's field without clumps: the test needs a stalk with no neighbour within the
+    # gripper's reach, which a field where a third of the plants are clumps may not have.
     p = run("twin", "generate", str(twin), "--frames", "1", "--scale", "0.2", "--no-stereo",
-            timeout=300)  # fmt: skip
+            "--variant", "baseline", timeout=300)  # fmt: skip
     assert p.returncode == 0, p.stderr
     from pipeline.twin.dataset import load_dataset
 

@@ -39,6 +39,17 @@ def test_generate_and_info(tmp_path: Path) -> None:
     assert "truth:" in info.stdout
 
 
+@pytest.mark.slow
+def test_generate_a_variant_records_its_field(tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    proc = run("twin", "generate", out, "--profile", "duo3d", "--frames", 1, "--scale", 0.25,
+               "--no-stereo", "--variant", "clumps")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    field = json.loads((out / "manifest.json").read_text())["generator"]["params"]["field"]
+    assert field["clump_probability"] == pytest.approx(1 / 3)
+    assert field["standing_leaf_probability"] == field["hidden_stalk_probability"] == 0.0
+
+
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
@@ -48,6 +59,7 @@ def test_generate_and_info(tmp_path: Path) -> None:
         (("--scale", "0"), "scale must be in (0, 1]"),
         (("--scale", "1.5"), "scale must be in (0, 1]"),
         (("--row-length", "0.2", "--frames", "20"), "too short"),
+        (("--variant", "dense"), "unknown variant 'dense'; use one of baseline, leaves, clumps"),
     ],
 )
 def test_bad_arguments(tmp_path: Path, args: tuple[str, ...], needle: str) -> None:
