@@ -64,6 +64,13 @@ class GraspPoint(BaseModel):
     position: Vec3
     stalk: int | None = None
     reachable: bool | None = None
+    confidence: float | None = Field(
+        default=None,
+        ge=0.0,
+        le=1.0,
+        description="how surely a stalk is under it, from pipeline C's check "
+        "(pipeline/grasp/check.py); None: not checked",
+    )
 
 
 class DetectionResult(JsonFile):

@@ -388,10 +388,10 @@ async function showRun(id) {
   const rows = [];
   r.stalks.forEach((s, k) => {
     const mid = s.base.map((v, i) => ((v + s.top[i]) / 2).toFixed(3)).join(", ");
-    rows.push(`<tr data-at="${mid}" title="click: focus the 3-D view here"><td>${k}</td><td>stalk</td><td>${mid}</td><td>${s.radius ? (1000 * s.radius).toFixed(1) : "-"}</td><td><button class="labeller-only" data-testid="detection-accept" data-run="${id}" data-k="${k}" data-do="accept">Accept as label</button> <button class="labeller-only" data-run="${id}" data-k="${k}" data-do="reject">Reject</button> <button class="operator-only" data-run="${id}" data-k="${k}" data-do="measure">Measure</button></td></tr>`);
+    rows.push(`<tr data-at="${mid}" title="click: focus the 3-D view here"><td>${k}</td><td>stalk</td><td>${mid}</td><td>${s.radius ? (1000 * s.radius).toFixed(1) : "-"}</td><td>-</td><td><button class="labeller-only" data-testid="detection-accept" data-run="${id}" data-k="${k}" data-do="accept">Accept as label</button> <button class="labeller-only" data-run="${id}" data-k="${k}" data-do="reject">Reject</button> <button class="operator-only" data-run="${id}" data-k="${k}" data-do="measure">Measure</button></td></tr>`);
   });
   r.grasp_points.forEach((g, k) => {
-    rows.push(`<tr data-at="${g.position.join(",")}" title="click: focus the 3-D view here"><td>${k}</td><td>grasp point</td><td>${g.position.map((v) => v.toFixed(3)).join(", ")}</td><td>-</td><td></td></tr>`);
+    rows.push(`<tr data-at="${g.position.join(",")}" title="click: focus the 3-D view here"><td>${k}</td><td>grasp point</td><td>${g.position.map((v) => v.toFixed(3)).join(", ")}</td><td>-</td><td data-testid="grasp-confidence">${g.confidence == null ? "-" : g.confidence.toFixed(2)}</td><td></td></tr>`);
   });
   $("#detection-table tbody").innerHTML = rows.join("");
   $("#detections-count").textContent = String(r.stalks.length + r.grasp_points.length);

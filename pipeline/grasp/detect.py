@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -37,6 +38,7 @@ from pipeline.cloud import PointCloud, apply_rigid
 from pipeline.errors import StalkbotError
 from pipeline.frontend.filters import voxel_downsample
 from pipeline.frontend.stitch import PairFit, check_rigid, register_clouds
+from pipeline.grasp.check import check_grasp_points
 from pipeline.grasp.params import (
     GraspParams,
     Reachability,
@@ -44,6 +46,7 @@ from pipeline.grasp.params import (
 )
 from pipeline.grasp.steps import (
     group_into_stalks,
+    level_basis,
     mean_brightness,
     onto_axis,
     order_for_planner,
@@ -55,7 +58,7 @@ from pipeline.grasp.steps import (
     vec3,
 )
 from pipeline.progress import CancelToken, ProgressCallback, check, report
-from pipeline.results import DetectionResult, GraspPoint
+from pipeline.results import DetectionResult, GraspPoint, Stalk
 
 
 def detect_grasp_points(
@@ -65,6 +68,7 @@ def detect_grasp_points(
     up: ArrayLike = (0.0, 0.0, 1.0),
     reachable: Reachability | None = None,
     arm_origin: ArrayLike | None = None,
+    viewpoints: ArrayLike | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> DetectionResult:
@@ -75,7 +79,9 @@ def detect_grasp_points(
     hardware's IK); without it ``params.reach`` decides, and without either every grasp
     point's ``reachable`` is None. ``arm_origin`` is where "nearest" is measured from: default
     the reach volume's centre, else the frame's origin (the camera, on the mast beside the
-    arm). A cloud where nothing survives pruning gives an empty result with a ``reason``.
+    arm). ``viewpoints`` ((K, 3), default the frame's origin) are the cameras that saw the
+    cloud, for the grasp-point check (``params.check``, :mod:`pipeline.grasp.check`). A cloud
+    where nothing survives pruning gives an empty result with a ``reason``.
     """
     p = params or GraspParams()
     u = unit_up(up)
@@ -84,7 +90,10 @@ def detect_grasp_points(
     check(cancel)
     pr = prune(cloud, p, up=u, reachable=reachable)
     timings.update(pr.timings_s)
-    extra = {"counts": pr.counts}
+    extra: dict[str, Any] = {"counts": pr.counts}
+    warnings = list(pr.warnings)
+    if warnings:
+        extra["warnings"] = warnings
     if len(pr.cloud) == 0:
         return DetectionResult(
             pipeline="grasp",
@@ -119,8 +128,28 @@ def detect_grasp_points(
         keep = np.isin(labels, big)
         renumber = np.full(len(stalks), -1, dtype=np.int64)
         renumber[big] = np.arange(len(big))
-        pos, labels = pos[keep], renumber[labels[keep]]
+        pos, sl, labels = pos[keep], sl[keep], renumber[labels[keep]]
         stalks = [stalks[i] for i in big]
+    timings["group"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    confidence: NDArray[np.float64] | None = None
+    if p.check is not None and len(pos):
+        report(progress, 0.85, "checking grasp points")
+        check(cancel)
+        views = None if viewpoints is None else np.asarray(viewpoints, np.float64).reshape(-1, 3)
+        outcome = check_grasp_points(
+            pos, labels, sl, pr.color_cloud, level_basis(u), p.check, views
+        )
+        warnings += outcome.warnings
+        extra["dropped_grasp_points"] = [
+            {"position": vec3(pos[i]), "stalk": int(labels[i]),
+             "confidence": round(float(outcome.confidence[i]), 3), "reason": outcome.reasons[i]}
+            for i in np.flatnonzero(~outcome.keep)
+        ]  # fmt: skip
+        keep = outcome.keep
+        pos, labels, confidence = pos[keep], labels[keep], outcome.confidence[keep]
+        stalks, labels = _kept_stalks(stalks, labels)
+        timings["check"] = time.perf_counter() - t3
     reach = reach_mask(pos, p, u, reachable)
     origin = _arm_origin(arm_origin, p)
     order = order_for_planner(pos, reach, origin)
@@ -129,12 +158,19 @@ def detect_grasp_points(
             position=vec3(pos[i]),
             stalk=int(labels[i]),
             reachable=None if reach is None else bool(reach[i]),
+            confidence=None if confidence is None else round(float(confidence[i]), 3),
         )
         for i in order
     ]
-    timings["group"] = time.perf_counter() - t2
     report(progress, 1.0, "done")
     reason = None if points else "no bright vertical stalk section found in the pruned cloud"
+    if not points and extra.get("dropped_grasp_points"):
+        reason = (
+            f"every one of the {len(extra['dropped_grasp_points'])} grasp points found failed "
+            "the stalk check (see dropped_grasp_points)"
+        )
+    if warnings:
+        extra["warnings"] = warnings
     return DetectionResult(
         pipeline="grasp",
         stalks=stalks,
@@ -144,6 +180,16 @@ def detect_grasp_points(
         reason=reason,
         **extra,
     )
+
+
+def _kept_stalks(
+    stalks: list[Stalk], labels: NDArray[np.int64]
+) -> tuple[list[Stalk], NDArray[np.int64]]:
+    """The stalks that still have a grasp point, and the points' labels renumbered to them."""
+    used = np.unique(labels)
+    renumber = np.full(len(stalks), -1, dtype=np.int64)
+    renumber[used] = np.arange(len(used))
+    return [stalks[i] for i in used], renumber[labels]
 
 
 def _arm_origin(arm_origin: ArrayLike | None, p: GraspParams) -> NDArray[np.float64]:
@@ -173,21 +219,22 @@ def prune_frame(frame: PointCloud, params: GraspParams) -> tuple[PointCloud, Poi
     ``icp_max_points``, is thinned by a regular stride to at most that many points (the ICP
     samples a voxel grid from them anyway). The detection copy keeps the
     points passing the colour tests: per-point tests, so running them before stitching changes
-    nothing but the time.
+    nothing but the time. A frame without colour keeps every near point for detection (the
+    detection then warns that it told stalks by shape alone).
     """
-    if frame.rgb is None:
-        raise StalkbotError("grasp point detection needs coloured clouds; a frame has no rgb")
     near = np.ones(len(frame), dtype=bool)
     if params.frame_max_depth_m is not None:
         near = frame.xyz[:, 2] <= params.frame_max_depth_m
+    icp_index = np.flatnonzero(near)
+    if params.icp_max_points is not None and len(icp_index) > params.icp_max_points:
+        icp_index = icp_index[:: math.ceil(len(icp_index) / params.icp_max_points)]
+    if frame.rgb is None:
+        return frame.select(icp_index), frame.select(np.flatnonzero(near))
     bright = near & (frame.rgb >= np.asarray(params.color_min_rgb, dtype=np.uint8)).all(axis=1)
     if params.color_max_rgb is not None:
         bright &= (frame.rgb <= np.asarray(params.color_max_rgb, dtype=np.uint8)).all(axis=1)
     if params.min_red_green_ratio is not None:
         bright &= red_green_mask(frame.rgb, params.min_red_green_ratio)
-    icp_index = np.flatnonzero(near)
-    if params.icp_max_points is not None and len(icp_index) > params.icp_max_points:
-        icp_index = icp_index[:: math.ceil(len(icp_index) / params.icp_max_points)]
     return frame.select(icp_index), frame.select(bright)
 
 
@@ -291,6 +338,7 @@ def detect_grasp_points_in_frames(
         up=u,
         reachable=reach0,
         arm_origin=origin0,
+        viewpoints=np.stack([t[:3, 3] for t in chain]),
         progress=sub if progress is not None else None,
         cancel=cancel,
     )

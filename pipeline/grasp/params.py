@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from pipeline.errors import StalkbotError
 from pipeline.frontend.stitch import IcpStage, StitchParams
+from pipeline.grasp.check import GraspCheckParams
 from pipeline.results import Vec3
 
 Rgb = tuple[int, int, int]
@@ -161,6 +162,11 @@ class GraspParams(BaseModel):
     axis_default_radius_m: float = Field(
         default=0.011, gt=0.0, le=0.05, description="radius used when the fit is unreliable, m"
     )
+    check: GraspCheckParams | None = Field(
+        default=None,
+        description="check the stalk under every grasp point before returning it "
+        "(:mod:`pipeline.grasp.check`); None returns them unchecked, as the thesis does",
+    )
 
     @field_validator("color_min_rgb", "color_max_rgb")
     @classmethod
@@ -218,6 +224,9 @@ class GraspParams(BaseModel):
         - color_max_rgb (245, 245, 245): what still got through was leaf highlights clipped
           near white (G >= 245), whose hue says nothing; 1-2 % of stalk points go with them.
         - axis_radius_m (4, 25) mm: grasp points on the stalk's axis, where the gripper centres.
+        - check: every grasp point's stalk is tested with a local cylinder, its slices'
+          agreement and its colour (:mod:`pipeline.grasp.check`), and dropped with the reason
+          when it fails: a near-vertical leaf or a clump's gap is otherwise a grasp point.
         """
         return cls(
             stitch=StitchParams(
@@ -238,6 +247,7 @@ class GraspParams(BaseModel):
             min_red_green_ratio=0.7,
             color_max_rgb=(245, 245, 245),
             axis_radius_m=(0.004, 0.025),
+            check=GraspCheckParams(),
         )
 
 

@@ -19,7 +19,6 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from pipeline.cloud import PointCloud, apply_rigid
-from pipeline.errors import StalkbotError
 from pipeline.frontend.filters import color_threshold
 from pipeline.frontend.normals import estimate_normals
 from pipeline.grasp.params import CloudStage, GraspParams, Reachability, unit_up
@@ -51,6 +50,7 @@ class Pruned:
         color_kept: (K,) indices of ``color_cloud``'s points in the input cloud.
         counts: points left after each step (``input``, ``reach``, ``color``, ``normals``).
         timings_s: seconds per step.
+        warnings: what was skipped (the colour tests, for a cloud without colour).
     """
 
     cloud: PointCloud
@@ -59,10 +59,17 @@ class Pruned:
     color_kept: NDArray[np.intp]
     counts: dict[str, int]
     timings_s: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     def stage(self, name: CloudStage) -> PointCloud:
         """The cloud after the colour test (``"color"``) or after the normal test too."""
         return self.color_cloud if name == "color" else self.cloud
+
+
+NO_COLOUR_WARNING = (
+    "the cloud has no colour: the colour tests (Table 7.1's color_min, the brightness test, the "
+    "check's colour) were skipped, so leaves are told from stalks by shape alone"
+)
 
 
 def red_green_mask(rgb: NDArray[np.uint8], ratio: float) -> NDArray[np.bool_]:
@@ -108,11 +115,9 @@ def prune(
     """
     p = params or GraspParams()
     u = unit_up(up)
+    warnings = []
     if cloud.rgb is None:
-        raise StalkbotError(
-            "grasp point detection needs a coloured cloud (stalks are told from leaves by "
-            "colour), but this cloud has no rgb"
-        )
+        warnings.append(NO_COLOUR_WARNING)
     timings: dict[str, float] = {}
     counts = {"input": len(cloud)}
     t0 = time.perf_counter()
@@ -127,8 +132,11 @@ def prune(
     counts["reach"] = len(kept)
     t1 = time.perf_counter()
     timings["prune_reach"] = t1 - t0
-    color_cloud, ckept = color_threshold(reach_cloud, p.color_min_rgb, p.color_max_rgb)
-    if p.min_red_green_ratio is not None:
+    if reach_cloud.rgb is None:
+        color_cloud, ckept = reach_cloud, np.arange(len(reach_cloud), dtype=np.intp)
+    else:
+        color_cloud, ckept = color_threshold(reach_cloud, p.color_min_rgb, p.color_max_rgb)
+    if p.min_red_green_ratio is not None and color_cloud.rgb is not None:
         yellowish = red_green_mask(color_cloud.rgb, p.min_red_green_ratio)  # type: ignore[arg-type]
         color_cloud, ckept = color_cloud.select(yellowish), ckept[yellowish]
     kept = kept[ckept]
@@ -144,7 +152,7 @@ def prune(
     final = color_cloud.select(upright)
     counts["normals"] = len(final)
     timings["normals"] = time.perf_counter() - t2
-    return Pruned(final, kept[upright], color_cloud, kept, counts, timings)
+    return Pruned(final, kept[upright], color_cloud, kept, counts, timings, warnings)
 
 
 def slice_centroids(
@@ -220,12 +228,11 @@ def refine_centroids(
     p = params or GraspParams()
     c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3).copy()
     k = len(c)
-    if cloud.rgb is None:
-        raise StalkbotError("centroid refinement needs a coloured cloud")
     if k == 0 or len(cloud) == 0:
         return Refined(c, np.zeros(k, np.int64), np.full(k, np.nan), math.nan, np.zeros(k, bool))
     t = cKDTree(cloud.xyz)
-    bright = cloud.rgb.astype(np.float64).mean(axis=1)
+    # Without colour every point is as bright as the reference: only the neighbour count tests.
+    bright = np.zeros(len(cloud)) if cloud.rgb is None else cloud.rgb.astype(np.float64).mean(1)
     n = np.zeros(k, dtype=np.int64)
     mean_b = np.full(k, np.nan)
     for _ in range(p.refine_iterations):
@@ -236,7 +243,9 @@ def refine_centroids(
                 c[i] = cloud.xyz[g].mean(axis=0)
                 mean_b[i] = bright[g].mean()
     cloud_b = float(bright.mean()) if reference_brightness is None else reference_brightness
-    keep = (n >= p.min_neighbors) & (np.nan_to_num(mean_b, nan=-1.0) > cloud_b)
+    keep = n >= p.min_neighbors
+    if cloud.rgb is not None:
+        keep &= np.nan_to_num(mean_b, nan=-1.0) > cloud_b
     return Refined(c, n, mean_b, cloud_b, keep)
 
 

@@ -156,4 +156,9 @@ def detect_grasp(
     result = result.model_copy(update={"timings_s": {"load": t_load, **result.timings_s}})
     result.write(json_out)
     summary = f"{len(result.grasp_points)} grasp points on {len(result.stalks)} stalks"
+    dropped = result.model_extra.get("dropped_grasp_points") or []
+    if dropped:
+        summary += f" ({len(dropped)} more failed the stalk check)"
+    for warning in result.model_extra.get("warnings") or []:
+        typer.echo(f"warning: {warning}", err=True)
     typer.echo(summary if result.reason is None else f"{summary}: {result.reason}")

@@ -189,6 +189,9 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     capture = _api(served, "/api/datasets")["items"][0]
     assert capture["kind"] == "capture"
     assert _run(page, capture["id"], "grasp") > 0
+    # Each grasp point shows the confidence pipeline C's check gave it.
+    shown = page.get_by_test_id("grasp-confidence").all_text_contents()
+    assert shown and all(0.0 <= float(c) <= 1.0 for c in shown), shown
     with page.expect_download() as got:  # the run for Foxglove, through the page's token
         page.get_by_test_id("run-mcap").click()
     got.value.save_as(tmp_path / "run.mcap")

@@ -241,8 +241,9 @@ def test_bad_inputs_are_user_errors() -> None:
     cloud, _, _ = scene()
     with pytest.raises(StalkbotError, match="up vector"):
         detect_grasp_points(cloud, up=(0, 0, 0))
-    with pytest.raises(StalkbotError, match="rgb"):
-        detect_grasp_points(PointCloud(cloud.xyz), up=UP_CAM)
+    # A cloud without colour is no error: the colour tests are skipped, with a warning.
+    res = detect_grasp_points(PointCloud(cloud.xyz), up=UP_CAM)
+    assert any("no colour" in w for w in res.model_extra["warnings"])
 
 
 # --- twin s7 scenes ------------------------------------------------------------------------
