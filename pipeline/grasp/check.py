@@ -280,7 +280,7 @@ def _fit_scores(
     outside = max(0.0, float(np.linalg.norm(f.center - grasp_xy)) - r)
     # The fit holds the radius in range: at a bound it scores 0.5 and the residual decides.
     scores = {
-        "radius": _score(abs(r - mid), half),
+        "radius": max(0.5, _score(abs(r - mid), half)),
         "inside": _score(outside, params.max_outside_m),
         "residual": _score(f.residual_m, params.max_residual_m),
         "inliers": _score(f.inlier_fraction, params.min_inlier_fraction, upper=False),
