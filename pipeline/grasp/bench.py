@@ -7,35 +7,70 @@ library module needs no hardware). Precision: the share of grasp points within a
 + 15 mm of its axis. Coverage: the share of the reachable, visible stalks (at least the truth's
 ``min_visible_points`` labelled points inside the reach, placed by the true poses) with a correct
 grasp point. Times are wall-clock stage medians, and CPU seconds.
+
+Splits (issue 16): the thesis tuned on the scenes it measured; here the ``tuned`` set was chosen
+on training seeds 1-22 and the benchmark's held-out seeds start at 1000. Each split is run on
+each twin variant (:mod:`pipeline.twin.variants`: today's field ``baseline``, the hard cases
+``leaves``, ``clumps``, ``stretches`` one at a time, and ``mixed``, the default mix of all
+three), and every (variant, split) is reported on its own.
 """
 
 from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from pipeline.evaluate import score_grasp_points
 from pipeline.grasp.detect import detect_grasp_points_in_frames
 from pipeline.grasp.params import GraspParams, Reachability
 from pipeline.twin.labels import STALK_BASE
 
+Split = Literal["train", "held_out"]
+
 
 class GraspBenchParams(BaseModel):
-    """``scenes`` twin s7 datasets from ``seed`` on (tuning used 1-22, so 1000 and up are held
-    out), ``frames`` each, at image ``scale`` (1: the S7's full resolution)."""
+    """``scenes`` held-out twin s7 datasets from ``seed`` on (tuning used 1-22, so 1000 and up
+    are held out) and ``train_scenes`` training ones from ``train_seed`` on, of each twin
+    variant in ``variants``, ``frames`` each, at image ``scale`` (1: the S7's full
+    resolution)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    scenes: int = Field(30, ge=1)
+    scenes: int = Field(30, ge=0)
     seed: int = Field(1000, ge=0)
+    train_scenes: int = Field(10, ge=0)
+    train_seed: int = Field(1, ge=0)
+    variants: list[str] = Field(default_factory=lambda: ["baseline", "mixed"])
     frames: int = Field(5, ge=2)
     scale: float = Field(0.5, gt=0.0, le=1.0)
+
+    @field_validator("variants")
+    @classmethod
+    def _known(cls, v: list[str]) -> list[str]:
+        from pipeline.twin.variants import VARIANTS
+
+        for name in v:
+            if name not in VARIANTS:
+                raise ValueError(f"unknown variant {name!r}; use one of {', '.join(VARIANTS)}")
+        return v
+
+    def runs(self) -> list[tuple[str, Split, list[int]]]:
+        """(variant, split, seeds) of every group the benchmark reports."""
+        out: list[tuple[str, Split, list[int]]] = []
+        for v in self.variants:
+            if self.train_scenes:
+                out.append(
+                    (v, "train", list(range(self.train_seed, self.train_seed + self.train_scenes)))
+                )
+            if self.scenes:
+                out.append((v, "held_out", list(range(self.seed, self.seed + self.scenes))))
+        return out
 
 
 def reachable_visible_stalks(
@@ -49,18 +84,26 @@ def reachable_visible_stalks(
 
 
 def scene_rows(
-    bench: GraspBenchParams, params: GraspParams, reachable: Reachability, cache: Path
+    bench: GraspBenchParams,
+    params: GraspParams,
+    reachable: Reachability,
+    cache: Path,
+    variant: str = "baseline",
+    seeds: Sequence[int] | None = None,
 ) -> Iterator[dict[str, Any]]:
-    """One row per scene: seed, points, grasp points, wrong ones, reachable visible stalks,
-    covered ones, CPU seconds, the stage times (``timings_s``) and the pairs placed by odometry
-    only (``odometry_pairs``). Datasets are generated into ``cache`` and reused from it."""
+    """One row per scene of twin ``variant`` (``seeds``, default the held-out ones): seed,
+    points, grasp points, wrong ones, reachable visible stalks, covered ones, CPU seconds, the
+    stage times (``timings_s``) and the pairs placed by odometry only (``odometry_pairs``).
+    Datasets are generated into ``cache`` and reused from it."""
     from pipeline.twin import generate_dataset, load_dataset
+    from pipeline.twin.variants import variant_params
 
-    for k in range(bench.scenes):
-        s = bench.seed + k
-        path = cache / f"s7-{s}-f{bench.frames}-x{bench.scale:g}"
+    for s in range(bench.seed, bench.seed + bench.scenes) if seeds is None else seeds:
+        tag = "" if variant == "baseline" else f"{variant}-"
+        path = cache / f"s7-{tag}{s}-f{bench.frames}-x{bench.scale:g}"
         if not (path / "manifest.json").exists():
-            generate_dataset(path, "s7", s, frames=bench.frames, scale=bench.scale, stereo=False)
+            generate_dataset(path, "s7", s, frames=bench.frames, scale=bench.scale,
+                             stereo=False, params=variant_params(variant))  # fmt: skip
         ds = load_dataset(path)
         clouds = [f.cloud() for f in ds.frames]
         odo = np.stack([f.odometry for f in ds.frames])  # type: ignore[arg-type]
@@ -82,6 +125,7 @@ def scene_rows(
         required = reachable_visible_stalks(xyz, labels, reachable, truth.min_visible_points)
         covered = {i for i in ev.per_point_truth_ids if i is not None} & required
         yield {
+            "variant": variant,
             "seed": s,
             "points": sum(len(c) for c in clouds),
             "grasp_points": len(ev.per_point_truth_ids),

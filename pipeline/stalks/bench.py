@@ -71,9 +71,11 @@ Rows = Literal["imaged", "all"]
 
 
 class StalkBenchParams(BaseModel):
-    """What ``bench stalks`` runs: ``scenes`` twin flash scenes (5-frame stitched clouds at
-    image ``scale``) from ``first_seed`` on (tuning used 0-19, so 100 and up are held out),
-    scored as they are and thinned at random to ``thin_points`` (0: not); and a twin row of
+    """What ``bench stalks`` runs: ``scenes`` held-out twin flash scenes (5-frame stitched
+    clouds at image ``scale``) from ``first_seed`` on (tuning used 0-19, so 100 and up are held
+    out) and ``train_scenes`` training ones from ``train_seed`` on, of each twin variant in
+    ``variants`` (:mod:`pipeline.twin.variants`), each (variant, split) scored on its own; the
+    baseline's held-out scenes also thinned at random to ``thin_points`` (0: not); and a twin row of
     ``row_length_m`` (0: none) from ``row_seed`` at ``row_scale``, stitched every ``stride``
     frames over ``window`` frames and scored continuously. ``sets`` are the parameter sets of
     :data:`pipeline.stalks.detect.PARAMETER_SETS` to run; ``stitch`` and ``rows`` as in
@@ -83,6 +85,9 @@ class StalkBenchParams(BaseModel):
 
     scenes: int = Field(20, ge=0)
     first_seed: int = Field(100, ge=0)
+    train_scenes: int = Field(10, ge=0)
+    train_seed: int = Field(0, ge=0)
+    variants: list[str] = Field(default_factory=lambda: ["baseline", "mixed"])
     scale: float = Field(0.5, gt=0.0, le=1.0)
     row_length_m: float = Field(20.0, ge=0.0)
     row_seed: int = Field(200, ge=0)
@@ -96,11 +101,26 @@ class StalkBenchParams(BaseModel):
 
     @model_validator(mode="after")
     def _known_sets(self) -> StalkBenchParams:
+        from pipeline.twin.variants import VARIANTS
+
         for name in self.sets:
             if name not in PARAMETER_SETS:
                 raise ValueError(f"unknown parameter set {name!r}; choose from "
                                  f"{', '.join(PARAMETER_SETS)}")  # fmt: skip
+        for name in self.variants:
+            if name not in VARIANTS:
+                raise ValueError(f"unknown variant {name!r}; use one of {', '.join(VARIANTS)}")
         return self
+
+    def groups(self) -> list[tuple[str, str, list[int]]]:
+        """(variant, split, seeds) of every group of scenes the benchmark scores."""
+        out = []
+        for v in self.variants:
+            if self.train_scenes:
+                out.append((v, "train", [self.train_seed + i for i in range(self.train_scenes)]))
+            if self.scenes:
+                out.append((v, "held_out", [self.first_seed + i for i in range(self.scenes)]))
+        return out
 
 
 def scored_truth(truth: Truth, rows: Rows = "imaged") -> Truth:
@@ -116,15 +136,20 @@ def scored_truth(truth: Truth, rows: Rows = "imaged") -> Truth:
 
 def scene_dataset(
     cache: Path, seed: int, *, frames: int = 5, row_length_m: float | None = None,
-    scale: float = 0.5,
+    scale: float = 0.5, variant: str = "baseline",
 ) -> TwinDataset:  # fmt: skip
-    """The twin flash dataset for these settings, generated into ``cache`` if not there yet."""
+    """The twin flash dataset for these settings (``variant`` of :mod:`pipeline.twin.variants`,
+    by default today's field without the hard cases), generated into ``cache`` if not there
+    yet."""
+    from pipeline.twin.variants import variant_params
+
     row = "" if row_length_m is None else f"_row{row_length_m:g}m"
-    out = Path(cache) / f"flash_seed{seed}_frames{frames}{row}_scale{scale:g}"
+    tag = "" if variant == "baseline" else f"_{variant}"
+    out = Path(cache) / f"flash_seed{seed}_frames{frames}{row}_scale{scale:g}{tag}"
     if (out / "manifest.json").is_file():
         return load_dataset(out)
     return generate_dataset(out, "flash", seed, frames=frames, row_length_m=row_length_m,
-                            scale=scale, stereo=False)  # fmt: skip
+                            scale=scale, stereo=False, params=variant_params(variant))  # fmt: skip
 
 
 def row_dataset(cache: Path, seed: int, length_m: float, *, scale: float = 0.5) -> TwinDataset:
@@ -316,14 +341,16 @@ def stalk_bench(
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Per parameter set: ``discrete`` (and ``discrete_thinned``) scores with the scenes'
-    median points and stage times, and ``continuous`` scores with the row's stalk map and its
+    """Per parameter set: ``discrete VARIANT/SPLIT`` scores of each group of scenes (and
+    ``discrete_thinned``, the baseline's held-out ones thinned) with the scenes' median points
+    and stage times, and ``continuous`` scores with the row's stalk map and its
     truth; datasets are generated into ``cache`` on first use and reused after."""
     from pipeline.stalks.detect import PARAMETER_SETS
 
     report(progress, 0.0, "twin datasets")
-    datasets = [scene_dataset(cache, params.first_seed + i, scale=params.scale)
-                for i in range(params.scenes)]  # fmt: skip
+    groups = {f"{v}/{split}": [scene_dataset(cache, s, scale=params.scale, variant=v)
+                               for s in seeds]
+              for v, split, seeds in params.groups()}  # fmt: skip
     row = None
     if params.row_length_m > 0:
         row = row_dataset(cache, params.row_seed, params.row_length_m, scale=params.row_scale)
@@ -332,10 +359,10 @@ def stalk_bench(
         report(progress, k / len(params.sets), f"parameter set {name}")
         p = PARAMETER_SETS[name]()
         out: dict[str, Any] = {}
-        thin = params.thin_points or None
-        for key, points in (("discrete", None), ("discrete_thinned", thin)):
-            if not datasets or (key != "discrete" and points is None):
-                continue
+        runs = [(f"discrete {g}", ds, None) for g, ds in groups.items()]
+        if params.thin_points and "baseline/held_out" in groups:
+            runs.append(("discrete_thinned", groups["baseline/held_out"], params.thin_points))
+        for key, datasets, points in runs:
             d = evaluate_discrete(datasets, p, params.stitch, params.rows, thin_points=points,
                                   cancel=cancel)  # fmt: skip
             out[key] = {**d.scores.model_dump(), "scenes": len(datasets),

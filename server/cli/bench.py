@@ -149,6 +149,16 @@ def bench_stalks(
     first_seed: Annotated[
         int, typer.Option(help="seed of the first scene (tuning used 0-19; 100+ is held out)")
     ] = default(StalkBenchParams, "first_seed"),
+    train_scenes: Annotated[int, typer.Option(help="training scenes per variant", min=0)] = (
+        default(StalkBenchParams, "train_scenes")
+    ),
+    train_seed: Annotated[int, typer.Option(help="seed of the first training scene")] = default(
+        StalkBenchParams, "train_seed"
+    ),
+    variant: Annotated[
+        list[str] | None,
+        typer.Option(help="twin variant (repeat for several; default baseline and mixed)"),
+    ] = None,
     scale: Annotated[
         float, typer.Option(help="image scale of the scenes' frames (0.5: ~550k points a frame)")
     ] = default(StalkBenchParams, "scale"),
@@ -193,8 +203,10 @@ def bench_stalks(
 
     from pipeline.stalks.bench import stalk_bench
 
+    chosen = {} if variant is None else {"variants": variant}
     params = build_model(
         StalkBenchParams, "benchmark settings", scenes=scenes, first_seed=first_seed,
+        train_scenes=train_scenes, train_seed=train_seed, **chosen,
         scale=scale, row_length_m=row_length, row_seed=row_seed, row_scale=row_scale,
         sets=[s.strip() for s in sets.split(",") if s.strip()], stitch=stitch, rows=rows,
         window=window, stride=stride, thin_points=thin_points,
@@ -217,8 +229,8 @@ def bench_stalks(
                       f"mean diameter {diam} (truth: {t['count']:.0f}, {t['per_metre']:.1f}/m, "
                       f"{1000 * t['mean_diameter_m']:.1f} mm)")  # fmt: skip
                 continue
-            label = "discrete" if d["thin_points"] is None else f"thin {d['thin_points'] // 1000}k"
-            print(f"{name:9s} {label:10s} {_scores(d)}  scenes {d['scenes']}, median "
+            label = key if d["thin_points"] is None else f"thin {d['thin_points'] // 1000}k"
+            print(f"{name:9s} {label:28s} {_scores(d)}  scenes {d['scenes']}, median "
                   f"{d['median_points']:,.0f} points")  # fmt: skip
             times = ", ".join(f"{k} {v:.2f}" for k, v in d["median_times_s"].items())
             print(f"{'':9s} times (median s): {times}")
@@ -231,12 +243,22 @@ def _scores(d: dict[str, Any]) -> str:
 
 
 def bench_grasp(
-    scenes: Annotated[int, typer.Option(help="twin s7 datasets to run", min=1)] = default(
-        GraspBenchParams, "scenes"
+    scenes: Annotated[int, typer.Option(help="held-out twin s7 scenes per variant", min=0)] = (
+        default(GraspBenchParams, "scenes")
     ),
-    seed: Annotated[int, typer.Option(help="seed of the first scene")] = default(
+    seed: Annotated[int, typer.Option(help="seed of the first held-out scene")] = default(
         GraspBenchParams, "seed"
     ),
+    train_scenes: Annotated[int, typer.Option(help="training scenes per variant", min=0)] = (
+        default(GraspBenchParams, "train_scenes")
+    ),
+    train_seed: Annotated[int, typer.Option(help="seed of the first training scene")] = default(
+        GraspBenchParams, "train_seed"
+    ),
+    variant: Annotated[
+        list[str] | None,
+        typer.Option(help="twin variant (repeat for several; default baseline and mixed)"),
+    ] = None,
     frames: Annotated[int, typer.Option(help="frames per dataset", min=2)] = default(
         GraspBenchParams, "frames"
     ),
@@ -252,8 +274,9 @@ def bench_grasp(
 ) -> None:
     """Precision, coverage and per-stage median times of pipeline C on twin s7 scenes.
 
-    See :mod:`pipeline.grasp.bench`: the reach is the arm's IK with the robot at the last
-    frame (:func:`hardware.reach.arm_reachability`).
+    See :mod:`pipeline.grasp.bench`: each twin variant's training and held-out seeds are
+    reported apart; the reach is the arm's IK with the robot at the last frame
+    (:func:`hardware.reach.arm_reachability`).
     """
     import tempfile
 
@@ -262,24 +285,34 @@ def bench_grasp(
     from server.cli.grasp import load_params as load_grasp_params
 
     params = load_grasp_params(preset_name, params_file, None, None, None)
+    chosen = {} if variant is None else {"variants": variant}
     bench = build_model(GraspBenchParams, "benchmark settings", scenes=scenes, seed=seed,
-                        frames=frames, scale=scale)  # fmt: skip
-    rows = []
+                        train_scenes=train_scenes, train_seed=train_seed, frames=frames,
+                        scale=scale, **chosen)  # fmt: skip
+    groups: dict[str, dict[str, Any]] = {}
+    reach = arm_reachability()
     with tempfile.TemporaryDirectory(prefix="stalkbot-bench-grasp-") as tmp:
         root = data_dir or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        for row in scene_rows(bench, params, arm_reachability(), root):
-            rows.append(row)
-            odo = row["odometry_pairs"]
-            typer.echo(
-                f"seed {row['seed']}: {row['grasp_points']} grasp points, {row['wrong']} wrong, "
-                f"{row['covered']}/{row['required']} reachable stalks covered, "
-                f"{row['timings_s']['total']:.2f} s wall, {row['cpu_s']:.2f} s CPU"
-                + (f", {odo} of {frames - 1} pairs by odometry only" if odo else "")
-            )
-    figures = summarize(rows)
-    figures["preset"] = preset_name if params_file is None else str(params_file)
+        for name, split, seeds in bench.runs():
+            rows = []
+            for row in scene_rows(bench, params, reach, root, variant=name, seeds=seeds):
+                rows.append(row)
+                odo = row["odometry_pairs"]
+                typer.echo(
+                    f"{name} {split} seed {row['seed']}: {row['grasp_points']} grasp points, "
+                    f"{row['wrong']} wrong, {row['covered']}/{row['required']} reachable stalks "
+                    f"covered, {row['timings_s']['total']:.2f} s wall, {row['cpu_s']:.2f} s CPU"
+                    + (f", {odo} of {frames - 1} pairs by odometry only" if odo else "")
+                )
+            groups[f"{name}/{split}"] = {"seeds": [seeds[0], seeds[-1]], **summarize(rows)}
+    figures = {"preset": preset_name if params_file is None else str(params_file),
+               "groups": groups}  # fmt: skip
     typer.echo(json.dumps(figures, indent=2))
+    for key, g in groups.items():
+        typer.echo(f"{key:20s} precision {g['precision']:.3f} ({g['wrong']} wrong of "
+                   f"{g['grasp_points']}), coverage {g['coverage']:.3f}, median "
+                   f"{g['median_wall_s'].get('total', 0.0):.3f} s a scene")  # fmt: skip
     _write_json(json_out, figures)
 
 

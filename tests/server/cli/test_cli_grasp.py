@@ -62,6 +62,24 @@ def test_detect_grasp_writes_result_json(cloud_file: Path, tmp_path: Path) -> No
     assert {"load", "normals", "slices"} <= res.timings_s.keys()
 
 
+def test_detect_grasp_checks_every_grasp_point_and_warns_on_a_cloud_without_colour(
+    tmp_path: Path,
+) -> None:
+    cloud = stalk_cloud()
+    coloured = write_cloud(cloud, tmp_path / "coloured.ply")
+    out = tmp_path / "tuned.json"
+    proc = run("detect", "grasp", str(coloured), "--json", str(out), "--up", "0,-1,0")
+    assert proc.returncode == 0, proc.stderr
+    res = DetectionResult.read(out)
+    assert res.grasp_points and all(0.0 <= g.confidence <= 1.0 for g in res.grasp_points)
+    assert all(d["reason"] for d in res.model_extra.get("dropped_grasp_points", []))
+    bare = write_cloud(PointCloud(cloud.xyz), tmp_path / "bare.ply")
+    proc = run("detect", "grasp", str(bare), "--json", str(tmp_path / "bare.json"),
+               "--up", "0,-1,0")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "warning: the cloud has no colour" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_detect_grasp_reach_sphere_flags_and_prunes(cloud_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "result.json"
     proc = run(
@@ -159,16 +177,24 @@ def test_arm_ik_reach_from_the_mast(tmp_path: Path) -> None:
     assert res.model_extra["counts"]["reach"] < len(cloud)
 
 
-def test_bench_grasp_on_one_twin_scene(tmp_path: Path) -> None:
+def test_bench_grasp_reports_each_variant_and_split(tmp_path: Path) -> None:
     out = tmp_path / "figures.json"
-    proc = run("bench", "grasp", "--scenes", "1", "--seed", "1000", "--frames", "3", "--scale",
-               "0.3", "--data-dir", str(tmp_path / "data"), "--json", str(out))  # fmt: skip
+    data = str(tmp_path / "data")
+    proc = run("bench", "grasp", "--scenes", "1", "--seed", "1000", "--train-scenes", "1",
+               "--train-seed", "1", "--variant", "baseline", "--variant", "leaves", "--frames",
+               "3", "--scale", "0.3", "--data-dir", data, "--json", str(out))  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith("seed 1000: ") and "reachable stalks covered" in proc.stdout
+    assert proc.stdout.startswith("baseline train seed 1: ") and "stalks covered" in proc.stdout
     figures = json.loads(out.read_text())
-    assert figures["scenes"] == 1 and figures["preset"] == "tuned"
-    assert figures["grasp_points"] > 0 and 0.0 <= figures["precision"] <= 1.0
-    assert 0 <= figures["covered_stalks"] <= figures["reachable_visible_stalks"]
-    assert {"stitch", "total"} <= set(figures["median_wall_s"])
-    # The datasets were kept where asked and are reused by a second run.
+    assert figures["preset"] == "tuned"
+    groups = figures["groups"]
+    assert set(groups) == {"baseline/train", "baseline/held_out", "leaves/train",
+                           "leaves/held_out"}  # fmt: skip
+    for key, g in groups.items():
+        assert g["scenes"] == 1 and g["seeds"] == ([1, 1] if "train" in key else [1000, 1000])
+        assert g["grasp_points"] > 0 and 0.0 <= g["precision"] <= 1.0
+        assert 0 <= g["covered_stalks"] <= g["reachable_visible_stalks"]
+        assert {"stitch", "check", "total"} <= set(g["median_wall_s"])
+    # The datasets were kept where asked (a variant's under its name) and are reused.
+    assert (tmp_path / "data" / "s7-leaves-1000-f3-x0.3" / "manifest.json").is_file()
     assert (tmp_path / "data" / "s7-1000-f3-x0.3" / "manifest.json").is_file()

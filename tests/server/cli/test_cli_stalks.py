@@ -115,14 +115,21 @@ def test_bench_stalks_on_a_twin_scene(tmp_path: Path) -> None:
     """One small twin flash scene (generated, 5 frames stitched by ICP) through both sets."""
     out = tmp_path / "bench.json"
     cache = str(tmp_path / "twin")
-    proc = run("bench", "stalks", "--scenes", "1", "--first-seed", "7", "--scale", "0.25",
-               "--row-length", "0", "--thin-points", "300000", "--cache", cache,
+    proc = run("bench", "stalks", "--scenes", "1", "--first-seed", "7", "--train-scenes", "1",
+               "--train-seed", "3", "--variant", "baseline", "--variant", "clumps", "--scale",
+               "0.25", "--row-length", "0", "--thin-points", "300000", "--cache", cache,
                "--json", str(out))  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert "published discrete" in proc.stdout and "default   discrete" in proc.stdout
+    assert "published discrete baseline/held_out" in proc.stdout
+    assert "default   discrete clumps/train" in proc.stdout
     assert "default   thin 300k" in proc.stdout
     figures = json.loads(out.read_text())
-    pub, dflt = figures["published"]["discrete"], figures["default"]["discrete"]
+    assert {k for k in figures["default"] if k.startswith("discrete ")} == {
+        f"discrete {v}/{s}" for v in ("baseline", "clumps") for s in ("train", "held_out")
+    }
+    assert (tmp_path / "twin" / "flash_seed3_frames5_scale0.25_clumps" / "manifest.json").exists()
+    pub = figures["published"]["discrete baseline/held_out"]
+    dflt = figures["default"]["discrete baseline/held_out"]
     thin = figures["default"]["discrete_thinned"]
     assert thin["median_points"] == 300000 < dflt["median_points"]
     assert thin["precision"] >= 0.85 and thin["tp"] >= 5
