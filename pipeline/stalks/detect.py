@@ -4,7 +4,7 @@ Steps (:func:`detect_stalks`): level the cloud (ground z = 0, +z up;
 :mod:`pipeline.frontend.level`), estimate normals, slice and histogram it
 (:mod:`pipeline.stalks.slices`), then search upward cones from the region centroids of the
 lowest slices and fit lines through the centroids
-(:func:`find_stalk_lines`); stalks are reported in the input cloud's frame.
+(:func:`pipeline.stalks.lines.find_stalk_lines`); stalks are reported in the input cloud's frame.
 
 Line search as published (6.1.3): for each base centroid C in slices 0-1, the candidates S are
 the centroids above C inside the cone of half-angle ``cone_angle_rad`` (0.2 rad) around the
@@ -41,13 +41,31 @@ Parameter sets: ``thesis`` (Table 6.1 as printed, alpha/beta absolute point coun
   (:func:`pipeline.stalks.fit.fit_stalk_cylinder`): a candidate whose nearby points do not
   wrap around a thin axis (a vertical leaf) is dropped, the fitted radius is reported, and so
   is the fitted axis (``report_axis``; the centroids lie on the visible surface, a radius in
-  front of it: on training scenes the median offset to the true axis drops from 11 to 1 mm).
+  front of it: on training scenes the median offset to the true axis drops from 11 to 1 mm);
+- clumps (issue 16): a slice region wider than one stalk whose points' normals vote for two or
+  three stalk axes is split into one centroid per axis (``slices.circle_split``,
+  :mod:`pipeline.stalks.clumps`; the density-peak split cannot part stalks under 4 cm apart,
+  :mod:`pipeline.stalks.slices` says why); two lines that fit the same cylinder (the two
+  sides of one stalk) are merged by their fitted axes (``dedupe_fitted_m``);
+- short stretches (issue 16): the centroids no line took are searched again from bases in any
+  slice for lines of ``short_min_inliers`` (2) or more
+  (:func:`~pipeline.stalks.lines.short_stalk_lines`): a stalk hidden but for a 10-25 cm
+  window. Such a line is checked over its own stretch only, and must pass a strong cylinder
+  check (``CylinderCheckParams.short_*``: half its points on the surface, a stalk's radius,
+  near vertical) and not cut into a stalk already found.
 
-What the training misses are (twin flash seeds 0-19, improved set, 75 of 427 stalks): 30 seen
-over less than 0.3 m of their height (the rest hidden by leaves or neighbours, or out of
-view), 22 found as a line but rejected by the cylinder check (mostly stalks in clumps, whose
-neighbours' points crowd the check's neighbourhood), 16 in clumps of stalks under 4 cm apart
-(touching, at 2.5-3.5 cm diameters) whose histogram regions merge, 7 others.
+What the training misses are (twin flash seeds 0-19, improved set before issue 16, 77 of 427
+stalks): 28 seen over less than 0.3 m of their height (the rest hidden by leaves or
+neighbours, or out of view), 23 found as a line but rejected by the cylinder check (mostly in
+clumps: the leaves and neighbours within its 2.5 cm lower the fraction of points on the
+surface), 25 in clumps of stalks under 4 cm apart whose histogram regions merge or whose
+centroids a line through two crossing stalks took, 1 other. After issue 16 (training seeds
+0-19, ``measure.py`` of the issue's notes): today's twin P 0.975 R 0.820 -> P 0.972 R 0.883
+(50 missed); the ``clumps`` variant P 0.974 R 0.732 -> P 0.971 R 0.820; ``stretches``
+P 0.988 R 0.269 -> P 0.968 R 0.574, whose misses are still nearly all stalks seen over one or
+two slices (fewer than 2 centroids, or too few points for the strong check). The price is
+time: detection takes about 20 % longer (2.4 -> 2.9 s a scene; the split 0.2 s, the short
+lines' search and fits 0.2 s).
 """
 
 from __future__ import annotations
@@ -65,8 +83,16 @@ from pipeline.frontend.filters import voxel_downsample
 from pipeline.frontend.normals import estimate_normals
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import DetectionResult, Stalk
+from pipeline.stalks.clumps import CircleSplitParams
 from pipeline.stalks.fit import CloudIndex, CylinderCheckParams, fit_stalk_cylinder
 from pipeline.stalks.level import GroundParams, level_transform
+from pipeline.stalks.lines import (
+    StalkLine,
+    dedupe_lines,
+    dedupe_stalks,
+    find_stalk_lines,
+    short_stalk_lines,
+)
 from pipeline.stalks.slices import SliceParams, SliceResult, slice_histograms
 
 
@@ -78,6 +104,12 @@ class StalkParams(BaseModel):
     cone_angle_rad: float = Field(default=0.2, gt=0.0, lt=1.5, description="Table 6.1 theta")
     inlier_m: float = Field(default=0.025, gt=0.0, description="Table 6.1 rho, metres")
     min_inliers: int = Field(default=4, ge=2, description="Table 6.1 inliers_min")
+    short_min_inliers: int = Field(
+        default=0,
+        ge=0,
+        description="lines with this many inliers (below min_inliers) are stalks if their "
+        "cylinder check is strong (needs cylinder; 0: off)",
+    )
     normal_radius_m: float = Field(default=0.02, gt=0.0, description="normal patch radius, m")
     normal_max_nn: int = Field(default=12, ge=3, description="neighbour cap for normals")
     voxel_m: float = Field(
@@ -94,6 +126,11 @@ class StalkParams(BaseModel):
     )
     region_height: bool = Field(default=False, description="centroid z = region points' mean")
     dedupe_m: float = Field(default=0.0, ge=0.0, description="merge axes closer than this, m")
+    dedupe_fitted_m: float = Field(
+        default=0.0,
+        ge=0.0,
+        description="after the cylinder check, merge stalks whose fitted axes are closer, m",
+    )
     cylinder: CylinderCheckParams | None = Field(
         default=None, description="cylinder confirmation and sizing (None: off)"
     )
@@ -144,9 +181,11 @@ class StalkParams(BaseModel):
                 step_m=0.05,
                 thickness_m=0.1,
                 n_slices=16,
+                circle_split=CircleSplitParams(),
             ),
             base_slices=8,
             min_inliers=5,
+            short_min_inliers=2,
             voxel_m=0.004,
             msac=True,
             best_first=True,
@@ -154,7 +193,8 @@ class StalkParams(BaseModel):
             refit_inlier_m=0.01,
             region_height=True,
             dedupe_m=0.015,
-            cylinder=CylinderCheckParams(),
+            dedupe_fitted_m=0.008,
+            cylinder=CylinderCheckParams(max_points=800),
             report_axis=True,
         )
 
@@ -167,192 +207,6 @@ PARAMETER_SETS = {
 """Named parameter sets (the CLI's ``--set``)."""
 DEFAULT_SET = "default"
 """The set the command line, the server and the benchmark run unless told otherwise."""
-
-
-@dataclass(frozen=True, eq=False)
-class StalkLine:
-    """A line through slice centroids, in the levelled frame (metres).
-
-    Attributes:
-        point: a point on the line (the base centroid, or the inliers' mean when refitted).
-        direction: unit direction, pointing up.
-        inliers: indices of the inlier centroids, lowest first.
-        ssd: sum of squared inlier distances to the line, m^2.
-    """
-
-    point: NDArray[np.float64]
-    direction: NDArray[np.float64]
-    inliers: NDArray[np.int64]
-    ssd: float
-
-    def at_height(self, z: float) -> NDArray[np.float64]:
-        """The point of the line at height ``z``."""
-        return self.point + (z - self.point[2]) / self.direction[2] * self.direction
-
-
-def _line_distances(
-    points: NDArray[np.float64], origin: NDArray[np.float64], directions: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """(L, P) distances of ``points`` to the lines through ``origin`` along unit ``directions``."""
-    rel = points - origin
-    along = directions @ rel.T
-    sq = (rel * rel).sum(axis=1)[None, :] - along**2
-    return np.sqrt(np.maximum(sq, 0.0))
-
-
-def _fit_line(points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Least-squares line (mean, unit upward direction) through ``points``."""
-    mean = points.mean(axis=0)
-    _, _, vt = np.linalg.svd(points - mean, full_matrices=False)
-    d = vt[0]
-    return mean, d if d[2] >= 0 else -d
-
-
-def _refit(
-    c: NDArray[np.float64], members: NDArray[np.int64], p: StalkParams
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
-    """Least-squares line through ``members``; with ``refit_inlier_m`` > 0, twice more through
-    only the members that close to the last fit (a leaf's or a neighbour's centroid within
-    ``inlier_m`` tilts the line; dropped, it stays free for another stalk)."""
-    point, direction = _fit_line(c[members])
-    if p.refit_inlier_m <= 0:
-        return point, direction, members
-    for _ in range(2):
-        d = _line_distances(c[members], point, direction[None])[0]
-        keep = members[d <= p.refit_inlier_m]
-        if len(keep) < 3 or len(keep) == len(members):
-            break
-        members = keep
-        point, direction = _fit_line(c[members])
-    return point, direction, members
-
-
-def _closest_per_slice(
-    dist: NDArray[np.float64], inl: NDArray[np.bool_], slice_of: NDArray[np.int64]
-) -> NDArray[np.bool_]:
-    """``inl`` keeping, per line (row) and slice, only the inlier closest to the line."""
-    big = np.where(inl, dist, np.inf)
-    keep = np.zeros_like(inl)
-    rows = np.arange(len(big))
-    for sl in np.unique(slice_of):
-        cols = np.flatnonzero(slice_of == sl)
-        j = cols[np.argmin(big[:, cols], axis=1)]
-        keep[rows, j] = np.isfinite(big[rows, j])
-    return keep
-
-
-@dataclass(frozen=True, eq=False)
-class _Candidate:
-    """The best line from one base centroid and the centroids it looked at (its cone)."""
-
-    line: StalkLine | None
-    score: float
-    looked_at: NDArray[np.int64]
-
-
-def _line_from_base(
-    b: int, c: NDArray[np.float64], s: NDArray[np.int64], used: NDArray[np.bool_], p: StalkParams
-) -> _Candidate:
-    """Cone search and line RANSAC from base centroid ``b`` over the unused centroids."""
-    rel = c - c[b]
-    dz = rel[:, 2]
-    in_cone = (dz > 1e-9) & (np.hypot(rel[:, 0], rel[:, 1]) < dz * np.tan(p.cone_angle_rad))
-    cand = np.flatnonzero(in_cone & ~used)
-    looked_at = np.concatenate([[b], cand])
-    if len(cand) + 1 < p.min_inliers:
-        return _Candidate(None, 0.0, looked_at)
-    group = looked_at
-    dirs = rel[cand] / np.linalg.norm(rel[cand], axis=1, keepdims=True)
-    dist = _line_distances(c[group], c[b], dirs)  # (candidates, group)
-    inl = dist <= p.inlier_m
-    if p.one_per_slice:
-        inl = _closest_per_slice(dist, inl, s[group])
-    count = inl.sum(axis=1)
-    ssd = np.where(inl, dist**2, 0.0).sum(axis=1)
-    if p.msac:
-        # Each inlier scores 1 - (d / rho)^2: a line through the centres beats one that
-        # merely passes within rho of as many of them.
-        best = int(np.argmax(count - ssd / p.inlier_m**2))
-    else:
-        best = int(np.lexsort((ssd, -count))[0])
-    if count[best] < p.min_inliers:
-        return _Candidate(None, 0.0, looked_at)
-    members = group[inl[best]]
-    members = members[np.argsort(c[members, 2], kind="stable")]
-    point, direction, best_ssd = c[b], dirs[best], float(ssd[best])
-    if p.refit_line:
-        point, direction, members = _refit(c, members, p)
-        if len(members) < p.min_inliers:
-            return _Candidate(None, 0.0, looked_at)
-        best_ssd = float((_line_distances(c[members], point, direction[None])[0] ** 2).sum())
-    line = StalkLine(point, direction, members, best_ssd)
-    return _Candidate(line, len(members) - best_ssd / p.inlier_m**2, looked_at)
-
-
-def find_stalk_lines(
-    centroids: ArrayLike, slice_index: ArrayLike, params: StalkParams | None = None
-) -> list[StalkLine]:
-    """Cone search and line RANSAC over slice centroids (Algorithm 2 lines 14-21).
-
-    ``centroids`` (K, 3) in the levelled frame, ``slice_index`` (K,) the slice of each.
-    As published, bases are taken bottom-up and each keeps its best line. With
-    ``best_first``, every base's best line is found and the best of all is accepted first
-    (most inliers, MSAC-scored), the bases whose cones lost centroids to it are searched again,
-    and so on: in a clump of stalks a line from the first base reached can borrow the upper
-    centroids of a neighbour and leave that neighbour too few.
-    """
-    p = params or StalkParams()
-    c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)
-    s = np.asarray(slice_index, dtype=np.int64).reshape(-1)
-    used = np.zeros(len(c), dtype=bool)
-    lines: list[StalkLine] = []
-    # Bases bottom-up so a stalk is found from its lowest centroid first.
-    bases = np.flatnonzero(s < p.base_slices)
-    bases = bases[np.lexsort((c[bases, 1], c[bases, 0], s[bases]))]
-    if not p.best_first:
-        for b in bases:
-            if used[b]:
-                continue
-            line = _line_from_base(int(b), c, s, used, p).line
-            if line is not None:
-                used[line.inliers] = True
-                lines.append(line)
-        return lines
-    cands = {int(b): _line_from_base(int(b), c, s, used, p) for b in bases}
-    while True:
-        live = [(k, v) for k, v in cands.items() if v.line is not None and not used[k]]
-        if not live:
-            return lines
-        # Highest score; ties to the lower (earlier) base, as in the bottom-up order.
-        b, best = max(live, key=lambda kv: kv[1].score)
-        assert best.line is not None
-        taken = best.line.inliers
-        used[taken] = True
-        lines.append(best.line)
-        del cands[b]
-        for k in list(cands):
-            if used[k]:
-                del cands[k]
-            elif used[cands[k].looked_at].any():
-                cands[k] = _line_from_base(k, c, s, used, p)
-
-
-def dedupe_lines(
-    lines: list[StalkLine], distance_m: float, heights: tuple[float, float]
-) -> list[StalkLine]:
-    """Drop lines within ``distance_m`` of a line with more inliers at both ``heights``."""
-    if distance_m <= 0 or len(lines) < 2:
-        return list(lines)
-    order = sorted(range(len(lines)), key=lambda i: (-len(lines[i].inliers), lines[i].ssd))
-    at = np.array([[lines[i].at_height(h)[:2] for h in heights] for i in order])  # (L, 2, 2)
-    kept: list[int] = []
-    for k in range(len(order)):
-        if kept:
-            gap = np.linalg.norm(at[kept] - at[k], axis=2).max(axis=1)
-            if (gap < distance_m).any():
-                continue
-        kept.append(k)
-    return [lines[order[k]] for k in kept]
 
 
 def slice_centroids(
@@ -403,6 +257,10 @@ def extract_stalks(
     check(cancel)
     t0 = time.perf_counter()
     lines = find_stalk_lines(cents, sidx, p)
+    short: list[StalkLine] = []
+    if 0 < p.short_min_inliers < p.min_inliers and p.cylinder is not None:
+        short = short_stalk_lines(cents, sidx, lines, p)
+        lines = lines + short
     top_z = p.slices.slice_bounds(p.slices.n_slices - 1)[1]
     heights = (p.slices.base_z_m + 0.25 * top_z, p.slices.base_z_m + 0.75 * top_z)
     lines = dedupe_lines(lines, p.dedupe_m, heights)
@@ -414,24 +272,57 @@ def extract_stalks(
         (line.at_height(p.slices.base_z_m), line.at_height(float(cents[line.inliers[-1], 2])))
         for line in lines
     ]
+    short_ids = {id(q) for q in short}
     index = None
     if p.cylinder is not None and lines:
         index = CloudIndex(cloud, np.array(ends), p.cylinder.search_m)
     for line, (base, top) in zip(lines, ends, strict=True):
         radius = None
         if index is not None:
-            fit = fit_stalk_cylinder(index, base, top, p.cylinder)
+            strong = id(line) in short_ids
+            lo, hi = base, top
+            if strong:
+                # Leftovers beside a found stalk (its far side, a split-off part) need no fit.
+                z_mid = float(cents[line.inliers, 2].mean())
+                if _overlaps(line.at_height(z_mid)[:2], p.cylinder.short_min_radius_m, z_mid,
+                             stalks):  # fmt: skip
+                    continue
+                # A short stalk is checked only over the stretch its centroids cover.
+                half = 0.5 * p.slices.thickness_m
+                lo = line.at_height(float(cents[line.inliers[0], 2]) - half)
+                hi = line.at_height(float(cents[line.inliers[-1], 2]) + half)
+            fit = fit_stalk_cylinder(index, lo, hi, p.cylinder, strong=strong)
             if fit is None:
                 continue
             radius = fit.radius_m
+            if strong:
+                z_mid = float(cents[line.inliers, 2].mean())
+                if _overlaps(_on_axis(fit.cylinder, z_mid)[:2], radius, z_mid, stalks):
+                    continue
             if p.report_axis:
                 # The centroids lie on the visible surface, a radius in front of the axis.
                 base, top = _on_axis(fit.cylinder, base[2]), _on_axis(fit.cylinder, top[2])
         stalks.append(
             Stalk(base=_vec(base), top=_vec(top), radius=radius, score=float(len(line.inliers)))
         )
+    if p.dedupe_fitted_m > 0:
+        stalks = dedupe_stalks(stalks, p.dedupe_fitted_m, heights)
     timings["cylinder"] = time.perf_counter() - t0
     return StalkExtraction(stalks, lines, slices, cents, sidx, timings)
+
+
+def _overlaps(xy: NDArray[np.float64], radius: float, z: float, stalks: list[Stalk]) -> bool:
+    """Whether a stalk of ``radius`` with its axis at ``xy`` at height ``z`` cuts into one of
+    ``stalks``: a short stalk made of the centroids a found stalk left beside it (two stalks'
+    axes are at least their radii apart)."""
+    if not stalks:
+        return False
+    b = np.array([s.base for s in stalks])
+    t = np.array([s.top for s in stalks])
+    r = np.array([s.radius or 0.0 for s in stalks])
+    at = b[:, :2] + ((z - b[:, 2]) / (t[:, 2] - b[:, 2]))[:, None] * (t[:, :2] - b[:, :2])
+    gap = np.linalg.norm(at - xy, axis=1)
+    return bool((gap < radius + r).any())
 
 
 def _on_axis(cyl: Cylinder, z: float) -> NDArray[np.float64]:

@@ -42,6 +42,18 @@ class CylinderCheckParams(BaseModel):
         default=0.75, ge=0.0, le=1.0, description="axial resultant of inlier normals, at most"
     )
     max_points: int = Field(default=1500, ge=10, description="points used by the fit")
+    short_min_inliers: int = Field(
+        default=60, ge=6, description="a short stalk's least surface inliers (strong check)"
+    )
+    short_min_inlier_fraction: float = Field(
+        default=0.5, ge=0.0, le=1.0, description="a short stalk's least inlier fraction"
+    )
+    short_min_radius_m: float = Field(
+        default=0.009, gt=0.0, description="a short stalk's smallest fitted radius, m"
+    )
+    short_max_lean_rad: float = Field(
+        default=0.2, gt=0.0, description="a short stalk's fitted axis from vertical, at most"
+    )
     seed: int = 0
 
     @model_validator(mode="after")
@@ -135,8 +147,14 @@ def fit_stalk_cylinder(
     base: NDArray[np.float64],
     top: NDArray[np.float64],
     params: CylinderCheckParams | None = None,
+    *,
+    strong: bool = False,
 ) -> StalkFit | None:
-    """The cylinder of the stalk along base-top, or None when the points are not a stalk."""
+    """The cylinder of the stalk along base-top, or None when the points are not a stalk.
+
+    ``strong`` asks more of it (the ``short_*`` limits, for a stalk seen over a short stretch,
+    whose few slice centroids say little): more of its points on the surface, a stalk's
+    radius (a leaf's edge fits a thin one), its axis near vertical."""
     p = params or CylinderCheckParams()
     near = index.near_segment(base, top, p.search_m)
     if len(near) < p.min_inliers:
@@ -170,6 +188,13 @@ def fit_stalk_cylinder(
     count = int(inl.sum())
     if count < p.min_inliers or count < p.min_inlier_fraction * len(near):
         return None
+    if strong:
+        if count < p.short_min_inliers or count < p.short_min_inlier_fraction * len(near):
+            return None
+        if cyl.radius < p.short_min_radius_m:
+            return None
+        if np.arccos(min(1.0, abs(float(cyl.axis[2])))) > p.short_max_lean_rad:
+            return None
     if nrm is not None and normal_alignment(nrm[inl], cyl.axis) > p.max_normal_alignment:
         return None
     return StalkFit(cyl, count, len(near))

@@ -11,7 +11,11 @@ an 8-connected region growing over the non-zero bins (connected components that 
 seed); each region's value-weighted centroid is put back in 3-D at the layer's mid height.
 Optionally (``split_distance_m`` > 0, not in the thesis) a region holding several density peaks
 -- stalks that touch, tillers of one plant -- is split into one part per peak
-(:func:`split_regions`).
+(:func:`split_regions`). That does not part stalks closer than about 4 cm: a front arc's
+points fall densest in the bins at its sides (where its surface runs along the view), so two
+touching arcs are densest where they meet and the 1 cm smoothing leaves one broad peak
+there. With ``circle_split`` (not in the thesis either) such a region is split by the stalk
+axes its points' normals vote for (:mod:`pipeline.stalks.clumps`).
 
 Thresholds and density. The thesis's alpha = 40 and beta = 80 are weighted point counts per
 cm^2 for its cameras and range; they do not carry over to another density. ``threshold_mode``
@@ -44,6 +48,7 @@ from scipy import ndimage
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
+from pipeline.stalks.clumps import CircleSplitParams, split_point_regions
 
 ThresholdMode = Literal["absolute", "density", "cloud_size"]
 
@@ -77,6 +82,11 @@ class SliceParams(BaseModel):
     split_sigma_m: float = Field(default=0.01, ge=0.0, description="peak smoothing, m")
     centroid: Literal["mean", "peak"] = Field(
         default="mean", description="region centre: value-weighted mean (thesis) or densest spot"
+    )
+    circle_split: CircleSplitParams | None = Field(
+        default=None,
+        description="split regions whose points' normals vote for several stalk axes "
+        "(pipeline.stalks.clumps; needs normals; None: off)",
     )
 
     @model_validator(mode="after")
@@ -131,7 +141,9 @@ class SliceResult:
         alpha, beta: the thresholds used, in weighted counts per bin.
         histogram: (H, W) weighted histogram before thresholding.
         regions: the seeded regions (:class:`Regions`).
-        centroids: (K, 3) region centroids in metres, z = ``z_m`` (Algorithm 2 line 13).
+        centroids: (K, 3) region centroids in metres, z = ``z_m`` (Algorithm 2 line 13);
+            with ``circle_split``, K may exceed the histogram regions' count: a split region's
+            first part keeps its number, the others follow the regions'.
         point_index: (M,) indices into the cloud of the points in this layer.
         point_region: (M,) region number (1..K) of each of those points, 0 if in none.
     """
@@ -284,6 +296,9 @@ def surface_density(xyz: NDArray[np.float64], cube_m: float) -> float:
     key = np.floor((xyz - xyz.min(axis=0)) / cube_m).astype(np.int64)
     span = key.max(axis=0) + 1
     flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    if int(np.prod(span)) <= 16 * len(flat) + 1_000_000:
+        # A count per cube of the box is cheaper than sorting the keys.
+        return float(np.median(np.bincount(flat)[flat]))
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     return float(np.median(counts[inverse]))
 
@@ -350,8 +365,20 @@ def slice_histograms(
             regions = peak_centres(hist, regions, p.split_sigma_m / p.bin_m)
         ci = regions.centroids_ij
         cxy = origin + (ci + 0.5) * p.bin_m
+        point_index = in_any[sel]
+        point_region = regions.labels.ravel()[flat].astype(np.int32)
+        if p.circle_split is not None and cloud.normals is not None and len(ci):
+            # Only the points in a region take part (and their labels change).
+            inr = np.flatnonzero(point_region)
+            pi = point_index[inr]
+            split = split_point_regions(
+                cloud.xyz[pi, :2], cloud.normals[pi], w_any[sel][inr], point_region[inr], cxy,
+                p.circle_split,
+            )  # fmt: skip
+            cxy = split.centroids_xy
+            point_region[inr] = split.point_region
         mid = 0.5 * (lo + hi)
-        centroids = np.column_stack([cxy, np.full(len(ci), mid)]) if len(ci) else np.empty((0, 3))
+        centroids = np.column_stack([cxy, np.full(len(cxy), mid)]) if len(cxy) else np.empty((0, 3))
         out.append(
             SliceResult(
                 index=s,
@@ -365,8 +392,8 @@ def slice_histograms(
                 histogram=hist,
                 regions=regions,
                 centroids=centroids,
-                point_index=in_any[sel],
-                point_region=regions.labels.ravel()[flat].astype(np.int32),
+                point_index=point_index,
+                point_region=point_region,
             )
         )
     return out
