@@ -234,6 +234,7 @@ def generate_twin(
 ) -> dict[str, Any]:
     """A twin dataset generated into ``out_dir``, and what the store keeps of it."""
     from pipeline.twin.generate import generate_dataset
+    from pipeline.twin.variants import variant_params
 
     ds = generate_dataset(
         Path(out_dir),
@@ -243,6 +244,7 @@ def generate_twin(
         row_length_m=request.get("row_length_m"),
         scale=request["scale"],
         stereo=request["stereo"],
+        params=variant_params(request.get("variant", "mixed")),
         progress=progress,
         cancel=cancel,
     )

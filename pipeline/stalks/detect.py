@@ -65,7 +65,11 @@ centroids a line through two crossing stalks took, 1 other. After issue 16 (trai
 P 0.988 R 0.269 -> P 0.968 R 0.574, whose misses are still nearly all stalks seen over one or
 two slices (fewer than 2 centroids, or too few points for the strong check). The price is
 time: detection takes about 20 % longer (2.4 -> 2.9 s a scene; the split 0.2 s, the short
-lines' search and fits 0.2 s).
+lines' search and fits 0.2 s). Held out once (seeds 100-119, 20 scenes a variant), before ->
+after: baseline P 0.983 R 0.824 -> P 0.985 R 0.892 (F1 0.897 -> 0.936); clumps P 0.993
+R 0.801 -> P 0.992 R 0.872 (0.887 -> 0.928); stretches P 0.982 R 0.565 -> P 0.983 R 0.759
+(0.717 -> 0.857); leaves P 0.936 R 0.824 -> P 0.926 R 0.885 (0.877 -> 0.905); mixed
+P 0.984 R 0.699 -> P 0.966 R 0.811 (0.817 -> 0.882).
 """
 
 from __future__ import annotations

@@ -11,7 +11,8 @@ from pipeline.twin.cameras import PROFILES
 class TwinRequest(BaseModel):
     """What to generate: the camera ``profile``, the ``seed``, ``frames`` (one every 0.1 m),
     the row's length (None: just what the frames see), the image ``scale`` (a fraction of the
-    camera's full resolution) and whether to add OpenCV ``stereo`` clouds. The command line's
+    camera's full resolution), whether to add OpenCV ``stereo`` clouds and the field's ``variant``
+    (:mod:`pipeline.twin.variants`; ``mixed``, the default mix). The command line's
     and the server's defaults; :func:`pipeline.twin.generate.generate_dataset` checks its
     arguments with it."""
 
@@ -23,6 +24,16 @@ class TwinRequest(BaseModel):
     row_length_m: float | None = None
     scale: float = 0.5
     stereo: bool = True
+    variant: str = "mixed"  # variants.DEFAULT_VARIANT, not imported: that loads the field
+
+    @field_validator("variant")
+    @classmethod
+    def _variant(cls, v: str) -> str:
+        from pipeline.twin.variants import VARIANTS
+
+        if v not in VARIANTS:
+            raise ValueError(f"unknown variant {v!r}; use one of {', '.join(VARIANTS)}")
+        return v
 
     @field_validator("profile")
     @classmethod

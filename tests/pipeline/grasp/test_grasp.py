@@ -251,11 +251,16 @@ def test_bad_inputs_are_user_errors() -> None:
 
 @pytest.fixture(scope="module")
 def s7(tmp_path_factory: pytest.TempPathFactory):  # -> pipeline.twin.TwinDataset
-    from pipeline.twin import generate_dataset
+    from pipeline.twin import generate_dataset, variant_params
 
-    # A small mast-camera dataset (3 frames at quarter resolution) keeps the test quick.
+    # A small mast-camera dataset (3 frames at quarter resolution) keeps the test quick. The
+    # field without issue 16's hard cases: half its standing leaves are pale enough to pass the
+    # colour tests, which these tests (of the thesis's colour pruning and the thesis's set's
+    # precision) are not about; bench grasp measures them per variant.
     out = tmp_path_factory.mktemp("twin") / "s7"
-    return generate_dataset(out, "s7", 5, frames=3, scale=0.25, stereo=False)
+    return generate_dataset(
+        out, "s7", 5, frames=3, scale=0.25, stereo=False, params=variant_params("baseline")
+    )
 
 
 @pytest.mark.slow

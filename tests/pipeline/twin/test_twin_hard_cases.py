@@ -23,8 +23,9 @@ from pipeline.twin.cameras import PROFILES
 from pipeline.twin.dataset import TwinDataset
 from pipeline.twin.field import HARD_CASES, generate_field
 from pipeline.twin.generate import recorded_params
+from pipeline.twin.request import TwinRequest
 from pipeline.twin.specs import FieldGeometry, StalkSpec
-from pipeline.twin.variants import VARIANT_FIELDS, variant_field
+from pipeline.twin.variants import DEFAULT_VARIANT, VARIANT_FIELDS, variant_field
 
 FLASH = PROFILES["flash"]
 VIEW = FLASH.field_view()
@@ -70,6 +71,9 @@ def test_variants_and_the_default_mix() -> None:
     assert list(VARIANTS) == ["baseline", "leaves", "clumps", "stretches", "mixed"]
     assert set(VARIANT_FIELDS) == set(VARIANTS)
     assert variant_params("mixed") == TwinParams()  # the default mix is FieldParams' defaults
+    assert TwinRequest().variant == DEFAULT_VARIANT == "mixed"
+    with pytest.raises(ValueError, match="unknown variant 'dense'"):
+        TwinRequest(variant="dense")
     d = FieldParams()
     assert (d.standing_leaf_probability, d.clump_probability, d.hidden_stalk_probability) == (
         0.15,

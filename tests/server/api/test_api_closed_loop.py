@@ -17,9 +17,12 @@ from mcap_support import read_back
 
 pytestmark = pytest.mark.slow
 
-FIELD = {"profile": "s7", "seed": 5, "frames": 1, "scale": 0.1, "row_length_m": 3.0}
+FIELD = {"profile": "s7", "seed": 5, "frames": 1, "scale": 0.1, "row_length_m": 3.0,
+         "variant": "baseline"}  # fmt: skip
 """A 3 m row of the mast camera's profile; its one frame is rendered small: the robot needs
-the field, not the pictures."""
+the field, not the pictures. Today's field without the hard cases: in a clump the simulated
+gripper closes on two stalks at once and reads their joint width, which this test, checking a
+reading's diameter against its stalk's, is not about."""
 
 
 @pytest.fixture(scope="module")
