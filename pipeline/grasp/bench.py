@@ -21,7 +21,7 @@ import statistics
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -30,8 +30,6 @@ from pipeline.evaluate import score_grasp_points
 from pipeline.grasp.detect import detect_grasp_points_in_frames
 from pipeline.grasp.params import GraspParams, Reachability
 from pipeline.twin.labels import STALK_BASE
-
-Split = Literal["train", "held_out"]
 
 
 class GraspBenchParams(BaseModel):
@@ -53,24 +51,17 @@ class GraspBenchParams(BaseModel):
     @field_validator("variants")
     @classmethod
     def _known(cls, v: list[str]) -> list[str]:
-        from pipeline.twin.variants import VARIANTS
+        from pipeline.twin.variants import known_variant
 
-        for name in v:
-            if name not in VARIANTS:
-                raise ValueError(f"unknown variant {name!r}; use one of {', '.join(VARIANTS)}")
-        return v
+        return [known_variant(name) for name in v]
 
-    def runs(self) -> list[tuple[str, Split, list[int]]]:
+    def runs(self) -> list[tuple[str, str, list[int]]]:
         """(variant, split, seeds) of every group the benchmark reports."""
-        out: list[tuple[str, Split, list[int]]] = []
-        for v in self.variants:
-            if self.train_scenes:
-                out.append(
-                    (v, "train", list(range(self.train_seed, self.train_seed + self.train_scenes)))
-                )
-            if self.scenes:
-                out.append((v, "held_out", list(range(self.seed, self.seed + self.scenes))))
-        return out
+        from pipeline.twin.variants import variant_splits
+
+        return variant_splits(
+            self.variants, self.train_seed, self.train_scenes, self.seed, self.scenes
+        )
 
 
 def reachable_visible_stalks(

@@ -68,7 +68,7 @@ def detect_grasp_points(
     up: ArrayLike = (0.0, 0.0, 1.0),
     reachable: Reachability | None = None,
     arm_origin: ArrayLike | None = None,
-    viewpoints: ArrayLike | None = None,
+    viewpoints: NDArray[np.float64] | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> DetectionResult:
@@ -124,21 +124,17 @@ def detect_grasp_points(
     labels, stalks = group_into_stalks(pos, sl, p, up=u)
     if p.min_group_size > 1 and len(stalks):
         sizes = np.bincount(labels, minlength=len(stalks))
-        big = np.flatnonzero(sizes >= p.min_group_size)
-        keep = np.isin(labels, big)
-        renumber = np.full(len(stalks), -1, dtype=np.int64)
-        renumber[big] = np.arange(len(big))
-        pos, sl, labels = pos[keep], sl[keep], renumber[labels[keep]]
-        stalks = [stalks[i] for i in big]
+        keep = np.isin(labels, np.flatnonzero(sizes >= p.min_group_size))
+        pos, sl = pos[keep], sl[keep]
+        stalks, labels = _kept_stalks(stalks, labels[keep])
     timings["group"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     confidence: NDArray[np.float64] | None = None
     if p.check is not None and len(pos):
         report(progress, 0.85, "checking grasp points")
         check(cancel)
-        views = None if viewpoints is None else np.asarray(viewpoints, np.float64).reshape(-1, 3)
         outcome = check_grasp_points(
-            pos, labels, sl, pr.color_cloud, level_basis(u), p.check, views
+            pos, labels, sl, pr.color_cloud, level_basis(u), p.check, viewpoints
         )
         warnings += outcome.warnings
         extra["dropped_grasp_points"] = [
@@ -185,7 +181,8 @@ def detect_grasp_points(
 def _kept_stalks(
     stalks: list[Stalk], labels: NDArray[np.int64]
 ) -> tuple[list[Stalk], NDArray[np.int64]]:
-    """The stalks that still have a grasp point, and the points' labels renumbered to them."""
+    """The stalks that still have a grasp point, in order, and the points' labels renumbered
+    to them."""
     used = np.unique(labels)
     renumber = np.full(len(stalks), -1, dtype=np.int64)
     renumber[used] = np.arange(len(used))

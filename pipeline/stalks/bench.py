@@ -101,26 +101,23 @@ class StalkBenchParams(BaseModel):
 
     @model_validator(mode="after")
     def _known_sets(self) -> StalkBenchParams:
-        from pipeline.twin.variants import VARIANTS
+        from pipeline.twin.variants import known_variant
 
         for name in self.sets:
             if name not in PARAMETER_SETS:
                 raise ValueError(f"unknown parameter set {name!r}; choose from "
                                  f"{', '.join(PARAMETER_SETS)}")  # fmt: skip
         for name in self.variants:
-            if name not in VARIANTS:
-                raise ValueError(f"unknown variant {name!r}; use one of {', '.join(VARIANTS)}")
+            known_variant(name)
         return self
 
     def groups(self) -> list[tuple[str, str, list[int]]]:
         """(variant, split, seeds) of every group of scenes the benchmark scores."""
-        out = []
-        for v in self.variants:
-            if self.train_scenes:
-                out.append((v, "train", [self.train_seed + i for i in range(self.train_scenes)]))
-            if self.scenes:
-                out.append((v, "held_out", [self.first_seed + i for i in range(self.scenes)]))
-        return out
+        from pipeline.twin.variants import variant_splits
+
+        return variant_splits(
+            self.variants, self.train_seed, self.train_scenes, self.first_seed, self.scenes
+        )
 
 
 def scored_truth(truth: Truth, rows: Rows = "imaged") -> Truth:

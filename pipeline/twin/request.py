@@ -29,11 +29,9 @@ class TwinRequest(BaseModel):
     @field_validator("variant")
     @classmethod
     def _variant(cls, v: str) -> str:
-        from pipeline.twin.variants import VARIANTS
+        from pipeline.twin.variants import known_variant
 
-        if v not in VARIANTS:
-            raise ValueError(f"unknown variant {v!r}; use one of {', '.join(VARIANTS)}")
-        return v
+        return known_variant(v)
 
     @field_validator("profile")
     @classmethod

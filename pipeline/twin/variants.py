@@ -47,12 +47,36 @@ VARIANTS: dict[str, str] = {
 DEFAULT_VARIANT = "mixed"
 
 
+def known_variant(name: str) -> str:
+    """``name``, if it names a variant; else a ``ValueError`` listing them (what the request
+    and benchmark models' validators raise)."""
+    if name not in VARIANTS:
+        raise ValueError(f"unknown variant {name!r}; use one of {', '.join(VARIANTS)}")
+    return name
+
+
+def variant_splits(
+    variants: list[str], train_seed: int, train_scenes: int, seed: int, scenes: int
+) -> list[tuple[str, str, list[int]]]:
+    """(variant, split, seeds) of every group of scenes a benchmark reports apart: each
+    variant's ``train_scenes`` training seeds from ``train_seed``, then its ``scenes`` held-out
+    ones from ``seed`` (a split of none is left out)."""
+    out = []
+    for v in variants:
+        if train_scenes:
+            out.append((v, "train", list(range(train_seed, train_seed + train_scenes))))
+        if scenes:
+            out.append((v, "held_out", list(range(seed, seed + scenes))))
+    return out
+
+
 def variant_field(name: str) -> FieldParams:
     """The field settings of variant ``name``; an unknown name is a :class:`StalkbotError`
     listing the known ones."""
-    if name not in VARIANT_FIELDS:
-        raise StalkbotError(f"unknown variant {name!r}; use one of {', '.join(VARIANTS)}")
-    return FieldParams(**VARIANT_FIELDS[name])
+    try:
+        return FieldParams(**VARIANT_FIELDS[known_variant(name)])
+    except ValueError as e:
+        raise StalkbotError(str(e)) from None
 
 
 def variant_params(name: str) -> TwinParams:

@@ -27,6 +27,10 @@ REPO_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 pair."""
 
 JsonOut = Annotated[Path | None, typer.Option("--json", help="also write the figures as JSON")]
+VariantOption = Annotated[
+    list[str] | None,
+    typer.Option(help="twin variant (repeat for several; default baseline and mixed)"),
+]
 
 
 def _write_json(path: Path | None, figures: object) -> None:
@@ -155,10 +159,7 @@ def bench_stalks(
     train_seed: Annotated[int, typer.Option(help="seed of the first training scene")] = default(
         StalkBenchParams, "train_seed"
     ),
-    variant: Annotated[
-        list[str] | None,
-        typer.Option(help="twin variant (repeat for several; default baseline and mixed)"),
-    ] = None,
+    variant: VariantOption = None,
     scale: Annotated[
         float, typer.Option(help="image scale of the scenes' frames (0.5: ~550k points a frame)")
     ] = default(StalkBenchParams, "scale"),
@@ -255,10 +256,7 @@ def bench_grasp(
     train_seed: Annotated[int, typer.Option(help="seed of the first training scene")] = default(
         GraspBenchParams, "train_seed"
     ),
-    variant: Annotated[
-        list[str] | None,
-        typer.Option(help="twin variant (repeat for several; default baseline and mixed)"),
-    ] = None,
+    variant: VariantOption = None,
     frames: Annotated[int, typer.Option(help="frames per dataset", min=2)] = default(
         GraspBenchParams, "frames"
     ),
