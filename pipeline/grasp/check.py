@@ -12,12 +12,16 @@ v-block, so here the stalk under each grasp point is tested before it is returne
    in (a gap's or a leaf's points fit, if anything, the neighbour beside them, centimetres
    away); points on the side of the circle the cameras see (the flanks of two stalks round a
    gap fit a circle too, hollow towards the camera, and so do a leaf and the stalk behind
-   it); a low residual with most points on the circle; normals turning through
+   it; when the free fit curves that way, a second fit started from a circle behind the
+   surface decides, since on a thin or smeared stalk the free fit can shrink to the smallest
+   radius with points all round it, unless that one is held at the largest radius, flat as a
+   leaf); a low residual with most points on the circle; normals turning through
    ``min_arc_rad`` or more over the surface facing the camera (a flat leaf's all point one
    way); and normals whose common perpendicular, the axis, is near ``up``;
-2. **agreement between slices**: a grasp point must agree, in axis and radius, with the
-   nearest checked point of its stalk in another slice (when it has one): a point far off the
-   rest of its chain is a leaf or a neighbour linked to it;
+2. **agreement between slices**: a grasp point's axis must agree with the nearest checked
+   point of its stalk in another slice (when it has one; and their radii too, when
+   ``max_radius_ratio`` is set): a point far off the rest of its chain is a leaf or a
+   neighbour linked to it;
 3. **colour**: the mean colour of its points must be a stalk's (red at least
    ``min_red_green_ratio`` times green); a cloud without colour skips this test with a warning.
 
@@ -98,8 +102,12 @@ class GraspCheckParams(BaseModel):
         lt=math.pi / 2,
         description="lean allowed between slices (Table 6.1's cone angle theta, as the grouping)",
     )
-    max_radius_ratio: float = Field(
-        3.0, ge=1.0, description="a grasp point's radius to its stalk's median radius"
+    max_radius_ratio: float | None = Field(
+        None,
+        ge=1.0,
+        description="a grasp point's fitted radius to its stalk's in the next slice, at most; "
+        "None: off, as by default (on the training seeds the local radii of one stalk varied "
+        "3-6 times between slices, and this test dropped only right grasp points)",
     )
     min_red_green_ratio: float | None = Field(
         0.65, ge=0.0, le=5.0, description="the neighbours' mean red over mean green; None: off"
@@ -161,20 +169,26 @@ def _score(value: float, bound: float, *, upper: bool = True) -> float:
     return 0.5 + 0.5 * min(1.0, margin)
 
 
-def _circle(p: F64, radius_m: tuple[float, float]) -> tuple[F64, float]:
-    """The stalk-sized circle through 2-D points: Kasa's algebraic fit, then Gauss-Newton on
-    the geometric distances (the algebraic fit shrinks circles seen over a short arc); a radius
-    outside ``radius_m`` is held at the nearer bound and only the centre refitted, so a flat
-    leaf or a tight blob is judged as the best stalk it could be."""
-    a = np.column_stack([p, np.ones(len(p))])
-    try:
-        d, e, f = np.linalg.solve(a.T @ a, a.T @ -(p**2).sum(axis=1))
-    except np.linalg.LinAlgError:
-        return p.mean(axis=0), radius_m[0]
-    c = np.array([-d / 2.0, -e / 2.0])
-    r = math.sqrt(max(float(c @ c - f), 0.0))
-    if not math.isfinite(r) or np.linalg.norm(c - p.mean(axis=0)) > 10 * radius_m[1]:
-        c, r = p.mean(axis=0), radius_m[1]  # nearly collinear: start from a flat-leaf guess
+def _circle(
+    p: F64, radius_m: tuple[float, float], start: tuple[F64, float] | None = None
+) -> tuple[F64, float]:
+    """The stalk-sized circle through 2-D points: Kasa's algebraic fit (or ``start``: centre
+    and radius), then Gauss-Newton on the geometric distances (the algebraic fit shrinks
+    circles seen over a short arc); a radius outside ``radius_m`` is held at the nearer bound
+    and only the centre refitted, so a flat leaf or a tight blob is judged as the best stalk it
+    could be."""
+    if start is not None:
+        c, r = np.array(start[0], dtype=np.float64), float(start[1])
+    else:
+        a = np.column_stack([p, np.ones(len(p))])
+        try:
+            d, e, f = np.linalg.solve(a.T @ a, a.T @ -(p**2).sum(axis=1))
+        except np.linalg.LinAlgError:
+            return p.mean(axis=0), radius_m[0]
+        c = np.array([-d / 2.0, -e / 2.0])
+        r = math.sqrt(max(float(c @ c - f), 0.0))
+        if not math.isfinite(r) or np.linalg.norm(c - p.mean(axis=0)) > 10 * radius_m[1]:
+            c, r = p.mean(axis=0), radius_m[1]  # nearly collinear: start from a flat-leaf guess
     fixed = False
     for _ in range(6):
         if not radius_m[0] <= r <= radius_m[1]:
@@ -208,27 +222,49 @@ def _arc_span(directions: F64) -> float:
     return float(hi - lo)
 
 
+def _behind(p: F64, views: F64, radius_m: tuple[float, float]) -> tuple[F64, float]:
+    """A start for a circle behind the points as the nearest camera sees them: a radius of half
+    their width across its line of sight, the centre that far behind their middle."""
+    mid = np.median(p, axis=0)
+    towards = views[np.argmin(np.linalg.norm(views - mid, axis=1))] - mid
+    towards /= max(float(np.linalg.norm(towards)), 1e-12)
+    across = (p - mid) @ np.array([-towards[1], towards[0]])
+    lo, hi = np.percentile(across, [5.0, 95.0])
+    r = min(max(0.5 * float(hi - lo), radius_m[0]), radius_m[1])
+    return mid - r * towards, r
+
+
 def fit_local(
     xyz: F64,
     normals: F64,
     rgb: NDArray[np.uint8] | None,
     params: GraspCheckParams,
     viewpoints: F64 | None = None,
+    *,
+    behind: bool = False,
 ) -> LocalFit | None:
     """The circle of a grasp point's neighbours across the stalk (levelled: +z is up), or None
     when there are too few to fit one. Normals only judge the fit: they face the first camera,
     so on a stalk seen from several frames half the arc's normals may point inwards.
-    ``viewpoints`` (levelled, (K, 3); default the origin) are where the surface was seen from."""
+    ``viewpoints`` (levelled, (K, 3); default the origin) are where the surface was seen from.
+    ``behind`` starts the fit from a circle behind the points as the cameras see them
+    (:func:`_behind`) instead of the algebraic fit: on a noisy arc the free fit can curve the
+    wrong way, a circle hollow towards the camera, or shrink to the smallest radius with the
+    points all round it."""
     if len(xyz) < 3:
         return None
     p = xyz[:, :2]
+    v = np.zeros((1, 2)) if viewpoints is None else np.asarray(viewpoints, np.float64)[:, :2]
     inl = np.ones(len(p), dtype=bool)
     center, r = np.zeros(2), 0.0
+    start = _behind(p, v, params.radius_m) if behind else None
     # Trim: a leaf or a neighbour's arc pulls the first fit, whose inliers are then one arc.
     for _ in range(4):
         if inl.sum() < 3:
             break
-        center, r = _circle(p[inl], params.radius_m)
+        center, r = _circle(p[inl], params.radius_m, start)
+        if start is not None:
+            start = (center, r)
         new = np.abs(np.linalg.norm(p - center, axis=1) - r) <= params.inlier_m
         if np.array_equal(new, inl):
             break
@@ -252,7 +288,6 @@ def fit_local(
     if rgb is not None:
         c = rgb[inl].astype(np.float64).mean(axis=0)
         rg = float(c[0] / max(c[1], 1e-6))
-    v = np.zeros((1, 2)) if viewpoints is None else np.asarray(viewpoints, np.float64)[:, :2]
     towards = v - center
     towards /= np.maximum(np.linalg.norm(towards, axis=1), 1e-12)[:, None]
     seen = (radial @ towards.T).max(axis=1) >= math.cos(params.front_max_rad)
@@ -377,12 +412,23 @@ def check_grasp_points(
             continue
         if len(idx) > params.max_points:
             idx = idx[:: math.ceil(len(idx) / params.max_points)]
-        f = fit_local(xyz_l[idx], n_l[idx], None if rgb is None else rgb[idx], params, view_l)
+        near_rgb = None if rgb is None else rgb[idx]
+        f = fit_local(xyz_l[idx], n_l[idx], near_rgb, params, view_l)
         if f is None:
             reasons[i] = "too few points near it to fit a stalk"
             continue
-        fits[i] = f
         scores[i], reasons[i] = _fit_scores(f, pos_l[i, :2], params)
+        if scores[i]["front"] == 0.0:
+            # The free fit curved away from the cameras: judge the best circle behind the
+            # surface instead (a gap's points fit that no better). One held at the largest
+            # radius is a flat surface, a leaf's: on the training seeds every wrong grasp
+            # point this second fit let through was one, and half the right ones.
+            g = fit_local(xyz_l[idx], n_l[idx], near_rgb, params, view_l, behind=True)
+            if g is not None and g.radius_m < params.radius_m[1]:
+                g_scores, g_reason = _fit_scores(g, pos_l[i, :2], params)
+                if g_reason is None:
+                    f, scores[i], reasons[i] = g, g_scores, None
+        fits[i] = f
         if params.min_red_green_ratio is not None and f.red_green is not None:
             scores[i]["colour"] = _score(f.red_green, params.min_red_green_ratio, upper=False)
             if scores[i]["colour"] == 0.0 and reasons[i] is None:
@@ -402,11 +448,8 @@ def check_grasp_points(
         if agree is None:
             continue
         offset, ratio = agree
-        radius_score = (
-            _score(ratio - 1.0, params.max_radius_ratio - 1.0)
-            if params.max_radius_ratio > 1.0
-            else 1.0
-        )
+        limit = params.max_radius_ratio
+        radius_score = 1.0 if limit is None or limit <= 1.0 else _score(ratio - 1.0, limit - 1.0)
         scores[i]["slices"] = min(_score(offset, params.max_slice_offset_m), radius_score)
         if scores[i]["slices"] == 0.0:
             reasons[i] = (

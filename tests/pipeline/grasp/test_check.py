@@ -158,3 +158,46 @@ def test_pipeline_c_on_a_colourless_cloud_warns_instead_of_failing() -> None:
     res = detect_grasp_points(PointCloud(cam), params, up=(0.0, -1.0, 0.0))
     assert res.grasp_points
     assert any("no colour" in w for w in res.model_extra["warnings"])
+
+
+def test_a_thin_stalk_smeared_by_stitching_is_judged_by_the_circle_behind_its_surface() -> None:
+    # A 6 mm stalk seen as two layers 3 mm apart (odometry drift between frames), 1.5 mm
+    # noise: the free fit shrinks to the smallest radius with points all round it, as if a
+    # side no camera sees were there; the circle behind the surface fits as well, and holds.
+    rng = np.random.default_rng(2)
+    radius = 0.006
+
+    def layer(dx: float, dy: float) -> np.ndarray:
+        th = rng.uniform(-np.pi / 2 - 1.2, -np.pi / 2 + 1.2, 1500)
+        r = radius + rng.normal(0.0, 0.0015, 1500)
+        return np.column_stack(
+            [dx + r * np.cos(th), dy + r * np.sin(th), rng.uniform(0, 0.3, 1500)]
+        )
+
+    cloud = cloud_of([layer(0.0, 0.0), layer(0.003, -0.003)], [STALK_RGB, STALK_RGB])
+    params = GraspCheckParams()
+    near = np.flatnonzero(np.abs(cloud.xyz[:, 2] - 0.15) <= params.half_height_m)
+    near = near[:: int(np.ceil(len(near) / params.max_points))]
+    assert cloud.normals is not None
+    free = fit_local(cloud.xyz[near], cloud.normals[near], None, params, VIEW[None])
+    assert free is not None and free.front_fraction < params.min_front_fraction
+    out = run(cloud, [(0.0, -radius, 0.15)])
+    assert out.reasons == [None]
+    f = out.fits[0]
+    assert f is not None and f.front_fraction >= params.min_front_fraction
+    assert 0.005 <= f.radius_m <= 0.012
+
+
+def test_local_radii_may_differ_between_slices_unless_a_ratio_is_set() -> None:
+    # Noisy short arcs give one stalk's slices radii several times apart (module docstring):
+    # by default only the axes must agree.
+    rng = np.random.default_rng(6)
+    low, high = stalk(rng, 0.0, 0.005), stalk(rng, 0.0, 0.02)
+    cloud = cloud_of([low[low[:, 2] < 0.15], high[high[:, 2] >= 0.15]], [STALK_RGB, STALK_RGB])
+    pos = np.array([(0.0, -0.005, 0.07), (0.0, -0.02, 0.23)])
+    groups, slices = np.zeros(2, dtype=np.int64), np.arange(2)
+    out = check_grasp_points(pos, groups, slices, cloud, level_basis(UP), GraspCheckParams(), VIEW)
+    assert out.reasons == [None, None]
+    strict = GraspCheckParams(max_radius_ratio=3.0)
+    out = check_grasp_points(pos, groups, slices, cloud, level_basis(UP), strict, VIEW)
+    assert all(r is not None and "radius" in r for r in out.reasons)
