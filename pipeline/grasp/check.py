@@ -48,8 +48,10 @@ F64 = NDArray[np.float64]
 class GraspCheckParams(BaseModel):
     """Bounds of the grasp-point check (module docstring). No thesis values (the thesis has no
     such check): chosen on twin s7 training seeds 1-10 of the baseline, ``leaves`` and
-    ``mixed`` variants (:mod:`pipeline.twin.variants`) for precision first, coverage second.
-    Tighter bounds buy little more precision there for much coverage."""
+    ``mixed`` variants (:mod:`pipeline.twin.variants`) for precision first, coverage second,
+    and checked on seeds 11-30 (the second fit behind the surface and the radius agreement
+    left off were chosen on both). Tighter bounds buy little more precision there for much
+    coverage."""
 
     model_config = ConfigDict(extra="forbid")
 
