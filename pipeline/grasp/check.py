@@ -17,7 +17,8 @@ v-block, so here the stalk under each grasp point is tested before it is returne
    radius with points all round it, unless that one is held at the largest radius, flat as a
    leaf); a low residual with most points on the circle; normals turning through
    ``min_arc_rad`` or more over the surface facing the camera (a flat leaf's all point one
-   way); and normals whose common perpendicular, the axis, is near ``up``;
+   way; ``min_arc_flat_rad`` when the fit is held at the largest radius, flatter than a
+   stalk); and normals whose common perpendicular, the axis, is near ``up``;
 2. **agreement between slices**: a grasp point's axis must agree with the nearest checked
    point of its stalk in another slice (when it has one; and their radii too, when
    ``max_radius_ratio`` is set): a point far off the rest of its chain is a leaf or a
@@ -83,6 +84,15 @@ class GraspCheckParams(BaseModel):
     min_inlier_fraction: float = Field(0.3, gt=0.0, le=1.0, description="of the neighbours")
     min_arc_rad: float = Field(
         0.3, ge=0.0, le=2 * math.pi, description="spread of the inliers' normals across, rad"
+    )
+    min_arc_flat_rad: float = Field(
+        1.0,
+        ge=0.0,
+        le=2 * math.pi,
+        description="the spread needed when the fit is held at the largest radius, rad: points "
+        "flatter than any stalk are a leaf's face unless their normals clearly turn (on the "
+        "training seeds every wrong grasp point the check let through was such a fit with "
+        "less than 1 rad)",
     )
     max_tilt_rad: float = Field(0.6, gt=0.0, le=math.pi / 2, description="axis to up")
     front_max_rad: float = Field(
@@ -315,13 +325,15 @@ def _fit_scores(
     r = f.radius_m
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     outside = max(0.0, float(np.linalg.norm(f.center - grasp_xy)) - r)
+    flat = r >= hi * (1.0 - 1e-9)
+    min_arc = max(params.min_arc_rad, params.min_arc_flat_rad) if flat else params.min_arc_rad
     # The fit holds the radius in range: at a bound it scores 0.5 and the residual decides.
     scores = {
         "radius": max(0.5, _score(abs(r - mid), half)),
         "inside": _score(outside, params.max_outside_m),
         "residual": _score(f.residual_m, params.max_residual_m),
         "inliers": _score(f.inlier_fraction, params.min_inlier_fraction, upper=False),
-        "arc": _score(f.arc_rad, params.min_arc_rad, upper=False),
+        "arc": _score(f.arc_rad, min_arc, upper=False),
         "tilt": _score(f.tilt_rad, params.max_tilt_rad),
         "front": _score(f.front_fraction, params.min_front_fraction, upper=False),
     }
@@ -331,8 +343,9 @@ def _fit_scores(
         "residual": f"the points near it fit no cylinder (residual {1000 * f.residual_m:.1f} mm)",
         "inliers": f"only {100 * f.inlier_fraction:.0f} % of the points near it lie on one "
         "cylinder",
-        "arc": f"its surface covers only {math.degrees(f.arc_rad):.0f} degrees of arc (flat: a "
-        "leaf)",
+        "arc": f"its surface covers only {math.degrees(f.arc_rad):.0f} degrees of arc"
+        + (", flatter than a stalk" if flat else "")
+        + " (flat: a leaf)",
         "tilt": f"the local axis leans {f.tilt_rad:.2f} rad from vertical",
         "front": f"{100 * (1 - f.front_fraction):.0f} % of the circle's points lie on a side no "
         "camera sees (the gap between two stalks, or a leaf before "

@@ -201,3 +201,18 @@ def test_local_radii_may_differ_between_slices_unless_a_ratio_is_set() -> None:
     strict = GraspCheckParams(max_radius_ratio=3.0)
     out = check_grasp_points(pos, groups, slices, cloud, level_basis(UP), strict, VIEW)
     assert all(r is not None and "radius" in r for r in out.reasons)
+
+
+def test_a_curled_blade_flatter_than_any_stalk_is_dropped_a_thick_stalk_is_not() -> None:
+    rng = np.random.default_rng(0)
+    # A blade 3 cm wide curled to a 4 cm radius, facing the camera: the fit is held at the
+    # largest stalk radius, and its normals turn through only ~35 degrees.
+    th = rng.uniform(-np.pi / 2 - 0.4, -np.pi / 2 + 0.4, 3000)
+    r = 0.04 + rng.normal(0.0, 0.0005, 3000)
+    blade = np.column_stack([r * np.cos(th), 0.04 + r * np.sin(th), rng.uniform(0, 0.3, 3000)])
+    cloud = cloud_of([blade], [STALK_RGB])
+    out = run(cloud, [(0.0, 0.0, 0.15)])
+    assert out.reasons[0] is not None and "flatter than a stalk" in out.reasons[0]
+    assert run(cloud, [(0.0, 0.0, 0.15)], min_arc_flat_rad=0.0).reasons == [None]
+    thick = cloud_of([stalk(rng, 0.0, 0.02)], [STALK_RGB])
+    assert run(thick, [(0.0, -0.02, 0.15)]).reasons == [None]
