@@ -317,6 +317,12 @@ def fit_local(
     )
 
 
+def _flat(f: LocalFit, params: GraspCheckParams) -> bool:
+    """Whether the fit is held at the largest stalk radius: its points are flatter than any
+    stalk (a leaf's face, unless its normals clearly turn)."""
+    return f.radius_m >= params.radius_m[1] * (1.0 - 1e-9)
+
+
 def _fit_scores(
     f: LocalFit, grasp_xy: F64, params: GraspCheckParams
 ) -> tuple[dict[str, float], str | None]:
@@ -325,7 +331,7 @@ def _fit_scores(
     r = f.radius_m
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     outside = max(0.0, float(np.linalg.norm(f.center - grasp_xy)) - r)
-    flat = r >= hi * (1.0 - 1e-9)
+    flat = _flat(f, params)
     min_arc = max(params.min_arc_rad, params.min_arc_flat_rad) if flat else params.min_arc_rad
     # The fit holds the radius in range: at a bound it scores 0.5 and the residual decides.
     scores = {
@@ -439,7 +445,7 @@ def check_grasp_points(
             # radius is a flat surface, a leaf's: on the training seeds every wrong grasp
             # point this second fit let through was one, and half the right ones.
             g = fit_local(xyz_l[idx], n_l[idx], near_rgb, params, view_l, behind=True)
-            if g is not None and g.radius_m < params.radius_m[1]:
+            if g is not None and not _flat(g, params):
                 g_scores, g_reason = _fit_scores(g, pos_l[i, :2], params)
                 if g_reason is None:
                     f, scores[i], reasons[i] = g, g_scores, None

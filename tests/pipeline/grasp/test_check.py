@@ -17,11 +17,15 @@ UP = np.array([0.0, 0.0, 1.0])  # these clouds are levelled: +z up
 VIEW = np.array([0.0, -0.35, 0.15])  # the camera
 
 
-def stalk(rng: np.random.Generator, x: float, radius: float, n: int = 3000) -> np.ndarray:
-    """The camera-facing half of a vertical cylinder at (x, 0), 0.3 m tall, 0.5 mm noise."""
-    th = rng.uniform(-np.pi / 2 - 1.3, -np.pi / 2 + 1.3, n)
-    r = radius + rng.normal(0.0, 0.0005, n)
-    return np.column_stack([x + r * np.cos(th), r * np.sin(th), rng.uniform(0.0, 0.3, n)])
+def stalk(
+    rng: np.random.Generator, x: float, radius: float, n: int = 3000, *, y: float = 0.0,
+    half_arc: float = 1.3, noise_m: float = 0.0005,
+) -> np.ndarray:  # fmt: skip
+    """The camera-facing arc (``half_arc`` rad either side) of a vertical cylinder at (x, y),
+    0.3 m tall, with ``noise_m`` of radial noise."""
+    th = rng.uniform(-np.pi / 2 - half_arc, -np.pi / 2 + half_arc, n)
+    r = radius + rng.normal(0.0, noise_m, n)
+    return np.column_stack([x + r * np.cos(th), y + r * np.sin(th), rng.uniform(0.0, 0.3, n)])
 
 
 def leaf(rng: np.random.Generator, x: float, y: float, n: int = 3000) -> np.ndarray:
@@ -166,15 +170,11 @@ def test_a_thin_stalk_smeared_by_stitching_is_judged_by_the_circle_behind_its_su
     # side no camera sees were there; the circle behind the surface fits as well, and holds.
     rng = np.random.default_rng(2)
     radius = 0.006
-
-    def layer(dx: float, dy: float) -> np.ndarray:
-        th = rng.uniform(-np.pi / 2 - 1.2, -np.pi / 2 + 1.2, 1500)
-        r = radius + rng.normal(0.0, 0.0015, 1500)
-        return np.column_stack(
-            [dx + r * np.cos(th), dy + r * np.sin(th), rng.uniform(0, 0.3, 1500)]
-        )
-
-    cloud = cloud_of([layer(0.0, 0.0), layer(0.003, -0.003)], [STALK_RGB, STALK_RGB])
+    layers = [
+        stalk(rng, dx, radius, 1500, y=dy, half_arc=1.2, noise_m=0.0015)
+        for dx, dy in ((0.0, 0.0), (0.003, -0.003))
+    ]
+    cloud = cloud_of(layers, [STALK_RGB, STALK_RGB])
     params = GraspCheckParams()
     near = np.flatnonzero(np.abs(cloud.xyz[:, 2] - 0.15) <= params.half_height_m)
     near = near[:: int(np.ceil(len(near) / params.max_points))]
@@ -207,9 +207,7 @@ def test_a_curled_blade_flatter_than_any_stalk_is_dropped_a_thick_stalk_is_not()
     rng = np.random.default_rng(0)
     # A blade 3 cm wide curled to a 4 cm radius, facing the camera: the fit is held at the
     # largest stalk radius, and its normals turn through only ~35 degrees.
-    th = rng.uniform(-np.pi / 2 - 0.4, -np.pi / 2 + 0.4, 3000)
-    r = 0.04 + rng.normal(0.0, 0.0005, 3000)
-    blade = np.column_stack([r * np.cos(th), 0.04 + r * np.sin(th), rng.uniform(0, 0.3, 3000)])
+    blade = stalk(rng, 0.0, 0.04, y=0.04, half_arc=0.4)
     cloud = cloud_of([blade], [STALK_RGB])
     out = run(cloud, [(0.0, 0.0, 0.15)])
     assert out.reasons[0] is not None and "flatter than a stalk" in out.reasons[0]
