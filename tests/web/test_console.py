@@ -7,6 +7,7 @@ motion stops it (no more heartbeats). Each step is screenshotted into a temporar
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import time
 from collections.abc import Iterator
@@ -44,6 +45,16 @@ def browser() -> Iterator[Any]:
         b = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
         yield b
         b.close()
+
+
+@pytest.fixture
+def page(browser: Any) -> Iterator[Any]:
+    """A page in its own context, closed after the test whatever happens: a page a failed test
+    left open keeps sending heartbeats for the next test's motion."""
+    context = browser.new_context()
+    p = context.new_page()
+    yield p
+    context.close()
 
 
 class Shots:
@@ -149,8 +160,7 @@ def _label_edits(page: Any, served: Served, label: dict[str, Any]) -> None:
     page.locator("#label-clouds-done").get_by_text("1 of").wait_for()
 
 
-def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None:
-    page = browser.new_page()
+def test_the_operator_loop(served: Served, page: Any, tmp_path: Path) -> None:
     shot = Shots(page, tmp_path)
     _login(page, served)
     shot("logged-in")
@@ -167,7 +177,8 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     shot("3-d-view")
     page.locator("button[data-tab=run]").click()
     page.get_by_test_id("detection-accept").first.click()
-    page.locator("#detection-table").get_by_text("label ").first.wait_for()
+    # the cell's text once the label is stored (a bare "label" also matches the buttons)
+    page.locator("#detection-table").get_by_text(re.compile(r"label \d+ \(accepted\)")).wait_for()
     labels = _api(served, "/api/labels")["items"]
     assert len(labels) == 1 and labels[0]["status"] == "accepted"
     _label_edits(page, served, labels[0])
@@ -208,7 +219,7 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     page.locator("#trace polyline").wait_for(state="attached")  # the measured trace, drawn
     page.locator("button[data-tab=readings]").click()
     page.locator("#reading-table tbody tr").first.click()
-    page.locator("#trace-title").get_by_text("reading ").wait_for()
+    page.locator("#trace-title").get_by_text(re.compile(r"^reading \d+$")).wait_for()
     page.locator("#tost").get_by_text("needs stalks with both").wait_for()  # one reading only
     page.locator("#review-run").select_option(
         str(_api(served, "/api/runs?pipeline=stalks")["items"][0]["id"])
@@ -241,11 +252,9 @@ def test_the_operator_loop(served: Served, browser: Any, tmp_path: Path) -> None
     page.locator("#jog-joint").select_option("0")
     page.locator("button.jog[data-delta='0.01']").click()
     _robot_job_done(page, "jog")
-    page.close()
 
 
-def test_a_closed_page_stops_the_motion(served: Served, browser: Any) -> None:
-    page = browser.new_page()
+def test_a_closed_page_stops_the_motion(served: Served, page: Any) -> None:
     _login(page, served)
     page.locator("button[data-tab=robot]").click()
     x0 = float(_api(served, "/api/robot/state")["x_m"])
@@ -265,8 +274,7 @@ def test_a_closed_page_stops_the_motion(served: Served, browser: Any) -> None:
     httpx.post(served.url + "/api/robot/reset", headers=served.headers(), timeout=10)
 
 
-def test_a_value_out_of_range_is_refused_before_it_is_sent(served: Served, browser: Any) -> None:
-    page = browser.new_page()
+def test_a_value_out_of_range_is_refused_before_it_is_sent(served: Served, page: Any) -> None:
     _login(page, served)
     page.locator("button[data-tab=run]").click()
     field = page.locator("#param-fields input[type=number][max]").first  # pipeline B's
@@ -279,15 +287,13 @@ def test_a_value_out_of_range_is_refused_before_it_is_sent(served: Served, brows
     assert field.evaluate("f => f.validationMessage"), name  # the browser says why
     time.sleep(0.5)
     assert _api(served, "/api/runs")["total"] == runs  # nothing was sent
-    page.close()
 
 
 def test_a_lost_server_is_said_and_the_console_comes_back(
-    browser: Any, tmp_path_factory: pytest.TempPathFactory
+    page: Any, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
     data = tmp_path_factory.mktemp("lost") / "data"
     with serve(data) as first:
-        page = browser.new_page()
         _login(page, first)
         page.wait_for_function(
             "() => document.querySelector('[data-testid=robot-state]').textContent === 'inactive'"
@@ -308,13 +314,11 @@ def test_a_lost_server_is_said_and_the_console_comes_back(
         page.locator("button[data-tab=readings]").click()  # its next request clears the banner
         page.wait_for_function("() => document.querySelector('#banner').hidden")
         assert page.locator("#banner").is_hidden()
-    page.close()
 
 
 def test_a_recording_is_ingested_from_the_datasets_tab(
-    served: Served, browser: Any, shared_data: Path
+    served: Served, page: Any, shared_data: Path
 ) -> None:
-    page = browser.new_page()
     _login(page, served)
     page.locator("button[data-tab=datasets]").click()
     form = page.get_by_test_id("ingest-form")
@@ -330,10 +334,9 @@ def test_a_recording_is_ingested_from_the_datasets_tab(
     page.locator("#dataset-table").get_by_text("ingest test.bag").first.wait_for()
     ds = _api(served, f"/api/datasets/{dataset_id}")
     assert ds["kind"] == "ingest" and ds["frames"] == 5
-    page.close()
 
 
-def test_a_row_map_from_the_review_page(served: Served, browser: Any, tmp_path: Path) -> None:
+def test_a_row_map_from_the_review_page(served: Served, page: Any, tmp_path: Path) -> None:
     twin = {"profile": "flash", "seed": 4, "frames": 3, "scale": 0.1}  # seconds, not minutes
     r = httpx.post(served.url + "/api/datasets/twin", json=twin, headers=served.headers())
     job_id = r.json()["id"]
@@ -342,7 +345,6 @@ def test_a_row_map_from_the_review_page(served: Served, browser: Any, tmp_path: 
         assert time.monotonic() < deadline, job
         time.sleep(0.1)
     assert job["status"] == "done", job
-    page = browser.new_page()
     _login(page, served)
     page.locator("button[data-tab=readings]").click()
     page.locator("#rowmap-datasets").select_option([str(job["result"]["dataset_id"])])
@@ -355,4 +357,3 @@ def test_a_row_map_from_the_review_page(served: Served, browser: Any, tmp_path: 
     with page.expect_download() as got:  # the table, through the page's token
         page.get_by_test_id("rowmap-csv").click()
     assert Path(got.value.path()).read_text().startswith("id,along_m,lateral_m,")
-    page.close()
