@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from pipeline.arrays import column_max, column_min
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 
@@ -195,12 +196,22 @@ def voxel_downsample(cloud: PointCloud, voxel_m: float) -> tuple[PointCloud, NDA
         raise StalkbotError(f"voxel size must be positive, got {voxel_m}")
     if len(cloud) == 0:
         return _result(cloud, np.empty(0, dtype=np.intp))
-    cells = np.floor(cloud.xyz / voxel_m).astype(np.int64)
-    cells -= cells.min(axis=0)
-    dims = cells.max(axis=0) + 1
-    if float(np.prod(dims.astype(np.float64))) < 2**62:
-        keys = np.ravel_multi_index(cells.T, dims)  # type: ignore[call-overload]
-        _, first = np.unique(keys, return_index=True)
+    q = cloud.xyz / voxel_m
+    np.floor(q, out=q)
+    lo = column_min(q)
+    dims = column_max(q) - lo + 1
+    if float(np.prod(dims)) < 2**62:
+        cells = (q - lo).astype(np.int64)
+        keys = (cells[:, 0] * int(dims[1]) + cells[:, 1]) * int(dims[2]) + cells[:, 2]
+        if float(np.prod(dims)) < 2**32:
+            keys = keys.astype(np.uint32)  # a quarter less to sort
+        # The first point of each cube: a stable sort keeps input order within a key.
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
+        head = np.empty(len(keys), dtype=bool)
+        head[0] = True
+        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=head[1:])
+        first = order[head]
     else:  # a huge extent at a tiny voxel size: fall back to unique rows
-        _, first = np.unique(cells, axis=0, return_index=True)
+        _, first = np.unique((q - lo).astype(np.int64), axis=0, return_index=True)
     return _result(cloud, np.sort(first).astype(np.intp))

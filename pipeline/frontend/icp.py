@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.arrays import column_max, column_min
 from pipeline.cloud import PointCloud
 from pipeline.frontend.filters import remove_statistical_outliers
 from pipeline.o3d import open3d
@@ -30,8 +31,8 @@ def voxel_centroids(xyz: F64, voxel_m: float, weights: F64 | None = None) -> tup
     if len(xyz) == 0:
         return np.empty((0, 3)), np.empty(0)
     cells = np.floor(xyz / voxel_m).astype(np.int64)
-    cells -= cells.min(axis=0)
-    keys = np.ravel_multi_index(cells.T, cells.max(axis=0) + 1)  # type: ignore[call-overload]
+    cells -= column_min(cells)
+    keys = np.ravel_multi_index(cells.T, column_max(cells) + 1)  # type: ignore[call-overload]
     _, inverse = np.unique(keys, return_inverse=True)
     w = np.ones(len(xyz)) if weights is None else weights
     mass = np.bincount(inverse, weights=w)
@@ -189,8 +190,8 @@ def search_translation(
     ``source + shift`` and ``target``, by FFT cross-correlation."""
     from scipy import fft
 
-    lo = np.minimum(source.min(axis=0), target.min(axis=0)) - range_m
-    hi = np.maximum(source.max(axis=0), target.max(axis=0)) + range_m
+    lo = np.minimum(column_min(source), column_min(target)) - range_m
+    hi = np.maximum(column_max(source), column_max(target)) + range_m
     # Coarsen the grid rather than exhaust memory on clouds with a far background.
     voxel = max(voxel_m, float(np.cbrt(np.prod(hi - lo) / max_cells)))
     dims = [fft.next_fast_len(int(np.ceil(e / voxel)) + 1, real=True) for e in hi - lo]

@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, Field
 
+from pipeline.arrays import column_min
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.frontend.level import LevelParams, fit_plane_ransac, level_ground, rotation_between
@@ -84,7 +85,7 @@ def _lowest_per_cell(xyz: NDArray[np.float64], cell_m: float) -> NDArray[np.floa
     """The lowest point (by z) of every ``cell_m`` x-y cell."""
     if not len(xyz):
         return xyz
-    ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell_m).astype(np.int64)
+    ij = np.floor((xyz[:, :2] - column_min(xyz[:, :2])) / cell_m).astype(np.int64)
     key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
     order = np.lexsort((xyz[:, 2], key))
     first = np.ones(len(order), dtype=bool)

@@ -105,6 +105,21 @@ def test_voxel_one_point_per_cell() -> None:
         voxel_downsample(c, 0.0)
 
 
+@pytest.mark.parametrize(("voxel_m", "far"), [(0.003, False), (0.003, True), (1e-7, True)])
+def test_voxel_keeps_the_first_point_of_each_cube_in_input_order(voxel_m: float, far: bool) -> None:
+    """Against np.unique's first occurrences, at sizes whose keys fit 32 bits, fit 64 (points
+    2 km apart), and need the unique-rows fallback (1e-7 m cubes over 2 km)."""
+    rng = np.random.default_rng(7)
+    xyz = np.concatenate([rng.uniform(-1, 1, (20_000, 3)), rng.uniform(-1, 1, (5000, 3)).round(2)])
+    if far:
+        xyz[:10] = [1000.0, -1000.0, 3.0]
+    cells = np.floor(xyz / voxel_m).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    out, kept = voxel_downsample(PointCloud(xyz), voxel_m)
+    np.testing.assert_array_equal(kept, np.sort(first))
+    np.testing.assert_array_equal(out.xyz, xyz[kept])
+
+
 def test_crops() -> None:
     xyz = np.array([[0, 0, 0], [0.9, 0, 0], [1.1, 0, 0], [0, 0, 2.0], [0.5, 0.5, 1.5]])
     c = PointCloud(xyz)

@@ -1,0 +1,20 @@
+"""Per-column minimum and maximum of an (N, D) array, for the small D of point coordinates.
+
+numpy reduces ``a.min(axis=0)`` of a C-ordered (N, 3) array one row at a time, without SIMD:
+on 2.6 M points that takes 0.1 s, where the three strided column reductions take 0.013 s. The
+results are identical (a minimum does not depend on the order it is taken in)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def column_min(a: NDArray[np.generic]) -> NDArray[np.generic]:
+    """``a.min(axis=0)`` of a non-empty 2-D array, column by column."""
+    return np.array([a[:, j].min() for j in range(a.shape[1])], dtype=a.dtype)
+
+
+def column_max(a: NDArray[np.generic]) -> NDArray[np.generic]:
+    """``a.max(axis=0)`` of a non-empty 2-D array, column by column."""
+    return np.array([a[:, j].max() for j in range(a.shape[1])], dtype=a.dtype)
