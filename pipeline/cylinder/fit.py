@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.arrays import column_max, column_min
+
 F64 = NDArray[np.float64]
 
 
@@ -66,10 +68,10 @@ class PairSampler:
         self._order: list[NDArray[np.intp]] = []
         self._start: list[NDArray[np.intp]] = []
         self._count: list[NDArray[np.intp]] = []
-        lo = xyz.min(axis=0)
+        lo = column_min(xyz)
         for shift in self.SHIFTS:
             cells = np.floor((xyz - lo) / cell_m + shift).astype(np.int64)
-            dims = cells.max(axis=0) + 1
+            dims = column_max(cells) + 1
             keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
             order = np.argsort(keys, kind="stable")
             _, first, inverse, counts = np.unique(
@@ -262,8 +264,8 @@ def refine(
         length = float(np.linalg.norm(raw))
         return x[2] * e1 + x[3] * e2, raw / length, length
 
-    def evaluate(x: F64) -> tuple[F64, F64, F64, float]:
-        """Residuals, their Jacobian, the loss weights and the cost at ``x``."""
+    def evaluate(x: F64) -> tuple[F64, F64, F64 | None, float]:
+        """Residuals, their Jacobian, the loss weights (None: all 1) and the cost at ``x``."""
         c, axis, length = model(x)
         r = q - c
         along = r @ axis
@@ -277,7 +279,7 @@ def refine(
             [-along * ue1 / length, -along * ue2 / length, -ue1, -ue2, -np.ones(len(q))]
         )
         if s2 is None:
-            return f, jac, np.ones(len(q)), float(f @ f)
+            return f, jac, None, float(f @ f)
         root = np.sqrt(1.0 + f * f / s2)
         return f, jac, 1.0 / root, float(2.0 * s2 * (root - 1.0).sum())
 
@@ -285,7 +287,7 @@ def refine(
     f, jac, w, cost = evaluate(x)
     damping = 1e-3
     for _ in range(max_iterations):
-        jw = jac * w[:, None]
+        jw = jac if w is None else jac * w[:, None]
         normal = jac.T @ jw
         grad = jw.T @ f
         try:

@@ -108,11 +108,12 @@ def _strong_modes(
     a stronger one, at most ``max_parts``, each the nearest mode of a ``min_share`` of the
     region's vote weight and of ``min_points`` votes, within ``max_mode_spread_m`` rms of it
     (a leaf's parallel normals smear its votes); weak ones dropped, the rest recounted."""
-    kept: list[NDArray[np.float64]] = []
-    for q in cand[np.argsort(-strength, kind="stable")]:
-        if all(np.linalg.norm(q - k) >= p.min_separation_m for k in kept):
-            kept.append(q)
-    modes = np.array(kept[: p.max_parts + 1]).reshape(-1, 2)
+    ranked = cand[np.argsort(-strength, kind="stable")]
+    near = np.linalg.norm(ranked[:, None] - ranked[None], axis=2) < p.min_separation_m
+    kept = np.zeros(len(ranked), dtype=bool)
+    for i in range(len(ranked)):
+        kept[i] = not (near[i] & kept).any()
+    modes = ranked[kept][: p.max_parts + 1]
     while len(modes) >= 2:
         d = np.linalg.norm(votes[:, None, :] - modes[None], axis=2)
         part = np.argmin(d, axis=1)
@@ -147,7 +148,8 @@ def split_point_regions(
     cents = [c for c in np.asarray(centroids_xy, dtype=np.float64).reshape(-1, 2)]
     if k == 0 or not len(xy):
         return SplitResult(np.asarray(centroids_xy).reshape(-1, 2), lab, 0)
-    order = np.argsort(lab, kind="stable")
+    # numpy's stable sort of 16-bit integers is a radix sort: several times faster
+    order = np.argsort(lab.astype(np.uint16) if k < 2**16 else lab, kind="stable")
     bounds = np.searchsorted(lab[order], np.arange(1, k + 2))
     nh = np.linalg.norm(normals[:, :2], axis=1)
     voting = (np.abs(normals[:, 2]) < p.max_normal_z) & (nh > 1e-6) & (lab > 0)

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, Field, model_validator
-from scipy.spatial import cKDTree
 
+from pipeline.arrays import column_max, column_min
 from pipeline.cloud import PointCloud
 from pipeline.cylinder.fit import Cylinder, refine
 
@@ -80,11 +80,15 @@ class StalkFit:
 
 
 class CloudIndex:
-    """A k-d tree over a cloud, built once and shared by every stalk's fit.
+    """A cloud's points sorted along one horizontal axis, built once and shared by every
+    stalk's fit.
 
     With ``segments`` (L, 2, 3: base and top of each), only the points within ``radius_m``
     horizontally of one of their x-y paths are indexed: all that :meth:`near_segment` can
-    return for those segments within that radius, and a far smaller tree to build.
+    return for those segments within that radius. The sort is along the longer horizontal
+    extent (the row), so a near-vertical stalk's slab of it holds few points: a binary search
+    and one distance test over them, where a k-d tree took a ball query every radius along the
+    segment and the union of their answers (ten times the time).
     """
 
     def __init__(
@@ -96,27 +100,30 @@ class CloudIndex:
         if segments is not None and len(cloud):
             cloud = cloud.select(near_paths(cloud.xyz[:, :2], segments[..., :2], radius_m))
         self.cloud = cloud
-        self.tree = cKDTree(cloud.xyz) if len(cloud) else None
+        xy = cloud.xyz[:, :2]
+        span = column_max(xy) - column_min(xy) if len(cloud) else np.zeros(2)
+        self._axis = int(np.argmax(span))
+        self._order = np.argsort(cloud.xyz[:, self._axis], kind="stable")
+        self._sorted = cloud.xyz[self._order]
 
     def near_segment(
         self, base: NDArray[np.float64], top: NDArray[np.float64], radius_m: float
     ) -> NDArray[np.intp]:
-        """Indices of the points within ``radius_m`` of the segment base-top."""
-        if self.tree is None:
-            return np.empty(0, dtype=np.intp)
+        """Indices (ascending) of the points within ``radius_m`` of the segment base-top."""
+        a, b = self._axis, 1 - self._axis
+        lo, hi = min(base[a], top[a]) - radius_m, max(base[a], top[a]) + radius_m
+        i0 = int(np.searchsorted(self._sorted[:, a], lo, "left"))
+        i1 = int(np.searchsorted(self._sorted[:, a], hi, "right"))
+        slab = self._sorted[i0:i1]
+        across = slab[:, b]
+        box = (across >= min(base[b], top[b]) - radius_m) & (
+            across <= max(base[b], top[b]) + radius_m
+        )
         d = top - base
-        length = float(np.linalg.norm(d))
-        n = max(2, int(np.ceil(length / radius_m)) + 1)
-        centres = base + np.linspace(0.0, 1.0, n)[:, None] * d
-        # Balls of radius r * sqrt(2) every r along the segment cover its r-neighbourhood.
-        hits = self.tree.query_ball_point(centres, radius_m * 1.5)
-        idx = np.unique(np.concatenate([np.asarray(h, dtype=np.intp) for h in hits]))
-        if not len(idx):
-            return idx
-        q = self.cloud.xyz[idx] - base
-        s = np.clip(q @ d / max(length**2, 1e-12), 0.0, 1.0)
+        q = slab[box] - base
+        s = np.clip(q @ d / max(float(np.linalg.norm(d)) ** 2, 1e-12), 0.0, 1.0)
         dist = np.linalg.norm(q - s[:, None] * d, axis=1)
-        return idx[dist <= radius_m]
+        return np.sort(self._order[i0:i1][box][dist <= radius_m])
 
 
 def near_paths(
@@ -127,9 +134,9 @@ def near_paths(
     ``radius_m`` of a path."""
     if not len(paths) or not len(xy) or radius_m <= 0:
         return np.zeros(len(xy), dtype=bool)
-    origin = xy.min(axis=0)
+    origin = column_min(xy)
     ij = np.floor((xy - origin) / radius_m).astype(np.int64)
-    shape = ij.max(axis=0) + 3
+    shape = column_max(ij) + 3
     grid = np.zeros(shape, dtype=bool)
     length = np.linalg.norm(paths[:, 1] - paths[:, 0], axis=1).max()
     t = np.linspace(0.0, 1.0, max(2, int(np.ceil(2 * length / radius_m)) + 1))

@@ -173,6 +173,16 @@ def find_stalk_lines(
                 lines.append(line)
         return lines
     cands = {int(b): _line_from_base(int(b), c, s, used, p) for b in bases}
+    if not cands:
+        return lines
+    # The bases whose cone looked at each centroid (CSR by centroid), for finding the bases
+    # a line's centroids were taken from. A cone only loses centroids as they are used, so
+    # these first cones hold every later one.
+    seen = np.concatenate([v.looked_at for v in cands.values()])
+    by = np.repeat(np.fromiter(cands, dtype=np.int64), [len(v.looked_at) for v in cands.values()])
+    order = np.argsort(seen, kind="stable")
+    seen, by = seen[order], by[order]
+    start = np.searchsorted(seen, np.arange(len(c) + 1))
     while True:
         live = [(k, v) for k, v in cands.items() if v.line is not None and not used[k]]
         if not live:
@@ -184,10 +194,11 @@ def find_stalk_lines(
         used[taken] = True
         lines.append(best.line)
         del cands[b]
-        for k in list(cands):
-            if used[k]:
-                del cands[k]
-            elif used[cands[k].looked_at].any():
+        for k in taken:
+            cands.pop(int(k), None)
+        lookers = np.concatenate([by[start[j] : start[j + 1]] for j in taken])
+        for k in np.unique(lookers).tolist():
+            if k in cands and used[cands[k].looked_at].any():
                 cands[k] = _line_from_base(k, c, s, used, p)
 
 

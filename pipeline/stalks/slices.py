@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, Field, model_validator
 from scipy import ndimage
 
+from pipeline.arrays import column_max, column_min
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.stalks.clumps import CircleSplitParams, split_point_regions
@@ -194,12 +195,15 @@ def region_centroids(histogram: NDArray[np.float64], alpha: float, beta: float) 
 
 def _region_stats(h: NDArray[np.float64], labels: NDArray[np.int32], k: int) -> Regions:
     """Weights, sizes and value-weighted centroids of regions 1..k of ``labels``."""
-    flat = labels.ravel()
-    w = h.ravel()
-    ii, jj = np.indices(h.shape)
+    # Over the bins in a region only (most of the grid is in none): the same sums, in the
+    # same order, without two index grids the size of the histogram.
+    at = np.flatnonzero(labels)
+    flat = labels.ravel()[at]
+    w = h.ravel()[at]
+    ii, jj = np.divmod(at, h.shape[1])
     weight = np.bincount(flat, weights=w, minlength=k + 1)[1:]
-    ci = np.bincount(flat, weights=w * ii.ravel(), minlength=k + 1)[1:]
-    cj = np.bincount(flat, weights=w * jj.ravel(), minlength=k + 1)[1:]
+    ci = np.bincount(flat, weights=w * ii, minlength=k + 1)[1:]
+    cj = np.bincount(flat, weights=w * jj, minlength=k + 1)[1:]
     n_bins = np.bincount(flat, minlength=k + 1)[1:]
     safe = np.where(weight > 0, weight, 1.0)
     return Regions(labels, np.column_stack([ci / safe, cj / safe]), weight, n_bins)
@@ -257,7 +261,13 @@ def peak_centres(histogram: NDArray[np.float64], regions: Regions, sigma_bins: f
     h = np.asarray(histogram, dtype=np.float64)
     lab = regions.labels
     sm = ndimage.gaussian_filter(h, sigma_bins) if sigma_bins > 0 else h
-    pos = np.array(ndimage.maximum_position(sm, lab, np.arange(1, k + 1)), dtype=np.int64)
+    # Each region's densest bin (the first of equals), sorting only the bins in a region:
+    # ndimage.maximum_position sorts the whole grid.
+    at = np.flatnonzero(lab)
+    region = lab.ravel()[at]
+    order = np.lexsort((-sm.ravel()[at], region))
+    first = np.searchsorted(region[order], np.arange(1, k + 1))
+    pos = np.column_stack(np.divmod(at[order[first]], h.shape[1])).astype(np.int64)
     off = np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)])
     ij = pos[:, None, :] + off[None]  # (k, 9, 2)
     ij[..., 0] = np.clip(ij[..., 0], 0, h.shape[0] - 1)
@@ -293,8 +303,8 @@ def surface_density(xyz: NDArray[np.float64], cube_m: float) -> float:
     """Median over points of how many points share their ``cube_m`` voxel (0 if no points)."""
     if not len(xyz):
         return 0.0
-    key = np.floor((xyz - xyz.min(axis=0)) / cube_m).astype(np.int64)
-    span = key.max(axis=0) + 1
+    key = np.floor((xyz - column_min(xyz)) / cube_m).astype(np.int64)
+    span = column_max(key) + 1
     flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
     if int(np.prod(span)) <= 16 * len(flat) + 1_000_000:
         # A count per cube of the box is cheaper than sorting the keys.
@@ -332,7 +342,7 @@ def slice_histograms(
     in_any = np.flatnonzero((z >= p.base_z_m) & (z < top))
     xy = cloud.xyz[in_any, :2]
     if len(in_any):
-        origin = np.floor(xy.min(axis=0) / p.bin_m) * p.bin_m
+        origin = np.floor(column_min(xy) / p.bin_m) * p.bin_m
         ij = np.floor((xy - origin) / p.bin_m).astype(np.int64)
         shape = (int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1)
     else:

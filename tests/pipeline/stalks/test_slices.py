@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from scipy import ndimage
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
-from pipeline.stalks.slices import SliceParams, region_centroids, slice_histograms
+from pipeline.stalks.slices import SliceParams, peak_centres, region_centroids, slice_histograms
 
 
 def cylinder(x: float, y: float, r: float, h: float, n: int, rng: np.random.Generator):
@@ -29,6 +30,31 @@ def test_region_growing_keeps_only_seeded_components() -> None:
     assert r.labels[1, 1] == 0 and r.labels[5, 5] == 1
     expected = (np.argwhere(r.labels == 1) * h[r.labels == 1][:, None]).sum(0) / r.weight[0]
     np.testing.assert_allclose(r.centroids_ij[0], expected)
+
+
+def test_region_stats_and_peaks_match_whole_grid_references() -> None:
+    """Region weights and centroids summed over every bin, and each region's densest bin by
+    ndimage.maximum_position (no ties in random data), on many regions of a random grid."""
+    rng = np.random.default_rng(4)
+    h = np.pad(rng.gamma(0.3, 30.0, (120, 90)), 1)  # no region on the edge
+    r = region_centroids(h, alpha=20.0, beta=60.0)
+    k = len(r.weight)
+    assert k > 20
+    ids = np.arange(1, k + 1)
+    np.testing.assert_allclose(r.weight, ndimage.sum(h, r.labels, ids), rtol=1e-12)
+    np.testing.assert_allclose(r.centroids_ij, ndimage.center_of_mass(h, r.labels, ids), rtol=1e-12)
+    sm = ndimage.gaussian_filter(h, 1.0)
+    pos = np.array(ndimage.maximum_position(sm, r.labels, ids))
+    want = []
+    for region, (i, j) in zip(ids, pos, strict=True):  # the 3 x 3 mean about it, in its region
+        box = np.s_[i - 1 : i + 2, j - 1 : j + 2]
+        w = h[box] * (r.labels[box] == region)
+        ii, jj = np.mgrid[box]
+        want.append([(w * ii).sum() / w.sum(), (w * jj).sum() / w.sum()])
+    np.testing.assert_allclose(peak_centres(h, r, 1.0).centroids_ij, want, rtol=1e-12)
+    lone = region_centroids(np.pad(np.full((1, 1), 100.0), 2), 20.0, 60.0)
+    np.testing.assert_allclose(peak_centres(np.pad(np.full((1, 1), 100.0), 2), lone, 1.0)
+                               .centroids_ij, [[2.0, 2.0]])  # fmt: skip
 
 
 def test_region_growing_empty_histogram() -> None:

@@ -12,7 +12,7 @@ from pipeline.stalks.detect import (
     detect_stalks,
     find_stalk_lines,
 )
-from pipeline.stalks.fit import near_paths
+from pipeline.stalks.fit import CloudIndex, near_paths
 from pipeline.stalks.level import level_transform
 
 BROWN = (120, 90, 50)
@@ -201,6 +201,26 @@ def test_near_paths_keeps_every_point_near_a_path() -> None:
     assert near.sum() > 1000 and not (near & ~kept).any()
     assert kept.sum() < 4 * near.sum() < len(xy)
     assert not near_paths(xy, paths[:0], r).any()
+
+
+def test_the_cloud_index_finds_exactly_the_points_near_a_segment() -> None:
+    """Against brute force, ascending, for leaning and vertical segments, a row along x or y,
+    and a segment beside every point."""
+    rng = np.random.default_rng(8)
+    for row_axis in (0, 1):
+        xyz = rng.uniform([0, 0, 0], [0.4, 0.4, 1.5], (60_000, 3))
+        xyz[:, row_axis] *= 5.0  # the row: 2 m long
+        index = CloudIndex(PointCloud(xyz))
+        ends = [((0.2, 0.2, 0.0), (0.2, 0.2, 1.2)), ((0.1, 0.3, 0.1), (0.35, 0.15, 1.0)),
+                ((5.0, 5.0, 0.0), (5.0, 5.0, 1.0))]  # fmt: skip
+        for base, top in ends:
+            b, t = np.array(base), np.array(top)
+            d = t - b
+            s = np.clip((xyz - b) @ d / (d @ d), 0.0, 1.0)
+            want = np.flatnonzero(np.linalg.norm(xyz - b - s[:, None] * d, axis=1) <= 0.025)
+            np.testing.assert_array_equal(index.near_segment(b, t, 0.025), want)
+    empty = CloudIndex(PointCloud(np.empty((0, 3))))
+    assert len(empty.near_segment(np.zeros(3), np.ones(3), 0.025)) == 0
 
 
 def test_parameter_sets_round_trip() -> None:
