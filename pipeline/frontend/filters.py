@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from pipeline.arrays import column_max, column_min
+from pipeline.arrays import column_max, column_min, group_heads
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 
@@ -199,19 +199,15 @@ def voxel_downsample(cloud: PointCloud, voxel_m: float) -> tuple[PointCloud, NDA
     q = cloud.xyz / voxel_m
     np.floor(q, out=q)
     lo = column_min(q)
-    dims = column_max(q) - lo + 1
-    if float(np.prod(dims)) < 2**62:
-        cells = (q - lo).astype(np.int64)
-        keys = (cells[:, 0] * int(dims[1]) + cells[:, 1]) * int(dims[2]) + cells[:, 2]
-        if float(np.prod(dims)) < 2**32:
+    cells = (q - lo).astype(np.int64)
+    dims = column_max(cells) + 1
+    n_cells = float(np.prod(dims.astype(np.float64)))
+    if n_cells < 2**62:
+        keys = np.ravel_multi_index(cells.T, dims)  # type: ignore[call-overload]
+        if n_cells < 2**32:
             keys = keys.astype(np.uint32)  # a quarter less to sort
         # The first point of each cube: a stable sort keeps input order within a key.
-        order = np.argsort(keys, kind="stable")
-        sorted_keys = keys[order]
-        head = np.empty(len(keys), dtype=bool)
-        head[0] = True
-        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=head[1:])
-        first = order[head]
+        first = group_heads(keys, np.argsort(keys, kind="stable"))
     else:  # a huge extent at a tiny voxel size: fall back to unique rows
-        _, first = np.unique((q - lo).astype(np.int64), axis=0, return_index=True)
+        _, first = np.unique(cells, axis=0, return_index=True)
     return _result(cloud, np.sort(first).astype(np.intp))

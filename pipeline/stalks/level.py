@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, Field
 
-from pipeline.arrays import column_min
+from pipeline.arrays import column_min, group_heads
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.frontend.level import LevelParams, fit_plane_ransac, level_ground, rotation_between
@@ -87,10 +87,7 @@ def _lowest_per_cell(xyz: NDArray[np.float64], cell_m: float) -> NDArray[np.floa
         return xyz
     ij = np.floor((xyz[:, :2] - column_min(xyz[:, :2])) / cell_m).astype(np.int64)
     key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
-    order = np.lexsort((xyz[:, 2], key))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = key[order[1:]] != key[order[:-1]]
-    return xyz[order[first]]
+    return xyz[group_heads(key, np.lexsort((xyz[:, 2], key)))]
 
 
 def _lowest_plane(lows: NDArray[np.float64], p: GroundParams) -> NDArray[np.float64] | None:
