@@ -63,16 +63,16 @@ centroids a line through two crossing stalks took, 1 other. After issue 16 (trai
 0-19, ``measure.py`` of the issue's notes): today's twin P 0.975 R 0.820 -> P 0.972 R 0.883
 (50 missed); the ``clumps`` variant P 0.974 R 0.732 -> P 0.971 R 0.820; ``stretches``
 P 0.988 R 0.269 -> P 0.968 R 0.574, whose misses are still nearly all stalks seen over one or
-two slices (fewer than 2 centroids, or too few points for the strong check). The split
-and the short lines' search and fits cost about 0.4 s a scene; faster shared stages (the voxel
-grid, region statistics, the cylinder check's index, the best-first search's bookkeeping) pay
-most of it back: on held-out seeds 100-109 of today's twin the median detection is 2.51 s
-before issue 16 and 2.65 s after (+6 %, five alternating runs of ``bench stalks`` on 2 idle
-cores; 3.01 s before the speed-ups). Held out once (seeds 100-119, 20 scenes a variant), before ->
-after: baseline P 0.983 R 0.824 -> P 0.985 R 0.892 (F1 0.897 -> 0.936); clumps P 0.993
-R 0.801 -> P 0.992 R 0.872 (0.887 -> 0.928); stretches P 0.982 R 0.565 -> P 0.983 R 0.759
-(0.717 -> 0.857); leaves P 0.936 R 0.824 -> P 0.926 R 0.885 (0.877 -> 0.905); mixed
-P 0.984 R 0.699 -> P 0.966 R 0.811 (0.817 -> 0.882).
+two slices (fewer than 2 centroids, or too few points for the strong check). The split and the
+short lines' search and fits cost about 0.4 s a scene; faster shared stages (the voxel grid,
+region statistics, the cylinder check's index, the best-first search's bookkeeping) pay most of
+it back: on held-out seeds 100-109 of today's twin the median detection is 2.64 s before issue
+16 and 2.70 s after (+2 %, medians of eight alternating runs of ``bench stalks`` on 2 idle
+cores, which spread over 2.4-3.1 s; one run before the speed-ups: 3.01 s). Held out once (seeds
+100-119, 20 scenes a variant), before -> after: baseline P 0.983 R 0.824 -> P 0.985 R 0.892 (F1
+0.897 -> 0.936); clumps P 0.993 R 0.801 -> P 0.992 R 0.872 (0.887 -> 0.928); stretches P 0.982
+R 0.565 -> P 0.983 R 0.759 (0.717 -> 0.857); leaves P 0.936 R 0.824 -> P 0.926 R 0.885 (0.877
+-> 0.905); mixed P 0.984 R 0.699 -> P 0.966 R 0.811 (0.817 -> 0.882).
 """
 
 from __future__ import annotations
