@@ -82,7 +82,7 @@ def loop_periods(
         "late_p50_s": float(np.percentile(late, 50)),
         "late_p99_s": float(np.percentile(late, 99)),
         "late_max_s": float(late.max()),
-        "missed": float(robot.missed_periods),
+        "missed": float(robot.loop.skipped),
         "ticks": float(periods.size + 1),
         "period_mean_s": float(periods.mean()),
         "error_p50_s": float(np.percentile(err, 50)),

@@ -181,6 +181,11 @@ class GainParams(_Model):
     250 Hz, PI for the stage. Order: (stage, joint 1, joint 2). Tuned on the simulation."""
 
     rate_hz: float = Field(default=250.0, gt=0.0)
+    deadline_tolerance_s: float = Field(
+        default=0.001,
+        gt=0.0,
+        description="how late a period may start before it counts as a missed deadline",
+    )
     kp_1_s: tuple[float, float, float] = (25.0, 20.0, 20.0)
     ki_1_s2: tuple[float, float, float] = (10.0, 5.0, 5.0)
     kd: tuple[float, float, float] = (0.0, 0.05, 0.05)

@@ -22,6 +22,7 @@ SUPERVISOR_FAULTS: tuple[str, ...] = (
     "needle_overforce",
     "heartbeat_timeout",
     "gripper_timeout",
+    "link_lost",
 )
 
 

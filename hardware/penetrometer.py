@@ -9,12 +9,14 @@ zero velocity commanded and the supervisor in fault; the reading says so.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, Field
 
 from hardware import kinematics as kin
+from hardware.config import RobotConfig
 from hardware.robot import Phase, Robot
 from hardware.trajectory import Segment, plan_approach, plan_return
 from pipeline.errors import Cancelled
@@ -209,6 +211,33 @@ def _needle(run: _Run, cancel: CancelToken | None) -> Outcome | None:
     return outcome
 
 
+@dataclass(frozen=True)
+class RoutinePlan:
+    """The routine's motions on one target, planned from the arm's joints ``q_start``: the
+    approach, the joints at the target and the way back."""
+
+    target: np.ndarray
+    q_start: np.ndarray
+    approach: list[Segment]
+    q_target: np.ndarray
+    back: list[Segment]
+
+
+def plan_routine(config: RobotConfig, q_start: np.ndarray, target: np.ndarray) -> RoutinePlan:
+    """Plan the routine on ``target`` (robot frame, m) from ``q_start``; raises
+    :class:`hardware.kinematics.Unreachable` for a target the arm cannot reach. Planning takes
+    milliseconds, so a controller plans before it hands the routine to its loop."""
+    t = np.asarray(target, dtype=np.float64).reshape(3)
+    q0 = np.asarray(q_start, dtype=np.float64).reshape(3)
+    approach = plan_approach(config, q0, t)
+    q_target = kin.solve(config.arm, config.stage, t)
+    return RoutinePlan(t, q0, approach, q_target, plan_return(config, q_target, t))
+
+
+PLAN_START_TOLERANCE = 1e-3
+"""How far (m or rad) the arm may be from a plan's start for the plan to still hold."""
+
+
 def run_routine(
     robot: Robot,
     target: np.ndarray,
@@ -216,15 +245,21 @@ def run_routine(
     stalk: int | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
+    plan: RoutinePlan | None = None,
 ) -> Reading:
-    """Run the whole routine on ``target`` (robot frame, m). Raises
-    :class:`hardware.kinematics.Unreachable` before any motion for a bad target."""
+    """Run the whole routine on ``target`` (robot frame, m), on ``plan`` if it was planned
+    already from where the arm is. Raises :class:`hardware.kinematics.Unreachable` before any
+    motion for a bad target."""
     cfg = robot.config
     t = np.asarray(target, dtype=np.float64).reshape(3)
     q_now = robot.read_state()
-    approach = plan_approach(cfg, q_now, t)  # refuses bad targets: nothing has moved
-    q_target = kin.solve(cfg.arm, cfg.stage, t)
-    back = plan_return(cfg, q_target, t)
+    if (
+        plan is None
+        or not np.allclose(plan.q_start, q_now, atol=PLAN_START_TOLERANCE)
+        or not np.allclose(plan.target, t)
+    ):
+        plan = plan_routine(cfg, q_now, t)  # refuses bad targets: nothing has moved
+    approach, q_target, back = plan.approach, plan.q_target, plan.back
     run = _Run(robot, t)
     first_phase, first_event = len(robot.phases), len(robot.supervisor.events)
     robot.activate()
@@ -237,7 +272,10 @@ def run_routine(
     finally:
         joint_t, joint_q = robot.stop_joint_recording()
     if outcome == "fault":
-        run.reason = run.reason or (robot.supervisor.fault_name or "fault")
+        # the fault is the reason, even after a phase that had found another (a miss)
+        sup = robot.supervisor
+        name = sup.fault_name or "fault"
+        run.reason = f"{name}: {sup.fault_detail}" if sup.fault_detail else name
         robot.wind_down(WIND_DOWN_S)
     else:
         robot.stop()

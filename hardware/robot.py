@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +22,7 @@ import numpy as np
 from hardware.clock import Clock
 from hardware.config import RobotConfig
 from hardware.control import AxisController
+from hardware.controller.loop_stats import LoopStats
 from hardware.interfaces import Backend
 from hardware.supervisor import Supervisor
 from hardware.trajectory import Segment
@@ -77,7 +79,10 @@ class Robot:
         self.log = TickLog() if log else None
         self._lock = threading.RLock()
         self._next_t = clock.now()
-        self.missed_periods = 0
+        self.loop = LoopStats(config.gains.deadline_tolerance_s)
+        self.on_tick: Callable[[], None] | None = None
+        """Called at the end of every period, before the loop sleeps (the controller publishes
+        its state from here); it must be quick."""
 
     # -- state ---------------------------------------------------------------------------
     def _read(self) -> float:
@@ -107,7 +112,10 @@ class Robot:
             self.q_ref = self.controller.activate(self.q)
             self.qd_ref = np.zeros(3)
             self.supervisor.activate()
-            self._next_t = self.clock.now()
+            # A loop that was not running starts its grid now; one that runs keeps its grid.
+            if self.clock.now() - self._next_t > self.period_s:
+                self._next_t = self.clock.now()
+                self.loop.pause()
 
     def start_recording(self) -> None:
         """Keep the load-cell samples from now on (the supervisor checks them regardless)."""
@@ -157,6 +165,7 @@ class Robot:
     def tick(self) -> bool:
         """One control period; returns whether motion is still allowed."""
         t_wake = self.clock.now()
+        self.loop.tick(t_wake, t_wake - self._next_t)
         with self._lock:
             t_fb = self._read()
             now = self.clock.now()
@@ -187,6 +196,8 @@ class Robot:
                 self.log.q.append(self.q.copy())
                 self.log.qd.append(self.qd.copy())
                 self.log.v_cmd.append(self.v_cmd.copy())
+        if self.on_tick is not None:
+            self.on_tick()
         # Absolute deadlines on a fixed grid, so the rate never drifts. A period that ran late
         # is followed at once by the next (short) one; deadlines missed by more than a whole
         # period are skipped, not made up in a burst.
@@ -195,7 +206,7 @@ class Robot:
         if behind > self.period_s:
             skip = math.floor(behind / self.period_s)
             self._next_t += skip * self.period_s
-            self.missed_periods += skip
+            self.loop.skip(skip)
         self.clock.sleep_until(self._next_t)
         return allowed
 

@@ -78,6 +78,16 @@ class Supervisor:
                 (e.name for e in reversed(self.events) if e.to_state == self._state.value), None
             )
 
+    @property
+    def fault_detail(self) -> str:
+        """What the fault or e-stop that stopped the robot said (empty when not stopped)."""
+        with self._lock:
+            if self._state not in (State.FAULT, State.ESTOPPED):
+                return ""
+            return next(
+                (e.detail for e in reversed(self.events) if e.to_state == self._state.value), ""
+            )
+
     def _go(self, to: State, name: str, detail: str = "") -> None:
         ev = Event(self._clock.now(), name, self._state.value, to.value, detail)
         self._state = to
@@ -134,6 +144,11 @@ class Supervisor:
     def heartbeat(self) -> None:
         with self._lock:
             self._last_heartbeat = self._clock.now()
+
+    def heartbeat_age_s(self) -> float:
+        """Seconds since the operator's last heartbeat (or the last activation)."""
+        with self._lock:
+            return self._clock.now() - self._last_heartbeat
 
     # -- checks --------------------------------------------------------------------------
     def check(

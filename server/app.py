@@ -26,13 +26,14 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import DataError
 from sqlmodel import Session
 
+from hardware.controller.process import ControllerProcess
 from pipeline.errors import StalkbotError
 from server.api import api_router
 from server.jobs import JobManager, recover
 from server.robot import RobotService
 from server.settings import Settings
 from server.store.db import make_engine, migrate
-from server.store.models import RobotEvent
+from server.store.event_log import EventLog, LoggedEvent
 from server.store.writer import ReadingWriter
 
 log = logging.getLogger("stalkbot.server")
@@ -78,31 +79,30 @@ class BodyLimit:
         await self.app(scope, receive, send)
 
 
-def start_robot(settings: Settings, engine: Any) -> RobotService:
-    """The robot of ``settings.robot``, started, its supervisor's events stored as they come."""
-    if settings.robot == "hebi":
-        raise StalkbotError(
-            "--robot hebi: the HEBI backend drives the arm's two X5 modules, but the linear "
-            "stage, the gripper's plunger and the v-block have no drivers in stalkbot yet "
-            "(hardware/interfaces.py), so a whole robot cannot run on hardware; use --robot sim"
+def launch_controller(settings: Settings) -> ControllerProcess | None:
+    """The robot's controller as a child process, launched (None when ``robot_url`` names
+    one started apart)."""
+    if settings.robot_url:
+        return None
+    process = ControllerProcess(settings.robot)
+    process.launch()
+    return process
+
+
+def start_robot(
+    settings: Settings, process: ControllerProcess | None, events: EventLog
+) -> RobotService:
+    """The robot's controller, connected: the launched child ``process``, else the one
+    ``settings.robot_url`` names; its supervisor's events go to the event log."""
+
+    def store_event(e: dict[str, Any]) -> None:
+        events.put(LoggedEvent(str(e["name"]), str(e["to_state"]), str(e.get("detail", ""))))
+
+    if process is None:
+        return RobotService.connect_to(
+            str(settings.robot_url), settings.robot_token, on_event=store_event
         )
-    robot = RobotService.simulated()
-
-    def store_events(events: list[dict[str, Any]]) -> None:
-        with Session(engine) as session:
-            for e in events:
-                session.add(
-                    RobotEvent(
-                        name=str(e["name"]),
-                        state=str(e["to_state"]),
-                        detail=str(e.get("detail", "")),
-                    )
-                )
-            session.commit()
-
-    robot.on_events = store_events
-    robot.start()
-    return robot
+    return RobotService.start_child(process, on_event=store_event)
 
 
 class RequestLog:
@@ -167,7 +167,7 @@ def stand_in_starter_field(app: FastAPI) -> None:
     from server.store.models import Dataset, JobStatus
 
     robot, settings, engine = app.state.robot, app.state.settings, app.state.engine
-    if robot.sim is None:
+    if not robot.simulated:
         return
 
     def stand(dataset_id: int) -> None:
@@ -210,6 +210,7 @@ def stand_in_starter_field(app: FastAPI) -> None:
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
     settings.data.mkdir(parents=True, exist_ok=True)
+    controller = launch_controller(settings)  # it starts while the store migrates
     engine = make_engine(settings.database())
     migrate(engine)
     failed = recover(engine)
@@ -222,7 +223,15 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.jobs.warm_up()
     app.state.readings = readings = ReadingWriter(engine)
     readings.start()
-    app.state.robot = robot = start_robot(settings, engine)
+    app.state.events = events = EventLog(engine)
+    events.start()
+    try:
+        app.state.robot = robot = start_robot(settings, controller, events)
+    except BaseException:
+        if controller is not None:
+            controller.stop()
+        raise
+    robot.extra_state = lambda: {"log_backlog": events.backlog, "log_error": events.error}
     app.state.robot_plot = None
     app.state.viewer = None  # the 3-D view starts on first use (server/api/viewer.py)
     if settings.starter_field:
@@ -233,6 +242,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         robot.close()
         app.state.jobs.close()
         readings.close()
+        events.close()
         if getattr(app.state, "viewer", None) is not None:
             app.state.viewer.close()
         engine.dispose()

@@ -1,28 +1,27 @@
-"""The server's one robot: a control thread that owns the controller and its supervisor, runs
-one motion at a time, and publishes state snapshots.
+"""The server's one robot, as the API sees it: a link to the robot's controller process.
 
-Between motions the thread reads the robot's state at ``idle_rate_hz`` (enough for the state
-stream; nothing moves). A motion (a drive along the row, a penetrometer routine) is handed to
-the thread, which runs it in the 250 Hz loop of :class:`hardware.robot.Robot` while the caller
-(a job on a server thread) waits for it. The e-stop, reset and heartbeat go straight to the
-supervisor from any thread: an e-stop commands zero velocity at once, whatever runs. Operators'
-clients send heartbeats; a motion whose operator falls silent stops (the supervisor's
-watchdog, and the drive's own check).
+The control loop, the supervisor and the routines run in the controller
+(:mod:`hardware.controller`), a child process ``stalkbot serve`` starts (or one started apart,
+``stalkbot robot run``, named by ``robot_url``). :class:`RobotService` passes commands on and
+keeps what the controller streams: the newest state, and the supervisor's events, which go to
+the store's event log without anyone waiting for them. The e-stop and the heartbeat are sent at
+once on the caller's own thread; nothing they do touches the database.
 
-The simulated backend stands in a twin field: the field's stalks (and leaves) are placed in
-the robot frame from the robot's pose along the row, so a grasp aimed at a stalk grips it and a
-poorly aimed one misses or closes on a leaf.
+A controller that dies is reported at once (the state says ``fault``, ``controller_lost``, and
+how its process ended); motions are refused until an operator's reset starts a new one, which
+stands in the same field at the pose last seen.
+
+The simulated backend stands in a twin field: the server reads the dataset's truth, leaves and
+ground (:func:`load_twin_field`) and sends the controller their geometry.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
-import math
 import threading
-import time
 from collections.abc import Callable
-from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,27 +29,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hardware.clock import RealClock
 from hardware.config import RobotConfig
-from hardware.robot import Robot
-from hardware.sim.stalks import LeafGeometry, StalkGeometry
-from hardware.supervisor import State
-from pipeline.errors import Cancelled, StalkbotError
-from pipeline.progress import CancelToken, ProgressCallback, report
+from hardware.controller.client import ACK_TIMEOUT_S, ControllerClient, ControllerLost, Motion
+from hardware.controller.field import planar_pose
+from hardware.controller.process import ControllerProcess
+from hardware.controller.protocol import pack_array, unpack_array
+from pipeline.errors import StalkbotError
+from pipeline.progress import CancelToken, ProgressCallback
 
 log = logging.getLogger("stalkbot.robot")
 
 F64 = NDArray[np.float64]
 
-DRIVE_SPEED_M_S = 0.5
-"""The platform's speed along the row (thesis 6.1.1: 0.5 m/s while imaging at 5 Hz)."""
-IDLE_RATE_HZ = 50.0
-"""State refresh between motions: the state stream runs at up to 50 Hz."""
-
-
-FIELD_MARGIN_M = 1.5
-"""Stalks and leaves further than this along the row from the robot are left out of the
-simulation: the arm reaches about 0.6 m."""
+GROUND_STEP_M = 0.02
+"""The ground's height is sent to the controller at this spacing along the row."""
+LOST = "controller_lost"
 
 
 @dataclass
@@ -65,6 +58,32 @@ class TwinField:
     leaves: list[F64] = field(default_factory=list)
     ground_z: Callable[[float, float], float] = lambda x, y: 0.0
     x_range_m: tuple[float, float] = (0.0, 0.0)
+
+    def command(self, x_m: float | None) -> dict[str, Any]:
+        """The controller's ``field`` command for this field, the robot at ``x_m``."""
+        from hardware.sim.stalks import DEFAULT_RIND_STRENGTH_N
+
+        rows = [
+            [*s.base, *s.top, float(s.radius), float(getattr(s, "rind_strength_n", None)
+                                                     or DEFAULT_RIND_STRENGTH_N)]
+            for s in self.stalks
+            if getattr(s, "radius", None)
+        ]  # fmt: skip
+        leaves = [np.asarray(c, dtype=np.float64).reshape(-1, 3) for c in self.leaves]
+        leaves = [c for c in leaves if len(c) >= 2]
+        lo, hi = self.x_range_m
+        gx = np.arange(lo - 1.0, hi + 1.0 + GROUND_STEP_M, GROUND_STEP_M)
+        ground = np.column_stack([gx, [self.ground_z(float(x), 0.0) for x in gx]])
+        return {
+            "dataset_id": self.dataset_id,
+            "profile": self.profile,
+            "x_range_m": [lo, hi],
+            "stalks": pack_array(np.asarray(rows, dtype=np.float64).reshape(-1, 8)),
+            "leaf_points": pack_array(np.concatenate(leaves) if leaves else np.zeros((0, 3))),
+            "leaf_sizes": pack_array([len(c) for c in leaves], dtype="<i8"),
+            "ground": pack_array(ground),
+            "x_m": x_m,
+        }
 
 
 def load_twin_field(dataset_id: int, root: Path) -> TwinField:
@@ -88,346 +107,258 @@ def load_twin_field(dataset_id: int, root: Path) -> TwinField:
     )
 
 
-def planar_pose(x_m: float, y_m: float = 0.0, yaw_rad: float = 0.0, z_m: float = 0.0) -> F64:
-    """T_world_robot of a robot at (x, y) heading ``yaw`` with its frame at height ``z``."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, -s, 0, x_m], [s, c, 0, y_m], [0, 0, 1, z_m], [0, 0, 0, 1.0]])
+def reading_from(result: dict[str, Any]) -> dict[str, Any]:
+    """A ``measure`` motion's result with its packed arrays as plain lists (the reading's
+    JSON, as :class:`hardware.penetrometer.Reading` dumps it)."""
+    out = {k: v for k, v in result.items() if k != "arrays"}
+    for name, packed in (result.get("arrays") or {}).items():
+        out[name] = unpack_array(packed).tolist()
+    return out
 
 
 class RobotService:
-    """The robot behind the API (module docstring)."""
+    """The robot behind the API (module docstring). ``on_event`` gets each supervisor event
+    (a dict: ``t_s``, ``name``, ``from_state``, ``to_state``, ``detail``)."""
 
-    def __init__(self, robot: Robot, *, sim: Any = None) -> None:
-        self.robot = robot
-        self.sim = sim
-        self.config: RobotConfig = robot.config
+    def __init__(
+        self,
+        *,
+        process: ControllerProcess | None,
+        host: str,
+        port: int,
+        token: str | None,
+        on_event: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.process = process
+        self.host, self.port, self.token = host, port, token
+        self.on_event = on_event
         self.field: TwinField | None = None
-        self.pose = planar_pose(0.0)
-        self._lock = threading.RLock()
-        self._pending: list[tuple[Callable[[Robot], Any], Future[Any], str]] = []
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._busy: str | None = None
-        self._snapshot: dict[str, Any] = {}
-        self._snapshot_json = "{}"
-        self._last_heartbeat = time.monotonic()
-        self._events_seen = 0
-        self.on_events: Callable[[list[dict[str, Any]]], None] | None = None
-        self._thread = threading.Thread(target=self._loop, name="stalkbot-robot", daemon=True)
-
-    @classmethod
-    def simulated(cls, config: RobotConfig | None = None, seed: int = 0) -> RobotService:
-        """The simulated robot in real time (the default backend), at home, in no field yet."""
-        from hardware.sim.backend import SimRobot
-
-        cfg = config or RobotConfig()
-        clock = RealClock(spin_s=0.0)
-        sim = SimRobot(cfg, clock, [], seed=seed)
-        return cls(Robot(sim, cfg, clock, auto_heartbeat=False), sim=sim)
+        self.config = RobotConfig()
+        self.backend = "?"
+        self.lost: str | None = "not connected yet"
+        self._client: ControllerClient | None = None
+        self._last_state: dict[str, Any] = {}
+        self._encoded: tuple[int, str] = (0, "{}")
+        self._restart = threading.Lock()
+        self._closing = False
+        self.extra_state: Callable[[], dict[str, Any]] = dict
+        """Fields the server adds to every state (its event log's backlog and error)."""
 
     # -- life ---------------------------------------------------------------------------------
 
-    def start(self) -> None:
-        self._refresh()
-        self._thread.start()
+    @classmethod
+    def start_child(
+        cls,
+        process: ControllerProcess,
+        *,
+        on_event: Callable[[dict[str, Any]], None] | None = None,
+    ) -> RobotService:
+        """The controller ``process`` (launched, or started here), connected."""
+        port = process.ready() if process.pid is not None else process.start()
+        service = cls(
+            process=process, host=process.host, port=port, token=process.token, on_event=on_event
+        )
+        service.connect()
+        return service
+
+    @classmethod
+    def connect_to(
+        cls,
+        url: str,
+        token: str | None,
+        *,
+        on_event: Callable[[dict[str, Any]], None] | None = None,
+    ) -> RobotService:
+        """The controller already running at ``url`` (``tcp://host:port``), connected."""
+        host, port = parse_robot_url(url)
+        service = cls(process=None, host=host, port=port, token=token, on_event=on_event)
+        service.connect()
+        return service
+
+    def connect(self) -> None:
+        client = ControllerClient(self.host, self.port, self.token, name="api")
+        client.on_event = self.on_event
+        client.on_lost = lambda why: self._on_lost(client, why)
+        hello = client.connect()
+        self.config = RobotConfig.model_validate(hello["config"])
+        self.backend = str(hello["backend"])
+        self._client, self.lost = client, None
+        self._last_state = dict(client.state)
 
     def close(self) -> None:
-        self.estop("the server is stopping")
-        self._stop.set()
-        self._wake.set()
-        self._thread.join(timeout=5)
-        if self.sim is not None:
-            self.sim.close()
+        self._closing = True
+        client = self._client
+        if client is not None and self.lost is None:
+            try:
+                client.request("estop", detail="the server is stopping")
+            except StalkbotError as exc:
+                log.warning("the robot could not be e-stopped at shutdown: %s", exc)
+        if client is not None:
+            client.close()
+        if self.process is not None:
+            self.process.stop()
 
-    # -- commands from any thread -------------------------------------------------------------
+    def _on_lost(self, client: ControllerClient, why: str) -> None:
+        if client is not self._client:  # an earlier link, closed on a restart
+            return
+        if self.process is not None:
+            # the link closes a moment before the process is reaped: say how it ended
+            ended = self.process.wait(0.5)
+            why = f"the controller process ended ({ended})" if ended else why
+        self.lost = why
+        if self._closing:
+            return
+        log.error("the robot's controller is lost: %s", why)
+        if self.on_event is not None:
+            self.on_event(
+                {"name": LOST, "from_state": self._last_state.get("state", "?"),
+                 "to_state": "fault", "detail": why}
+            )  # fmt: skip
 
-    def estop(self, detail: str = "") -> None:
-        """Latch the e-stop and command zero velocity now, whatever runs."""
-        self.robot.estop(detail)
-        self._refresh()
+    @property
+    def simulated(self) -> bool:
+        return self.backend == "sim"
 
-    def reset(self) -> None:
-        """Leave an e-stop or fault (back to inactive); refused while a motion still runs."""
-        if self._busy is not None:
-            raise StalkbotError(f"the robot is still running {self._busy}; e-stop it first")
-        self.robot.supervisor.reset()
-        self._refresh()
-
-    def heartbeat(self) -> None:
-        self._last_heartbeat = time.monotonic()
-        self.robot.heartbeat()
-
-    def heartbeat_age_s(self) -> float:
-        return time.monotonic() - self._last_heartbeat
+    # -- state --------------------------------------------------------------------------------
 
     def state(self) -> dict[str, Any]:
-        """The latest state snapshot (refreshed by the control thread)."""
-        with self._lock:
-            return dict(self._snapshot)
+        """The newest state, with the server's own fields; a lost controller is a fault."""
+        client = self._client
+        if client is not None and self.lost is None:
+            self._last_state = client.state
+            snap = dict(client.state)
+        else:
+            snap = dict(self._last_state)
+            snap.update(
+                state="fault",
+                fault=LOST,
+                fault_detail=f"{self.lost}; an operator's reset starts the controller again",
+                busy=None,
+            )
+        snap.pop("type", None)
+        snap["controller"] = {
+            "alive": self.lost is None,
+            "pid": None if self.process is None else self.process.pid,
+            "external": self.process is None,
+            "lost": self.lost,
+        }
+        snap.update(self.extra_state())
+        return snap
 
     def state_json(self) -> str:
-        """The latest snapshot as JSON text, encoded once per refresh for every reader."""
-        with self._lock:
-            return self._snapshot_json
+        """The newest state as JSON text, encoded once per snapshot for every reader."""
+        client = self._client
+        key = client.state_seq if client is not None and self.lost is None else -1
+        if key != self._encoded[0] or key == -1:
+            self._encoded = (key, json.dumps(self.state()))
+        return self._encoded[1]
 
-    # -- motions on the control thread --------------------------------------------------------
+    @property
+    def pose(self) -> F64:
+        """T_world_robot from the newest state."""
+        s = self.state()
+        return planar_pose(
+            float(s.get("x_m", 0.0)),
+            float(s.get("y_m", 0.0)),
+            float(s.get("yaw_rad", 0.0)),
+            float(s.get("z_m", 0.0)),
+        )
 
-    def run(self, name: str, motion: Callable[[Robot], Any], timeout_s: float = 300.0) -> Any:
-        """Run ``motion(robot)`` on the control thread (one at a time) and return its result;
-        refused at once while the robot is e-stopped or faulted."""
-        state = self.robot.supervisor.state
-        if state in (State.ESTOPPED, State.FAULT):
-            why = self.robot.supervisor.fault_name or state.value
-            raise StalkbotError(f"the robot is {state.value} ({why}); reset it first")
-        done: Future[Any] = Future()
-        with self._lock:
-            if self._busy is not None or self._pending:
-                raise StalkbotError(f"the robot is busy ({self._busy or self._pending[0][2]})")
-            self._pending.append((motion, done, name))
-        self._wake.set()
-        return done.result(timeout=timeout_s)
+    # -- commands -----------------------------------------------------------------------------
 
-    def _loop(self) -> None:
-        period = 1.0 / IDLE_RATE_HZ
-        while not self._stop.is_set():
-            with self._lock:
-                job = self._pending.pop(0) if self._pending else None
-            if job is None:
-                self._refresh()
-                self._wake.wait(period)
-                self._wake.clear()
-                continue
-            motion, done, name = job
-            self._busy = name
-            self._refresh()
-            try:
-                done.set_result(motion(self.robot))
-            except BaseException as exc:  # handed to the waiting job, which reports it
-                done.set_exception(exc)
-            finally:
-                self._busy = None
-                self._refresh()
+    def _link(self) -> ControllerClient:
+        client = self._client
+        if client is None or self.lost is not None:
+            raise StalkbotError(
+                f"the robot's controller is not running ({self.lost}); an operator's reset "
+                "starts it again"
+            )
+        return client
 
-    def _refresh(self) -> None:
-        """Read the robot and publish a snapshot; pass new supervisor events on."""
-        q = self.robot.read_state()
-        sup = self.robot.supervisor
-        events = sup.events[self._events_seen :]
-        self._events_seen += len(events)
-        x, y = float(self.pose[0, 3]), float(self.pose[1, 3])
-        snap = {
-            "state": sup.state.value,
-            "fault": sup.fault_name,
-            "busy": self._busy,
-            "q": [float(v) for v in q],
-            "qd": [float(v) for v in self.robot.qd],
-            "x_m": x,
-            "y_m": y,
-            "yaw_rad": float(math.atan2(self.pose[1, 0], self.pose[0, 0])),
-            "plunger_m": None if self.sim is None else float(self.sim.p),
-            "force_n": None if self.sim is None else float(self.sim.needle_force),
-            "gripping": None if self.sim is None else bool(self.sim.gripping),
-            "field_dataset_id": None if self.field is None else self.field.dataset_id,
-            "heartbeat_age_s": round(self.heartbeat_age_s(), 3),
-            "t": time.time(),
-        }
-        encoded = json.dumps(snap)
-        with self._lock:
-            self._snapshot, self._snapshot_json = snap, encoded
-        if events and self.on_events is not None:
-            self.on_events([e.to_dict() for e in events])
+    def estop(self, detail: str = "") -> dict[str, Any]:
+        """Latch the e-stop in the controller; its acknowledgement (sent once latched)."""
+        return self._link().request("estop", detail=detail)
 
-    # -- the field and the drive --------------------------------------------------------------
+    async def estop_async(self, detail: str = "") -> dict[str, Any]:
+        """:meth:`estop` awaited on an event loop: no thread waits for the acknowledgement."""
+        ack = self._link().send("estop", detail=detail)
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(ack), ACK_TIMEOUT_S)
+        except TimeoutError:
+            raise ControllerLost(
+                f"the controller did not acknowledge the e-stop within {ACK_TIMEOUT_S:g} s"
+            ) from None
+
+    def heartbeat(self) -> None:
+        """Pass an operator's heartbeat on, without waiting for its acknowledgement."""
+        self._link().send("heartbeat")
+
+    def reset(self) -> dict[str, Any]:
+        """Leave an e-stop or a fault; a lost controller is started (or reached) again, in the
+        same field at the pose last seen."""
+        if self.lost is None:
+            return self._link().request("reset")
+        with self._restart:
+            if self.lost is not None:
+                self._restart_controller()
+        return {"ok": True, "state": self.state()["state"], "restarted": True}
+
+    def _restart_controller(self) -> None:
+        last = dict(self._last_state)
+        if self._client is not None:
+            self._client.close()
+        if self.process is not None:
+            self.process.stop()
+            self.port = self.process.start()
+            self.token = self.process.token
+        self.connect()
+        log.info("the robot's controller is running again")
+        pose = planar_pose(
+            float(last.get("x_m", 0.0)),
+            float(last.get("y_m", 0.0)),
+            float(last.get("yaw_rad", 0.0)),
+            float(last.get("z_m", 0.0)),
+        )
+        if self.field is not None and self.simulated:
+            self._link().request("field", timeout_s=10, **self.field.command(pose[0, 3]))
+        self._link().request("place", pose=pose.tolist())
 
     def set_field(self, field_: TwinField, x_m: float | None = None) -> None:
         """Stand the simulated robot in ``field_`` at ``x_m`` along the row (default: where it
         is, kept within the row); refused while a motion runs."""
-        if self.sim is None:
+        if not self.simulated:
             raise StalkbotError("only the simulated robot stands in a twin field")
-        if self._busy is not None:
-            raise StalkbotError(f"the robot is busy ({self._busy}); wait for it or e-stop it")
-        lo, hi = field_.x_range_m
-        x = float(self.pose[0, 3]) if x_m is None else x_m
-        if x_m is not None and not lo <= x_m <= hi:
-            raise StalkbotError(f"x {x_m:.2f} m is outside the field ({lo:.2f}-{hi:.2f} m)")
+        self._link().request("field", timeout_s=10, **field_.command(x_m))
         self.field = field_
-        x = min(max(x, lo), hi)
-        self.place(planar_pose(x, 0.0, 0.0, float(field_.ground_z(x, 0.0))))
 
     def place(self, pose: F64) -> None:
-        """Put the robot at ``pose`` (T_world_robot) and the field's stalks and leaves near it
-        into the simulation, in the robot frame."""
-        self.pose = np.asarray(pose, dtype=np.float64)
-        if self.sim is not None and self.field is not None:
-            from hardware.sim.stalks import from_truth
+        """Put the robot at ``pose`` (T_world_robot) without moving it."""
+        self._link().request("place", pose=np.asarray(pose, dtype=np.float64).tolist())
 
-            x = float(self.pose[0, 3])
-            inv = np.linalg.inv(self.pose)
-            near = [
-                s
-                for s in self.field.stalks
-                if abs(0.5 * (s.base[0] + s.top[0]) - x) < FIELD_MARGIN_M
-            ]
-            stalks: list[StalkGeometry] = from_truth(near, inv)
-            leaves = [
-                LeafGeometry(tuple(map(tuple, (c @ inv[:3, :3].T + inv[:3, 3]).tolist())))
-                for c in self.field.leaves
-                if len(c) >= 2 and abs(float(c[:, 0].mean()) - x) < FIELD_MARGIN_M
-            ]
-            with self.sim._lock:
-                self.sim.stalks, self.sim.leaves = stalks, leaves
-        self._refresh()
+    def start(self, op: str, **fields: Any) -> Motion:
+        """Start a motion (move, sweep, jog, measure); refused at once, with the reason, while
+        the robot is stopped or busy or the command is outside its limits."""
+        return self._link().start_motion(op, **fields)
 
-    def _drive_along(
+    def finish(
         self,
-        robot: Robot,
-        x_m: float,
-        progress: ProgressCallback | None,
-        cancel: CancelToken | None,
-    ) -> float:
-        """On the control thread: drive along the row (the robot's heading and offset kept) to
-        ``x_m`` at the platform's speed and return it; an e-stop, a fault or a silent operator
-        stops it where it is, which raises, naming where and why."""
-        timeout = self.config.supervisor.heartbeat_timeout_s
-        start = self.pose.copy()
-        x0 = float(start[0, 3])
-        distance = x_m - x0
-        t0 = time.monotonic()
-        duration = abs(distance) / DRIVE_SPEED_M_S
-        x, stopped = x0, ""
-        while (elapsed := time.monotonic() - t0) < duration:
-            if robot.supervisor.state in (State.ESTOPPED, State.FAULT):
-                stopped = robot.supervisor.fault_name or robot.supervisor.state.value
-                break
-            if self.heartbeat_age_s() > timeout:
-                stopped = "operator heartbeat lost during the drive"
-                robot.estop(stopped)
-                break
-            if cancel is not None and cancel.cancelled:
-                stopped = "cancelled"
-                break
-            x = x0 + math.copysign(min(abs(distance), elapsed * DRIVE_SPEED_M_S), distance)
-            self.pose[0, 3] = x
-            report(progress, elapsed / max(duration, 1e-9), f"driving, x {x:.2f} m")
-            self._refresh()
-            time.sleep(1.0 / IDLE_RATE_HZ)
-        else:
-            x = x_m
-        pose = start.copy()
-        pose[0, 3] = x
-        if self.field is not None:
-            pose[2, 3] = float(self.field.ground_z(x, float(pose[1, 3])))
-        self.place(pose)
-        if stopped == "cancelled":
-            raise Cancelled(f"drive cancelled at x {x:.2f} m")
-        if stopped:
-            raise StalkbotError(f"the drive stopped at x {x:.2f} m: {stopped}")
-        return x
-
-    def _check_in_field(self, x_m: float) -> None:
-        if not math.isfinite(x_m):
-            raise StalkbotError(f"x must be a finite position along the row in metres, got {x_m}")
-        if self.field is not None:
-            lo, hi = self.field.x_range_m
-            if not lo <= x_m <= hi:
-                raise StalkbotError(f"x {x_m:.2f} m is outside the field ({lo:.2f}-{hi:.2f} m)")
-
-    def drive(
-        self,
-        x_m: float,
-        *,
-        progress: ProgressCallback | None,
-        cancel: CancelToken | None,
-        name: str | None = None,
-    ) -> float:
-        """Drive along the row to ``x_m`` (the arm stays home) as the motion ``name``; returns
-        where it ended. An e-stop, a fault or a silent operator stops the drive where it is,
-        which raises."""
-        self._check_in_field(x_m)
-        self.heartbeat()  # the watchdog starts from the request that asked for the drive
-        return float(
-            self.run(
-                name or f"drive to x {x_m:.2f} m",
-                lambda robot: self._drive_along(robot, x_m, progress, cancel),
-            )
-        )
-
-    def sweep(
-        self, distance_m: float, *, progress: ProgressCallback | None, cancel: CancelToken | None
-    ) -> tuple[float, float]:
-        """The mast camera's sweep: drive ``distance_m`` forward along the row, imaging on the
-        way (the frames are rendered afterwards, :func:`server.tasks.capture_sweep`). Returns
-        (x where it started, x where it ended)."""
-        x0 = float(self.pose[0, 3])
-        name = f"capture sweep from x {x0:.2f} m"
-        return x0, self.drive(x0 + distance_m, progress=progress, cancel=cancel, name=name)
-
-    def check_jog(self, joint: int, delta: float) -> None:
-        """Refuse a jog that leaves the joint's limits (or is not one)."""
-        if joint not in (0, 1, 2) or not math.isfinite(delta):
-            raise StalkbotError("jog a joint 0 (stage, m), 1 or 2 (rad) by a finite amount")
-        arm, stage = self.config.arm, self.config.stage
-        lo = (stage.min_z_m, arm.theta1_min_rad, arm.theta2_min_rad)[joint]
-        hi = (stage.max_z_m, arm.theta1_max_rad, arm.theta2_max_rad)[joint]
-        now = float(self.robot.read_state()[joint])
-        if not lo <= now + delta <= hi:
-            unit = "m" if joint == 0 else "rad"
-            raise StalkbotError(
-                f"joint {joint} would go to {now + delta:.3f} {unit}, outside {lo:.3f}-{hi:.3f}"
-            )
-
-    def jog(
-        self,
-        joint: int,
-        delta: float,
+        motion: Motion,
         *,
         progress: ProgressCallback | None = None,
         cancel: CancelToken | None = None,
-    ) -> list[float]:
-        """Move one joint (0 the stage in m, 1 the shoulder, 2 the elbow in rad) by ``delta``
-        within its limits; returns the joints where the move ended."""
-        from hardware.trajectory import joint_move
+    ) -> dict[str, Any]:
+        """Wait for a started motion to end (its progress to ``progress``); its result."""
+        motion.progress = progress
+        try:
+            return self._link().wait_motion(motion, cancel)
+        except ControllerLost as exc:
+            raise StalkbotError(f"the {motion.op} stopped: {self.lost or exc}") from exc
 
-        self.check_jog(joint, delta)
-        self.heartbeat()
 
-        def motion(robot: Robot) -> list[float]:
-            robot.activate()
-            q0 = robot.read_state()
-            q1 = q0.copy()
-            q1[joint] += delta
-            try:
-                ok = robot.follow(joint_move("jog", self.config, q0, q1), progress=progress,
-                                  cancel=cancel)  # fmt: skip
-            finally:
-                robot.stop()
-            if not ok:
-                why = robot.supervisor.fault_name or robot.supervisor.state.value
-                raise StalkbotError(f"the jog stopped: {why}")
-            return [float(v) for v in robot.read_state()]
-
-        return list(self.run(f"jog joint {joint}", motion))
-
-    def measure(
-        self,
-        target_robot_m: F64,
-        *,
-        progress: ProgressCallback | None = None,
-        cancel: CancelToken | None = None,
-    ) -> Any:
-        """The penetrometer routine on ``target_robot_m`` (robot frame); the reading."""
-        from hardware.penetrometer import run_routine
-
-        target = np.asarray(target_robot_m, dtype=np.float64).reshape(3)
-        if not np.isfinite(target).all():
-            raise StalkbotError("the target must be three finite numbers (metres, robot frame)")
-        self.heartbeat()  # the routine's watchdog starts from the request that asked for it
-
-        def motion(robot: Robot) -> Any:
-            try:
-                return run_routine(robot, target, progress=progress, cancel=cancel)
-            except Cancelled:
-                robot.stop()
-                raise
-
-        return self.run("penetrometer routine", motion)
+def parse_robot_url(url: str) -> tuple[str, int]:
+    """(host, port) of ``tcp://host:port``."""
+    rest = url.removeprefix("tcp://")
+    host, _, port = rest.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536 or url == rest:
+        raise StalkbotError(f"robot_url {url!r}: give the controller as tcp://HOST:PORT")
+    return host.strip("[]"), int(port)

@@ -45,6 +45,20 @@ class Me(BaseModel):
     role: Role
 
 
+class RobotEventPublic(BaseModel):
+    """A robot event: a supervisor transition or fault (``name``: estop, reset, activate, a
+    fault's name ...), or an operator's command, with the state it left the robot in."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    time: datetime
+    name: str
+    state: str
+    detail: str
+    user_id: int | None
+
+
 class JobStarted(BaseModel):
     """A job was queued: poll ``GET /api/jobs/{id}``."""
 

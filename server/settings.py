@@ -34,6 +34,14 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     robot: Literal["sim", "hebi"] = "sim"
+    robot_url: str | None = Field(
+        None,
+        description="a controller already running (stalkbot robot run), as tcp://HOST:PORT; "
+        "without it the server starts the robot's controller as a child process",
+    )
+    robot_token: str | None = Field(
+        None, description="the token the controller at robot_url asks for (STALKBOT_ROBOT_TOKEN)"
+    )
     viewer_port: int = Field(8080, ge=0, le=65535)
     workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1)
     max_upload_bytes: int = Field(512 * 1024 * 1024, gt=0)

@@ -122,12 +122,17 @@ async function login(token) {
 
 // -- the e-stop, on every page -------------------------------------------------------------------
 
+// Both paths at once: a message on the open state stream (no new connection, no queue) and the
+// route; the controller latches on the first and acknowledges both.
 async function estop() {
-  // straight to the API with no queueing behind other requests: it is always accepted
+  const ws = app.ws;
+  const onStream = ws && ws.readyState === WebSocket.OPEN;
+  if (onStream) ws.send(JSON.stringify({ op: "estop" }));
   try {
-    await api("POST", "/api/robot/estop");
+    const ack = await api("POST", "/api/robot/estop");
+    if (!ack.latched) banner("The robot's controller is not running: nothing moves. Use the hardware e-stop if in doubt.");
   } catch (err) {
-    banner(`E-stop request failed: ${err.message}. Use the hardware e-stop.`);
+    if (!onStream) banner(`E-stop request failed: ${err.message}. Use the hardware e-stop.`);
   }
 }
 
@@ -149,7 +154,12 @@ function connectState() {
   let count = 0;
   let t0 = performance.now();
   ws.onmessage = (ev) => {
-    app.robot = JSON.parse(ev.data);
+    const message = JSON.parse(ev.data);
+    if (message.type === "ack") {
+      if (message.op === "estop" && message.latched === false) banner("The robot's controller is not running: nothing moves.");
+      return;
+    }
+    app.robot = message;
     count += 1;
     const now = performance.now();
     if (now - t0 > 1000) {
@@ -166,22 +176,51 @@ function connectState() {
   };
 }
 
+function num(v, digits) {
+  return v === null || v === undefined ? "-" : v.toFixed(digits);
+}
+
 function showRobot(s) {
   $("#robot-state").textContent = s.state + (s.busy ? ` (${s.busy})` : "");
+  const loop = s.loop || {};
+  const ctl = s.controller || {};
   const rows = [
-    ["supervisor", s.state + (s.fault ? `: ${s.fault}` : "")],
+    ["supervisor", s.state + (s.fault ? `: ${s.fault}` : "") + (s.fault_detail ? ` (${s.fault_detail})` : "")],
     ["motion", s.busy || "none"],
-    ["stage height (m)", s.q[0].toFixed(3)],
-    ["shoulder, elbow (rad)", `${s.q[1].toFixed(3)}, ${s.q[2].toFixed(3)}`],
-    ["along the row x (m)", s.x_m.toFixed(3)],
+    ["stage height (m)", num(s.q[0], 3)],
+    ["shoulder, elbow (rad)", `${num(s.q[1], 3)}, ${num(s.q[2], 3)}`],
+    ["along the row x (m)", num(s.x_m, 3)],
     ["plunger (mm)", s.plunger_m === null ? "-" : (1000 * s.plunger_m).toFixed(1)],
-    ["needle force, load cell (N)", s.force_n === null || s.force_n === undefined ? "-" : s.force_n.toFixed(1)],
+    ["needle force, load cell (N)", num(s.force_n, 1)],
     ["gripping", s.gripping === null ? "-" : String(s.gripping)],
     ["field dataset", s.field_dataset_id ?? "none"],
-    ["heartbeat age (s)", s.heartbeat_age_s.toFixed(2)],
+    ["heartbeat age (s)", num(s.heartbeat_age_s, 2)],
+    ["loop period p50 / p99 / max (ms)", `${num(loop.period_p50_ms, 2)} / ${num(loop.period_p99_ms, 2)} / ${num(loop.period_max_ms, 2)}`],
+    ["missed deadlines", `${loop.missed ?? "-"} of ${loop.ticks ?? "-"} periods${loop.realtime_priority === false ? " (normal priority)" : ""}`],
+    ["controller", ctl.alive === false ? `lost: ${ctl.lost}` : `running${ctl.pid ? `, pid ${ctl.pid}` : ""}${ctl.external ? ", apart" : ""}`],
   ];
-  $("#robot-kv").innerHTML = rows.map(([k, v]) => `<tr><th>${k}</th><td>${v}</td></tr>`).join("");
+  // text nodes, never markup: a fault's detail carries user names
+  const body = document.createDocumentFragment();
+  for (const [k, v] of rows) {
+    const tr = document.createElement("tr");
+    const th = document.createElement("th");
+    const td = document.createElement("td");
+    th.textContent = k;
+    td.textContent = String(v);
+    tr.append(th, td);
+    body.append(tr);
+  }
+  $("#robot-kv").replaceChildren(body);
+  showStore(s);
   liveForce(s);
+}
+
+// A banner while the robot's event log cannot reach the store; the stop button keeps working.
+function showStore(s) {
+  const el = $("#store-banner");
+  const text = s.log_error ? `The store is refusing writes: ${s.log_backlog} robot event(s) wait (${s.log_error}). The e-stop still works.` : "";
+  if (el.textContent !== text) el.textContent = text;
+  el.hidden = !text;
 }
 
 // The needle force as it comes during a routine: the state stream's samples, the last 10 s.
@@ -201,11 +240,16 @@ function liveForce(s) {
   $("#live-force").innerHTML = `${frame}<polyline fill="none" stroke="#c00" stroke-width="1.2" points="${line}"/><text x="300" y="30">N, last 10 s</text>`;
 }
 
+// On the state stream when it is open (the route otherwise): straight to the controller.
+function heartbeat() {
+  const ws = app.ws;
+  if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ op: "heartbeat" }));
+  else api("POST", "/api/robot/heartbeat").catch(() => {});
+}
+
 setInterval(() => {
   const busy = app.motion > 0 || (app.robot && app.robot.busy);
-  if (busy && app.token && app.user && app.user.role === "operator") {
-    api("POST", "/api/robot/heartbeat").catch(() => {});
-  }
+  if (busy && app.token && app.user && app.user.role === "operator") heartbeat();
 }, HEARTBEAT_MS);
 
 async function motion(label, path, body) {
@@ -214,7 +258,7 @@ async function motion(label, path, body) {
   $("#robot-progress").value = 0;
   app.motion += 1;
   try {
-    api("POST", "/api/robot/heartbeat").catch(() => {});
+    heartbeat();
     const started = await api("POST", path, body);
     const job = await waitJob(started.id, (j) => {
       $("#robot-job").textContent = `${label}: ${j.status} ${j.message || ""}`;

@@ -10,6 +10,8 @@ and the plot, in the same transaction that ends the job.
 from __future__ import annotations
 
 import asyncio
+import json
+import logging
 from typing import Annotated, Any
 
 import numpy as np
@@ -23,15 +25,19 @@ from fastapi import (
     WebSocketDisconnect,
     status,
 )
+from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field, model_validator
-from sqlmodel import Session
+from sqlmodel import Session, select
 
+from hardware.controller.client import Motion
 from hardware.reach import to_robot
 from pipeline.errors import StalkbotError
 from server.api.labels import TYPICAL_RADIUS_M
-from server.deps import CurrentUser, JobsDep, Operator, SessionDep, one_or_404
-from server.schemas import MAX_ID, Finite, Id, JobStarted, Vec3
+from server.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, one_or_404
+from server.robot import RobotService, reading_from
+from server.schemas import MAX_ID, Finite, Id, JobStarted, Page, RobotEventPublic, Vec3
 from server.security import hash_token
+from server.store.event_log import LoggedEvent
 from server.store.models import (
     Cloud,
     Job,
@@ -42,39 +48,85 @@ from server.store.models import (
     Reading,
     ReadingSource,
     RobotEvent,
+    Role,
     Run,
     User,
 )
 
+log = logging.getLogger("stalkbot.robot")
 router = APIRouter(prefix="/robot", tags=["robot"])
+
+
+class LoopHealth(BaseModel):
+    """The controller's loop: periods (ms) at the 50th and 99th percentiles and the longest,
+    over ``ticks`` periods since it started; how late the 99th percentile of wakes came (ms);
+    ``missed`` deadlines (a period that started more than 1 ms late), ``skipped`` periods, and
+    whether the loop runs at real-time priority."""
+
+    ticks: int
+    period_p50_ms: float
+    period_p99_ms: float
+    period_max_ms: float
+    late_p99_ms: float
+    missed: int
+    skipped: int
+    realtime_priority: bool
+
+
+class ControllerLink(BaseModel):
+    """The controller process: ``alive``, its ``pid`` (None when it runs apart, ``external``),
+    and why it was lost (``lost``)."""
+
+    alive: bool
+    pid: int | None
+    external: bool
+    lost: str | None
 
 
 class RobotState(BaseModel):
     """The robot now: supervisor ``state`` (unconfigured, inactive, active, fault, estopped)
-    and the fault or e-stop's name, what motion runs, joints ``q`` (stage height m, shoulder
-    rad, elbow rad) and their rates, the platform's pose along the row (m, rad), the plunger's
-    travel (m), whether something is gripped, the field it stands in, the operator heartbeat's
-    age (s) and the snapshot's time (UNIX s)."""
+    with the fault or e-stop's name and what it said, what motion runs, joints ``q`` (stage
+    height m, shoulder rad, elbow rad; None without feedback) and their rates, the platform's
+    pose along the row (m, rad), the plunger's travel (m), the needle force (N), whether
+    something is gripped, the field it stands in, the operator heartbeat's age (s), the
+    loop's health, the controller process, the robot events still waiting for the store
+    (``log_backlog``) and why (``log_error``), and the snapshot's time (UNIX s)."""
 
     state: str
     fault: str | None
+    fault_detail: str = ""
     busy: str | None
-    q: list[float]
-    qd: list[float]
+    q: list[float | None]
+    qd: list[float | None]
     x_m: float
     y_m: float
+    z_m: float = 0.0
     yaw_rad: float
     plunger_m: float | None
     force_n: float | None
     gripping: bool | None
     field_dataset_id: int | None
     heartbeat_age_s: float
+    loop: LoopHealth | None = None
+    backend: str = "sim"
+    controller: ControllerLink | None = None
+    log_backlog: int = 0
+    log_error: str | None = None
     t: float
 
 
 class Ack(BaseModel):
     ok: bool = True
     state: str
+
+
+class EstopAck(Ack):
+    """The e-stop latched in the controller (``latched``; False only when the controller is
+    not running, and then nothing moves); ``log_pending``: its entry in the event log still
+    waits for the store."""
+
+    latched: bool
+    log_pending: bool = False
 
 
 class MoveRequest(BaseModel):
@@ -113,109 +165,132 @@ class MeasureRequest(BaseModel):
         return self
 
 
-def robot_service(request: Request) -> Any:
-    return request.app.state.robot
+def robot_service(request: Request) -> RobotService:
+    return request.app.state.robot  # type: ignore[no-any-return]
 
 
-def _ack(request: Request) -> Ack:
-    return Ack(state=robot_service(request).state()["state"])
+def log_event(request: Request, name: str, state: str, user: User | None, detail: str = "") -> None:
+    """Queue a robot event for the store; never waits on it."""
+    user_id = None if user is None else user.id
+    request.app.state.events.put(LoggedEvent(name, state, detail, user_id))
 
 
-def record_event(session: Session, name: str, state: str, user: User, detail: str = "") -> None:
-    session.add(RobotEvent(name=name, state=state, detail=detail, user_id=user.id))
-    session.commit()
+def started(robot: RobotService, op: str, **fields: Any) -> Motion:
+    """Start a motion; a refusal (stopped, busy, out of limits, no controller) is a 409 with
+    the controller's reason."""
+    try:
+        return robot.start(op, **fields)
+    except StalkbotError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+
+
+async def latch_estop(app: Any, user: User) -> EstopAck:
+    """E-stop through the controller, awaited without holding a worker thread; the log entry
+    is queued after the latch."""
+    robot: RobotService = app.state.robot
+    who = user.name
+    try:
+        ack = await robot.estop_async(f"e-stop by {who}")
+        latched, state = True, str(ack.get("state", "estopped"))
+    except StalkbotError as exc:  # no controller: nothing is driven, say so
+        latched, state = False, robot.state()["state"]
+        log.error("e-stop by %s could not reach the controller: %s", who, exc)
+    events = app.state.events
+    events.put(LoggedEvent("estop", state, f"api: {who}", user.id))
+    return EstopAck(state=state, latched=latched, log_pending=events.backlog > 0)
 
 
 @router.get("/state", response_model=RobotState)
 async def robot_state(request: Request, user: CurrentUser) -> Response:
-    """The latest state snapshot (refreshed at 50 Hz, 250 Hz during motions)."""
+    """The latest state snapshot (the controller sends 50 a second)."""
     return Response(robot_service(request).state_json(), media_type="application/json")
 
 
-@router.post("/estop", response_model=Ack)
-def estop(request: Request, session: SessionDep, user: CurrentUser) -> Ack:
-    """Stop now: zero velocity is commanded at once and the e-stop latches. Any user, always."""
-    robot_service(request).estop(f"e-stop by {user.name}")
-    ack = _ack(request)
-    record_event(session, "estop", ack.state, user, "api")
-    return ack
+@router.post("/estop", response_model=EstopAck)
+async def estop(request: Request, user: CurrentUser) -> EstopAck:
+    """Stop now: the controller latches the e-stop and commands zero velocity before it
+    answers. Any user, always; the database is not involved."""
+    return await latch_estop(request.app, user)
 
 
 @router.post("/reset", response_model=Ack)
-def reset(request: Request, session: SessionDep, user: Operator) -> Ack:
-    """Leave an e-stop or a fault (the robot is then inactive until a motion activates it)."""
+def reset(request: Request, user: Operator) -> Ack:
+    """Leave an e-stop or a fault (the robot is then inactive until a motion activates it); a
+    controller that was lost is started again."""
+    robot = robot_service(request)
     try:
-        robot_service(request).reset()
+        robot.reset()
     except StalkbotError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    ack = _ack(request)
-    record_event(session, "reset", ack.state, user)
-    return ack
+    state = str(robot.state()["state"])
+    log_event(request, "reset", state, user)
+    return Ack(state=state)
 
 
 @router.post("/heartbeat", response_model=Ack)
-def heartbeat(request: Request, user: Operator) -> Ack:
+async def heartbeat(request: Request, user: Operator) -> Ack:
     """The operator is watching: a motion stops if these stop for longer than the
-    supervisor's heartbeat timeout (0.5 s)."""
-    robot_service(request).heartbeat()
-    return _ack(request)
+    supervisor's heartbeat timeout (0.5 s). Passed straight to the controller."""
+    robot = robot_service(request)
+    try:
+        robot.heartbeat()
+    except StalkbotError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    return Ack(state=robot.state()["state"])
 
 
-def refuse_if_stopped(request: Request) -> None:
-    snap = robot_service(request).state()
-    if snap["state"] in ("estopped", "fault"):
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"the robot is {snap['state']} ({snap['fault']}); reset it first",
-        )
-    if snap["busy"] is not None:
-        raise HTTPException(status.HTTP_409_CONFLICT, f"the robot is busy: {snap['busy']}")
+@router.get("/events", response_model=Page[RobotEventPublic])
+def events(session: SessionDep, user: CurrentUser, paging: PagingDep) -> Page[RobotEventPublic]:
+    """The robot's event log, newest first: supervisor transitions and faults, and the
+    operators' e-stops, resets and fields."""
+    query = select(RobotEvent).order_by(RobotEvent.id.desc())  # type: ignore[union-attr]
+    rows, total = paging.page(session, query)
+    return Page(items=[RobotEventPublic.model_validate(r) for r in rows], total=total)
+
+
+def _job_of(
+    jobs: Any,
+    kind: str,
+    robot: RobotService,
+    motion: Motion,
+    store: Any,
+    params: dict[str, Any],
+    user: User,
+) -> JobStarted:
+    """The job that waits for a started motion to end (its progress and cancel the job's)."""
+
+    def wait(*, progress: Any, cancel: Any) -> dict[str, Any]:
+        return robot.finish(motion, progress=progress, cancel=cancel)
+
+    job = jobs.submit(kind, wait, (), store, where="thread", params=params, user_id=user.id)
+    return JobStarted(id=int(job.id or 0), status=job.status)  # fmt: skip
+
+
+def _as_is(s: Session, job: Job, result: dict[str, Any]) -> dict[str, Any]:
+    return result
 
 
 @router.post("/move", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
 def move(
     body: MoveRequest, request: Request, session: SessionDep, user: Operator, jobs: JobsDep
 ) -> JobStarted:
-    """Drive along the row to ``x`` (a job; the arm stays home)."""
-    refuse_if_stopped(request)
+    """Drive along the row to ``x`` (a job; the arm stays home). Refused at once while the
+    robot is e-stopped, faulted or busy, or for an ``x`` outside its field."""
     if body.plot_id is not None:
         one_or_404(session, Plot, body.plot_id, "plot")
     robot = robot_service(request)
+    motion = started(robot, "move", x_m=body.x)
     request.app.state.robot_plot = body.plot_id
-
-    def drive(x: float, *, progress: Any, cancel: Any) -> dict[str, float]:
-        return {"x_m": robot.drive(x, progress=progress, cancel=cancel)}
-
-    def store(s: Session, job: Job, where: dict[str, float]) -> dict[str, float]:
-        return where
-
-    job = jobs.submit(
-        "move", drive, (body.x,), store, where="thread", params=body.model_dump(), user_id=user.id
-    )
-    return JobStarted(id=int(job.id or 0), status=job.status)
+    return _job_of(jobs, "move", robot, motion, _as_is, body.model_dump(), user)
 
 
 @router.post("/jog", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
 def jog(body: JogRequest, request: Request, user: Operator, jobs: JobsDep) -> JobStarted:
-    """Move one joint a little (a job); refused while e-stopped, faulted or busy."""
-    refuse_if_stopped(request)
+    """Move one joint a little (a job); refused at once while e-stopped, faulted or busy, or
+    past the joint's limits."""
     robot = robot_service(request)
-    try:
-        robot.check_jog(body.joint, body.delta)
-    except StalkbotError as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-
-    def move(joint: int, delta: float, *, progress: Any, cancel: Any) -> dict[str, Any]:
-        return {"q": robot.jog(joint, delta, progress=progress, cancel=cancel)}
-
-    def store(s: Session, job: Job, where: dict[str, Any]) -> dict[str, Any]:
-        return where
-
-    job = jobs.submit(
-        "jog", move, (body.joint, body.delta), store, where="thread", params=body.model_dump(),
-        user_id=user.id,
-    )  # fmt: skip
-    return JobStarted(id=int(job.id or 0), status=job.status)
+    motion = started(robot, "jog", joint=body.joint, delta=body.delta)
+    return _job_of(jobs, "jog", robot, motion, _as_is, body.model_dump(), user)
 
 
 def _target(session: Session, body: MeasureRequest, robot: Any) -> tuple[Any, int | None]:
@@ -258,20 +333,19 @@ def measure(
     body: MeasureRequest, request: Request, session: SessionDep, user: Operator, jobs: JobsDep
 ) -> JobStarted:
     """Grip the stalk at the target and take a penetrometer reading (a job whose result is
-    the stored reading). Refused while the robot is e-stopped, faulted or busy."""
-    refuse_if_stopped(request)
+    the stored reading). Refused at once while the robot is e-stopped, faulted or busy, or
+    for a target the arm cannot reach."""
     robot = robot_service(request)
     target, label_id = _target(session, body, robot)
     plot_id = body.plot_id if body.plot_id is not None else request.app.state.robot_plot
     if plot_id is not None:
         one_or_404(session, Plot, plot_id, "plot")
+    motion = started(robot, "measure", target_robot_m=[float(v) for v in target])
     if label_id is None and body.run_id is not None:
         label_id = _proposed_label(session, body, user)
 
-    def routine(t: Any, *, progress: Any, cancel: Any) -> dict[str, Any]:
-        return dict(robot.measure(t, progress=progress, cancel=cancel).model_dump(mode="json"))
-
-    def store(s: Session, job: Job, reading: dict[str, Any]) -> dict[str, Any]:
+    def store(s: Session, job: Job, result: dict[str, Any]) -> dict[str, Any]:
+        reading = reading_from(result)
         row = Reading(
             source=ReadingSource.automated,
             force_n=reading.get("peak_force_n"),
@@ -293,16 +367,8 @@ def measure(
             **{k: v for k, v in reading.items() if k not in ("force_trace_n", "trace_t_s")},
         }
 
-    job = jobs.submit(
-        "measure",
-        routine,
-        (target,),
-        store,
-        where="thread",
-        params={**body.model_dump(), "target_robot_m": target.tolist()},
-        user_id=user.id,
-    )
-    return JobStarted(id=int(job.id or 0), status=job.status)
+    params = {**body.model_dump(), "target_robot_m": target.tolist()}
+    return _job_of(jobs, "measure", robot, motion, store, params, user)
 
 
 def _proposed_label(session: Session, body: MeasureRequest, user: User) -> int | None:
@@ -340,7 +406,9 @@ async def state_stream(
     rate_hz: Annotated[float, Query(ge=1.0, le=50.0)] = 50.0,
 ) -> None:
     """The state as JSON messages at ``rate_hz`` (up to 50 Hz); the token as a query
-    parameter or the ``Authorization`` header."""
+    parameter or the ``Authorization`` header. The client may send ``{"op": "estop"}`` (any
+    user) and ``{"op": "heartbeat"}`` (operators) on it: each goes straight to the controller
+    and is answered ``{"type": "ack", "op", "ok", "state"}`` (an e-stop once latched)."""
     header = websocket.headers.get("authorization", "")
     presented = token or (header[7:] if header.lower().startswith("bearer ") else None)
     app = websocket.app
@@ -348,23 +416,66 @@ async def state_stream(
         await websocket.close(code=4401, reason="a token is needed (?token=...)")
         return
     digest = hash_token(presented)
-    if digest not in app.state.users:
-        with Session(app.state.engine) as session:
-            user = session.query(User).filter(User.token_hash == digest).first()  # type: ignore[arg-type]
+    user = app.state.users.get(digest)
+    if user is None:
+        user = await run_in_threadpool(_user_of, app.state.engine, digest)
         if user is None:
             await websocket.close(code=4401, reason="unknown token")
             return
+        app.state.users[digest] = user
     await websocket.accept()
+    commands = asyncio.create_task(_commands(websocket, user))
     period = 1.0 / rate_hz
-    robot = app.state.robot
+    robot: RobotService = app.state.robot
     clock = asyncio.get_running_loop().time
     due = clock()
     try:
-        while True:
+        while not commands.done():
             await websocket.send_text(robot.state_json())
             # on a schedule, not a sleep after each send (that ran at 1 / (period + send time));
             # a client that fell a whole period behind skips the missed messages
             due = max(due + period, clock() - period)
             await asyncio.sleep(max(0.0, due - clock()))
+    except (WebSocketDisconnect, RuntimeError):
+        return
+    finally:
+        commands.cancel()
+
+
+def _user_of(engine: Any, digest: str) -> User | None:
+    with Session(engine) as session:
+        user = session.exec(select(User).where(User.token_hash == digest)).first()
+        if user is not None:
+            session.expunge(user)
+        return user
+
+
+async def _commands(websocket: WebSocket, user: User) -> None:
+    """What the client sends on the state stream: e-stops and heartbeats, answered."""
+    robot: RobotService = websocket.app.state.robot
+    operator = Role(user.role).rank >= Role.operator.rank
+    try:
+        while True:
+            text = await websocket.receive_text()
+            try:
+                op = json.loads(text).get("op")
+            except (ValueError, AttributeError):
+                op = None
+            if op == "estop":
+                ack = await latch_estop(websocket.app, user)
+                reply: dict[str, Any] = {"type": "ack", "op": op, **ack.model_dump()}
+            elif op == "heartbeat" and operator:
+                try:
+                    robot.heartbeat()
+                    reply = {"type": "ack", "op": op, "ok": True, "state": robot.state()["state"]}
+                except StalkbotError as exc:
+                    reply = {"type": "ack", "op": op, "ok": False, "error": str(exc)}
+            elif op == "heartbeat":
+                why = f"{user.name} is a {user.role}; heartbeats need an operator"
+                reply = {"type": "ack", "op": op, "ok": False, "error": why}
+            else:
+                why = 'send {"op": "estop"} or {"op": "heartbeat"}'
+                reply = {"type": "ack", "op": op, "ok": False, "error": why}
+            await websocket.send_text(json.dumps(reply))
     except (WebSocketDisconnect, RuntimeError):
         return

@@ -19,7 +19,7 @@ from sqlmodel import Session
 from pipeline.errors import StalkbotError
 from pipeline.twin.request import TwinRequest
 from server.api.datasets import record_dataset
-from server.api.robot import RobotState, record_event, refuse_if_stopped, robot_service
+from server.api.robot import RobotState, log_event, robot_service, started
 from server.deps import JobsDep, Operator, SessionDep, SettingsDep, one_or_404
 from server.schemas import Finite, Id, JobStarted
 from server.store.models import Dataset, Job
@@ -62,7 +62,7 @@ def stand_in_field(
 
     dataset = one_or_404(session, Dataset, body.dataset_id, "dataset")
     robot = robot_service(request)
-    if robot.sim is None:
+    if not robot.simulated:
         raise HTTPException(status.HTTP_409_CONFLICT, "only the simulated robot stands in a field")
     if not dataset.has_truth:
         raise HTTPException(
@@ -74,7 +74,7 @@ def stand_in_field(
         robot.set_field(field, body.x)
     except StalkbotError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    record_event(session, "field", robot.state()["state"], user, f"dataset {dataset.id}")
+    log_event(request, "field", robot.state()["state"], user, f"dataset {dataset.id}")
     return Response(robot.state_json(), media_type="application/json")
 
 
@@ -97,7 +97,6 @@ def capture(
     from pipeline.twin.generate import first_frame_range_m
     from server.tasks import capture_sweep
 
-    refuse_if_stopped(request)
     robot = robot_service(request)
     field = robot.field
     if field is None:
@@ -124,12 +123,13 @@ def capture(
             f"a {body.frames}-frame sweep from x {x_robot:.2f} m leaves the row: move the robot "
             f"to between {lo - offset:.2f} and {hi - offset:.2f} m first",
         )
+    motion = started(robot, "sweep", distance_m=span)
     rel = f"datasets/{uuid.uuid4().hex}"
     (settings.data / "datasets").mkdir(parents=True, exist_ok=True)
     field_dir = str(settings.data / source.path)
 
     def sweep(*, progress: Any, cancel: Any) -> dict[str, Any]:
-        x0, x1 = robot.sweep(span, progress=None, cancel=cancel)
+        x0, x1 = robot.finish(motion, cancel=cancel)["x_m"]
         facts: dict[str, Any] = jobs.in_worker(
             capture_sweep,
             (field_dir, str(settings.data / rel), body.frames, body.scale, body.stereo, first_x),

@@ -51,6 +51,11 @@ class PickPublic(BaseModel):
     point: tuple[float, float, float]
 
 
+def joints(q: list[float | None]) -> np.ndarray:
+    """The state's joint vector as floats (NaN where there is no feedback)."""
+    return np.array([np.nan if v is None else v for v in q], dtype=np.float64)
+
+
 def viewer(request: Request, settings: Any) -> Any:
     """The app's viewer, started on first use."""
     with _starting:
@@ -60,7 +65,7 @@ def viewer(request: Request, settings: Any) -> Any:
             # On the API's own address: a container publishes both ports from 0.0.0.0.
             v = Viewer(settings.host, settings.viewer_port, max_points=settings.viewer_max_points)
             robot = request.app.state.robot
-            v.follow_arm(lambda: (robot.pose, np.asarray(robot.state()["q"])), robot.config)
+            v.follow_arm(lambda: (robot.pose, joints(robot.state()["q"])), robot.config)
             request.app.state.viewer = v
         return request.app.state.viewer
 

@@ -175,6 +175,12 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "readings.",
         ),
     },
+    "robot": {
+        "run": (
+            "robot:run",
+            "Run the robot's controller (its 250 Hz loop, supervisor and routines) on its own.",
+        ),
+    },
     "arm": {
         "simulate": (
             "arm:simulate",
@@ -189,6 +195,7 @@ GROUP_HELP = {
     "detect": "Run a detection pipeline on a cloud.",
     "bench": "Benchmarks that print measured figures.",
     "arm": "The arm, gripper and penetrometer.",
+    "robot": "The robot's controller process.",
     "user": "Users of the server and their tokens.",
     "export": "Datasets, runs and readings in other tools' formats: MCAP (Foxglove), BrAPI.",
 }

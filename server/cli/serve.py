@@ -22,6 +22,13 @@ def serve(
     port: Port = None,
     data: Data = None,
     robot: Annotated[str | None, typer.Option(help="robot backend: sim or hebi [sim]")] = None,
+    robot_url: Annotated[
+        str | None,
+        typer.Option(
+            help="a controller started apart (stalkbot robot run), tcp://HOST:PORT; its token "
+            "from STALKBOT_ROBOT_TOKEN [a child process]"
+        ),
+    ] = None,
 ) -> None:
     """Start the stalkbot server: the operator console at / and the REST API under /api."""
     import uvicorn
@@ -32,7 +39,7 @@ def serve(
     from server.security import add_user, has_users
     from server.store.db import make_engine, migrate
 
-    settings = server_settings(host=host, port=port, data=data, robot=robot)
+    settings = server_settings(host=host, port=port, data=data, robot=robot, robot_url=robot_url)
     configure(settings.log_level)
     settings.data.mkdir(parents=True, exist_ok=True)
     engine = make_engine(settings.database())

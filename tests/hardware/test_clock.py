@@ -48,4 +48,4 @@ def test_control_loop_keeps_its_deadline_grid_after_an_overrun() -> None:
     phase = (t - t[0]) / robot.period_s
     after = phase[12:]  # after the late period: back on the grid, no drift, no catch-up burst
     assert np.allclose(after, np.round(after), atol=1e-9)
-    assert robot.missed_periods == 2 and np.all(np.diff(t[12:]) > 0.9 * robot.period_s)
+    assert robot.loop.skipped == 2 and np.all(np.diff(t[12:]) > 0.9 * robot.period_s)

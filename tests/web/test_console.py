@@ -266,9 +266,10 @@ def test_a_closed_page_stops_the_motion(served: Served, page: Any) -> None:
     assert _api(served, "/api/robot/state")["busy"] is not None  # the page's heartbeats keep it
     page.close()
     deadline = time.monotonic() + 3.0
-    while (state := _api(served, "/api/robot/state"))["state"] != "estopped":
+    while (state := _api(served, "/api/robot/state"))["state"] != "fault":
         assert time.monotonic() < deadline, state
         time.sleep(0.05)
+    assert state["fault"] == "heartbeat_timeout", state
     assert state["busy"] is None or "drive" in state["busy"]
     assert abs(float(state["x_m"]) - x0) < abs(target - x0) - 0.2  # stopped on the way
     httpx.post(served.url + "/api/robot/reset", headers=served.headers(), timeout=10)

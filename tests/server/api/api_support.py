@@ -158,3 +158,24 @@ def live_server(app: FastAPI) -> Iterator[str]:
     finally:
         server.should_exit = True
         thread.join(timeout=10)
+
+
+class Heartbeat:
+    """The operator's console: a heartbeat every 0.1 s while the robot moves."""
+
+    def __init__(self, api: Api, role: str = "operator") -> None:
+        self.api, self.role, self.stop = api, role, threading.Event()
+        self.thread = threading.Thread(target=self._beat, daemon=True)
+
+    def _beat(self) -> None:
+        while not self.stop.wait(0.1):
+            self.api.client.post("/api/robot/heartbeat", headers=self.api.auth(self.role))
+
+    def __enter__(self) -> Heartbeat:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join()
+

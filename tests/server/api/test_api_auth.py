@@ -77,6 +77,7 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("GET", "/api/maps/{job_id}/plot.png"): "viewer",
     ("GET", "/api/maps/{job_id}/map.csv"): "viewer",
     ("GET", "/api/robot/state"): "viewer",
+    ("GET", "/api/robot/events"): "viewer",
     ("POST", "/api/robot/estop"): "viewer",
     ("POST", "/api/robot/reset"): "operator",
     ("POST", "/api/robot/heartbeat"): "operator",

@@ -5,14 +5,13 @@ twin stalk's within 1 mm. Also what a capture refuses."""
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from api_support import Api, open_api
+from api_support import Api, Heartbeat, open_api
 from mcap_support import read_back
 
 pytestmark = pytest.mark.slow
@@ -33,26 +32,6 @@ def field_api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Api, i
         job = api.wait(api.ok("POST", "/api/datasets/twin", json={**FIELD, "stereo": False})["id"])
         assert job["status"] == "done", job
         yield api, job["result"]["dataset_id"]
-
-
-class Heartbeat:
-    """The operator's console: a heartbeat every 0.1 s while the robot moves."""
-
-    def __init__(self, api: Api) -> None:
-        self.api, self.stop = api, threading.Event()
-        self.thread = threading.Thread(target=self._beat, daemon=True)
-
-    def _beat(self) -> None:
-        while not self.stop.wait(0.1):
-            self.api.client.post("/api/robot/heartbeat", headers=self.api.auth())
-
-    def __enter__(self) -> Heartbeat:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop.set()
-        self.thread.join()
 
 
 def _done(api: Api, started: dict[str, Any]) -> dict[str, Any]:

@@ -1,0 +1,147 @@
+"""The controller as a child process of the server: started, watched, stopped.
+
+:class:`ControllerProcess` runs ``python -m hardware.controller`` with a fresh token in its
+environment, learns the port it listens on through a pipe, and tells how it ended
+(``exit_reason``: "signal 9", "exit code 1") so the server can say why the robot is gone.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import select
+import subprocess
+import sys
+import time
+
+from pipeline.errors import StalkbotError
+
+START_TIMEOUT_S = 30.0
+BACKENDS = ("sim",)
+"""The robots a controller can drive."""
+
+
+def check_backend(robot: str) -> None:
+    """Raise :class:`StalkbotError` saying why the ``robot`` backend cannot run."""
+    if robot == "hebi":
+        raise StalkbotError(
+            "--robot hebi: the HEBI backend drives the arm's two X5 modules, but the linear "
+            "stage, the gripper's plunger and the v-block have no drivers in stalkbot yet "
+            "(hardware/interfaces.py), so a whole robot cannot run on hardware; use --robot sim"
+        )
+    if robot not in BACKENDS:
+        raise StalkbotError(f"unknown robot backend {robot!r}: choose one of {', '.join(BACKENDS)}")
+
+
+class ControllerProcess:
+    """One controller process (module docstring), listening on ``host``."""
+
+    def __init__(self, robot: str = "sim", host: str = "127.0.0.1") -> None:
+        self.robot = robot
+        self.host = host
+        self.token = secrets.token_urlsafe(24)
+        self.port = 0
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._ready_fd: int | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    def start(self, timeout_s: float = START_TIMEOUT_S) -> int:
+        """Start the process; returns the port it listens on once it does."""
+        self.launch()
+        return self.ready(timeout_s)
+
+    def launch(self) -> None:
+        """Start the process without waiting for it (:meth:`ready` waits): its start-up then
+        overlaps the caller's. A backend that cannot run is refused here."""
+        check_backend(self.robot)
+        read_fd, write_fd = os.pipe()
+        cmd = [
+            sys.executable,
+            "-m",
+            "hardware.controller",
+            "--host",
+            self.host,
+            "--port",
+            "0",
+            "--robot",
+            self.robot,
+            "--ready-fd",
+            str(write_fd),
+            "--parent-pid",
+            str(os.getpid()),
+        ]
+        self.token = secrets.token_urlsafe(24)
+        env = {**os.environ, "STALKBOT_ROBOT_TOKEN": self.token}
+        try:
+            self._proc = subprocess.Popen(cmd, pass_fds=(write_fd,), env=env)
+        except BaseException:
+            os.close(read_fd)
+            raise
+        finally:
+            os.close(write_fd)
+        self._ready_fd = read_fd
+
+    def ready(self, timeout_s: float = START_TIMEOUT_S) -> int:
+        """Wait for the launched process to listen; its port."""
+        read_fd, self._ready_fd = self._ready_fd, None
+        if read_fd is None:
+            return self.port
+        try:
+            line = _read_line(read_fd, timeout_s)
+        finally:
+            os.close(read_fd)
+        if not line.strip().isdigit():
+            time.sleep(0.2)
+            why = self.exit_reason() or f"no port within {timeout_s:g} s"
+            self.stop()
+            raise StalkbotError(f"the robot's controller did not start ({why}); see its log above")
+        self.port = int(line)
+        return self.port
+
+    def exit_reason(self) -> str | None:
+        """How the process ended ("signal 9", "exit code 1"), or None while it runs."""
+        if self._proc is None:
+            return "not started"
+        code = self._proc.poll()
+        if code is None:
+            return None
+        return f"signal {-code}" if code < 0 else f"exit code {code}"
+
+    def wait(self, timeout_s: float) -> str | None:
+        """Wait up to ``timeout_s`` for the process to end; its exit reason (None: still runs)."""
+        if self._proc is not None:
+            try:
+                self._proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                return None
+        return self.exit_reason()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """SIGTERM (the controller e-stops and winds down), then SIGKILL if it hangs."""
+        proc = self._proc
+        if proc is None or proc.poll() is not None:
+            return
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
+def _read_line(fd: int, timeout_s: float) -> str:
+    """What is written to ``fd`` up to a newline, EOF or the timeout."""
+    deadline = time.monotonic() + timeout_s
+    data = b""
+    while b"\n" not in data:
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([fd], [], [], left)[0]:
+            break
+        chunk = os.read(fd, 64)
+        if not chunk:
+            break
+        data += chunk
+    return data.decode(errors="replace")
