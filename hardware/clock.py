@@ -67,15 +67,28 @@ class RealClock:
             pass
 
 
+def set_realtime_priority(priority: int) -> bool:
+    """Run the calling thread (and the threads it starts from now on, which inherit it) under
+    SCHED_FIFO at ``priority``, if the OS allows it (Linux, root or CAP_SYS_NICE); whether it
+    did."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError):
+        return False
+    return True
+
+
 @contextlib.contextmanager
 def realtime_priority(priority: int = 10) -> Iterator[bool]:
     """Run the calling thread under SCHED_FIFO at ``priority`` inside the block, if the OS
-    allows it (Linux, root or CAP_SYS_NICE); yields whether it did. The control loop of the
-    real machine should run this way so other processes cannot delay its periods."""
+    allows it; yields whether it did. The control loop of the real machine should run this way
+    so other processes cannot delay its periods."""
     try:
         before = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (AttributeError, OSError):
+        yield False
+        return
+    if not set_realtime_priority(priority):
         yield False
         return
     try:

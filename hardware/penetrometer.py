@@ -281,15 +281,17 @@ def run_routine(
         robot.stop()
     report(progress, 1.0, outcome)
     sup = robot.supervisor
-    return Reading(
+    # Built from the routine's own values, which need no validation: validating the traces'
+    # thousands of floats would hold the control loop for milliseconds after every routine.
+    return Reading.model_construct(
         outcome=outcome,
         reason=run.reason,
         stalk=stalk,
         target_m=(float(t[0]), float(t[1]), float(t[2])),
         diameter_m=run.diameter,
         peak_force_n=run.peak if outcome == "measured" else None,
-        force_trace_n=[float(v) for v in run.trace_f],
-        trace_t_s=[float(v) for v in run.trace_t],
+        force_trace_n=np.asarray(run.trace_f, dtype=np.float64).tolist(),
+        trace_t_s=np.asarray(run.trace_t, dtype=np.float64).tolist(),
         time_s=robot.clock.now() - run.t0,
         time_to_target_s=time_to_target,
         arm_pose=[float(v) for v in q_target],

@@ -122,8 +122,8 @@ def stalkbot_command(*args: str) -> list[str]:
     return [sys.executable, "-c", "from server.cli import main; main()", *args]
 
 
-def _env(database_url: str | None) -> dict[str, str]:
-    env = dict(os.environ)
+def _env(database_url: str | None, extra: dict[str, str] | None = None) -> dict[str, str]:
+    env = {**os.environ, **(extra or {})}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
     for key in ("DATABASE_URL", "STALKBOT_DATABASE_URL"):
         env.pop(key, None)
@@ -158,10 +158,12 @@ def serve(
     timeout_s: float = 120.0,
     poll_s: float = 0.005,
     stop: bool = True,
+    env: dict[str, str] | None = None,
 ) -> Iterator[Served]:
     """Start ``stalkbot serve --data DATA`` on ``port`` (a free one), wait for the first 200 on
     ``/api/health``, yield it; stop it afterwards (SIGINT, then SIGKILL) unless it is gone or
-    ``stop`` is False. Its stderr (JSON logs) goes to ``DATA/serve.log``."""
+    ``stop`` is False. ``env`` adds to its environment. Its stderr (JSON logs) goes to
+    ``DATA/serve.log``."""
     data.mkdir(parents=True, exist_ok=True)
     port = port or free_port()
     url = f"http://127.0.0.1:{port}"
@@ -172,7 +174,7 @@ def serve(
         stdout=subprocess.PIPE,
         stderr=log,
         text=True,
-        env=_env(database_url),
+        env=_env(database_url, env),
         cwd=REPO,
         start_new_session=True,
     )

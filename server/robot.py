@@ -289,6 +289,10 @@ class RobotService:
                 f"the controller did not acknowledge the e-stop within {ACK_TIMEOUT_S:g} s"
             ) from None
 
+    def loop(self) -> dict[str, Any]:
+        """The controller loop's histograms of periods and lateness."""
+        return dict(self._link().request("loop")["loop"])
+
     def heartbeat(self) -> None:
         """Pass an operator's heartbeat on, without waiting for its acknowledgement."""
         self._link().send("heartbeat")

@@ -58,7 +58,7 @@ class LoopStats:
     def tick(self, t_wake_s: float, late_s: float) -> None:
         """A wake at ``t_wake_s`` that came ``late_s`` after its deadline."""
         if self._last_wake is not None:
-            period = t_wake_s - self._last_wake
+            period = max(0.0, t_wake_s - self._last_wake)
             self.periods[min(int(period / BIN_S), BINS - 1)] += 1
             if period > self.max_period_s:
                 self.max_period_s = period
@@ -73,6 +73,18 @@ class LoopStats:
     def pause(self) -> None:
         """The loop stops on purpose (the process closes): the next wake starts afresh."""
         self._last_wake = None
+
+    def histograms(self) -> dict[str, object]:
+        """The counts as JSON: the bins' width (ms), the non-empty bins of the periods and of
+        the lateness (``{bin index: count}``), the missed deadlines and skipped periods."""
+        return {
+            "bin_ms": 1000 * BIN_S,
+            "periods": {str(i): int(self.periods[i]) for i in np.flatnonzero(self.periods)},
+            "lateness": {str(i): int(self.lateness[i]) for i in np.flatnonzero(self.lateness)},
+            "missed": self.missed,
+            "skipped": self.skipped,
+            "max_period_ms": 1000 * self.max_period_s,
+        }
 
     def mark(self) -> LoopMark:
         """The counts now, to summarise what happens after (:meth:`since`)."""

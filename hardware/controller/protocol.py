@@ -67,6 +67,12 @@ class Reset(_Command):
     op: Literal["reset"]
 
 
+class Loop(_Command):
+    """The loop's histograms (:meth:`hardware.controller.loop_stats.LoopStats.histograms`)."""
+
+    op: Literal["loop"]
+
+
 class Cancel(_Command):
     op: Literal["cancel"]
     motion: int = Field(ge=0, description="the id of the motion command to stop")
@@ -144,7 +150,18 @@ class Place(_Command):
 
 
 Command = Annotated[
-    Hello | Estop | Heartbeat | Reset | Cancel | Move | Sweep | Jog | Measure | SetField | Place,
+    Hello
+    | Estop
+    | Heartbeat
+    | Reset
+    | Loop
+    | Cancel
+    | Move
+    | Sweep
+    | Jog
+    | Measure
+    | SetField
+    | Place,
     Field(discriminator="op"),
 ]
 COMMAND = TypeAdapter(Command)

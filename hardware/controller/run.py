@@ -9,6 +9,7 @@ died has no one to answer; alone, it keeps serving whoever connects next.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -18,7 +19,7 @@ from types import FrameType
 
 from pydantic import BaseModel, Field
 
-from hardware.clock import RealClock
+from hardware.clock import RealClock, set_realtime_priority
 from hardware.config import RobotConfig
 from hardware.controller.core import Controller
 from hardware.controller.process import check_backend
@@ -33,6 +34,9 @@ SWITCH_INTERVAL_S = 0.0005
 connection thread's work cannot hold the loop back longer than this (Python's default is 5 ms,
 more than the loop's period)."""
 PARENT_POLL_S = 0.1
+CONNECTIONS_PRIORITY = 40
+"""SCHED_FIFO priority of the controller's other threads (the loop's is
+:data:`hardware.controller.core.REALTIME_PRIORITY`)."""
 
 
 class ControllerAddress(BaseModel):
@@ -66,7 +70,14 @@ def run_controller(
     ends). Writes the port it listens on to ``ready_fd`` (then closes it) and says so on
     stderr."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # Every thread of the process runs at real-time priority (threads inherit it from this
+    # one), the control loop's a step above: a thread holding the interpreter that an
+    # ordinary process could preempt would make the loop wait on that process.
+    realtime = set_realtime_priority(CONNECTIONS_PRIORITY)
     controller = build_controller(robot)
+    # what the start-up made lives as long as the process: collections need not walk it
+    gc.collect()
+    gc.freeze()
     try:
         server = ControllerServer(controller, host, port, token)
     except OSError as exc:
@@ -88,6 +99,8 @@ def run_controller(
         ).start()
     where = f"{server.host}:{server.port}"
     print(f"stalkbot controller ({robot}) listening on {where}", file=sys.stderr, flush=True)
+    if not realtime:
+        log.warning("the controller runs at normal priority: a busy machine can delay it")
     if ready_fd is not None:
         os.write(ready_fd, f"{server.port}\n".encode())
         os.close(ready_fd)

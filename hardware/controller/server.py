@@ -35,6 +35,7 @@ from hardware.controller.protocol import (
     Heartbeat,
     Hello,
     LineBuffer,
+    Loop,
     Place,
     Reset,
     SetField,
@@ -269,6 +270,8 @@ class ControllerServer:
         if isinstance(command, Reset):
             c.reset()
             return {"state": c.supervisor.state.value}
+        if isinstance(command, Loop):
+            return {"loop": c.robot.loop.histograms()}
         if isinstance(command, Cancel):
             return {"cancelled": c.cancel(command.motion, session)}
         if command.op in MOTIONS:

@@ -122,11 +122,26 @@ class Ack(BaseModel):
 
 class EstopAck(Ack):
     """The e-stop latched in the controller (``latched``; False only when the controller is
-    not running, and then nothing moves); ``log_pending``: its entry in the event log still
-    waits for the store."""
+    not running, and then nothing moves) at ``latched_at_s`` (the machine's monotonic clock, s;
+    a client on the same machine measures the latency with it); ``log_pending``: its entry in
+    the event log still waits for the store."""
 
     latched: bool
+    latched_at_s: float | None = None
     log_pending: bool = False
+
+
+class LoopHistograms(BaseModel):
+    """The controller loop's distribution since it started: ``bin_ms`` wide bins, the counts
+    of the non-empty ones by bin index (``periods``: time between wakes; ``lateness``: how late
+    each wake came after its deadline), missed deadlines, skipped periods, the longest period."""
+
+    bin_ms: float
+    periods: dict[str, int]
+    lateness: dict[str, int]
+    missed: int
+    skipped: int
+    max_period_ms: float
 
 
 class MoveRequest(BaseModel):
@@ -192,18 +207,29 @@ async def latch_estop(app: Any, user: User) -> EstopAck:
     try:
         ack = await robot.estop_async(f"e-stop by {who}")
         latched, state = True, str(ack.get("state", "estopped"))
+        at = ack.get("latched_monotonic_s")
     except StalkbotError as exc:  # no controller: nothing is driven, say so
-        latched, state = False, robot.state()["state"]
+        latched, state, at = False, robot.state()["state"], None
         log.error("e-stop by %s could not reach the controller: %s", who, exc)
     events = app.state.events
     events.put(LoggedEvent("estop", state, f"api: {who}", user.id))
-    return EstopAck(state=state, latched=latched, log_pending=events.backlog > 0)
+    return EstopAck(state=state, latched=latched, latched_at_s=at, log_pending=events.backlog > 0)
 
 
 @router.get("/state", response_model=RobotState)
 async def robot_state(request: Request, user: CurrentUser) -> Response:
     """The latest state snapshot (the controller sends 50 a second)."""
     return Response(robot_service(request).state_json(), media_type="application/json")
+
+
+@router.get("/loop", response_model=LoopHistograms)
+def loop(request: Request, user: CurrentUser) -> LoopHistograms:
+    """The controller loop's histograms of periods and lateness since it started (the state
+    carries their percentiles); two of them apart give the distribution in between."""
+    try:
+        return LoopHistograms.model_validate(robot_service(request).loop())
+    except StalkbotError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
 @router.post("/estop", response_model=EstopAck)

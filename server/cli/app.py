@@ -129,6 +129,11 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "Time a real stalkbot serve: start-up, state under load, WebSocket rate, inserts, a "
             "run.",
         ),
+        "control": (
+            "bench_control:bench_control",
+            "Run routines idle and under load; print faults by kind, loop p50/p99/max, e-stop "
+            "latency.",
+        ),
         "console": (
             "bench_console:bench_console",
             "Time the console in headless Chromium: first paint, robot panel rate, e-stop, 3-D "

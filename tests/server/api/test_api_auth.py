@@ -78,6 +78,7 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("GET", "/api/maps/{job_id}/map.csv"): "viewer",
     ("GET", "/api/robot/state"): "viewer",
     ("GET", "/api/robot/events"): "viewer",
+    ("GET", "/api/robot/loop"): "viewer",
     ("POST", "/api/robot/estop"): "viewer",
     ("POST", "/api/robot/reset"): "operator",
     ("POST", "/api/robot/heartbeat"): "operator",

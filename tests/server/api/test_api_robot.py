@@ -7,11 +7,13 @@ cancelled drive, e-stops and heartbeats on the state WebSocket, and the event lo
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
-from api_support import Api, Heartbeat
+from api_support import CYLINDER_FAST, Api, Heartbeat
 
 
 @pytest.fixture
@@ -241,3 +243,53 @@ def test_the_event_log_keeps_estops_resets_and_faults(robot: Api) -> None:
     assert by_api and by_api[0]["detail"].startswith("api: labeller"), items
     assert by_api[0]["user_id"] is not None
     assert _state(api)["log_backlog"] == 0 and _state(api)["log_error"] is None
+
+
+def test_routines_hold_while_the_api_process_is_busy(
+    robot: Api, cylinder_run: dict[str, Any]
+) -> None:
+    """The app runs in this process: threads hammering it and a pipeline run (its job) keep it
+    busy, and the routines still see no comm or heartbeat fault (the loop is elsewhere)."""
+    api = robot
+    plot = api.ok("POST", "/api/plots", json={"row": "busy", "plot": "1"})
+    stop = threading.Event()
+    first_event = api.ok("GET", "/api/robot/events?limit=1", "viewer")["items"][0]["id"]
+
+    def poll() -> None:
+        while not stop.is_set():
+            api.client.get("/api/robot/state", headers=api.auth("viewer"))
+
+    def write(i: int) -> None:
+        j = 0
+        while not stop.is_set():
+            body = {"plot_id": plot["id"], "force_n": 70.0, "request_id": f"busy-{i}-{j}"}
+            api.client.post("/api/readings", json=body, headers=api.auth("labeller"))
+            j += 1
+
+    def detect() -> None:
+        body = {"cloud_id": cylinder_run["cloud_id"], "pipeline": "cylinder",
+                "params": CYLINDER_FAST, "up": [0, -1, 0]}  # fmt: skip
+        while not stop.is_set():
+            api.wait(api.ok("POST", "/api/runs", json=body)["id"])
+
+    load = [threading.Thread(target=poll, daemon=True) for _ in range(8)]
+    load += [threading.Thread(target=write, args=(i,), daemon=True) for i in range(2)]
+    load.append(threading.Thread(target=detect, daemon=True))
+    for t in load:
+        t.start()
+    try:
+        with Heartbeat(api):
+            readings = []
+            for _ in range(3):
+                job_id = api.ok("POST", "/api/robot/measure", json={"target": [0.0, 0.42, 0.6]})
+                readings.append(api.wait(job_id["id"], timeout_s=60))
+    finally:
+        stop.set()
+        for t in load:
+            t.join(timeout=30)
+    for job in readings:
+        assert job["status"] == "done" and job["result"]["outcome"] != "fault", job
+    time.sleep(0.3)  # the event log stores in the background
+    events = api.ok("GET", "/api/robot/events?limit=1000", "viewer")["items"]
+    faults = [e for e in events if e["id"] > first_event and e["state"] == "fault"]
+    assert faults == [], faults
