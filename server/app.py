@@ -9,6 +9,7 @@ declared size, before it is read.
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -236,6 +237,10 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.viewer = None  # the 3-D view starts on first use (server/api/viewer.py)
     if settings.starter_field:
         stand_in_starter_field(app)
+    # What the start-up made (the modules, the app, the store's metadata) lives as long as the
+    # process; a full collection walking it held every request back by a tenth of a second.
+    gc.collect()
+    gc.freeze()
     try:
         yield
     finally:

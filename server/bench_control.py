@@ -123,7 +123,6 @@ def _phase(http: httpx.Client, params: ControlBenchParams) -> dict[str, Any]:
     outcomes: dict[str, int] = {}
     routine_faults: dict[str, int] = {}
     latencies: list[float] = []
-    every = max(1, params.routines // max(1, params.estops)) if params.estops else 0
     t0 = time.monotonic()
     for i in range(params.routines):
         result = _routine(http, params)
@@ -132,7 +131,9 @@ def _phase(http: httpx.Client, params: ControlBenchParams) -> dict[str, Any]:
             kind = str(result.get("reason", "")).split(":")[0] or "fault"
             routine_faults[kind] = routine_faults.get(kind, 0) + 1
             _ready(http)
-        if every and i % every == every - 1 and len(latencies) < params.estops:
+        # the phase's e-stops spread evenly over the gaps after the routines
+        due = (i + 1) * params.estops // params.routines
+        while len(latencies) < due:
             latencies.append(_estop_latency(http))
     elapsed = time.monotonic() - t0
     after = http.get("/api/robot/loop").json()

@@ -44,6 +44,8 @@ STATE_RATE_HZ = 50.0
 """State snapshots a second sent to every client."""
 PROGRESS_RATE_HZ = 10.0
 """A motion's progress messages a second at most (and always its last)."""
+LOOP_SUMMARY_EVERY = 10
+"""The loop's percentiles are worked out every this many state messages (5 a second)."""
 REALTIME_PRIORITY = 50
 """SCHED_FIFO priority of the control thread: above every ordinary process."""
 
@@ -99,6 +101,7 @@ class Controller:
         self._stopped = threading.Event()
         self._events_sent = 0
         self._ticks = 0
+        self._loop_summary: dict[str, Any] = {}
         self._state_every = max(1, round(1.0 / (STATE_RATE_HZ * robot.period_s)))
         robot.on_tick = self._after_tick
         self._thread = threading.Thread(target=self._run, name="stalkbot-control", daemon=True)
@@ -252,6 +255,8 @@ class Controller:
             self._events_sent = len(events)
         self._ticks += 1
         if self._ticks % self._state_every == 0:
+            if self._ticks % (LOOP_SUMMARY_EVERY * self._state_every) == self._state_every:
+                self._loop_summary = self.robot.loop.summary().to_dict()
             self.broadcast(self.snapshot())
 
     def snapshot(self) -> dict[str, Any]:
@@ -275,7 +280,7 @@ class Controller:
             "gripping": None if sim is None else bool(sim.gripping),
             "field_dataset_id": None if self.field is None else self.field.dataset_id,
             "heartbeat_age_s": round(sup.heartbeat_age_s(), 3),
-            "loop": {**r.loop.summary().to_dict(), "realtime_priority": self.realtime},
+            "loop": {**self._loop_summary, "realtime_priority": self.realtime},
             "backend": self.backend,
             "t": time.time(),
             "t_monotonic_s": time.monotonic(),

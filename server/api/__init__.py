@@ -24,6 +24,10 @@ from server.api import (
 )
 
 api_router = APIRouter()
+# The robot's routes first: a request is matched against the routes in order, and the e-stop,
+# the heartbeat and the state are the ones that must not wait behind the others' matching.
+api_router.include_router(robot.router)
+api_router.include_router(robot_field.router)
 for module in (
     health,
     jobs,
@@ -43,5 +47,3 @@ for module in (
     export,
 ):
     api_router.include_router(module.router)
-api_router.include_router(robot.router)
-api_router.include_router(robot_field.router)

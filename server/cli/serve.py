@@ -7,11 +7,14 @@ settings' defaults (:class:`server.settings.Settings`): the user's data folder, 
 
 from __future__ import annotations
 
+import sys
 from typing import Annotated
 
 import typer
 
 from server.cli.common import Data, open_store, server_settings
+
+API_SWITCH_INTERVAL_S = 0.001
 
 Host = Annotated[str | None, typer.Option(help="address to listen on [127.0.0.1]")]
 Port = Annotated[int | None, typer.Option(help="port to listen on [8000]")]
@@ -61,6 +64,9 @@ def serve(
                 flush=True,
             )
     engine.dispose()
+    # The robot link's thread hands each acknowledgement to the event loop: with Python's 5 ms
+    # switch interval a busy loop thread would hold an e-stop's answer back that long.
+    sys.setswitchinterval(API_SWITCH_INTERVAL_S)
     uvicorn.run(
         create_app(settings),
         host=settings.host,
