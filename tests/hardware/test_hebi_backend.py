@@ -17,7 +17,8 @@ CFG = RobotConfig()
 
 
 def _imitation(n: int = 2):
-    hebi = pytest.importorskip("hebi")
+    import hebi  # in the test extras, so no skip without it; imported late (it is slow)
+
     return hebi.util.create_imitation_group(n)
 
 

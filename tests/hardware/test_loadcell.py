@@ -94,9 +94,15 @@ def test_stream_conversion_with_a_stand_in_device(monkeypatch: pytest.MonkeyPatc
 
 
 def test_missing_ljm_library_is_a_clear_error() -> None:
-    ljm = pytest.importorskip("labjack.ljm")
+    # labjack-ljm is the optional extra 'labjack', not a test extra: without it there is no
+    # wrapper to find the C library missing (test_missing_extra_is_a_clear_error covers that).
+    ljm = pytest.importorskip(
+        "labjack.ljm",
+        reason="labjack-ljm (the optional extra 'labjack', pip install -e '.[labjack]') is not "
+        "installed; the error without it is test_missing_extra_is_a_clear_error's",
+    )
     if getattr(ljm.ljm, "_staticLib", None) is not None:
-        pytest.skip("the LJM C library is installed here")
+        pytest.skip("the LJM C library is installed here, so it cannot be missing")
     with pytest.raises(StalkbotError, match="LJM C library"):
         LabJackLoadCell(SimClock())
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import laspy
 import numpy as np
 import pytest
 
@@ -24,10 +25,7 @@ def _axis(stalk: object) -> np.ndarray:
 
 
 def test_tree_trunk_radius_at_breast_height(shared_data: Path) -> None:
-    laspy = pytest.importorskip("laspy")
     folder = shared_data / "tree_archi"
-    if not folder.is_dir():
-        pytest.skip(f"{folder} not found")
     las = laspy.read(folder / "Tree_1_point_cloud.las")
     xyz = np.column_stack([las.x, las.y, las.z]).astype(np.float64)
     qsm = np.loadtxt(folder / "Tree_1_TreeQSM.txt")
@@ -62,8 +60,7 @@ def test_tree_trunk_radius_at_breast_height(shared_data: Path) -> None:
 def test_maize_stem_axes(shared_data: Path) -> None:
     folder = shared_data / "maize_label3dmaize" / "S2" / "3-Fine"
     files = sorted(folder.glob("*.txt"))
-    if not files:
-        pytest.skip(f"no maize files in {folder}")
+    assert len(files) == 12, f"the 12 Label3DMaize S2 shoots are not all in {folder}"
     # Maize stems are thinner than sorghum's (2-14 mm radius) and the scans are sparser than
     # a stereo cloud: radius limits 2-20 mm, 3 mm tolerance; "roughly y-up" with tilts of up to
     # 0.4 rad from y, so the angle limit is 0.4 rad around up = +y.

@@ -1,5 +1,7 @@
 """Pipeline B on hand-made clouds (pipeline.stalks.detect, pipeline.stalks.fit)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -232,7 +234,7 @@ def test_parameter_sets_round_trip() -> None:
 
 
 @pytest.mark.slow
-def test_real_maize_stems(shared_data) -> None:
+def test_real_maize_stems(shared_data: Path) -> None:
     """Label3DMaize S2: single real maize shoots scanned by hand (millimetres, roughly y-up,
     stem = label 1, no ground). Only the V12 shoots have stems long enough for the method
     (the default set's 5 centroids 0.05 m apart need ~0.3 m of stem, the published set's 4
@@ -242,8 +244,7 @@ def test_real_maize_stems(shared_data) -> None:
     nothing else in any shoot."""
     folder = shared_data / "maize_label3dmaize" / "S2" / "3-Fine"
     files = sorted(folder.glob("*.txt"))
-    if not files:
-        pytest.skip(f"no Label3DMaize S2 files in {folder}")
+    assert len(files) == 12, f"the 12 Label3DMaize S2 shoots are not all in {folder}"
     p = StalkParams.improved()
     p.ground.max_tilt_rad = 0.2
     found, wrong = [], 0

@@ -213,7 +213,10 @@ def test_level(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_bench_frontend_prints_every_stage() -> None:
+def test_bench_frontend_prints_every_stage(shared_data: Path) -> None:
+    from server.cli.bench import REPO_DATA
+
+    assert shared_data == REPO_DATA  # where the bench looks for the real Aloe pair
     proc = run("bench", "frontend", "--runs", "1", "--level-frames", "1", "--noisy-scenes", "1")
     assert proc.returncode == 0, proc.stderr
     assert "stitch real-stereo noise, 1 S7 scenes" in proc.stdout
@@ -227,10 +230,6 @@ def test_bench_frontend_prints_every_stage() -> None:
     ):
         assert stage in proc.stdout, stage
     assert "1 of 1 under 0.5 deg" in proc.stdout
-    aloe_dir = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "stereo_aloe"
-    if not aloe_dir.is_dir():  # the real Aloe pair is beside the repository, or not
-        assert "aloe pair" in proc.stdout and "skipped" in proc.stdout
-        return
     aloe = next(line for line in proc.stdout.splitlines() if line.startswith("SGBM default (3way"))
     coverage = float(aloe.split("coverage ")[1].split(" %")[0])
     assert coverage >= 75.0
