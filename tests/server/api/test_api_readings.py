@@ -7,16 +7,24 @@ The module has an app of its own: the penetrometer review reads every stored rea
 
 from __future__ import annotations
 
+import asyncio
 import csv
 import io
-from collections.abc import Iterator
+import sqlite3
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 from api_support import Api, open_api, upload
+from sqlalchemy import event
+from sqlalchemy.engine import make_url
 
 from pipeline.cloud import PointCloud, write_cloud
+from server.store.models import Reading, ReadingSource
 
 
 @pytest.fixture(scope="module")
@@ -166,3 +174,99 @@ def test_penetrometer_review_with_data(own: Api, cloud_id: int, tmp_path: Path) 
     assert result["margin_n"] == pytest.approx(0.15 * review["mean_manual_n"])
     assert review["equivalent"] == (result["reject_lower"] and result["reject_upper"])
     assert review["equivalent"]
+
+
+def _burst(own: Api, bodies: list[dict[str, Any]]) -> tuple[list[httpx.Response], int]:
+    """``bodies`` POSTed at once while the writer is in a commit that waits: SQLite's write lock
+    is held by another connection, one reading is handed to the writer and taken into a
+    transaction (the writer's queue empties), then the POSTs are sent on one event loop until
+    all wait in the writer's queue, and the lock is let go. The responses (in order) and the
+    transactions committed meanwhile (SQLAlchemy's commit event on the app's real engine).
+    Reading the queue's length only observes the writer; it changes nothing."""
+    writer = own.app.state.readings
+    engine = own.app.state.engine
+    holder = sqlite3.connect(make_url(own.settings.database()).database, isolation_level=None)
+    count = [0]
+
+    def on_commit(_conn: object) -> None:
+        count[0] += 1
+
+    async def until(what: str, done: Callable[[], bool]) -> None:
+        deadline = time.monotonic() + 8.0  # within SQLite's busy timeout (10 s)
+        while not done():
+            assert time.monotonic() < deadline, what
+            await asyncio.sleep(0.005)
+
+    async def post_all() -> list[httpx.Response]:
+        holder.execute("BEGIN IMMEDIATE")
+        try:
+            first = asyncio.ensure_future(
+                writer.store(Reading(**bodies[0], source=ReadingSource.manual, taken_by="t"))
+            )
+            await asyncio.sleep(0)
+            await until("the writer took the first reading", lambda: writer._queue.qsize() == 0)
+            transport = httpx.ASGITransport(app=own.app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+                posts = [
+                    asyncio.ensure_future(
+                        client.post("/api/readings", json=b, headers=own.auth("labeller"))
+                    )
+                    for b in bodies
+                ]
+                await until(
+                    f"all {len(bodies)} POSTs wait in the writer's queue",
+                    lambda: writer._queue.qsize() == len(bodies),
+                )
+                holder.execute("ROLLBACK")
+                responses = await asyncio.gather(*posts)
+            await first
+            return responses
+        finally:
+            if holder.in_transaction:
+                holder.execute("ROLLBACK")
+
+    own.ok("POST", "/api/readings", "labeller", json=bodies[0])  # the token is known from now
+    event.listen(engine, "commit", on_commit)
+    try:
+        responses = asyncio.run(post_all())
+    finally:
+        event.remove(engine, "commit", on_commit)
+        holder.close()
+    return responses, count[0]
+
+
+def test_concurrent_posts_share_a_transaction(own: Api) -> None:
+    """20 POSTs arriving while a commit waits are committed together: two transactions (the
+    waiting one, then the 20), where a commit per POST would be 21."""
+    plot = own.ok("POST", "/api/plots", "labeller", json={"row": "R5", "plot": "P1"})
+    bodies = [{"plot_id": plot["id"], "force_n": 50.0 + i} for i in range(20)]
+    responses, commits = _burst(own, bodies)
+    assert [r.status_code for r in responses] == [201] * 20, [r.text for r in responses]
+    assert commits == 2
+    made = [r.json() for r in responses]
+    assert [m["force_n"] for m in made] == [b["force_n"] for b in bodies]
+    assert len({m["id"] for m in made}) == 20
+    listed = own.ok("GET", "/api/readings", "viewer", params={"plot_id": plot["id"]})
+    forces = sorted(x["force_n"] for x in listed["items"])
+    assert forces == sorted([50.0, 50.0] + [b["force_n"] for b in bodies])  # warm-up, first
+
+
+def test_a_refused_batch_answers_each_post_with_its_own_outcome(own: Api, cloud_id: int) -> None:
+    """Ten good POSTs, one of a plot and one of a label that do not exist, committed as one
+    batch: the database refuses it, so each reading is stored alone: the good ones 201 (a
+    transaction each), the bad ones a 404 naming what is missing, nothing stored for them."""
+    plot = own.ok("POST", "/api/plots", "labeller", json={"row": "R5", "plot": "P2"})
+    label_id = _label(own, cloud_id, 2.0)
+    bodies: list[dict[str, Any]] = [{"plot_id": plot["id"], "force_n": 60.0 + i} for i in range(5)]
+    bodies += [{"plot_id": 999_999, "force_n": 1.0}, {"label_id": 999_998, "force_n": 2.0}]
+    bodies += [{"label_id": label_id, "force_n": 70.0 + i} for i in range(5)]
+    responses, commits = _burst(own, bodies)
+    codes = [r.status_code for r in responses]
+    assert codes == [201] * 5 + [404, 404] + [201] * 5, [r.text for r in responses]
+    assert responses[5].json()["detail"] == "plot 999999 does not exist"
+    assert responses[6].json()["detail"] == "label 999998 does not exist"
+    assert commits == 1 + 10  # the first reading, then each good one alone
+    by_plot = own.ok("GET", "/api/readings", "viewer", params={"plot_id": plot["id"]})
+    assert sorted(x["force_n"] for x in by_plot["items"]) == [60.0, 60.0, 60.0, 61, 62, 63, 64]
+    by_label = own.ok("GET", "/api/readings", "viewer", params={"label_id": label_id})
+    assert sorted(x["force_n"] for x in by_label["items"]) == [70.0, 71, 72, 73, 74]
