@@ -1,8 +1,28 @@
 """Clocks: the simulated one jumps, the real one never wakes early; real-time priority."""
 
 import os
+import subprocess
+import sys
 
 from hardware.clock import RealClock, SimClock, realtime_priority
+
+ASK_FIFO = """
+import os
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+except OSError:
+    raise SystemExit(1)
+"""
+
+
+def _policy() -> tuple[int, int]:
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+
+def _fifo_allowed() -> bool:
+    """Whether the OS lets this user run under SCHED_FIFO, asked by a child process of its own
+    (this process's scheduling is left alone)."""
+    return subprocess.run([sys.executable, "-c", ASK_FIFO], timeout=60).returncode == 0
 
 
 def test_sim_clock_jumps_and_never_goes_back() -> None:
@@ -24,12 +44,22 @@ def test_real_clock_never_wakes_early() -> None:
     assert c.realtime
 
 
-def test_realtime_priority_is_restored() -> None:
-    before = os.sched_getscheduler(0)
+def test_realtime_priority_is_taken_where_allowed_and_restored() -> None:
+    allowed = _fifo_allowed()
+    before = _policy()
     with realtime_priority(5) as ok:
-        if ok:
-            assert os.sched_getscheduler(0) == os.SCHED_FIFO
-    assert os.sched_getscheduler(0) == before
+        inside = _policy()
+    assert ok is allowed
+    assert inside == ((os.SCHED_FIFO, 5) if allowed else before)
+    assert _policy() == before
+
+
+def test_a_refused_realtime_priority_changes_nothing() -> None:
+    before = _policy()
+    with realtime_priority(os.sched_get_priority_max(os.SCHED_FIFO) + 1) as ok:  # EINVAL
+        inside = _policy()
+    assert ok is False and inside == before
+    assert _policy() == before
 
 
 def test_control_loop_keeps_its_deadline_grid_after_an_overrun() -> None:

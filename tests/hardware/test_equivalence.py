@@ -8,15 +8,16 @@ from pipeline.errors import StalkbotError
 
 
 def test_thesis_numbers_reject_both_nulls() -> None:
-    # Appendix E: manual n 258, SD 2.32 lbf; automated n 46, mean diff 0.52 lbf, SD 2.30 lbf.
-    r = tost_z(0.52 * LBF_N, 2.30 * LBF_N, 46, 0.0, 2.32 * LBF_N, 258, 2.57 * LBF_N)
+    # Appendix E: manual n 258, SD 2.32 lbf; automated n 46, mean diff 0.52 lbf, SD 2.30 lbf;
+    # the margin is the default 15 % of the 17.15 lbf mean reading (2.57 lbf).
+    margin_n = TostParams().margin_fraction * 17.15 * LBF_N
+    r = tost_z(0.52 * LBF_N, 2.30 * LBF_N, 46, 0.0, 2.32 * LBF_N, 258, margin_n)
+    assert r.margin_n / LBF_N == pytest.approx(2.57, abs=0.005)
     assert r.standard_error_n / LBF_N == pytest.approx(0.3684, abs=0.001)
     assert r.stat_lower == pytest.approx(8.39, abs=0.02)
     assert r.stat_upper == pytest.approx(-5.57, abs=0.02)
     assert r.critical == pytest.approx(2.58, abs=0.005)
     assert r.reject_lower and r.reject_upper and r.equivalent
-    # the margin is 15 % of the 17.15 lbf mean reading
-    assert pytest.approx(2.57, abs=0.005) == 0.15 * 17.15
 
 
 def test_non_equivalent_when_the_margin_is_too_tight() -> None:

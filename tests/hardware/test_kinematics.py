@@ -36,12 +36,24 @@ def test_ik_fk_round_trip(r: float, phi: float, z: float) -> None:
     z=st.floats(0.2, 1.4),
 )
 def test_fk_ik_round_trip_both_elbows(t1: float, t2: float, left: bool, z: float) -> None:
+    # The joints drawn are within the joint and stage limits, so the one reason to refuse the
+    # pose is its reach: the elbow's law of cosines gives it (0.18 m at t2 = 2.6 rad, 0.62 m,
+    # past the 3 cm margin of full extension, below about t2 = 0.61 rad).
+    assert ARM.theta1_min_rad < 0.3 and ARM.theta1_max_rad > 2 * math.pi - 0.3
+    assert ARM.theta2_min_rad < -2.6 and ARM.theta2_max_rad > 2.6
+    assert STAGE.min_z_m < 0.2 and STAGE.max_z_m > 1.4 and STAGE.tool_offset_m == 0.0
+    l1, l2 = ARM.link1_length_m, ARM.link2_length_m
+    reach = math.sqrt(l1 * l1 + l2 * l2 + 2 * l1 * l2 * math.cos(t2))
     q = np.array([z, t1, -t2 if left else t2])
     p = kin.forward(ARM, STAGE, q)
+    assert math.hypot(p[0], p[1]) == pytest.approx(reach, abs=1e-12)
     batch = kin.inverse(ARM, STAGE, p[None], elbow="left" if left else "right")
-    if batch.ok[0]:
-        assert np.allclose(kin.forward(ARM, STAGE, batch.q[0]), p, atol=1e-9)
-        assert np.allclose(batch.q[0, 2], q[2], atol=1e-7)
+    if reach > ARM.max_reach_m:
+        assert batch.code[0] == kin.TOO_FAR and not batch.ok[0]
+        return
+    assert batch.ok[0] and reach >= ARM.min_reach_m
+    assert np.allclose(kin.forward(ARM, STAGE, batch.q[0]), p, atol=1e-9)
+    assert np.allclose(batch.q[0], q, atol=1e-7)
 
 
 def test_batched_matches_single_and_flags_each_target() -> None:

@@ -37,7 +37,11 @@ def test_full_routine_reading() -> None:
     assert np.allclose(r.arm_pose[0], 0.6)
     assert np.abs(r.final_state["velocities"]).max() < 0.05
     assert robot.supervisor.state is State.INACTIVE
-    assert seen[-1][0] == 1.0 and all(0 <= f <= 1 for f, _ in seen)
+    # progress (clamped to [0, 1] by pipeline.progress.report) only goes forward, from the
+    # first segment's start to 1 at the outcome, through the gripper's steps
+    fractions = [f for f, _ in seen]
+    assert fractions == sorted(fractions) and fractions[0] == 0.0 and seen[-1] == (1.0, "measured")
+    assert {"close", "needle"} <= {m for _, m in seen}
     assert set(r.summary()) == {"outcome", "time_s", "diameter_m", "peak_force_n", "phases",
                                 "events", "final_state"}  # fmt: skip
 
