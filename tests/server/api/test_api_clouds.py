@@ -66,7 +66,7 @@ def test_nan_points_are_dropped_and_all_nan_refused(api: Api, tmp_path: Path) ->
     assert r.json()["points"] == 90
     path.write_bytes(_ascii_ply(np.full((5, 3), np.nan)))
     r = upload(api, path, name="all_nan.ply")
-    assert 400 <= r.status_code < 500 and "all_nan.ply" in r.json()["detail"], r.text
+    assert r.status_code == 400 and "all_nan.ply" in r.json()["detail"], r.text
 
 
 def _ascii_ply(xyz: np.ndarray) -> bytes:
@@ -82,7 +82,7 @@ def test_bad_uploads_are_refused_with_a_reason(api: Api, tmp_path: Path) -> None
     junk = tmp_path / "junk.ply"
     junk.write_bytes(b"this is not a point cloud\n" * 10)
     r = upload(api, junk)
-    assert 400 <= r.status_code < 500 and "junk.ply" in r.json()["detail"], r.text
+    assert r.status_code == 400 and "junk.ply" in r.json()["detail"], r.text
 
     wrong = tmp_path / "cloud.txt"
     wrong.write_text("1 2 3\n")
@@ -95,8 +95,7 @@ def test_bad_uploads_are_refused_with_a_reason(api: Api, tmp_path: Path) -> None
     truncated = tmp_path / "truncated.ply"
     truncated.write_bytes(good.read_bytes()[:-2000])
     r = upload(api, truncated)
-    assert 400 <= r.status_code < 500, r.text
-    assert "truncated.ply" in r.json()["detail"], r.text
+    assert r.status_code == 400 and "truncated.ply" in r.json()["detail"], r.text
 
     r = api.client.post("/api/clouds", headers=api.auth("labeller"))
     assert r.status_code == 422 and "file" in r.text

@@ -9,6 +9,7 @@ import io
 from pathlib import Path
 
 import numpy as np
+import pytest
 from api_support import CYLINDER_FAST, Api, stalk_cloud, upload
 
 from pipeline.cloud import PointCloud, write_cloud
@@ -51,16 +52,16 @@ def test_label_crud(api: Api, tmp_path: Path) -> None:
     )
     assert rejected["total"] == 0
 
-    for bad, words in (
-        ({"base": [0, 0, 0], "top": [0, 0, 0]}, "different points"),
-        ({"radius": -0.01}, "radius"),
-        ({"radius": float("inf")}, "radius"),
-        ({"status": "maybe"}, "status"),
-        ({"base": [0, 0]}, "base"),
-        ({"plot_id": 999_999}, "plot 999999 does not exist"),
+    for bad, code, words in (
+        ({"base": [0, 0, 0], "top": [0, 0, 0]}, 422, "different points"),
+        ({"radius": -0.01}, 422, "radius"),
+        ({"radius": float("inf")}, 422, "radius"),
+        ({"status": "maybe"}, 422, "status"),
+        ({"base": [0, 0]}, 422, "base"),
+        ({"plot_id": 999_999}, 404, "plot 999999 does not exist"),
     ):
         r = api.send_json("POST", "/api/labels", {**body, **bad}, "labeller")
-        assert 400 <= r.status_code < 500 and words in r.text, (bad, r.text)
+        assert r.status_code == code and words in r.text, (bad, r.text)
     r = api.client.patch(
         f"/api/labels/{label['id']}", json={"top": [0, 0, 0]}, headers=api.auth("labeller")
     )
@@ -135,7 +136,10 @@ def test_accept_a_detection_and_review_the_run(api: Api, tmp_path: Path) -> None
     assert review["labels"] == 1 and review["detections"] == len(run["result"]["stalks"])
     s = review["stalks"]["scores"]
     assert s["tp"] == 1 and s["fn"] == 0 and s["fp"] == review["detections"] - 1
-    assert s["recall"] == 1.0 and 0 < s["precision"] <= 1 and 0 < s["f1"] <= 1
+    # one true stalk found among the run's detections: P = 1 / detections, R = 1
+    precision = 1 / review["detections"]
+    assert s["recall"] == 1.0 and s["precision"] == pytest.approx(precision)
+    assert s["f1"] == pytest.approx(2 * precision / (precision + 1))
     # a second, far-away accepted label is a stalk the run missed
     far = {"cloud_id": cloud_id, "base": [0.5, 0.9, -0.2], "top": [0.5, 0.9, 0.2], "radius": 0.01}
     api.ok("POST", "/api/labels", "labeller", json={**far, "status": "accepted"})

@@ -159,6 +159,7 @@ def test_csv_import_reports_refused_lines_and_export(own: Api, cloud_id: int) ->
 
 def test_penetrometer_review_with_data(own: Api, cloud_id: int, tmp_path: Path) -> None:
     rng = np.random.default_rng(5)
+    manual, differences = [], []
     for k in range(6):
         label_id = _label(own, cloud_id, 1.0 + 0.1 * k)
         truth = rng.normal(76.0, 8.0)
@@ -166,10 +167,14 @@ def test_penetrometer_review_with_data(own: Api, cloud_id: int, tmp_path: Path) 
         readings += [{"source": "manual", "force_n": truth + rng.normal(0, 2.0)} for _ in range(6)]
         for body in readings:
             own.ok("POST", "/api/readings", "labeller", json={"label_id": label_id, **body})
+        mine = [b["force_n"] for b in readings[1:]]
+        manual += mine
+        differences.append(readings[0]["force_n"] - np.mean(mine))
     review = own.ok("GET", "/api/review/penetrometer", "viewer")
     # the two stalks of the earlier tests have automated or manual readings, not both
     assert review["stalks"] == 6 and review["automated"] == 6 and review["manual"] == 36
-    assert 60 < review["mean_manual_n"] < 95
+    assert review["mean_manual_n"] == pytest.approx(np.mean(manual), rel=1e-12)
+    assert review["differences_n"] == pytest.approx(differences, rel=1e-12)
     result = review["result"]
     assert result["margin_n"] == pytest.approx(0.15 * review["mean_manual_n"])
     assert review["equivalent"] == (result["reject_lower"] and result["reject_upper"])

@@ -173,16 +173,17 @@ def test_values_a_database_cannot_keep_are_refused(backend_api: Api, tmp_path: P
     """NUL characters and over-long names (PostgreSQL refuses them, SQLite keeps them), and ids
     past the store's integer: a 4xx either way, never a 500, and nothing half-stored."""
     api = backend_api
+    keeps = api.backend == "sqlite"
     before = api.ok("GET", "/api/clouds", "viewer")["total"]
     r = api.client.post("/api/plots", json={"row": "a\u0000b", "plot": "1"}, headers=api.auth())
-    assert r.status_code in (201, 422), r.text
-    if r.status_code == 422:
+    assert r.status_code == (201 if keeps else 422), r.text
+    if not keeps:
         assert "NUL" in r.json()["detail"]
     xyz = np.random.default_rng(2).uniform(size=(50, 3))
     path = write_cloud(PointCloud(xyz), tmp_path / "n.ply")
     r = upload(api, path, name="n" * 300 + ".ply")
-    assert r.status_code in (201, 422), r.text
-    stored = 1 if r.status_code == 201 else 0
+    assert r.status_code == (201 if keeps else 422), r.text
+    stored = 1 if keeps else 0
     assert api.ok("GET", "/api/clouds", "viewer")["total"] == before + stored
     assert len(list((api.settings.data / "clouds").glob("*.ply"))) == before + stored
     for path in ("/api/clouds/2147483648", "/api/labels?cloud_id=99999999999999999999"):

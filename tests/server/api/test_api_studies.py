@@ -60,7 +60,6 @@ def test_a_study_runs_as_a_job_and_its_best_set_runs(tuned: Api, tmp_path: Path)
     study = tuned.ok("GET", f"/api/studies/{started['id']}", "viewer")
     assert study["status"] == "done" and study["pipeline"] == "stalks"
     assert set(study["held_out_before"]) == {"published", "default"}
-    assert 0.0 <= study["held_out_after"] <= 1.0
     held = set(study["held_out_cloud_ids"])
     assert len(held) == 1 and held | set(study["train_cloud_ids"]) == set(ids)
     done = [t for t in study["trial_log"] if t["state"] == "complete"]
@@ -82,3 +81,8 @@ def test_a_study_runs_as_a_job_and_its_best_set_runs(tuned: Api, tmp_path: Path)
     assert tuned.wait(run["id"])["status"] == "done"
     params = tuned.ok("GET", f"/api/runs/{run['id']}", "viewer")["params"]
     assert params["slices"]["noise_factor"] == best["params"]["slices"]["noise_factor"]
+    # The held-out score after tuning is what that run scores against the held-out cloud's
+    # labels in the run review (F1, the study's default metric), computed apart from the study.
+    review = tuned.ok("GET", f"/api/review/runs/{run['id']}", "viewer")
+    assert review["stalks"]["scores"]["tp"] > 0  # a score of 0 both ways would say little
+    assert study["held_out_after"] == pytest.approx(review["stalks"]["scores"]["f1"], abs=1e-12)
