@@ -11,15 +11,19 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from batch_support import FAST
 from sqlmodel import Session, select
 
 from pipeline.errors import StalkbotError
+from pipeline.evaluate import match_stalks
+from pipeline.results import DetectionResult
+from pipeline.twin.dataset import load_dataset
 from server.batch.engines import EngineParams, open_engine
 from server.batch.runner import BatchInput, BatchSpec, run_batch
 from server.store.db import make_engine, migrate
-from server.store.models import BatchItem, Cloud, Dataset, Detection, Run
+from server.store.models import BatchItem, Cloud, Dataset, Detection, Job, Run
 
 
 def _batch(
@@ -50,6 +54,23 @@ def _stored(data: Path) -> dict[str, list[tuple[Any, ...]]]:
     return out
 
 
+def _rescored(data: Path, items: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each item's stored run scored again here: its stalks against the twin's own truth,
+    placed in the first frame's camera by the dataset's first pose."""
+    db = make_engine(f"sqlite:///{data / 'stalkbot.db'}")
+    out = []
+    with Session(db) as s:
+        for item in items:
+            job = s.get(Job, item["run_id"])
+            assert job is not None and job.result is not None, item
+            stalks = DetectionResult.model_validate(job.result).stalks
+            ds = load_dataset(item["dataset"])
+            truth = ds.truth.transformed(np.linalg.inv(ds.frames[0].pose), "camera0")
+            out.append({"source": "truth", **match_stalks(stalks, truth).scores.model_dump()})
+    db.dispose()
+    return out
+
+
 @pytest.mark.slow
 def test_local_and_ray_engines_store_identical_results(
     twin_folders: list[Path], local_ray: Any, tmp_path: Path
@@ -60,8 +81,11 @@ def test_local_and_ray_engines_store_identical_results(
         assert (summary["done"], summary["skipped"], summary["failed"]) == (6, 0, 0), summary[
             "failures"
         ]
-        for item in summary["items"]:
-            assert item["score"]["source"] == "truth" and 0 <= item["score"]["f1"] <= 1
+    # the scores are of the stored stalks against each twin's truth (recomputed here), and
+    # pipeline A found true stalks: a batch scored against the wrong truth or frame finds none
+    scores = [{k: v for k, v in i["score"].items() if k != "grasp_points"} for i in local["items"]]
+    assert scores == _rescored(tmp_path / "local", local["items"])
+    assert sum(s["tp"] for s in scores) > 0
     assert ray["engine"] == "ray" and local["engine"] == "local"
     stored_local, stored_ray = _stored(tmp_path / "local"), _stored(tmp_path / "ray")
     assert len(stored_local) == 6 and any(stored_local.values())

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from pipeline.cloud import PointCloud, write_cloud
+from pipeline.grasp.check import GraspCheckParams
 from pipeline.results import DetectionResult
 
 # Every test here starts the CLI in a subprocess (a few seconds each for the imports).
@@ -71,8 +72,12 @@ def test_detect_grasp_checks_every_grasp_point_and_warns_on_a_cloud_without_colo
     proc = run("detect", "grasp", str(coloured), "--json", str(out), "--up", "0,-1,0")
     assert proc.returncode == 0, proc.stderr
     res = DetectionResult.read(out)
-    assert res.grasp_points and all(0.0 <= g.confidence <= 1.0 for g in res.grasp_points)
-    assert all(d["reason"] for d in res.model_extra.get("dropped_grasp_points", []))
+    # every grasp point went through the check: the kept ones at or above its minimum
+    # confidence, each dropped one with its reason (one below the minimum says so)
+    least = GraspCheckParams().min_confidence
+    assert res.grasp_points and all(g.confidence >= least for g in res.grasp_points)  # type: ignore[operator]
+    for d in res.model_extra.get("dropped_grasp_points", []):
+        assert d["reason"] and (d["confidence"] >= least or "below" in d["reason"]), d
     bare = write_cloud(PointCloud(cloud.xyz), tmp_path / "bare.ply")
     proc = run("detect", "grasp", str(bare), "--json", str(tmp_path / "bare.json"),
                "--up", "0,-1,0")  # fmt: skip
@@ -192,8 +197,10 @@ def test_bench_grasp_reports_each_variant_and_split(tmp_path: Path) -> None:
                            "leaves/held_out"}  # fmt: skip
     for key, g in groups.items():
         assert g["scenes"] == 1 and g["seeds"] == ([1, 1] if "train" in key else [1000, 1000])
-        assert g["grasp_points"] > 0 and 0.0 <= g["precision"] <= 1.0
-        assert 0 <= g["covered_stalks"] <= g["reachable_visible_stalks"]
+        assert g["grasp_points"] > 0 and g["grasp_points"] >= g["wrong"] >= 0
+        assert g["precision"] == (g["grasp_points"] - g["wrong"]) / g["grasp_points"]
+        assert g["covered_stalks"] <= g["reachable_visible_stalks"]
+        assert g["coverage"] == g["covered_stalks"] / g["reachable_visible_stalks"]
         assert {"stitch", "check", "total"} <= set(g["median_wall_s"])
     # The datasets were kept where asked (a variant's under its name) and are reused.
     assert (tmp_path / "data" / "s7-leaves-1000-f3-x0.3" / "manifest.json").is_file()
