@@ -92,9 +92,15 @@ def test_the_luminar_bag_ingests_to_its_own_points(luminar: Path, tmp_path: Path
 
 
 def test_listing_the_luminar_bag(luminar: Path) -> None:
+    from rosbags.highlevel import AnyReader
+
     s = list_topics(luminar)
     assert s.format == "ros1" and s.messages == 15
-    assert 7.5 < s.duration_s < 7.7
+    with AnyReader([luminar]) as reader:  # the messages' own stamps, read apart
+        stamps = [t for _, t, _ in reader.messages()]
+    assert len(stamps) == 15 and s.start_ns == min(stamps)
+    # the span of the stamps (7.589 s); end_ns is rosbags' exclusive end, 1 ns past the last
+    assert s.duration_s == pytest.approx((max(stamps) - min(stamps)) / 1e9, abs=1e-8)
     assert [(t.topic, t.msgtype, t.count) for t in s.topics] == [
         ("/base_pose_ground_truth", "nav_msgs/msg/Odometry", 5),
         ("/base_scan", "sensor_msgs/msg/LaserScan", 5),

@@ -240,8 +240,8 @@ def test_real_maize_stems(shared_data: Path) -> None:
     (the default set's 5 centroids 0.05 m apart need ~0.3 m of stem, the published set's 4
     0.1 m apart ~0.4 m); the V3-V9 stems are 5-25 cm. With +y as
     the vertical (within 0.2 rad, SOURCE.md), no ground is found, the lowest points become the
-    ground, and the default set finds the stem of v-12-2 (1.0 m) with a plausible diameter and
-    nothing else in any shoot."""
+    ground, and the default set finds the stem of v-12-2 (1.0 m), with the radius of its
+    labelled points, and nothing else in any shoot."""
     folder = shared_data / "maize_label3dmaize" / "S2" / "3-Fine"
     files = sorted(folder.glob("*.txt"))
     assert len(files) == 12, f"the 12 Label3DMaize S2 shoots are not all in {folder}"
@@ -255,6 +255,9 @@ def test_real_maize_stems(shared_data: Path) -> None:
         axis = np.linalg.svd(xyz[stem] - mean)[2][0]
         axis = axis if axis[1] > 0 else -axis
         s = (xyz[stem] - mean) @ axis
+        # the labelled stem's own radius: its points' median distance from its axis
+        off = xyz[stem] - mean
+        radius = float(np.median(np.linalg.norm(off - np.outer(s, axis), axis=1)))
         truth = Truth(
             up=(0.0, 1.0, 0.0),
             stalks=[
@@ -271,8 +274,11 @@ def test_real_maize_stems(shared_data: Path) -> None:
         ev = match_stalks(res.stalks, truth)
         wrong += ev.scores.fp
         if ev.scores.tp:
-            found.append((f.stem, res.stalks[ev.matches[0].detection].radius))
+            found.append((f.stem, res.stalks[ev.matches[0].detection].radius, radius))
     print(f"maize S2: stems found in {len(found)} of {len(files)} shoots: {found}")
     assert wrong == 0
-    assert [name for name, _ in found] == ["v-12-2-l-r"]
-    assert 0.005 < found[0][1] < 0.02  # metres: a V12 stem is 1-3 cm across
+    assert [name for name, *_ in found] == ["v-12-2-l-r"]
+    # Measured: 13.0 mm fitted, 13.0 mm from the labelled points (the stem widens from about
+    # 10 mm at its base to 16 mm at its top, so 15 % is a loose tolerance for the fit)
+    _, fitted, labelled = found[0]
+    assert fitted == pytest.approx(labelled, rel=0.15)

@@ -14,6 +14,8 @@ from frontend_scenes import drifted, frames, relative_error, scene
 from pipeline.cloud import PointCloud, read_cloud, write_cloud
 
 STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
+ALOE_CROP = np.s_[400:760, 400:880]
+"""The rows and columns of the Aloe pair the CLI tests work on (480x360)."""
 
 
 def run(*args: object, ok: bool = True) -> subprocess.CompletedProcess[str]:
@@ -36,7 +38,7 @@ def aloe_crop(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> tu
     for side in ("L", "R"):
         img = cv2.imread(str(shared_data / "stereo_aloe" / f"aloe{side}.jpg"))
         path = out / f"aloe{side}.png"
-        cv2.imwrite(str(path), img[400:760, 400:880])
+        cv2.imwrite(str(path), img[ALOE_CROP])
         paths.append(path)
     return paths[0], paths[1]
 
@@ -88,7 +90,9 @@ def test_calibrate_real_pairs(shared_data: Path, tmp_path: Path) -> None:
     )
 
 
-def test_stereo_disparity_and_cloud(aloe_crop: tuple[Path, Path], tmp_path: Path) -> None:
+def test_stereo_disparity_and_cloud(
+    aloe_crop: tuple[Path, Path], tmp_path: Path, shared_data: Path
+) -> None:
     left, right = aloe_crop
     disp_path = tmp_path / "disp.npy"
     run(
@@ -105,8 +109,16 @@ def test_stereo_disparity_and_cloud(aloe_crop: tuple[Path, Path], tmp_path: Path
     )
     disp = np.load(disp_path)
     assert disp.dtype == np.float32 and disp.shape == (360, 480)
-    assert 0.5 < np.isfinite(disp).mean() <= 1.0
-    assert 40 < np.nanmedian(disp) < 215  # the aloe's disparities are 43-211 px
+    # Against the pair's true disparity (aloeGT.png, 0 = unknown), on the pixels whose true
+    # match lies inside the right crop (columns left of their disparity have none). Measured:
+    # 79.5 % of them matched, median error 0.31 px, 5.9 % off by more than 2 px.
+    gt = cv2.imread(str(shared_data / "stereo_aloe" / "aloeGT.png"), cv2.IMREAD_GRAYSCALE)
+    gt = gt[ALOE_CROP].astype(np.float32)
+    matchable = (gt > 0) & (np.arange(gt.shape[1])[None, :] >= gt)
+    valid = matchable & np.isfinite(disp)
+    err = np.abs(disp[valid] - gt[valid])
+    assert valid.sum() / matchable.sum() >= 0.75
+    assert np.median(err) < 0.5 and (err > 2).mean() <= 0.08
     checked_path = tmp_path / "checked.npy"
     run("stereo", "disparity", left, right, "--out", checked_path, "--lr-check")
     checked = np.load(checked_path)
