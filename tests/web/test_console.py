@@ -200,9 +200,15 @@ def test_the_operator_loop(served: Served, page: Any, tmp_path: Path) -> None:
     capture = _api(served, "/api/datasets")["items"][0]
     assert capture["kind"] == "capture"
     assert _run(page, capture["id"], "grasp") > 0
-    # Each grasp point shows the confidence pipeline C's check gave it.
+    # Each grasp point shows the confidence pipeline C's check gave it (to two decimals).
+    latest = _api(served, "/api/runs")["items"][0]["id"]
+    result = _api(served, f"/api/runs/{latest}")["result"]
+    given = [g["confidence"] for g in result["grasp_points"]]
     shown = page.get_by_test_id("grasp-confidence").all_text_contents()
-    assert shown and all(0.0 <= float(c) <= 1.0 for c in shown), shown
+    assert result["pipeline"] == "grasp" and given and None not in given, result
+    assert len(shown) == len(given), (shown, given)
+    pairs = list(zip(shown, given, strict=True))
+    assert all(abs(float(s) - g) < 0.0051 for s, g in pairs), pairs
     with page.expect_download() as got:  # the run for Foxglove, through the page's token
         page.get_by_test_id("run-mcap").click()
     got.value.save_as(tmp_path / "run.mcap")
