@@ -224,7 +224,8 @@ class RobotService:
     def state(self) -> dict[str, Any]:
         """The newest state, with the server's own fields; a lost controller is a fault."""
         client = self._client
-        if client is not None and self.lost is None:
+        lost = self.lost or (None if client is None else client.lost)
+        if client is not None and lost is None:
             self._last_state = client.state
             snap = dict(client.state)
         else:
@@ -232,15 +233,15 @@ class RobotService:
             snap.update(
                 state="fault",
                 fault=LOST,
-                fault_detail=f"{self.lost}; an operator's reset starts the controller again",
+                fault_detail=f"{lost}; an operator's reset starts the controller again",
                 busy=None,
             )
         snap.pop("type", None)
         snap["controller"] = {
-            "alive": self.lost is None,
+            "alive": lost is None,
             "pid": None if self.process is None else self.process.pid,
             "external": self.process is None,
-            "lost": self.lost,
+            "lost": lost,
         }
         snap.update(self.extra_state())
         return snap
@@ -248,7 +249,8 @@ class RobotService:
     def state_json(self) -> str:
         """The newest state as JSON text, encoded once per snapshot for every reader."""
         client = self._client
-        key = client.state_seq if client is not None and self.lost is None else -1
+        alive = client is not None and self.lost is None and client.lost is None
+        key = client.state_seq if alive and client is not None else -1
         if key != self._encoded[0] or key == -1:
             self._encoded = (key, json.dumps(self.state()))
         return self._encoded[1]
@@ -268,10 +270,11 @@ class RobotService:
 
     def _link(self) -> ControllerClient:
         client = self._client
-        if client is None or self.lost is not None:
+        lost = self.lost or (None if client is None else client.lost)
+        if client is None or lost is not None:
             raise StalkbotError(
-                f"the robot's controller is not running ({self.lost}); an operator's reset "
-                "starts it again"
+                f"the robot's controller is not running ({lost}); an operator's reset starts "
+                "it again"
             )
         return client
 

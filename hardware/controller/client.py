@@ -263,13 +263,14 @@ class ControllerClient:
             self.lost = why
             acks, self._acks = self._acks, {}
             motions, self._motions = self._motions, {}
+        if not self._closing:
+            log.warning("the controller link is lost: %s", why)
+        # told first, so that whoever a waiter wakes reads the loss as its owner explains it
+        if self.on_lost is not None:
+            self.on_lost(why)
         for ack in acks.values():
             if not ack.done():
                 ack.set_exception(ControllerLost(why))
         for motion in motions.values():
             if not motion.done.done():
                 motion.done.set_exception(ControllerLost(why))
-        if not self._closing:
-            log.warning("the controller link is lost: %s", why)
-        if self.on_lost is not None:
-            self.on_lost(why)
