@@ -217,7 +217,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         log.warning("marked jobs of a previous server process failed", extra={"jobs": failed})
     app.state.engine = engine
     app.state.users = {}
-    app.state.jobs = JobManager(engine, settings.workers)
+    app.state.jobs = JobManager(engine, settings.workers, settings.data)
     if settings.warm_workers:
         app.state.jobs.warm_up()
     app.state.readings = readings = ReadingWriter(engine)

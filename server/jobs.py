@@ -9,26 +9,39 @@ callbacks, and returns a JSON-able result. The manager, in the server's process,
 running, writes its progress (coalesced to a few updates a second), and when it ends calls the
 job's ``store`` with a session: whatever ``store`` adds (a run's detections, a twin's dataset
 rows) is committed in the same transaction that marks the job done, so a result is all there or
-not at all. A job still queued or running when the server stops (or dies) is marked failed the
-next time it starts (:func:`recover`).
+not at all. If ``store`` fails, the job fails and what its function returned is kept as JSON in
+the data folder's ``failed-results/``. A job still queued or running when the server stops (or
+dies) is marked failed the next time it starts (:func:`recover`).
+
+Healing: a worker process that ends under a job (killed, crashed) fails that job with its exit
+status; the pool, which breaks with it, is rebuilt, and the calls it broke under without being
+their cause (queued behind the worker that ended, or running beside it) are started again in
+the new pool.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor, ThreadPoolExecutor
-from dataclasses import dataclass
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
 from multiprocessing.managers import SyncManager
+from pathlib import Path
 from typing import Any, Literal
 
 from sqlalchemy import Engine, update
 from sqlmodel import Session, select
 
+from pipeline.cloud import atomic_write
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken
 from server.store.models import Job, JobStatus, utcnow
@@ -48,7 +61,24 @@ WORKER_MODULES = (
 )
 """Imported by every worker process when it starts, so a job does not wait for them."""
 
+WORKER_NICENESS = 10
+"""How much lower than the server's the worker processes' CPU priority is (``os.nice``)."""
+
+MAX_POOL_STARTS = 3
+"""How many times one call is given to a process pool: a call whose pool broke under it, though
+its own worker lives (or it had none yet), is given to the rebuilt pool, this many times in
+all; a pool that keeps breaking (a worker that cannot start) then fails the job."""
+
+FAILED_RESULTS = "failed-results"
+"""The data folder's subfolder where a job whose ``store`` failed keeps what its function
+returned, as ``job-<id>.json``."""
+
 _queue: Any = None
+
+
+class WorkerEnded(Exception):
+    """The worker process running a job's call ended under it (killed, crashed); the message
+    is the job's error."""
 
 
 def _exit_with_parent() -> None:
@@ -69,6 +99,13 @@ def _exit_with_parent() -> None:
 def _worker_init(queue: Any) -> None:
     global _queue
     _exit_with_parent()
+    # Pipeline work is bulk CPU: at a lower priority it gets the cores the server's process
+    # leaves idle, so a twin render or a study never delays a request, a heartbeat or the
+    # robot's control thread, which all run in the server's process. The SyncManager's process
+    # keeps the server's priority: it does no work of its own, it answers the cancel flags a
+    # request sets and waits on.
+    with contextlib.suppress(OSError):  # not permitted (a container's policy): run as is
+        os.nice(WORKER_NICENESS)
     _queue = queue
     from importlib import import_module
 
@@ -99,18 +136,58 @@ class _Reporter:
             self.post(self.job_id, fraction, message)
 
 
-def _in_worker(fn: Callable[..., Any], job_id: int, args: tuple[Any, ...], flag: Any) -> Any:
-    """A job's function in a worker process, with progress sent back through the queue."""
+def _in_worker(
+    fn: Callable[..., Any], job_id: int, args: tuple[Any, ...], flag: Any, pids: Any
+) -> Any:
+    """A job's call in a worker process: not started if it was cancelled while it waited; the
+    worker's pid noted in the manager's ``pids`` (a synchronous call, so it is known before the
+    function runs: if this worker ends, its job is the one that fails); progress sent back
+    through the queue."""
+    if flag.is_set():
+        raise Cancelled("cancelled before it started")
+    pids[job_id] = os.getpid()
     _queue.put((job_id, 0.0, "started"))
     progress = _Reporter(lambda j, f, m: _queue.put((j, f, m)), job_id)
     return fn(*args, progress=progress, cancel=CancelToken(flag))
 
 
+def _why_ended(exitcode: int | None) -> str:
+    """A job's error when its worker process ended with ``exitcode`` (negative: the signal)."""
+    if exitcode is None:
+        return "worker process ended unexpectedly"
+    if exitcode < 0:
+        try:
+            name = f" ({signal.Signals(-exitcode).name})"
+        except ValueError:
+            name = ""
+        return f"worker process ended: signal {-exitcode}{name}"
+    return f"worker process ended: exit code {exitcode}"
+
+
+@dataclass
+class _PoolCall:
+    """One call in the worker processes for a job (the job's function, or a part of a thread
+    job: a capture's frames). ``outcome`` settles with its result or error once it returned,
+    was taken back before it started, or its worker ended; ``attempt`` is the pool's future of
+    its current start."""
+
+    job_id: int
+    fn: Callable[..., Any]
+    args: tuple[Any, ...]
+    flag: Any
+    outcome: Future[Any] = field(default_factory=Future)
+    attempt: Future[Any] | None = None
+    starts: int = 0
+
+
 @dataclass
 class _Entry:
-    future: Future[Any]
-    cancel: Any
+    """A queued or running job of this manager: once submit has handed its work over, its
+    cancel flag and how to take it back before it starts."""
+
     kind: str
+    flag: Any = None
+    withdraw: Callable[[], bool] | None = None
 
 
 def recover(engine: Engine) -> int:
@@ -131,19 +208,23 @@ def recover(engine: Engine) -> int:
 
 
 class JobManager:
-    """Starts jobs, tracks their progress, cancels them, stores their results."""
+    """Starts jobs, tracks their progress, cancels them, stores their results, and rebuilds
+    the process pool when a worker ends. ``data`` is the data folder (failed results are kept
+    in it)."""
 
-    def __init__(self, engine: Engine, workers: int) -> None:
+    def __init__(self, engine: Engine, workers: int, data: Path) -> None:
         self.engine = engine
         self.workers = workers
-        ctx = multiprocessing.get_context("spawn")
-        self._ctx = ctx
-        self._queue = ctx.Queue()
+        self.data = data
+        self._ctx = multiprocessing.get_context("spawn")
+        self._queue: Any = self._ctx.Queue()
         self._manager: Any = None
+        self._pids: Any = None
         self._pool: ProcessPoolExecutor | None = None
         self._threads = ThreadPoolExecutor(max_workers=4, thread_name_prefix="stalkbot-job")
         self._entries: dict[int, _Entry] = {}
         self._lock = threading.Lock()
+        self._closed = False
         self._progress: dict[int, tuple[float, str]] = {}
         self._stopping = threading.Event()
         self._local = threading.local()
@@ -155,7 +236,15 @@ class JobManager:
     # -- process pool ------------------------------------------------------------------------
 
     def _process_pool(self) -> ProcessPoolExecutor:
+        """The pool of worker processes, built on first use and after one broke; the manager
+        process (cancel flags, the workers' pids) is started with the first."""
         with self._lock:
+            if self._closed:
+                raise RuntimeError("the job manager has closed: the server is stopping")
+            if self._manager is None:
+                manager = SyncManager(ctx=self._ctx)
+                manager.start(_exit_with_parent)
+                self._manager, self._pids = manager, manager.dict()
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(
                     max_workers=self.workers,
@@ -163,10 +252,18 @@ class JobManager:
                     initializer=_worker_init,
                     initargs=(self._queue,),
                 )
-                manager = SyncManager(ctx=self._ctx)
-                manager.start(_exit_with_parent)
-                self._manager = manager
             return self._pool
+
+    def _discard_pool(self, pool: ProcessPoolExecutor) -> None:
+        """Forget ``pool`` (it broke): the next call builds another, with a progress queue of
+        its own. A broken pool ends its workers and its own thread itself."""
+        with self._lock:
+            if self._pool is pool:
+                self._pool = None
+                # A worker killed while it wrote to the queue leaves the queue's lock taken:
+                # the next pool's workers would wait on it for ever.
+                self._queue = self._ctx.Queue()
+                log.warning("a worker process ended; the process pool is rebuilt")
 
     def warm_up(self) -> None:
         """Start every worker process now (in the background), so the first job does not wait
@@ -174,6 +271,11 @@ class JobManager:
         pool = self._process_pool()
         for _ in range(self.workers):
             pool.submit(_warm)
+
+    def worker_pids(self) -> dict[int, int]:
+        """The worker process (pid) each job's call runs in, by job id; calls that have not
+        reached a worker yet are absent."""
+        return {} if self._pids is None else dict(self._pids.copy())
 
     # -- submitting --------------------------------------------------------------------------
 
@@ -190,7 +292,8 @@ class JobManager:
         prepare: Callable[[Session, Job], None] | None = None,
     ) -> Job:
         """Queue ``fn(*args)`` as a job of ``kind``; ``prepare`` adds rows that belong to the job
-        (a run's row) in the transaction that creates it. Returns the queued job."""
+        (a run's row) in the transaction that creates it. Returns the queued job. If the job
+        cannot be handed to a pool, its row is marked failed and the error raised."""
         with Session(self.engine) as session:
             job = Job(kind=kind, params=params, user_id=user_id)
             session.add(job)
@@ -200,23 +303,136 @@ class JobManager:
             session.commit()
             session.refresh(job)
         job_id = int(job.id)  # type: ignore[arg-type]
-        if where == "process":
-            pool = self._process_pool()
-            flag = self._manager.Event()
-            future = pool.submit(_in_worker, fn, job_id, args, flag)
-        else:
-            flag = threading.Event()
-            future = self._threads.submit(self._in_thread, fn, job_id, args, flag)
+        entry = _Entry(kind)
         with self._lock:
-            self._entries[job_id] = _Entry(future, flag, kind)
+            self._entries[job_id] = entry
+        try:
+            future, entry.flag, entry.withdraw = self._start(fn, job_id, args, where)
+        except Exception as exc:
+            with self._lock:
+                self._entries.pop(job_id, None)
+            self._fail_unstarted(job_id, exc)
+            raise
         future.add_done_callback(lambda f: self._finish(job_id, f, store))
         return job
+
+    def _start(
+        self,
+        fn: Callable[..., Any],
+        job_id: int,
+        args: tuple[Any, ...],
+        where: Literal["process", "thread"],
+    ) -> tuple[Future[Any], Any, Callable[[], bool]]:
+        """Hand a job's work to the process pool or a thread: the future that settles when it
+        has ended, its cancel flag, and how to take it back before it starts."""
+        if where == "process":
+            self._process_pool()  # the manager the flag lives in starts with the first pool
+            call = _PoolCall(job_id, fn, args, self._manager.Event())
+            self._start_call(call)
+            return call.outcome, call.flag, lambda: self._withdraw(call)
+        flag = threading.Event()
+        future = self._threads.submit(self._in_thread, fn, job_id, args, flag)
+        return future, flag, future.cancel
+
+    def _fail_unstarted(self, job_id: int, exc: Exception) -> None:
+        log.error("job %s could not be started", job_id, exc_info=exc)
+        with Session(self.engine) as session:
+            job = session.get(Job, job_id)
+            if job is not None:
+                job.status, job.finished_at = JobStatus.failed, utcnow()
+                job.error = f"the job could not be started: {type(exc).__name__}: {exc}"
+                session.add(job)
+                session.commit()
+
+    def _start_call(self, call: _PoolCall) -> None:
+        """Give ``call`` to the process pool."""
+        work = (call.fn, call.job_id, call.args, call.flag, self._pids)
+        pool = self._process_pool()
+        try:
+            attempt = pool.submit(_in_worker, *work)
+        except BrokenProcessPool:  # it broke since the last call: a rebuilt one takes this
+            self._discard_pool(pool)
+            pool = self._process_pool()
+            attempt = pool.submit(_in_worker, *work)
+        call.attempt = attempt
+        call.starts += 1
+        attempt.add_done_callback(lambda f: self._settle(call, pool, f))
+
+    def _withdraw(self, call: _PoolCall) -> bool:
+        """Take ``call`` back if no worker has started it; False once one has. The pool hands
+        a call to its workers' queue before a worker is free, and a call there cannot be taken
+        out: it ends as cancelled now, and the worker that takes it finds its flag set and does
+        not run it."""
+        if call.attempt is not None and call.attempt.cancel():
+            return True
+        if self._pids.get(call.job_id) is not None:
+            return False
+        call.flag.set()
+        return call.outcome.cancel()
+
+    def _settle(self, call: _PoolCall, pool: ProcessPoolExecutor, attempt: Future[Any]) -> None:
+        """The pool's future of ``call`` ended: pass its outcome on (unless the call was taken
+        back); if the pool broke, fail the call with why its worker ended, or start it again in
+        a rebuilt pool when its own worker lives (it ran beside the one that ended) or it had
+        none yet (it was queued)."""
+        try:
+            if call.outcome.done():  # withdrawn while it waited in the workers' queue
+                self._pids.pop(call.job_id, None)
+                return
+            if attempt.cancelled():
+                call.outcome.cancel()
+                return
+            exc = attempt.exception()
+            if not isinstance(exc, BrokenProcessPool):
+                if exc is None:
+                    call.outcome.set_result(attempt.result())
+                else:
+                    call.outcome.set_exception(exc)
+                self._pids.pop(call.job_id, None)
+                return
+            self._discard_pool(pool)
+            ended = self._worker_end(call.job_id, pool)
+            self._pids.pop(call.job_id, None)
+            if ended is not None:
+                log.warning("job %s: %s", call.job_id, ended)
+                call.outcome.set_exception(WorkerEnded(ended))
+            elif call.flag.is_set():
+                call.outcome.set_exception(Cancelled("cancelled"))
+            elif call.starts >= MAX_POOL_STARTS:
+                call.outcome.set_exception(
+                    WorkerEnded(
+                        f"worker processes ended under this job {call.starts} times (the "
+                        "server's log says why)"
+                    )
+                )
+            else:
+                self._start_call(call)
+        except Exception as exc:  # e.g. the manager process is gone: the job fails, not hangs
+            if not call.outcome.done():
+                call.outcome.set_exception(exc)
+
+    def _worker_end(self, job_id: int, pool: ProcessPoolExecutor) -> str | None:
+        """Why the worker that ran ``job_id`` in the broken ``pool`` ended; None if it is alive
+        or the job had not reached a worker."""
+        pid = self._pids.get(job_id)
+        if pid is None:
+            return None
+        # The pool's own process objects have the workers' exit status (it has no public
+        # view of them). A pool breaks, and calls this, before it ends the workers still
+        # alive, so a worker found ended here is one that ended by itself.
+        process = getattr(pool, "_processes", {}).get(pid)
+        if process is None:
+            return _why_ended(None)
+        if not multiprocessing.connection.wait([process.sentinel], timeout=0):
+            return None
+        process.join(timeout=1.0)  # it has ended; reaping it gives its exit status
+        return _why_ended(process.exitcode)
 
     def _in_thread(
         self, fn: Callable[..., Any], job_id: int, args: tuple[Any, ...], flag: Any
     ) -> Any:
-        self._post(job_id, 0.0, "started")
-        progress = _Reporter(self._post, job_id)
+        self._note(job_id, 0.0, "started")
+        progress = _Reporter(self._note, job_id)
         self._local.job_id = job_id
         try:
             return fn(*args, progress=progress, cancel=CancelToken(flag))
@@ -230,32 +446,42 @@ class JobManager:
         job_id = getattr(self._local, "job_id", None)
         if job_id is None:
             raise RuntimeError("in_worker is for a thread job's function")
-        pool = self._process_pool()
-        flag = self._manager.Event()
-        future = pool.submit(_in_worker, fn, job_id, args, flag)
+        self._process_pool()
+        call = _PoolCall(job_id, fn, args, self._manager.Event())
+        self._start_call(call)
         while True:
             try:
-                return future.result(timeout=0.1)
+                return call.outcome.result(timeout=0.1)
             except TimeoutError:
                 if cancel.cancelled:
-                    flag.set()
+                    call.flag.set()
 
     # -- progress ----------------------------------------------------------------------------
 
-    def _post(self, job_id: int, fraction: float, message: str) -> None:
-        self._queue.put((job_id, fraction, message))
+    def _note(self, job_id: int, fraction: float, message: str) -> None:
+        """A job's progress (from a worker through the queue, or a thread job's reporter):
+        kept to be written at the next flush; ``started`` marks the job running."""
+        with self._lock:
+            self._progress[job_id] = (fraction, message)
+        if message == "started":
+            self._mark_running(job_id)
 
     def _drain_progress(self) -> None:
+        flush_s = 0.2
+        next_flush = time.monotonic() + flush_s
         while not self._stopping.is_set():
             try:
-                job_id, fraction, message = self._queue.get(timeout=0.2)
+                # self._queue is read each time: a rebuilt pool has a queue of its own
+                job_id, fraction, message = self._queue.get(
+                    timeout=max(0.0, next_flush - time.monotonic())
+                )
             except Exception:  # queue.Empty, or the queue closed at shutdown
+                pass
+            else:
+                self._note(job_id, fraction, message)
+            if time.monotonic() >= next_flush:
                 self._flush()
-                continue
-            with self._lock:
-                self._progress[job_id] = (fraction, message)
-            if message == "started":
-                self._mark_running(job_id)
+                next_flush = time.monotonic() + flush_s
 
     def _mark_running(self, job_id: int) -> None:
         with Session(self.engine) as session:
@@ -291,9 +517,9 @@ class JobManager:
             value = future.result()
         except (Cancelled, CancelledError):
             status, error = JobStatus.cancelled, "cancelled"
-        except StalkbotError as exc:
+        except (StalkbotError, WorkerEnded) as exc:
             status, error = JobStatus.failed, str(exc)
-        except Exception as exc:  # a bug, or a worker that died: the job fails, the server stays
+        except Exception as exc:  # a bug: the job fails, the server stays
             log.exception("job %s failed", job_id)
             status, error = JobStatus.failed, f"internal error: {type(exc).__name__}: {exc}"
         try:
@@ -310,25 +536,43 @@ class JobManager:
                 session.commit()
         except Exception as exc:  # storing failed: nothing of it was committed
             log.exception("storing the result of job %s failed", job_id)
+            kept = self._keep_failed_result(job_id, value)
             with Session(self.engine) as session:
                 job = session.get(Job, job_id)
                 if job is not None:
                     job.status, job.finished_at = JobStatus.failed, utcnow()
-                    job.error = f"storing the result failed: {type(exc).__name__}: {exc}"
+                    job.error = f"storing the result failed: {type(exc).__name__}: {exc}; {kept}"
                     session.add(job)
                     session.commit()
 
+    def _keep_failed_result(self, job_id: int, value: Any) -> str:
+        """Write what job ``job_id``'s function returned (its ``store`` failed) to
+        ``failed-results/job-<id>.json`` in the data folder, for inspection; says where, or
+        why it could not."""
+        path = self.data / FAILED_RESULTS / f"job-{job_id}.json"
+        try:
+            text = json.dumps(value, indent=1, default=repr)  # repr: nothing stops the file
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_write(path) as f:
+                f.write(text.encode())
+        except Exception as exc:  # a full disk, or a value json cannot write (a cycle)
+            log.exception("the result of job %s could not be kept", job_id)
+            return f"its result could not be kept: {type(exc).__name__}: {exc}"
+        return f"its result is kept in {path}"
+
     def cancel(self, job_id: int) -> bool:
-        """Ask a queued or running job to stop; False if it is not running here."""
+        """Ask a queued or running job to stop (one that has not started never does); False if
+        it is not running here."""
         with self._lock:
             entry = self._entries.get(job_id)
-        if entry is None:
+        if entry is None or entry.withdraw is None:  # not here, or being handed over
             return False
-        if not entry.future.cancel():
-            entry.cancel.set()
+        if not entry.withdraw():
+            entry.flag.set()
         return True
 
     def running(self) -> list[int]:
+        """The ids of the jobs queued or running here."""
         with self._lock:
             return sorted(self._entries)
 
@@ -345,7 +589,9 @@ class JobManager:
             time.sleep(0.05)
 
     def close(self) -> None:
-        """Cancel what still runs and stop the workers (the jobs are then marked failed)."""
+        """Cancel what still runs and stop the workers; nothing can be submitted after."""
+        with self._lock:
+            self._closed = True
         for job_id in self.running():
             self.cancel(job_id)
         self._threads.shutdown(wait=True, cancel_futures=True)
