@@ -3,8 +3,9 @@
 At start-up it creates the data directory, applies the database migrations, marks the jobs a
 previous process left running as failed, and starts the job manager (and the robot); at
 shutdown it stops them. A user's mistake (:class:`pipeline.errors.StalkbotError`) answers 400
-with its message; a request body larger than the settings allow is refused (413) from its
-declared size, before it is read.
+with its message; a job over the bounds on queued and running jobs
+(:class:`server.jobs.TooManyJobs`) 429 with Retry-After; a request body larger than the
+settings allow is refused (413) from its declared size, before it is read.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from sqlmodel import Session
 
 from pipeline.errors import StalkbotError
 from server.api import api_router
-from server.jobs import JobManager, recover
+from server.jobs import JobManager, TooManyJobs, recover
 from server.robot import RobotService
 from server.settings import Settings
 from server.store.db import make_engine, migrate
@@ -217,7 +218,13 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         log.warning("marked jobs of a previous server process failed", extra={"jobs": failed})
     app.state.engine = engine
     app.state.users = {}
-    app.state.jobs = JobManager(engine, settings.workers, settings.data)
+    app.state.jobs = JobManager(
+        engine,
+        settings.workers,
+        settings.data,
+        max_jobs_per_user=settings.max_jobs_per_user,
+        max_jobs_total=settings.max_jobs_total,
+    )
     if settings.warm_workers:
         app.state.jobs.warm_up()
     app.state.readings = readings = ReadingWriter(engine)
@@ -252,6 +259,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(StalkbotError)
     async def _user_error(request: Request, exc: StalkbotError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=400)
+
+    @app.exception_handler(TooManyJobs)
+    async def _too_many_jobs(request: Request, exc: TooManyJobs) -> JSONResponse:
+        headers = {"Retry-After": str(exc.retry_after_s)}
+        return JSONResponse({"detail": exc.detail}, status_code=429, headers=headers)
 
     @app.exception_handler(DataError)
     async def _unstorable(request: Request, exc: DataError) -> JSONResponse:

@@ -13,6 +13,10 @@ not at all. If ``store`` fails, the job fails and what its function returned is 
 the data folder's ``failed-results/``. A job still queued or running when the server stops (or
 dies) is marked failed the next time it starts (:func:`recover`).
 
+Admission: a submit is refused (:class:`TooManyJobs`) while its user has ``max_jobs_per_user``
+jobs queued or running, or the server ``max_jobs_total``; the robot's routines
+(:data:`ROBOT_KINDS`) are neither counted nor refused.
+
 Healing: a worker process that ends under a job (killed, crashed) fails that job with its exit
 status; the pool, which breaks with it, is rebuilt, and the calls it broke under without being
 their cause (queued behind the worker that ended, or running beside it) are started again in
@@ -24,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -64,6 +69,17 @@ WORKER_MODULES = (
 WORKER_NICENESS = 10
 """How much lower than the server's the worker processes' CPU priority is (``os.nice``)."""
 
+ROBOT_KINDS = frozenset({"move", "jog", "measure", "capture"})
+"""Kinds of the robot's routines, which admission neither counts nor refuses: each drives the
+one robot, which refuses a second motion while one runs (409 busy), so they cannot pile up;
+and the operator must still be able to move the robot when pipeline jobs fill the bounds."""
+
+RETRY_AFTER_S = 5
+"""A refused submit's Retry-After when no job it was counted against has reported progress to
+estimate its end from."""
+MAX_RETRY_AFTER_S = 3600
+"""The longest Retry-After a refused submit is told."""
+
 MAX_POOL_STARTS = 3
 """How many times one call is given to a process pool: a call whose pool broke under it, though
 its own worker lives (or it had none yet), is given to the rebuilt pool, this many times in
@@ -74,6 +90,15 @@ FAILED_RESULTS = "failed-results"
 returned, as ``job-<id>.json``."""
 
 _queue: Any = None
+
+
+class TooManyJobs(Exception):
+    """A submit over a bound on queued and running jobs (the user's or the server's):
+    ``detail`` says which bound and what to do, ``retry_after_s`` when to try again."""
+
+    def __init__(self, detail: str, retry_after_s: int) -> None:
+        super().__init__(detail)
+        self.detail, self.retry_after_s = detail, retry_after_s
 
 
 class WorkerEnded(Exception):
@@ -182,12 +207,31 @@ class _PoolCall:
 
 @dataclass
 class _Entry:
-    """A queued or running job of this manager: once submit has handed its work over, its
-    cancel flag and how to take it back before it starts."""
+    """A queued or running job of this manager: what admission counts; once submit has handed
+    its work over, its cancel flag and how to take it back before it starts; how far it got
+    (``fraction`` at ``reported_s``, ``started_s`` when it started: ``time.monotonic()``)."""
 
     kind: str
+    user_id: int | None
     flag: Any = None
     withdraw: Callable[[], bool] | None = None
+    started_s: float | None = None
+    reported_s: float | None = None
+    fraction: float = 0.0
+
+
+def _retry_after_s(entries: list[_Entry]) -> int:
+    """Seconds until the first of ``entries`` should end, from each running one's rate of
+    progress so far; :data:`RETRY_AFTER_S` when none has reported any."""
+    now = time.monotonic()
+    left = [
+        (e.reported_s - e.started_s) * (1.0 - e.fraction) / e.fraction - (now - e.reported_s)
+        for e in entries
+        if e.started_s is not None and e.reported_s is not None and e.fraction > 0.0
+    ]
+    if not left:
+        return RETRY_AFTER_S
+    return min(MAX_RETRY_AFTER_S, max(1, math.ceil(min(left))))
 
 
 def recover(engine: Engine) -> int:
@@ -208,14 +252,24 @@ def recover(engine: Engine) -> int:
 
 
 class JobManager:
-    """Starts jobs, tracks their progress, cancels them, stores their results, and rebuilds
-    the process pool when a worker ends. ``data`` is the data folder (failed results are kept
-    in it)."""
+    """Starts jobs (within the bounds on queued and running ones), tracks their progress,
+    cancels them, stores their results, and rebuilds the process pool when a worker ends.
+    ``data`` is the data folder (failed results are kept in it)."""
 
-    def __init__(self, engine: Engine, workers: int, data: Path) -> None:
+    def __init__(
+        self,
+        engine: Engine,
+        workers: int,
+        data: Path,
+        *,
+        max_jobs_per_user: int,
+        max_jobs_total: int,
+    ) -> None:
         self.engine = engine
         self.workers = workers
         self.data = data
+        self.max_jobs_per_user = max_jobs_per_user
+        self.max_jobs_total = max_jobs_total
         self._ctx = multiprocessing.get_context("spawn")
         self._queue: Any = self._ctx.Queue()
         self._manager: Any = None
@@ -224,6 +278,7 @@ class JobManager:
         self._threads = ThreadPoolExecutor(max_workers=4, thread_name_prefix="stalkbot-job")
         self._entries: dict[int, _Entry] = {}
         self._lock = threading.Lock()
+        self._admission = threading.Lock()
         self._closed = False
         self._progress: dict[int, tuple[float, str]] = {}
         self._stopping = threading.Event()
@@ -277,6 +332,30 @@ class JobManager:
         reached a worker yet are absent."""
         return {} if self._pids is None else dict(self._pids.copy())
 
+    # -- admission ---------------------------------------------------------------------------
+
+    def _admit(self, kind: str, user_id: int | None) -> None:
+        """Raise :class:`TooManyJobs` if a job of ``kind`` for ``user_id`` (None: the server's
+        own) would be over a bound."""
+        if kind in ROBOT_KINDS:
+            return
+        with self._lock:
+            counted = {i: e for i, e in self._entries.items() if e.kind not in ROBOT_KINDS}
+        mine = {i: e for i, e in counted.items() if user_id is not None and e.user_id == user_id}
+        if user_id is not None and len(mine) >= self.max_jobs_per_user:
+            raise TooManyJobs(
+                f"you have {len(mine)} jobs queued or running (the most per user, "
+                f"STALKBOT_MAX_JOBS_PER_USER); wait for one to end or cancel one: "
+                f"POST /api/jobs/{{id}}/cancel (yours: {', '.join(map(str, sorted(mine)))})",
+                _retry_after_s(list(mine.values())),
+            )
+        if len(counted) >= self.max_jobs_total:
+            raise TooManyJobs(
+                f"the server has {len(counted)} jobs queued or running (the most in total, "
+                f"STALKBOT_MAX_JOBS_TOTAL); try again when one has ended (Retry-After)",
+                _retry_after_s(list(counted.values())),
+            )
+
     # -- submitting --------------------------------------------------------------------------
 
     def submit(
@@ -292,27 +371,33 @@ class JobManager:
         prepare: Callable[[Session, Job], None] | None = None,
     ) -> Job:
         """Queue ``fn(*args)`` as a job of ``kind``; ``prepare`` adds rows that belong to the job
-        (a run's row) in the transaction that creates it. Returns the queued job. If the job
-        cannot be handed to a pool, its row is marked failed and the error raised."""
-        with Session(self.engine) as session:
-            job = Job(kind=kind, params=params, user_id=user_id)
-            session.add(job)
-            session.flush()
-            if prepare is not None:
-                prepare(session, job)
-            session.commit()
-            session.refresh(job)
-        job_id = int(job.id)  # type: ignore[arg-type]
-        entry = _Entry(kind)
-        with self._lock:
-            self._entries[job_id] = entry
-        try:
-            future, entry.flag, entry.withdraw = self._start(fn, job_id, args, where)
-        except Exception as exc:
+        (a run's row) in the transaction that creates it. Returns the queued job; raises
+        :class:`TooManyJobs` (nothing is stored) when the user or the server has as many jobs
+        queued or running as the bounds allow. If the job cannot be handed to a pool, its row is
+        marked failed and the error raised."""
+        # One submit at a time: the count admission checks includes every job admitted before.
+        with self._admission:
+            self._admit(kind, user_id)
+            with Session(self.engine) as session:
+                job = Job(kind=kind, params=params, user_id=user_id)
+                session.add(job)
+                session.flush()
+                if prepare is not None:
+                    prepare(session, job)
+                session.commit()
+                session.refresh(job)
+            job_id = int(job.id)  # type: ignore[arg-type]
+            # entered before its work is handed over: a thread job reports "started" at once
+            entry = _Entry(kind, user_id)
             with self._lock:
-                self._entries.pop(job_id, None)
-            self._fail_unstarted(job_id, exc)
-            raise
+                self._entries[job_id] = entry
+            try:
+                future, entry.flag, entry.withdraw = self._start(fn, job_id, args, where)
+            except Exception as exc:
+                with self._lock:
+                    self._entries.pop(job_id, None)
+                self._fail_unstarted(job_id, exc)
+                raise
         future.add_done_callback(lambda f: self._finish(job_id, f, store))
         return job
 
@@ -463,6 +548,12 @@ class JobManager:
         kept to be written at the next flush; ``started`` marks the job running."""
         with self._lock:
             self._progress[job_id] = (fraction, message)
+            entry = self._entries.get(job_id)
+            if entry is not None:
+                entry.fraction = min(1.0, max(0.0, fraction))
+                entry.reported_s = time.monotonic()
+                if message == "started":
+                    entry.started_s = entry.reported_s
         if message == "started":
             self._mark_running(job_id)
 

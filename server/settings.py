@@ -46,6 +46,18 @@ class Settings(BaseSettings):
         ge=1000,
         description="most points of a cloud in the 3-D view (fewer for browsers without a GPU)",
     )
+    max_jobs_per_user: int = Field(
+        4,
+        ge=1,
+        description="most jobs one user may have queued or running at once (the robot's "
+        "motions not counted); a submit over it is refused with 429 and Retry-After",
+    )
+    max_jobs_total: int = Field(
+        16,
+        ge=1,
+        description="most jobs the server may have queued or running at once, every user's "
+        "together (the robot's motions not counted); a submit over it is refused with 429",
+    )
     starter_field: bool = Field(
         True,
         description="with no datasets yet, generate a small twin field on the first start and "

@@ -1,6 +1,6 @@
 """The job manager (server/jobs.py) on a real SQLite store with real worker processes: a worker
 killed mid-job, cancelling queued, running and thread jobs, a store step that fails, a submit no
-pool takes, and the workers' lower priority.
+pool takes, admission's bounds, and the workers' lower priority.
 
 The jobs are :mod:`jobs_support`'s (sleeps that check their cancel token), so the tests wait on
 the manager, not on the CPU. One manager with one worker serves most tests; its worker starts
@@ -21,7 +21,7 @@ from jobs_support import hold, keep, niceness
 from sqlalchemy import Engine
 from sqlmodel import Session, select
 
-from server.jobs import FAILED_RESULTS, WORKER_NICENESS, JobManager
+from server.jobs import FAILED_RESULTS, WORKER_NICENESS, JobManager, TooManyJobs
 from server.security import add_user
 from server.store.db import make_engine, migrate
 from server.store.models import Job, JobStatus
@@ -44,8 +44,8 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def jobs(engine: Engine, data: Path) -> Iterator[JobManager]:
-    """A manager with one worker process, started at once."""
-    manager = JobManager(engine, 1, data)
+    """A manager with one worker process, started at once; bounds it never reaches."""
+    manager = JobManager(engine, 1, data, max_jobs_per_user=100, max_jobs_total=100)
     manager.warm_up()
     yield manager
     manager.close()
@@ -168,7 +168,7 @@ def _kinds(engine: Engine) -> list[str]:
 def test_fault_submit_no_pool_takes_marks_its_row_failed(
     engine: Engine, data: Path, where: str
 ) -> None:
-    closed = JobManager(engine, 1, data)
+    closed = JobManager(engine, 1, data, max_jobs_per_user=4, max_jobs_total=16)
     closed.close()
     kind = f"late-{where}"
     with pytest.raises(RuntimeError):
@@ -177,6 +177,44 @@ def test_fault_submit_no_pool_takes_marks_its_row_failed(
         (job,) = session.exec(select(Job).where(Job.kind == kind)).all()
     assert job.status == JobStatus.failed and job.finished_at is not None, job
     assert (job.error or "").startswith("the job could not be started: RuntimeError: "), job
+
+
+def test_admission_bounds_per_user_and_in_total(engine: Engine, data: Path) -> None:
+    bounded = JobManager(engine, 1, data, max_jobs_per_user=2, max_jobs_total=3)
+    a, b = _user(engine), _user(engine)
+
+    def submit(user_id: int, kind: str = "hold", seconds: float = 30.0) -> int:
+        job = bounded.submit(kind, hold, (seconds,), keep, where="thread", user_id=user_id)
+        return int(job.id or 0)
+
+    try:
+        a1, a2 = submit(a), submit(a)
+        time.sleep(0.3)  # both report progress: the refusal's Retry-After is estimated from it
+        with pytest.raises(TooManyJobs) as mine:
+            submit(a)
+        assert mine.value.detail == (
+            "you have 2 jobs queued or running (the most per user, STALKBOT_MAX_JOBS_PER_USER); "
+            f"wait for one to end or cancel one: POST /api/jobs/{{id}}/cancel (yours: {a1}, {a2})"
+        )
+        assert abs(mine.value.retry_after_s - 30) <= 2, mine.value.retry_after_s  # 30 s holds
+        b1 = submit(b)  # another user is admitted: three in all
+        with pytest.raises(TooManyJobs) as everyone:
+            submit(b)
+        assert "the server has 3 jobs queued or running (the most in total" in (
+            everyone.value.detail
+        )
+        moved = submit(a, kind="move", seconds=0.0)  # the robot's routines are exempt
+        assert bounded.wait(moved, timeout_s=10).status == JobStatus.done
+
+        assert bounded.cancel(a1)
+        assert bounded.wait(a1, timeout_s=10).status == JobStatus.cancelled
+        a3 = submit(a)  # one of a's ended: a is admitted again
+        for job_id in (a2, b1, a3):
+            assert bounded.cancel(job_id)
+            assert bounded.wait(job_id, timeout_s=10).status == JobStatus.cancelled
+    finally:
+        bounded.close()
+    assert _live_rows(engine) == []
 
 
 def test_workers_run_at_a_lower_priority(jobs: JobManager) -> None:
