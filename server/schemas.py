@@ -10,6 +10,7 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.results import DetectionResult, PipelineName
+from pipeline.twin.cameras import PROFILES
 from pipeline.twin.request import TwinRequest
 from server.store.models import JobStatus, LabelStatus, ReadingSource, Role
 
@@ -21,7 +22,12 @@ MAX_ID = 2**31 - 1
 Id = Annotated[int, Field(ge=1, le=MAX_ID)]
 """A row id in a request."""
 MAX_TWIN_FRAMES = 200
-"""The most frames a twin job may render (about 10 minutes at full scale)."""
+"""The most frames a twin job may render, at any scale: each grows its stretch of the field and
+writes its files."""
+MAX_TWIN_MEGAPIXELS = 1000
+"""The most image pixels a twin job may render, in millions: frames x 2 views (left and right)
+x the camera's width x height at ``scale``. 54 frames of the flash camera (9 MP) at full
+resolution fit, so the console's largest twin (50 frames at scale 1) does."""
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
@@ -97,10 +103,16 @@ class CloudCreated(BaseModel):
     points: int
 
 
+def twin_megapixels(request: TwinRequest) -> float:
+    """The image pixels a twin generation renders, in millions (see MAX_TWIN_MEGAPIXELS)."""
+    _, width_px, height_px = PROFILES[request.profile].intrinsics(request.scale)
+    return request.frames * 2 * width_px * height_px / 1e6
+
+
 class TwinCreate(TwinRequest):
     """A twin field to generate (:class:`pipeline.twin.request.TwinRequest`: the command line's
     defaults), within what the server stores and takes on: a seed that fits its integer
-    column, at most ``MAX_TWIN_FRAMES`` frames."""
+    column, at most ``MAX_TWIN_FRAMES`` frames and ``MAX_TWIN_MEGAPIXELS`` rendered."""
 
     @model_validator(mode="after")
     def _server_bounds(self) -> TwinCreate:
@@ -108,6 +120,14 @@ class TwinCreate(TwinRequest):
             raise ValueError(f"seed must be at most {MAX_ID}, got {self.seed}")
         if self.frames > MAX_TWIN_FRAMES:
             raise ValueError(f"frames must be at most {MAX_TWIN_FRAMES}, got {self.frames}")
+        megapixels = twin_megapixels(self)
+        if megapixels > MAX_TWIN_MEGAPIXELS:
+            raise ValueError(
+                f"{self.frames} frames of the {self.profile} camera at scale {self.scale} render "
+                f"{megapixels:,.0f} megapixels (2 views a frame); a twin job renders at most "
+                f"{MAX_TWIN_MEGAPIXELS:,} (MAX_TWIN_MEGAPIXELS): ask for fewer frames or a "
+                "smaller scale"
+            )
         return self
 
 

@@ -31,8 +31,9 @@ from server.tasks import pipeline_params
 router = APIRouter(prefix="/batches", tags=["batches"])
 
 MAX_BATCH_DATASETS = 500
-"""The most datasets one request may name."""
+"""The most datasets one batch may name."""
 MAX_API_WORKERS = 16
+"""The most worker processes (or Ray tasks at once) one batch may ask for."""
 
 _one_at_a_time = threading.Lock()
 

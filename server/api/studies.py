@@ -25,6 +25,8 @@ from server.tuning.space import TuneParams, search_space
 router = APIRouter(prefix="/studies", tags=["studies"])
 
 MAX_STUDY_CLOUDS = 1000
+"""The most labelled clouds one study may name (its trials: at most
+:data:`server.tuning.space.MAX_TRIALS`)."""
 
 
 class StudyCreate(TuneParams):

@@ -1,5 +1,6 @@
 """The server's limits over HTTP: a job over the bounds on queued and running jobs is 429 with
-Retry-After (server/jobs.py's admission, server/app.py's handler)."""
+Retry-After (server/jobs.py's admission, server/app.py's handler), and a request over a cost
+bound is 422 naming the limit before anything is queued (server/schemas.py, the routes)."""
 
 from __future__ import annotations
 
@@ -62,3 +63,25 @@ def test_over_the_bounds_a_submit_is_429_with_retry_after(limited: Api) -> None:
     for job_id in [held[1], *started]:
         api.ok("POST", f"/api/jobs/{job_id}/cancel")
         assert api.wait(job_id, timeout_s=60)["status"] == "cancelled"
+
+
+def test_a_request_over_a_cost_bound_is_422_naming_it(limited: Api) -> None:
+    api = limited
+    jobs_before = api.ok("GET", "/api/jobs")["total"]
+
+    def refused(path: str, body: dict[str, Any]) -> str:
+        r = api.client.post(path, json=body, headers=api.auth())
+        assert r.status_code == 422, (path, r.status_code, r.text)
+        return r.text
+
+    big = {"profile": "flash", "frames": 55, "scale": 1.0}
+    text = refused("/api/datasets/twin", big)
+    assert "1,004 megapixels" in text and "at most 1,000 (MAX_TWIN_MEGAPIXELS)" in text
+    assert "at most 200" in refused("/api/datasets/twin", {"profile": "duo3d", "frames": 201})
+    assert "at most 100 items" in refused("/api/maps", {"dataset_ids": list(range(1, 102))})
+    batch = {"dataset_ids": list(range(1, 502)), "pipeline": "cylinder"}
+    assert "at most 500 items" in refused("/api/batches", batch)
+    assert "less than or equal to 500" in refused(
+        "/api/studies", {"pipeline": "cylinder", "trials": 501}
+    )
+    assert api.ok("GET", "/api/jobs")["total"] == jobs_before  # nothing was queued
