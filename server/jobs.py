@@ -291,8 +291,8 @@ class JobManager:
     # -- process pool ------------------------------------------------------------------------
 
     def _process_pool(self) -> ProcessPoolExecutor:
-        """The pool of worker processes, built on first use and after one broke; the manager
-        process (cancel flags, the workers' pids) is started with the first."""
+        """The pool of worker processes, built (its workers all started) on first use and after
+        one broke; the manager process (cancel flags, the workers' pids) starts with the first."""
         with self._lock:
             if self._closed:
                 raise RuntimeError("the job manager has closed: the server is stopping")
@@ -307,6 +307,12 @@ class JobManager:
                     initializer=_worker_init,
                     initargs=(self._queue,),
                 )
+                # Every worker at once: the pool watches only the workers it had when it last
+                # woke, so a worker it starts later for a job could die unnoticed (its job
+                # left running) until another result or submit wakes it; the warm calls'
+                # results wake it once all are there.
+                for _ in range(self.workers):
+                    self._pool.submit(_warm)
             return self._pool
 
     def _discard_pool(self, pool: ProcessPoolExecutor) -> None:
@@ -323,9 +329,7 @@ class JobManager:
     def warm_up(self) -> None:
         """Start every worker process now (in the background), so the first job does not wait
         for the workers' imports."""
-        pool = self._process_pool()
-        for _ in range(self.workers):
-            pool.submit(_warm)
+        self._process_pool()
 
     def worker_pids(self) -> dict[int, int]:
         """The worker process (pid) each job's call runs in, by job id; calls that have not

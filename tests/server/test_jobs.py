@@ -78,7 +78,7 @@ def _worker_of(jobs: JobManager, job_id: int, timeout_s: float = 60.0) -> int:
     return pid
 
 
-def _running(jobs: JobManager, engine: Engine, job_id: int, timeout_s: float = 60.0) -> None:
+def _running(engine: Engine, job_id: int, timeout_s: float = 60.0) -> None:
     deadline = time.monotonic() + timeout_s
     while _row(engine, job_id).status != JobStatus.running:
         assert time.monotonic() < deadline, f"job {job_id} never started"
@@ -105,6 +105,26 @@ def test_fault_worker_sigkill_fails_its_job_and_the_pool_recovers(
     assert _live_rows(engine) == [] and jobs.running() == []
 
 
+@pytest.mark.slow
+def test_fault_worker_sigkill_restarts_the_job_running_beside_it(
+    engine: Engine, data: Path
+) -> None:
+    # The pool ends every worker when one dies; a job in another worker did nothing wrong.
+    two = JobManager(engine, 2, data, max_jobs_per_user=100, max_jobs_total=100)
+    try:
+        doomed = int(two.submit("hold", hold, (60.0,), keep).id or 0)
+        beside = int(two.submit("hold", hold, (2.0,), keep).id or 0)
+        pid, other = _worker_of(two, doomed), _worker_of(two, beside)
+        os.kill(pid, signal.SIGKILL)
+        assert two.wait(doomed, timeout_s=10).error == "worker process ended: signal 9 (SIGKILL)"
+        ran = two.wait(beside, timeout_s=60)
+        assert ran.status == JobStatus.done and ran.result is not None, ran
+        assert ran.result["pid"] not in (pid, other)  # run again, in the rebuilt pool
+    finally:
+        two.close()
+    assert _live_rows(engine) == []
+
+
 def test_cancel_a_queued_process_job_it_never_starts(jobs: JobManager, engine: Engine) -> None:
     ahead = int(jobs.submit("hold", hold, (60.0,), keep).id or 0)
     _worker_of(jobs, ahead)  # the one worker is busy: the next job waits
@@ -121,7 +141,7 @@ def test_cancel_a_queued_process_job_it_never_starts(jobs: JobManager, engine: E
 def test_cancel_a_running_process_job_reaches_its_worker(jobs: JobManager, engine: Engine) -> None:
     job_id = int(jobs.submit("hold", hold, (60.0,), keep).id or 0)
     _worker_of(jobs, job_id)
-    _running(jobs, engine, job_id)
+    _running(engine, job_id)
     t0 = time.monotonic()
     assert jobs.cancel(job_id)
     job = jobs.wait(job_id, timeout_s=10)
@@ -132,7 +152,7 @@ def test_cancel_a_running_process_job_reaches_its_worker(jobs: JobManager, engin
 
 def test_cancel_a_thread_job(jobs: JobManager, engine: Engine) -> None:
     job_id = int(jobs.submit("hold", hold, (60.0,), keep, where="thread").id or 0)
-    _running(jobs, engine, job_id)
+    _running(engine, job_id)
     assert jobs.cancel(job_id)
     job = jobs.wait(job_id, timeout_s=10)
     assert job.status == JobStatus.cancelled and job.started_at is not None, job
