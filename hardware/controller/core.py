@@ -101,7 +101,7 @@ class Controller:
         self._stopped = threading.Event()
         self._events_sent = 0
         self._ticks = 0
-        self._loop_summary: dict[str, Any] = {}
+        self._loop_summary: dict[str, Any] = robot.loop.summary().to_dict()
         self._state_every = max(1, round(1.0 / (STATE_RATE_HZ * robot.period_s)))
         robot.on_tick = self._after_tick
         self._thread = threading.Thread(target=self._run, name="stalkbot-control", daemon=True)

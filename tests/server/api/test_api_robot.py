@@ -53,7 +53,10 @@ def test_state_estop_reset_and_refused_motions(robot: Api) -> None:
     assert state["state"] == "inactive" and state["busy"] is None, state
     assert len(state["q"]) == 3 and len(state["qd"]) == 3  # type: ignore[arg-type]
     assert state["controller"]["alive"] and state["controller"]["pid"] > 0  # type: ignore[index]
-    assert state["loop"]["ticks"] > 0 and state["loop"]["realtime_priority"] in (True, False)  # type: ignore[index]
+    deadline = time.monotonic() + 2
+    while _state(api)["loop"]["ticks"] == 0:  # type: ignore[index]
+        assert time.monotonic() < deadline, "the controller's loop does not run"
+        time.sleep(0.05)
 
     ack = api.ok("POST", "/api/robot/estop", "viewer")
     assert ack["ok"] and ack["state"] == "estopped" and ack["latched"] is True, ack
