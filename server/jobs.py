@@ -338,7 +338,7 @@ class JobManager:
 
     # -- admission ---------------------------------------------------------------------------
 
-    def _admit(self, kind: str, user_id: int | None) -> None:
+    def admit(self, kind: str, user_id: int | None) -> None:
         """Raise :class:`TooManyJobs` if a job of ``kind`` for ``user_id`` (None: the server's
         own) would be over a bound."""
         if kind in ROBOT_KINDS:
@@ -381,7 +381,7 @@ class JobManager:
         marked failed and the error raised."""
         # One submit at a time: the count admission checks includes every job admitted before.
         with self._admission:
-            self._admit(kind, user_id)
+            self.admit(kind, user_id)
             with Session(self.engine) as session:
                 job = Job(kind=kind, params=params, user_id=user_id)
                 session.add(job)

@@ -81,6 +81,7 @@ def ingest(
         odometry=odometry_topic or None,
         joints=joint_topic or None,
     )
+    jobs.admit("ingest", user.id)  # before the upload is kept: a refused ingest keeps nothing
     bag, _ = save_upload(file, settings.data / "recordings", suffix, lambda tmp: None)
     rel = f"datasets/{uuid.uuid4().hex}"
     (settings.data / "datasets").mkdir(parents=True, exist_ok=True)
@@ -102,18 +103,22 @@ def ingest(
             "warning_count": facts["warning_count"],
         }
 
-    job = jobs.submit(
-        "ingest",
-        ingest_recording,
-        (
-            str(bag),
-            str(settings.data / rel),
-            name,
-            topics.model_dump(),
-            params.model_dump(mode="json"),
-        ),
-        store,
-        params=record,
-        user_id=user.id,
-    )
+    try:
+        job = jobs.submit(
+            "ingest",
+            ingest_recording,
+            (
+                str(bag),
+                str(settings.data / rel),
+                name,
+                topics.model_dump(),
+                params.model_dump(mode="json"),
+            ),
+            store,
+            params=record,
+            user_id=user.id,
+        )
+    except BaseException:
+        bag.unlink(missing_ok=True)  # no job will read it
+        raise
     return JobStarted(id=int(job.id or 0), status=job.status)
