@@ -30,7 +30,8 @@ from sqlmodel import Session
 
 from hardware.controller.process import ControllerProcess
 from pipeline.errors import StalkbotError
-from server.api import api_router
+from server.api import ROUTERS
+from server.api.robot_fast import RobotFastPath
 from server.jobs import JobManager, TooManyJobs, recover
 from server.robot import RobotService
 from server.settings import Settings
@@ -269,7 +270,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=_lifespan,
     )
     app.state.settings = settings or Settings()
-    app.include_router(api_router, prefix="/api")
+    for router in ROUTERS:
+        app.include_router(router, prefix="/api")
 
     @app.exception_handler(StalkbotError)
     async def _user_error(request: Request, exc: StalkbotError) -> JSONResponse:
@@ -297,6 +299,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     # the console's static files at /, after the API's routes so they never shadow one
     app.mount("/", StaticFiles(directory=WEB, html=True), name="console")
+    app.add_middleware(RobotFastPath)  # inside the body limit, outside the routers
     app.add_middleware(BodyLimit, limit_bytes=app.state.settings.max_upload_bytes)
     app.add_middleware(RequestLog)
     return app

@@ -361,7 +361,8 @@ async def _load(url: str, token: str, params: dict[str, Any], stop: Any) -> dict
                 code, _ = await http.request("GET", "/api/robot/state")
                 latencies.append(time.perf_counter() - t0)
                 counts["polls" if code == 200 else "poll_errors"] += 1
-                due += period
+                # a poller that fell a period behind skips what it missed, as a console would
+                due = max(due + period, time.perf_counter())
 
     async def writer(i: int) -> None:
         period = 1.0 / params["write_hz"]

@@ -1,7 +1,5 @@
 """The REST API: one router per resource, all under ``/api``."""
 
-from fastapi import APIRouter
-
 from server.api import (
     batches,
     clouds,
@@ -23,27 +21,27 @@ from server.api import (
     viewer,
 )
 
-api_router = APIRouter()
-# The robot's routes first: a request is matched against the routes in order, and the e-stop,
-# the heartbeat and the state are the ones that must not wait behind the others' matching.
-api_router.include_router(robot.router)
-api_router.include_router(robot_field.router)
-for module in (
-    health,
-    jobs,
-    clouds,
-    datasets,
-    ingest,
-    runs,
-    batches,
-    pipelines,
-    labels,
-    plots,
-    readings,
-    review,
-    studies,
-    maps,
-    viewer,
-    export,
-):
-    api_router.include_router(module.router)
+ROUTERS = (
+    # The robot's routes first: a request is matched against the routes in order, and the
+    # e-stop, the heartbeat and the state must not wait behind the others' matching.
+    robot.router,
+    robot_field.router,
+    health.router,
+    jobs.router,
+    clouds.router,
+    datasets.router,
+    ingest.router,
+    runs.router,
+    batches.router,
+    pipelines.router,
+    labels.router,
+    plots.router,
+    readings.router,
+    review.router,
+    studies.router,
+    maps.router,
+    viewer.router,
+    export.router,
+)
+"""Every resource's router, each included in the app under ``/api`` (not through one router
+holding them: FastAPI matches a request through every level of included routers)."""
