@@ -127,3 +127,20 @@ def test_time_to_target_within_2_5_s_over_random_stalk_targets() -> None:
     assert (np.abs(targets[:, 1]) > cfg.trajectory.corridor_half_width_m).all()
     times = bench.time_to_target(cfg, targets)
     assert max(times) <= 2.5, times
+
+
+def test_a_fault_after_a_miss_reports_the_fault_not_the_miss() -> None:
+    from hardware.sim.backend import SimParams
+
+    # where the fingers close on nothing (no stalk at the target) and the routine goes back
+    robot, _ = make_sim_robot(RobotConfig(), [])
+    miss = run_routine(robot, TARGET)
+    assert miss.outcome == "missed" and miss.reason == "the fingers closed on nothing"
+    back = next(p for p in miss.phases if p["name"] == "retreat")
+    at = float(back["t_start"] + back["t_end"]) / 2.0  # on the way back
+    robot, _ = make_sim_robot(
+        RobotConfig(), [], fault="encoder_dropout", params=SimParams(fault_at_s=at)
+    )
+    r = run_routine(robot, TARGET)
+    assert r.outcome == "fault", r.reason
+    assert r.reason.startswith("encoder_dropout: non-finite feedback"), r.reason
