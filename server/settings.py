@@ -35,6 +35,13 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)
     robot: Literal["sim", "hebi"] = "sim"
     viewer_port: int = Field(8080, ge=0, le=65535)
+    viewer_host: str | None = Field(
+        None,
+        description="the host name the browser should use for the 3-D view, which must be a "
+        "different site from the console's address (e.g. the robot's IP address when the "
+        "console is opened by its name), so that Chromium runs the view in a process of its "
+        "own; unset, a console on localhost gets it on 127.0.0.1 and vice versa",
+    )
     workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1)
     max_upload_bytes: int = Field(512 * 1024 * 1024, gt=0)
     log_level: str = "INFO"

@@ -1,9 +1,15 @@
 """The 3-D view: a viser server beside the API that shows a run's cloud with its stalks, grasp
 points and labels, and picks points on the cloud where a browser clicks.
 
-viser serves its own client on its own port (bound to 127.0.0.1; it moves on to the next port
-when the one asked for is taken, so the real one is read back with ``get_port()``), and the
-console embeds that client. It starts on first use, so the API starts no slower for it.
+viser serves its own client on its own port (where the API listens, :func:`listen_host`; it
+moves on to the next port when the one asked for is taken, so the real one is read back with
+``get_port()``), and the console embeds that client. It starts on first use, so the API
+starts no slower for it.
+
+The console gives the client a host name of another *site* than its own (:func:`viewer_host`):
+Chromium's site isolation keys processes on the scheme and the registrable host, not the port,
+so a frame on the console's host would share the console's renderer process, and a frame of
+a large cloud drawn in software WebGL would hold up the console's e-stop button with it.
 
 A shown scene hangs under one frame at the cloud's centroid, with every node in coordinates
 relative to it sent as float32: viser's default float16 is millimetres off a metre from the
@@ -18,6 +24,7 @@ through the API.
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import math
 import threading
@@ -42,6 +49,41 @@ LABEL_RGB = (40, 120, 255)
 GRASP_RGB = (230, 30, 30)
 PICK_RGB = (255, 0, 255)
 ARM_RGB = (60, 60, 60)
+
+
+LOOPBACK_OTHER_SITE = {"localhost": "127.0.0.1", "127.0.0.1": "localhost", "::1": "localhost"}
+"""This machine by a name of another site: what the 3-D view is given when the console was."""
+
+
+def site(host: str) -> str:
+    """What Chromium's site isolation keys a host on (the scheme aside): an IP address whole, a
+    name by its last two labels. That is the registrable domain under the public suffix list's
+    default rule, right for a private suffix (robot.lan, robot.local); under a public suffix of
+    two labels (co.uk) it takes two sites for one, so it errs on saying "the same site"."""
+    host = host.strip("[]").rstrip(".").lower()
+    try:
+        return str(ipaddress.ip_address(host))
+    except ValueError:
+        return ".".join(host.split(".")[-2:])
+
+
+def viewer_host(console_host: str, configured: str | None = None) -> tuple[str, bool]:
+    """The host name the browser should open the 3-D view by, given the one it opened the
+    console by, and whether that is another site (then Chromium gives the view a renderer
+    process of its own). ``configured`` (the ``viewer_host`` setting) comes first, then this
+    machine's other loopback name; with neither of another site, the console's own host."""
+    for host in (configured, LOOPBACK_OTHER_SITE.get(console_host.strip("[]").lower())):
+        if host and site(host) != site(console_host):
+            return host, True
+    return console_host, False
+
+
+def listen_host(api_host: str) -> str:
+    """Where viser listens, given the API's address: where the names :func:`viewer_host` gives
+    reach it. On loopback that is 127.0.0.1, which browsers reach as ``localhost`` too (they
+    try every loopback address localhost has); "localhost" itself would make asyncio bind one
+    socket per address, each on its own port when the port is 0."""
+    return "127.0.0.1" if api_host.lower() == "localhost" else api_host
 
 
 def quaternion_z_to(direction: F64) -> tuple[float, float, float, float]:

@@ -465,7 +465,10 @@ async function show3d(runId) {
 async function openViewer(frame = $("#viewer")) {
   if (frame.src) return;
   try {
-    frame.src = (await api("GET", "/api/viewer")).url;
+    const where = await api("GET", "/api/viewer");
+    frame.src = where.url;
+    // on the console's own site the view runs in this page's process: say so, it can slow it
+    $("#view-note").textContent = where.isolated ? "" : where.note;
   } catch (err) {
     $("#view-shown").textContent = err.message;
   }

@@ -20,7 +20,12 @@ _starting = threading.Lock()
 
 
 class ViewerUrl(BaseModel):
+    """Where the browser opens the 3-D view, and whether that is another site than the
+    console's (``isolated``: Chromium then runs it in a renderer process of its own)."""
+
     url: str
+    isolated: bool
+    note: str | None = None
 
 
 class ShowRequest(BaseModel):
@@ -55,10 +60,15 @@ def viewer(request: Request, settings: Any) -> Any:
     """The app's viewer, started on first use."""
     with _starting:
         if getattr(request.app.state, "viewer", None) is None:
-            from server.viewer import Viewer
+            from server.viewer import Viewer, listen_host
 
-            # On the API's own address: a container publishes both ports from 0.0.0.0.
-            v = Viewer(settings.host, settings.viewer_port, max_points=settings.viewer_max_points)
+            # On the API's own address (a container publishes both ports from 0.0.0.0), where
+            # the console's other loopback name reaches it too.
+            v = Viewer(
+                listen_host(settings.host),
+                settings.viewer_port,
+                max_points=settings.viewer_max_points,
+            )
             robot = request.app.state.robot
             v.follow_arm(lambda: (robot.pose, np.asarray(robot.state()["q"])), robot.config)
             request.app.state.viewer = v
@@ -66,17 +76,30 @@ def viewer(request: Request, settings: Any) -> Any:
 
 
 def viewer_url(request: Request, settings: Any) -> ViewerUrl:
-    """The viewer's address as the client can reach it: the host name the client reached the
-    API by (the server may listen on 0.0.0.0, which no browser can open) and the viewer's
-    port."""
-    host = request.url.hostname or settings.host
+    """The viewer's address as the client can reach it, on another site than the console's when
+    there is one (:func:`server.viewer.viewer_host`: the ``viewer_host`` setting, else the
+    other loopback name), else the host name the client reached the API by (the server may
+    listen on 0.0.0.0, which no browser can open); and the viewer's port."""
+    from server.viewer import viewer_host
+
+    console = request.url.hostname or settings.host
+    host, isolated = viewer_host(console, settings.viewer_host)
+    note = None
+    if not isolated:
+        note = (
+            f"the 3-D view shares the console's renderer process (both on {console}): a large "
+            "cloud can hold up the console; set STALKBOT_VIEWER_HOST to another name or address "
+            "of this server"
+        )
     host = f"[{host}]" if ":" in host else host
-    return ViewerUrl(url=f"{request.url.scheme}://{host}:{viewer(request, settings).port}")
+    url = f"{request.url.scheme}://{host}:{viewer(request, settings).port}"
+    return ViewerUrl(url=url, isolated=isolated, note=note)
 
 
 @router.get("", response_model=ViewerUrl)
 def where(request: Request, user: CurrentUser, settings: SettingsDep) -> ViewerUrl:
-    """The 3-D view's address (viser's client, on the API's host; the console embeds it)."""
+    """The 3-D view's address (viser's client, on the API's machine by another site's name when
+    there is one; the console embeds it), and whether it is isolated from the console's."""
     return viewer_url(request, settings)
 
 

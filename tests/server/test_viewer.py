@@ -1,6 +1,7 @@
 """The 3-D view on a real viser server: a shown run has its cloud (recentred, float32) and one
 node per detection and label; a cloud over the display limit is thinned; a click's ray through
-a stalk picks a point on that stalk's surface, marked on the clicking client's scene."""
+a stalk picks a point on that stalk's surface, marked on the clicking client's scene; the
+view's host is of another site than the console's."""
 
 from __future__ import annotations
 
@@ -123,3 +124,21 @@ def test_frusta_and_the_arm_in_the_clouds_frame(viewer: Viewer) -> None:
     assert pts[-1][0] == pytest.approx(cfg.arm.link1_length_m + cfg.arm.link2_length_m)
     viewer.show("d", None, xyz, None, {}, [])  # a cloud of no known frame: no arm
     assert not viewer.draw_arm(robot, np.zeros(3), cfg)
+
+
+def test_the_views_host_is_another_site_than_the_consoles() -> None:
+    from server.viewer import listen_host, site, viewer_host
+
+    assert site("robot.lan") == site("viewer.robot.lan") == "robot.lan"
+    assert site("[::1]") == "::1" and site("127.0.0.1") != site("localhost")
+    assert viewer_host("localhost") == ("127.0.0.1", True)
+    assert viewer_host("LOCALHOST") == ("127.0.0.1", True)
+    assert viewer_host("127.0.0.1") == ("localhost", True)
+    assert viewer_host("::1") == ("localhost", True)
+    assert viewer_host("robot.lan") == ("robot.lan", False)
+    assert viewer_host("robot.lan", "192.168.1.5") == ("192.168.1.5", True)
+    # a setting of the console's own site is no use: the loopback name, else the console's
+    assert viewer_host("view.robot.lan", "robot.lan") == ("view.robot.lan", False)
+    assert viewer_host("127.0.0.1", "127.0.0.1") == ("localhost", True)
+    assert listen_host("localhost") == "127.0.0.1"
+    assert listen_host("0.0.0.0") == "0.0.0.0" and listen_host("127.0.0.1") == "127.0.0.1"
