@@ -4,13 +4,16 @@
 - first paint: ``first-contentful-paint`` of a fresh page load (logged in by its URL), each
   load in a new browser context;
 - the robot panel's update rate: state messages the page received per second;
-- e-stop: from the button's click to the page showing the supervisor e-stopped (the state it
-  got back over the WebSocket), measured in the page;
 - the 3-D view: a stored cloud of ``cloud_points`` points shown (``POST /api/viewer/show``:
   the file read, recentred and sent to the viewer's clients), timed from the request to its
-  answer with the viewer's client open in the page.
+  answer with the viewer's client open in the page;
+- e-stop: from the console's E-STOP button clicked (Playwright's click, as an operator's) to
+  the server latched (``GET /api/robot/state`` says e-stopped, polled), each of ``estops``
+  tries, with the 3-D view tab open drawing that cloud (once the view has drawn all of its
+  points that it shows; the Robot page when ``cloud_points`` is 0).
 
-Chromium is Debian's (``/usr/bin/chromium``), launched by its path; Playwright drives it.
+Chromium is Debian's (``/usr/bin/chromium``), launched by its path; Playwright drives it. With
+``--disable-gpu`` it draws WebGL in software (SwiftShader), as a laptop without a GPU does.
 """
 
 from __future__ import annotations
@@ -29,10 +32,23 @@ from pipeline.errors import StalkbotError
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+"""Headless, no GPU: WebGL (1 and 2) is SwiftShader's, with no flag for it."""
 
-TARGETS = {"first_paint_s": 1.0, "cloud_shown_s": 2.0, "robot_hz": 20.0, "estop_s": 0.1}
+TARGETS = {"first_paint_s": 1.0, "cloud_shown_s": 2.0, "robot_hz": 20.0, "estop_p99_s": 0.1}
 """Issue 13's targets: first paint < 1 s, a 1 M-point cloud in the 3-D view < 2 s after its
-run, the robot panel at >= 20 Hz, e-stop button to supervisor e-stopped < 100 ms."""
+run, the robot panel at >= 20 Hz, e-stop button to supervisor e-stopped < 100 ms (at p99, with
+the 3-D view open: issue 22)."""
+
+DRAWN_JS = """() => {
+  window.__drawn = 0;
+  const draw = WebGL2RenderingContext.prototype.drawArrays;
+  WebGL2RenderingContext.prototype.drawArrays = function (mode, first, count) {
+    if (mode === this.POINTS) window.__drawn = Math.max(window.__drawn, count);
+    return draw.call(this, mode, first, count);
+  };
+}"""
+"""Run in the view's frame: ``window.__drawn`` is then the most points one draw call drew (the
+cloud's, once the view has drawn it)."""
 
 
 class ConsoleBenchParams(BaseModel):
@@ -43,7 +59,9 @@ class ConsoleBenchParams(BaseModel):
     loads: int = Field(5, ge=1, description="fresh page loads timed for the first paint")
     estops: int = Field(5, ge=1, description="e-stops timed (each reset after)")
     rate_s: float = Field(3.0, gt=0.0, description="how long the robot panel's rate is counted")
-    cloud_points: int = Field(1_000_000, ge=0, description="the 3-D view's cloud (0: skip)")
+    cloud_points: int = Field(
+        2_000_000, ge=0, description="the 3-D view's cloud, shown while the e-stops are (0: none)"
+    )
 
 
 def _cloud(path: Path, n: int) -> Path:
@@ -102,39 +120,16 @@ def console_bench(params: ConsoleBenchParams) -> dict[str, Any]:
             time.sleep(params.rate_s)
             figures["robot_hz"] = page.evaluate("() => window.__n") / params.rate_s
 
-            estops = []
-            for _ in range(params.estops):
-                estops.append(
-                    page.evaluate(
-                        """() => new Promise((resolve) => {
-                          const el = document.querySelector('[data-testid=robot-state]');
-                          const t0 = performance.now();
-                          const seen = new MutationObserver(() => {
-                            if (el.textContent.startsWith('estopped')) {
-                              seen.disconnect();
-                              resolve((performance.now() - t0) / 1000);
-                            }
-                          });
-                          seen.observe(el, {childList: true, characterData: true, subtree: true});
-                          document.querySelector('[data-testid=estop]').click();
-                        })"""
-                    )
-                )
-                httpx.post(f"{served.url}/api/robot/reset", headers=served.headers(), timeout=10)
-                page.wait_for_function(
-                    "() => !document.querySelector('[data-testid=robot-state]').textContent"
-                    ".startsWith('estopped')"
-                )
-            figures["estop_s"] = {"median": statistics.median(estops), "max": max(estops)}
-
             if params.cloud_points:
                 figures["cloud"] = _cloud_shown(served, page, work, params.cloud_points)
+            figures["estop_s"] = _estops(served, page, params.estops)
             browser.close()
     return figures
 
 
 def _cloud_shown(served: Any, page: Any, work: Path, points: int) -> dict[str, Any]:
-    """Upload a cloud, open the 3-D view in the page, time showing the cloud there."""
+    """Upload a cloud, open the 3-D view in the page, time showing the cloud there; return
+    once the view has drawn all it shows of it."""
     path = _cloud(work / "cloud.ply", points)
     with httpx.Client(base_url=served.url, headers=served.headers(), timeout=600) as http:
         with path.open("rb") as f:
@@ -144,9 +139,46 @@ def _cloud_shown(served: Any, page: Any, work: Path, points: int) -> dict[str, A
         cloud_id = r.json()["id"]
         page.locator("button[data-tab=view]").click()
         page.frame_locator("#viewer").locator("canvas").first.wait_for(timeout=60_000)
+        view = page.locator("#viewer").element_handle().content_frame()
+        view.evaluate(DRAWN_JS)
         t0 = time.perf_counter()
         r = http.post("/api/viewer/show", json={"cloud_id": cloud_id})
         shown_s = time.perf_counter() - t0
         if r.status_code != 200:
             raise StalkbotError(f"POST /api/viewer/show: {r.status_code} {r.text}")
-    return {"points": points, "shown_points": r.json()["points_shown"], "show_s": shown_s}
+    drawn = r.json()["points_shown"]
+    view.wait_for_function(f"() => window.__drawn >= {drawn}", timeout=300_000, polling=100)
+    return {
+        "points": points,
+        "shown_points": drawn,
+        "show_s": shown_s,
+        "drawn_s": time.perf_counter() - t0,
+        "isolated": page.evaluate("() => document.querySelector('#view-note').textContent === ''"),
+    }
+
+
+def _estops(served: Any, page: Any, tries: int, timeout_s: float = 30.0) -> dict[str, Any]:
+    """Click the console's E-STOP ``tries`` times, each timed to the server latched (polled),
+    then reset."""
+    from server.bench import percentile
+
+    latencies = []
+    with httpx.Client(base_url=served.url, headers=served.headers(), timeout=timeout_s) as http:
+        for _ in range(tries):
+            t0 = time.perf_counter()
+            page.get_by_test_id("estop").click(timeout=timeout_s * 1000)
+            while http.get("/api/robot/state").json()["state"] != "estopped":
+                if time.perf_counter() - t0 > timeout_s:
+                    raise StalkbotError(f"the e-stop did not latch within {timeout_s:g} s")
+                time.sleep(0.002)
+            latencies.append(time.perf_counter() - t0)
+            r = http.post("/api/robot/reset")
+            if r.status_code != 200:
+                raise StalkbotError(f"POST /api/robot/reset: {r.status_code} {r.text}")
+            time.sleep(0.5)  # the next try not straight on the last one's reset
+    return {
+        "p50": percentile(latencies, 0.50),
+        "p99": percentile(latencies, 0.99),
+        "max": max(latencies),
+        "all": latencies,
+    }

@@ -17,7 +17,7 @@ import pytest
 from playwright.sync_api import sync_playwright
 
 from server.bench import Served, serve
-from server.bench_console import CHROMIUM, CHROMIUM_ARGS, _cloud
+from server.bench_console import CHROMIUM, CHROMIUM_ARGS, DRAWN_JS, _cloud
 
 pytestmark = pytest.mark.slow
 
@@ -32,6 +32,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
     with pytest.MonkeyPatch.context() as env:
         # the whole cloud drawn, no budget: the view as heavy as it gets
         env.setenv("STALKBOT_VIEWER_MAX_POINTS", str(CLOUD_POINTS))
+        env.setenv("STALKBOT_WARM_WORKERS", "false")  # no jobs here: no worker processes
         with serve(tmp_path_factory.mktemp("viewer") / "data") as s:
             assert s.token is not None
             yield s
@@ -97,15 +98,13 @@ def test_the_estop_latches_at_once_while_a_million_points_are_drawn(
         with _cloud(tmp_path / "cloud.ply", CLOUD_POINTS).open("rb") as f:
             cloud = http.post("/api/clouds", files={"file": ("cloud.ply", f)})
         assert cloud.status_code == 201, cloud.text
-        view.evaluate(
-            "() => { window.__frame = 0; let last = performance.now();"
-            " const tick = (now) => { window.__frame = Math.max(window.__frame, now - last);"
-            " last = now; requestAnimationFrame(tick); }; requestAnimationFrame(tick); }"
-        )
+        view.evaluate(DRAWN_JS)
         shown = http.post("/api/viewer/show", json={"cloud_id": cloud.json()["id"]})
         assert shown.status_code == 200 and shown.json()["points_shown"] == CLOUD_POINTS
-        # the cloud is being drawn: the view's frames take seconds in software WebGL
-        view.wait_for_function("() => window.__frame > 500", timeout=60_000, polling=100)
+        # the view draws them all, a frame at a time (of seconds each, in software WebGL)
+        view.wait_for_function(
+            f"() => window.__drawn >= {CLOUD_POINTS}", timeout=60_000, polling=100
+        )
         latencies = []
         try:
             for _ in range(3):
