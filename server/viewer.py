@@ -13,9 +13,13 @@ a large cloud drawn in software WebGL would hold up the console's e-stop button 
 
 A shown scene hangs under one frame at the cloud's centroid, with every node in coordinates
 relative to it sent as float32: viser's default float16 is millimetres off a metre from the
-origin. A displayed cloud keeps at most ``max_points`` points (a seeded random subset; the run
-used them all). Point clouds are not clickable in viser, so a click's ray is intersected with
-the displayed points here; stalks (cylinders) and grasp points (spheres) are clickable handles.
+origin. A cloud is drawn with at most ``max_points`` of its points (a seeded random subset;
+the run used them all): viser's client has no level of detail for point clouds, draws on
+demand (on a change, while the camera moves, and once a second besides), and a browser without
+a GPU draws a frame of millions of points far too slowly to turn the view. Point clouds are
+not clickable in viser, so a click's ray is intersected with all the cloud's points here (not
+only the drawn ones: the budget thins what is seen, not where a pick lands); stalks
+(cylinders) and grasp points (spheres) are clickable handles.
 What is shown is on the shared scene (every browser sees the run last shown); what a click
 picked is the clicking client's own, marked on its own scene. Labels' ends can be dragged
 (transform controls); the moves wait in :attr:`Viewer.moved` until a labeller saves them
@@ -40,8 +44,6 @@ log = logging.getLogger("stalkbot.viewer")
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
-MAX_POINTS = 2_000_000
-"""A displayed cloud's most points: a browser draws 2 M at interactive rates."""
 PICK_RADIUS_M = 0.004
 """A point within this of a click's ray (at 1 m; it grows with distance) is on it."""
 STALK_RGB = (230, 160, 20)
@@ -123,12 +125,15 @@ def pick_on_ray(
     points: F32, origin: F64, direction: F64, radius_m: float = PICK_RADIUS_M
 ) -> int | None:
     """The index of the point nearest the ray's origin among those within ``radius_m`` (scaled
-    by the distance along the ray, at least 1 m's worth) of the ray; None if none is."""
+    by the distance along the ray, at least 1 m's worth) of the ray; None if none is. In
+    float32, as the points are: they are near the origin of their frame (a shown cloud's are
+    relative to its centroid), so that is micrometres, and a whole cloud is searched."""
     d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
-    rel = points.astype(np.float64) - np.asarray(origin, dtype=np.float64)
+    d = (d / np.linalg.norm(d)).astype(np.float32)
+    rel = np.asarray(points, dtype=np.float32) - np.asarray(origin, dtype=np.float32)
     t = rel @ d
-    off = np.linalg.norm(rel - t[:, None] * d, axis=1)
+    rel -= t[:, None] * d  # now each point's offset from the ray
+    off = np.sqrt(np.einsum("ij,ij->i", rel, rel))
     near = np.flatnonzero((t > 0) & (off <= radius_m * np.maximum(t, 1.0)))
     if near.size == 0:
         return None
@@ -138,13 +143,14 @@ def pick_on_ray(
 @dataclass
 class Shown:
     """What the scene shows: the cloud (``cloud_key`` names its file version) and the run on
-    it (None: the cloud alone), the displayed points (relative to ``origin``) and the names of
-    its nodes."""
+    it (None: the cloud alone), all the cloud's points (relative to ``origin``; picks search
+    them), how many of them are drawn, and the names of its nodes."""
 
     cloud_key: str
     run_id: int | None
     origin: F64
     points: F32
+    drawn: int
     nodes: list[str] = field(default_factory=list)
     pose: F64 | None = None
     """T_world_cloud, when the cloud's frame is known (then the arm is drawn in it)."""
@@ -162,7 +168,7 @@ class Pick:
 class Viewer:
     """The viser server and what it shows (module docstring)."""
 
-    def __init__(self, host: str, port: int, max_points: int = MAX_POINTS) -> None:
+    def __init__(self, host: str, port: int, max_points: int) -> None:
         import viser
 
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -254,20 +260,21 @@ class Viewer:
 
     def _show_cloud(self, cloud_key: str, xyz: F64, rgb: NDArray[np.uint8] | None) -> Shown:
         origin = np.asarray(xyz, dtype=np.float64).mean(axis=0)
-        keep = np.arange(len(xyz))
-        if len(xyz) > self.max_points:
-            keep = np.sort(np.random.default_rng(0).choice(len(xyz), self.max_points, False))
-        local = (np.asarray(xyz)[keep] - origin).astype(np.float32)
+        local = (np.asarray(xyz) - origin).astype(np.float32)
+        keep = slice(None)
+        if len(local) > self.max_points:
+            keep = np.sort(np.random.default_rng(0).choice(len(local), self.max_points, False))
+        drawn = local[keep]
         if rgb is not None:
             colours = np.asarray(rgb)[keep]
         else:  # coloured by height
-            z = local[:, 2]
+            z = drawn[:, 2]
             f = (z - z.min()) / max(float(np.ptp(z)), 1e-9)
             colours = (np.column_stack([f, 1.0 - np.abs(f - 0.5), 1.0 - f]) * 255).astype(np.uint8)
         scene = self.server.scene
         scene.add_frame("/run", show_axes=False, position=tuple(origin))
-        scene.add_point_cloud("/run/cloud", local, colours, point_size=0.002, precision="float32")
-        return Shown(cloud_key, None, origin, local)
+        scene.add_point_cloud("/run/cloud", drawn, colours, point_size=0.002, precision="float32")
+        return Shown(cloud_key, None, origin, local, len(drawn))
 
     def _overlays(
         self, origin: F64, result: dict[str, Any], labels: list[dict[str, Any]]
@@ -362,18 +369,26 @@ class Viewer:
             cam.look_at = target
             cam.position = target + distance_m * away
 
-    def _on_click(self, event: Any) -> None:
+    def pick(self, client_id: int, ray_origin: Any, ray_direction: Any) -> Pick | None:
+        """What a client's click along a ray (the scene's frame) picks on the shown cloud
+        (:func:`pick_on_ray` over all its points), kept as that client's pick; None when
+        nothing is shown or the ray meets no point."""
         with self._lock:
             shown = self.shown
         if shown is None:
-            return
-        origin = np.asarray(event.ray_origin, dtype=np.float64) - shown.origin
-        i = pick_on_ray(shown.points, origin, np.asarray(event.ray_direction))
+            return None
+        origin = np.asarray(ray_origin, dtype=np.float64) - shown.origin
+        i = pick_on_ray(shown.points, origin, np.asarray(ray_direction))
         if i is None:
-            return
+            return None
         point = shown.points[i].astype(np.float64) + shown.origin
-        pick = Pick(
-            event.client_id, shown.run_id, (float(point[0]), float(point[1]), float(point[2]))
-        )
-        self.picks[event.client_id] = pick
-        event.client.scene.add_icosphere("/pick", radius=0.005, color=PICK_RGB, position=pick.point)
+        pick = Pick(client_id, shown.run_id, (float(point[0]), float(point[1]), float(point[2])))
+        self.picks[client_id] = pick
+        return pick
+
+    def _on_click(self, event: Any) -> None:
+        pick = self.pick(event.client_id, event.ray_origin, event.ray_direction)
+        if pick is not None:
+            event.client.scene.add_icosphere(
+                "/pick", radius=0.005, color=PICK_RGB, position=pick.point
+            )

@@ -456,7 +456,8 @@ async function refreshRuns() {
 async function show3d(runId) {
   try {
     const shown = await api("POST", "/api/viewer/show", { run_id: runId });
-    $("#view-shown").textContent = `Run ${shown.run_id}: ${shown.points_shown.toLocaleString()} points, ${shown.nodes.length - 1} detections and labels.`;
+    const drawn = shown.points_shown < shown.points ? ` (${shown.points_shown.toLocaleString()} drawn)` : "";
+    $("#view-shown").textContent = `Run ${shown.run_id}: ${shown.points.toLocaleString()} points${drawn}, ${shown.nodes.length - 1} detections and labels.`;
   } catch (err) {
     $("#view-shown").textContent = `The 3-D view could not show run ${runId}: ${err.message}`;
   }

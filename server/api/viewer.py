@@ -44,8 +44,11 @@ class ShowRequest(BaseModel):
 
 
 class ShownPublic(BaseModel):
+    """What the 3-D view shows: the cloud's ``points``, ``points_shown`` of them drawn."""
+
     cloud_id: int
     run_id: int | None
+    points: int
     points_shown: int
     nodes: list[str]
 
@@ -142,7 +145,8 @@ def show(
     return ShownPublic(
         cloud_id=int(cloud.id or 0),
         run_id=shown.run_id,
-        points_shown=len(shown.points),
+        points=len(shown.points),
+        points_shown=shown.drawn,
         nodes=shown.nodes,
     )
 

@@ -1,7 +1,7 @@
 """The 3-D view on a real viser server: a shown run has its cloud (recentred, float32) and one
-node per detection and label; a cloud over the display limit is thinned; a click's ray through
-a stalk picks a point on that stalk's surface, marked on the clicking client's scene; the
-view's host is of another site than the console's."""
+node per detection and label; a cloud over the drawing budget is drawn thinned and picked in
+full; a click's ray through a stalk picks a point on that stalk's surface, marked on the
+clicking client's scene; the view's host is of another site than the console's."""
 
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def test_a_shown_run_and_a_click_on_a_stalk(viewer: Viewer) -> None:
         "/run/grasp/0",
         "/run/label/7",
     ]
-    assert shown.points.dtype == np.float32 and len(shown.points) == 40_000
+    assert shown.points.dtype == np.float32 and len(shown.points) == shown.drawn == 40_000
     # recentred float32: a metre-scale offset keeps sub-micrometre positions
     assert np.abs(shown.points.astype(np.float64) + shown.origin - xyz).max() < 1e-5
     assert viewer.url.startswith("http://127.0.0.1:")
@@ -97,10 +97,20 @@ def test_a_shown_run_and_a_click_on_a_stalk(viewer: Viewer) -> None:
     assert again.nodes == ["/run/cloud"] and again.points is shown.points
 
 
-def test_a_large_cloud_is_thinned_for_display(viewer: Viewer) -> None:
+def test_a_large_cloud_is_drawn_thinned_and_picked_in_full(viewer: Viewer) -> None:
     xyz = np.random.default_rng(1).uniform(-1, 1, (120_000, 3))
     shown = viewer.show("cloud-b", 1, xyz, None, {"stalks": [], "grasp_points": []}, [])
-    assert len(shown.points) == 50_000 and shown.nodes == ["/run/cloud"]
+    assert shown.drawn == 50_000 and len(shown.points) == 120_000
+    assert shown.nodes == ["/run/cloud"]
+    drawn = np.asarray(viewer.server.scene._handle_from_node_name["/run/cloud"].points)
+    assert len(drawn) == 50_000  # what viser sends its clients
+    seen = {tuple(p) for p in drawn}
+    hidden = [i for i, p in enumerate(shown.points) if tuple(p) not in seen]
+    assert len(hidden) == 70_000
+    # a ray up from a millimetre under a point that is not drawn picks that very point
+    for i in hidden[:: len(hidden) // 20]:
+        pick = viewer.pick(1, xyz[i] - (0.0, 0.0, 0.001), (0.0, 0.0, 1.0))
+        assert pick is not None and pick.point == pytest.approx(xyz[i], abs=1e-5)
 
 
 def test_frusta_and_the_arm_in_the_clouds_frame(viewer: Viewer) -> None:
