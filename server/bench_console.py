@@ -7,7 +7,7 @@
 - the 3-D view: a stored cloud of ``cloud_points`` points shown (``POST /api/viewer/show``:
   the file read, recentred and sent to the viewer's clients), timed from the request to its
   answer with the viewer's client open in the page;
-- e-stop: from the console's E-STOP button clicked (Playwright's click, as an operator's) to
+- e-stop: from the console's E-STOP button clicked (a mouse click on it, as an operator's) to
   the server latched (``GET /api/robot/state`` says e-stopped, polled), each of ``estops``
   tries, with the 3-D view tab open drawing that cloud (once the view has drawn all of its
   points that it shows; the Robot page when ``cloud_points`` is 0).
@@ -157,16 +157,31 @@ def _cloud_shown(served: Any, page: Any, work: Path, points: int) -> dict[str, A
     }
 
 
+def _centre(page: Any, selector: str) -> tuple[float, float]:
+    """The middle of the element ``selector`` on the page, where a click lands on it (checked):
+    a mouse click there is an operator's, without Playwright's checks before a click (two
+    animation frames of the element standing still, among others) in the time."""
+    box = page.locator(selector).bounding_box()
+    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    if not page.evaluate(
+        "([x, y, s]) => document.elementFromPoint(x, y) === document.querySelector(s)",
+        [x, y, selector],
+    ):
+        raise StalkbotError(f"{selector} is covered on the page: a click there misses it")
+    return x, y
+
+
 def _estops(served: Any, page: Any, tries: int, timeout_s: float = 30.0) -> dict[str, Any]:
     """Click the console's E-STOP ``tries`` times, each timed to the server latched (polled),
     then reset."""
     from server.bench import percentile
 
     latencies = []
+    x, y = _centre(page, "[data-testid=estop]")
     with httpx.Client(base_url=served.url, headers=served.headers(), timeout=timeout_s) as http:
         for _ in range(tries):
             t0 = time.perf_counter()
-            page.get_by_test_id("estop").click(timeout=timeout_s * 1000)
+            page.mouse.click(x, y)
             while http.get("/api/robot/state").json()["state"] != "estopped":
                 if time.perf_counter() - t0 > timeout_s:
                     raise StalkbotError(f"the e-stop did not latch within {timeout_s:g} s")

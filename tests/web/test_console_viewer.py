@@ -2,7 +2,7 @@
 driven by Playwright) against a real ``stalkbot serve``: the view's frame is of another site
 than the console, so Chromium runs it in a renderer process of its own (a busy loop in it does
 not hold up the console's timers); and with a million-point cloud drawn in it, the console's
-e-stop still reaches the server at once."""
+e-stop still reaches the server at once (five clicks, each within a second)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import pytest
 from playwright.sync_api import sync_playwright
 
 from server.bench import Served, serve
-from server.bench_console import CHROMIUM, CHROMIUM_ARGS, DRAWN_JS, _cloud
+from server.bench_console import CHROMIUM, CHROMIUM_ARGS, DRAWN_JS, _centre, _cloud
 
 pytestmark = pytest.mark.slow
 
@@ -106,10 +106,11 @@ def test_the_estop_latches_at_once_while_a_million_points_are_drawn(
             f"() => window.__drawn >= {CLOUD_POINTS}", timeout=60_000, polling=100
         )
         latencies = []
+        x, y = _centre(page, "[data-testid=estop]")
         try:
-            for _ in range(3):
+            for _ in range(5):
                 t0 = time.perf_counter()
-                page.get_by_test_id("estop").click(timeout=10_000)
+                page.mouse.click(x, y)
                 while http.get("/api/robot/state").json()["state"] != "estopped":
                     assert time.perf_counter() - t0 < 10, "the e-stop never latched"
                     time.sleep(0.005)
