@@ -49,9 +49,11 @@ class Settings(BaseSettings):
         True, description="start the worker processes with the server, not with the first job"
     )
     viewer_max_points: int = Field(
-        2_000_000,
+        25_000,
         ge=1000,
-        description="most points of a cloud in the 3-D view (fewer for browsers without a GPU)",
+        description="the 3-D view's drawing budget: most points of a cloud it draws (a seeded "
+        "random subset; a click is picked on all of them), what a browser without a GPU "
+        "(software WebGL) still turns at several frames a second; more with a GPU",
     )
     starter_field: bool = Field(
         True,
