@@ -43,6 +43,13 @@ class Settings(BaseSettings):
         None, description="the token the controller at robot_url asks for (STALKBOT_ROBOT_TOKEN)"
     )
     viewer_port: int = Field(8080, ge=0, le=65535)
+    viewer_host: str | None = Field(
+        None,
+        description="the host name the browser should use for the 3-D view, which must be a "
+        "different site from the console's address (e.g. the robot's IP address when the "
+        "console is opened by its name), so that Chromium runs the view in a process of its "
+        "own; unset, a console on localhost gets it on 127.0.0.1 and vice versa",
+    )
     workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1)
     max_upload_bytes: int = Field(512 * 1024 * 1024, gt=0)
     log_level: str = "INFO"
@@ -50,9 +57,11 @@ class Settings(BaseSettings):
         True, description="start the worker processes with the server, not with the first job"
     )
     viewer_max_points: int = Field(
-        2_000_000,
+        25_000,
         ge=1000,
-        description="most points of a cloud in the 3-D view (fewer for browsers without a GPU)",
+        description="the 3-D view's drawing budget: most points of a cloud it draws (a seeded "
+        "random subset; a click is picked on all of them), what a browser without a GPU "
+        "(software WebGL) still turns at several frames a second; more with a GPU",
     )
     max_jobs_per_user: int = Field(
         4,

@@ -500,7 +500,8 @@ async function refreshRuns() {
 async function show3d(runId) {
   try {
     const shown = await api("POST", "/api/viewer/show", { run_id: runId });
-    $("#view-shown").textContent = `Run ${shown.run_id}: ${shown.points_shown.toLocaleString()} points, ${shown.nodes.length - 1} detections and labels.`;
+    const drawn = shown.points_shown < shown.points ? ` (${shown.points_shown.toLocaleString()} drawn)` : "";
+    $("#view-shown").textContent = `Run ${shown.run_id}: ${shown.points.toLocaleString()} points${drawn}, ${shown.nodes.length - 1} detections and labels.`;
   } catch (err) {
     $("#view-shown").textContent = `The 3-D view could not show run ${runId}: ${err.message}`;
   }
@@ -509,7 +510,10 @@ async function show3d(runId) {
 async function openViewer(frame = $("#viewer")) {
   if (frame.src) return;
   try {
-    frame.src = (await api("GET", "/api/viewer")).url;
+    const where = await api("GET", "/api/viewer");
+    frame.src = where.url;
+    // on the console's own site the view runs in this page's process: say so, it can slow it
+    $("#view-note").textContent = where.isolated ? "" : where.note;
   } catch (err) {
     $("#view-shown").textContent = err.message;
   }
