@@ -4,11 +4,14 @@ At start-up it creates the data directory, applies the database migrations, mark
 previous process left running as failed, and starts the job manager (and the robot); at
 shutdown it stops them. A user's mistake (:class:`pipeline.errors.StalkbotError`) answers 400
 with its message; a request body larger than the settings allow is refused (413) from its
-declared size, before it is read.
+declared size, before it is read. A store that cannot be reached or written (PostgreSQL down,
+SQLite locked by another process or read-only) answers 503 in one line, its disk full 507; the
+data folder full answers 507.
 """
 
 from __future__ import annotations
 
+import errno
 import gc
 import logging
 import threading
@@ -24,7 +27,8 @@ from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy.exc import DataError
+from sqlalchemy.exc import DataError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from sqlmodel import Session
 
 from hardware.controller.process import ControllerProcess
@@ -142,6 +146,37 @@ class RequestLog:
                         "ms": ms,
                     },
                 )
+
+
+RETRY_AFTER_S = 5
+"""What a 503 for an unavailable store tells a client to wait before trying again (s)."""
+
+_SQLITE_UNAVAILABLE = ("SQLITE_BUSY", "SQLITE_LOCKED", "SQLITE_READONLY", "SQLITE_IOERR",
+                       "SQLITE_CANTOPEN", "SQLITE_PROTOCOL", "SQLITE_FULL")  # fmt: skip
+_PG_UNAVAILABLE = ("08", "53", "57P")
+"""SQLSTATE classes of a server that cannot be reached or cannot take more: connection
+exceptions, insufficient resources, an administrator's or a crash's shutdown."""
+
+
+def store_failure(exc: OperationalError | PoolTimeout) -> tuple[int, str] | None:
+    """(status, detail) when ``exc`` says the store is out of reach or out of room (503, or
+    507 for a full disk); None for an operational error that is a fault of the server's own
+    (a missing table), which stays a 500."""
+    orig = getattr(exc, "orig", None)
+    reason = str(orig or exc).splitlines()[0] if str(orig or exc) else type(exc).__name__
+    if isinstance(exc, PoolTimeout):
+        return 503, f"the store is unavailable (every connection is busy); try again: {reason}"
+    sqlite_name = getattr(orig, "sqlite_errorname", None)
+    sqlstate = getattr(orig, "sqlstate", None)
+    if sqlite_name == "SQLITE_FULL" or sqlstate == "53100":
+        return 507, f"the store's disk is full; free space, then try again: {reason}"
+    if sqlite_name is not None:
+        unavailable = sqlite_name.startswith(_SQLITE_UNAVAILABLE)
+    else:  # PostgreSQL: no SQLSTATE when the connection itself failed
+        unavailable = sqlstate is None or sqlstate.startswith(_PG_UNAVAILABLE)
+    if not unavailable:
+        return None
+    return 503, f"the store is unavailable; try again shortly: {reason}"
 
 
 STARTER_FIELD = {
@@ -274,6 +309,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # its column (a file name), a number out of its column's range
         reason = str(getattr(exc, "orig", None) or exc).splitlines()[0]
         return JSONResponse({"detail": f"a value cannot be stored: {reason}"}, status_code=422)
+
+    @app.exception_handler(OperationalError)
+    @app.exception_handler(PoolTimeout)
+    async def _store_down(request: Request, exc: OperationalError | PoolTimeout) -> JSONResponse:
+        failure = store_failure(exc)
+        if failure is None:
+            raise exc
+        code, detail = failure
+        # one line, not a traceback per request while the store is out
+        log.warning("the store refused a request", extra={"path": request.url.path, "why": detail})
+        headers = {"Retry-After": str(RETRY_AFTER_S)} if code == 503 else None
+        return JSONResponse({"detail": detail}, status_code=code, headers=headers)
+
+    @app.exception_handler(OSError)
+    async def _disk_full(request: Request, exc: OSError) -> JSONResponse:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise exc
+        log.warning("the data folder is full", extra={"path": request.url.path})
+        detail = "the data folder is full: nothing was stored; free space, then try again"
+        return JSONResponse({"detail": detail}, status_code=507)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
