@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -140,6 +141,19 @@ class Viewer:
     @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}"
+
+    @property
+    def alive(self) -> bool:
+        """Whether viser's server still runs: the thread of its event loop, which serves the
+        client and the scene (viser keeps it private; without it, whether the port answers)."""
+        thread = getattr(getattr(self.server, "_websock_server", None), "_server_thread", None)
+        if isinstance(thread, threading.Thread):
+            return thread.is_alive()
+        try:
+            with socket.create_connection((self.host, self.port), timeout=1.0):
+                return True
+        except OSError:
+            return False
 
     def close(self) -> None:
         self._stop.set()

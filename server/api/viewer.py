@@ -3,6 +3,7 @@ finished run in it, and the last point a click picked there."""
 
 from __future__ import annotations
 
+import logging
 import threading
 from typing import Any
 
@@ -15,6 +16,7 @@ from server.deps import CurrentUser, SessionDep, SettingsDep, one_or_404
 from server.schemas import Id, Vec3
 from server.store.models import Cloud, Job, JobStatus, Label, LabelStatus, Run
 
+log = logging.getLogger("stalkbot.viewer")
 router = APIRouter(prefix="/viewer", tags=["viewer"])
 _starting = threading.Lock()
 
@@ -57,8 +59,18 @@ def joints(q: list[float | None]) -> np.ndarray:
 
 
 def viewer(request: Request, settings: Any) -> Any:
-    """The app's viewer, started on first use."""
+    """The app's viewer, started on first use, and started again when it has stopped
+    underneath the API (its server's thread ended): the next request brings the view back,
+    empty until a run or cloud is shown again."""
     with _starting:
+        dead = getattr(request.app.state, "viewer", None)
+        if dead is not None and not dead.alive:
+            log.warning("the 3-D view had stopped; starting it again")
+            request.app.state.viewer = None
+            try:
+                dead.close()  # its arm follower, and whatever of its server is left
+            except Exception:  # what crashed may not stop cleanly; the new one is what counts
+                log.debug("closing the stopped 3-D view failed", exc_info=True)
         if getattr(request.app.state, "viewer", None) is None:
             from server.viewer import Viewer
 
