@@ -327,7 +327,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise exc
         log.warning("the data folder is full", extra={"path": request.url.path})
-        detail = "the data folder is full: nothing was stored; free space, then try again"
+        detail = "the data folder is full; free space, then try again"
         return JSONResponse({"detail": detail}, status_code=507)
 
     @app.exception_handler(RequestValidationError)
