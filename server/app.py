@@ -152,7 +152,9 @@ RETRY_AFTER_S = 5
 """What a 503 for an unavailable store tells a client to wait before trying again (s)."""
 
 _SQLITE_UNAVAILABLE = ("SQLITE_BUSY", "SQLITE_LOCKED", "SQLITE_READONLY", "SQLITE_IOERR",
-                       "SQLITE_CANTOPEN", "SQLITE_PROTOCOL", "SQLITE_FULL")  # fmt: skip
+                       "SQLITE_CANTOPEN", "SQLITE_PROTOCOL")  # fmt: skip
+"""SQLite's errors (and their extended forms) of a file another process holds, that cannot be
+written or read from the disk."""
 _PG_UNAVAILABLE = ("08", "53", "57P")
 """SQLSTATE classes of a server that cannot be reached or cannot take more: connection
 exceptions, insufficient resources, an administrator's or a crash's shutdown."""
