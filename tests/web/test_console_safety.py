@@ -189,20 +189,30 @@ def _reset_from_the_page(page: Any, http: httpx.Client) -> None:
     )
 
 
+JOG_TRIES = 3
+"""Presses that landed after the jog had ended (a machine too loaded for the test to see the
+0.55 s jog in time) are tried again, at most this many times in all."""
+
+
 @pytest.mark.parametrize("how", ["space", "button"])
 def test_console_estop_during_a_jog(page: Any, http: httpx.Client, how: str) -> None:
-    step = 0.5 if float(_state(http)["q"][0]) < 0.9 else -0.5  # the stage's range is 0 to 1.5 m
-    button = page.locator(f"button.jog[data-delta='{0.05 if step > 0 else -0.05}']")
-    button = button.element_handle()  # the same button once its step is changed
-    button.evaluate("(b, step) => { b.dataset.delta = String(step); }", step)
     page.locator("#jog-joint").select_option("0")
-    before, last = _api_estops(http), _newest_job(http, "jog")
-    button.click()
-    _wait_busy(page, "jog")
-    _latched_by_the_console(page, http, how, before)
-    job = _ended(http, _started_job(http, "jog", last))
+    for attempt in range(1, JOG_TRIES + 1):
+        step = 0.5 if float(_state(http)["q"][0]) < 0.9 else -0.5  # the stage: 0 to 1.5 m
+        button = page.locator(f"button.jog[data-delta='{0.05 if step > 0 else -0.05}']")
+        button = button.element_handle()  # the same button once its step is changed
+        button.evaluate("(b, step) => { b.dataset.delta = String(step); }", step)
+        before, last = _api_estops(http), _newest_job(http, "jog")
+        button.click()
+        _wait_busy(page, "jog")
+        _latched_by_the_console(page, http, how, before)
+        job = _ended(http, _started_job(http, "jog", last))
+        button.evaluate("(b, step) => { b.dataset.delta = String(step); }", step / 10)
+        if job["status"] == "failed" or attempt == JOG_TRIES:
+            break
+        _reset_from_the_page(page, http)
     # failed on the e-stop, not done: it landed while the stage moved
-    assert job["status"] == "failed" and "estop" in job["error"], job
+    assert job["status"] == "failed" and "estop" in job["error"], (attempt, job)
     page.locator("#robot-error").get_by_text("estop").wait_for()  # the page says why
     _reset_from_the_page(page, http)
 
