@@ -39,7 +39,7 @@ from server.api.robot_fast import RobotFastPath
 from server.jobs import JobManager, TooManyJobs, recover
 from server.robot import RobotService
 from server.settings import Settings
-from server.store.db import make_engine, migrate
+from server.store.db import make_engine, migrate, store_failure
 from server.store.event_log import EventLog, LoggedEvent
 from server.store.writer import ReadingWriter
 
@@ -152,36 +152,6 @@ class RequestLog:
 
 RETRY_AFTER_S = 5
 """What a 503 for an unavailable store tells a client to wait before trying again (s)."""
-
-_SQLITE_UNAVAILABLE = ("SQLITE_BUSY", "SQLITE_LOCKED", "SQLITE_READONLY", "SQLITE_IOERR",
-                       "SQLITE_CANTOPEN", "SQLITE_PROTOCOL")  # fmt: skip
-"""SQLite's errors (and their extended forms) of a file another process holds, that cannot be
-written or read from the disk."""
-_PG_UNAVAILABLE = ("08", "53", "57P")
-"""SQLSTATE classes of a server that cannot be reached or cannot take more: connection
-exceptions, insufficient resources, an administrator's or a crash's shutdown."""
-
-
-def store_failure(exc: OperationalError | PoolTimeout) -> tuple[int, str] | None:
-    """(status, detail) when ``exc`` says the store is out of reach or out of room (503, or
-    507 for a full disk); None for an operational error that is a fault of the server's own
-    (a missing table), which stays a 500."""
-    orig = getattr(exc, "orig", None)
-    reason = str(orig or exc).splitlines()[0] if str(orig or exc) else type(exc).__name__
-    if isinstance(exc, PoolTimeout):
-        return 503, f"the store is unavailable (every connection is busy); try again: {reason}"
-    sqlite_name = getattr(orig, "sqlite_errorname", None)
-    sqlstate = getattr(orig, "sqlstate", None)
-    if sqlite_name == "SQLITE_FULL" or sqlstate == "53100":
-        return 507, f"the store's disk is full; free space, then try again: {reason}"
-    if sqlite_name is not None:
-        unavailable = sqlite_name.startswith(_SQLITE_UNAVAILABLE)
-    else:  # PostgreSQL: no SQLSTATE when the connection itself failed
-        unavailable = sqlstate is None or sqlstate.startswith(_PG_UNAVAILABLE)
-    if not unavailable:
-        return None
-    return 503, f"the store is unavailable; try again shortly: {reason}"
-
 
 STARTER_FIELD = {
     "profile": "s7",

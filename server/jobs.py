@@ -49,6 +49,7 @@ from sqlmodel import Session, select
 from pipeline.cloud import atomic_write
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken
+from server.store.db import store_failure
 from server.store.models import Job, JobStatus, utcnow
 
 log = logging.getLogger("stalkbot.jobs")
@@ -73,6 +74,10 @@ ROBOT_KINDS = frozenset({"move", "jog", "measure", "capture"})
 """Kinds of the robot's routines, which admission neither counts nor refuses: each drives the
 one robot, which refuses a second motion while one runs (409 busy), so they cannot pile up;
 and the operator must still be able to move the robot when pipeline jobs fill the bounds."""
+
+END_RETRY_FIRST_S = 0.5
+END_RETRY_MAX_S = 10.0
+"""A job's end the store refused is stored again after a pause that doubles up to this (s)."""
 
 RETRY_AFTER_S = 5
 """A refused submit's Retry-After when no job it was counted against has reported progress to
@@ -579,27 +584,33 @@ class JobManager:
                 next_flush = time.monotonic() + flush_s
 
     def _mark_running(self, job_id: int) -> None:
-        with Session(self.engine) as session:
-            session.exec(  # type: ignore[call-overload]
-                update(Job)
-                .where(Job.id == job_id, Job.status == JobStatus.queued)  # type: ignore[arg-type]
-                .values(status=JobStatus.running, started_at=utcnow())
-            )
-            session.commit()
+        try:
+            with Session(self.engine) as session:
+                session.exec(  # type: ignore[call-overload]
+                    update(Job)
+                    .where(Job.id == job_id, Job.status == JobStatus.queued)  # type: ignore[arg-type]
+                    .values(status=JobStatus.running, started_at=utcnow())
+                )
+                session.commit()
+        except Exception as exc:  # progress is a courtesy: a store that refuses it stops no job
+            log.warning("job %s runs, but the store did not take it: %s", job_id, _first_line(exc))
 
     def _flush(self) -> None:
         with self._lock:
             pending, self._progress = self._progress, {}
         if not pending:
             return
-        with Session(self.engine) as session:
-            for job_id, (fraction, message) in pending.items():
-                session.exec(  # type: ignore[call-overload]
-                    update(Job)
-                    .where(Job.id == job_id, Job.status == JobStatus.running)  # type: ignore[arg-type]
-                    .values(progress=min(1.0, max(0.0, fraction)), message=message[:200])
-                )
-            session.commit()
+        try:
+            with Session(self.engine) as session:
+                for job_id, (fraction, message) in pending.items():
+                    session.exec(  # type: ignore[call-overload]
+                        update(Job)
+                        .where(Job.id == job_id, Job.status == JobStatus.running)  # type: ignore[arg-type]
+                        .values(progress=min(1.0, max(0.0, fraction)), message=message[:200])
+                    )
+                session.commit()
+        except Exception as exc:  # the next flush writes the newest progress
+            log.warning("jobs' progress was not stored: %s", _first_line(exc))
 
     # -- the end of a job --------------------------------------------------------------------
 
@@ -617,28 +628,53 @@ class JobManager:
         except Exception as exc:  # a bug: the job fails, the server stays
             log.exception("job %s failed", job_id)
             status, error = JobStatus.failed, f"internal error: {type(exc).__name__}: {exc}"
+        self._end(job_id, status, error, value, store, END_RETRY_FIRST_S)
+
+    def _end(
+        self,
+        job_id: int,
+        status: JobStatus,
+        error: str | None,
+        value: Any,
+        store: Store | None,
+        retry_s: float,
+    ) -> None:
+        """Store how job ``job_id`` ended, with what ``store`` adds for a done job, in one
+        transaction. A store out of reach or out of room is tried again later on a timer, the
+        outcome kept, so no row stays running while the server does; a ``store`` step that
+        fails otherwise fails the job, its result kept in a file."""
         try:
             with Session(self.engine) as session:
                 job = session.get(Job, job_id)
                 if job is None:
                     return
-                result = store(session, job, value) if status == JobStatus.done else None
+                done = status == JobStatus.done and store is not None
+                result = store(session, job, value) if done else None  # type: ignore[misc]
                 job.status, job.error, job.result = status, error, result
                 job.finished_at = utcnow()
                 if status == JobStatus.done:
                     job.progress, job.message = 1.0, "done"
                 session.add(job)
                 session.commit()
-        except Exception as exc:  # storing failed: nothing of it was committed
+            return
+        except Exception as exc:
+            if store_failure(exc) is not None and not self._stopping.is_set():
+                log.warning(
+                    "job %s ended %s; its end waits for the store (again in %.1f s): %s",
+                    job_id, status, retry_s, _first_line(exc),
+                )  # fmt: skip
+                again = (job_id, status, error, value, store, min(2 * retry_s, END_RETRY_MAX_S))
+                timer = threading.Timer(retry_s, self._end, args=again)
+                timer.daemon = True
+                timer.start()
+                return
+            if store is None or status != JobStatus.done:
+                log.exception("the end of job %s could not be stored", job_id)
+                return
             log.exception("storing the result of job %s failed", job_id)
             kept = self._keep_failed_result(job_id, value)
-            with Session(self.engine) as session:
-                job = session.get(Job, job_id)
-                if job is not None:
-                    job.status, job.finished_at = JobStatus.failed, utcnow()
-                    job.error = f"storing the result failed: {type(exc).__name__}: {exc}; {kept}"
-                    session.add(job)
-                    session.commit()
+            why = f"storing the result failed: {type(exc).__name__}: {exc}; {kept}"
+            self._end(job_id, JobStatus.failed, why, None, None, retry_s)
 
     def _keep_failed_result(self, job_id: int, value: Any) -> str:
         """Write what job ``job_id``'s function returned (its ``store`` failed) to
@@ -697,3 +733,8 @@ class JobManager:
         self._stopping.set()
         self._drain.join(timeout=2)
         self._flush()
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(getattr(exc, "orig", None) or exc)
+    return text.splitlines()[0] if text else type(exc).__name__

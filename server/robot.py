@@ -347,6 +347,13 @@ class RobotService:
         the robot is stopped or busy or the command is outside its limits."""
         return self._link().start_motion(op, **fields)
 
+    def abandon(self, motion: Motion) -> None:
+        """Stop a started motion nobody will wait for (its job could not be stored)."""
+        try:
+            self._link().send("cancel", motion=motion.id)
+        except StalkbotError as exc:
+            log.warning("a motion with no job could not be stopped: %s", exc)
+
     def finish(
         self,
         motion: Motion,

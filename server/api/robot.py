@@ -288,7 +288,11 @@ def _job_of(
     def wait(*, progress: Any, cancel: Any) -> dict[str, Any]:
         return robot.finish(motion, progress=progress, cancel=cancel)
 
-    job = jobs.submit(kind, wait, (), store, where="thread", params=params, user_id=user.id)
+    try:
+        job = jobs.submit(kind, wait, (), store, where="thread", params=params, user_id=user.id)
+    except BaseException:
+        robot.abandon(motion)  # no job to follow it or cancel it: it must not run on
+        raise
     return JobStarted(id=int(job.id or 0), status=job.status)  # fmt: skip
 
 
@@ -367,16 +371,17 @@ def measure(
     if plot_id is not None:
         one_or_404(session, Plot, plot_id, "plot")
     motion = started(robot, "measure", target_robot_m=[float(v) for v in target])
-    if label_id is None and body.run_id is not None:
-        label_id = _proposed_label(session, body, user)
 
     def store(s: Session, job: Job, result: dict[str, Any]) -> dict[str, Any]:
         reading = reading_from(result)
+        stalk = label_id
+        if stalk is None and body.run_id is not None:
+            stalk = _proposed_label(s, body, user)
         row = Reading(
             source=ReadingSource.automated,
             force_n=reading.get("peak_force_n"),
             diameter_m=reading.get("diameter_m"),
-            label_id=label_id,
+            label_id=stalk,
             plot_id=plot_id,
             force_trace_n=reading.get("force_trace_n"),
             trace_t_s=reading.get("trace_t_s"),
@@ -399,7 +404,8 @@ def measure(
 
 def _proposed_label(session: Session, body: MeasureRequest, user: User) -> int | None:
     """A run's grasp point measured: its stalk becomes a proposed label of the run's cloud, so
-    the reading has a stalk to belong to (a labeller reviews it)."""
+    the reading has a stalk to belong to (a labeller reviews it); added in the transaction that
+    stores the reading, so a routine that never ran leaves no label."""
     run = session.get(Run, body.run_id)
     job = None if run is None else session.get(Job, run.id)
     if run is None or job is None or run.cloud_id is None or not job.result:
@@ -418,7 +424,7 @@ def _proposed_label(session: Session, body: MeasureRequest, user: User) -> int |
         author_id=user.id,
     )
     session.add(label)
-    session.commit()
+    session.flush()
     return label.id
 
 

@@ -147,13 +147,17 @@ def capture(
         ds = record_dataset(s, job, facts, rel, name, "capture")
         return {"dataset_id": ds.id, "x_m": [x0, x1]}
 
-    job = jobs.submit(
-        "capture",
-        sweep,
-        (),
-        store,
-        where="thread",
-        params={**body.model_dump(), "field_dataset_id": source.id, "x_m": x_robot},
-        user_id=user.id,
-    )
+    try:
+        job = jobs.submit(
+            "capture",
+            sweep,
+            (),
+            store,
+            where="thread",
+            params={**body.model_dump(), "field_dataset_id": source.id, "x_m": x_robot},
+            user_id=user.id,
+        )
+    except BaseException:
+        robot.abandon(motion)  # no job to follow it or cancel it: it must not run on
+        raise
     return JobStarted(id=int(job.id or 0), status=job.status)

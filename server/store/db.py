@@ -1,5 +1,6 @@
-"""The database: an engine for SQLite (WAL, foreign keys on) or PostgreSQL, sessions, and the
-Alembic migrations applied at start-up."""
+"""The database: an engine for SQLite (WAL, foreign keys on) or PostgreSQL, sessions, the
+Alembic migrations applied at start-up, and which of its errors mean it is out of reach or out
+of room (:func:`store_failure`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from typing import Any
 
 from sqlalchemy import Engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from sqlmodel import Session, create_engine
 
 from pipeline.errors import StalkbotError
@@ -71,3 +74,36 @@ def sessions(engine: Engine) -> Iterator[Session]:
     """One session per request (FastAPI dependency body)."""
     with Session(engine) as session:
         yield session
+
+
+_SQLITE_UNAVAILABLE = ("SQLITE_BUSY", "SQLITE_LOCKED", "SQLITE_READONLY", "SQLITE_IOERR",
+                       "SQLITE_CANTOPEN", "SQLITE_PROTOCOL")  # fmt: skip
+"""SQLite's errors (and their extended forms) of a file another process holds, that cannot be
+written or read from the disk."""
+_PG_UNAVAILABLE = ("08", "53", "57P")
+"""SQLSTATE classes of a server that cannot be reached or cannot take more: connection
+exceptions, insufficient resources, an administrator's or a crash's shutdown."""
+
+
+def store_failure(exc: BaseException) -> tuple[int, str] | None:
+    """(status, detail) when ``exc`` says the store is out of reach or out of room (503, or
+    507 for a full disk); None for an operational error that is a fault of the server's own
+    (a missing table), which stays a 500. Also None for anything that is not a database
+    error."""
+    if not isinstance(exc, OperationalError | PoolTimeout):
+        return None
+    orig = getattr(exc, "orig", None)
+    reason = str(orig or exc).splitlines()[0] if str(orig or exc) else type(exc).__name__
+    if isinstance(exc, PoolTimeout):
+        return 503, f"the store is unavailable (every connection is busy); try again: {reason}"
+    sqlite_name = getattr(orig, "sqlite_errorname", None)
+    sqlstate = getattr(orig, "sqlstate", None)
+    if sqlite_name == "SQLITE_FULL" or sqlstate == "53100":
+        return 507, f"the store's disk is full; free space, then try again: {reason}"
+    if sqlite_name is not None:
+        unavailable = sqlite_name.startswith(_SQLITE_UNAVAILABLE)
+    else:  # PostgreSQL: no SQLSTATE when the connection itself failed
+        unavailable = sqlstate is None or sqlstate.startswith(_PG_UNAVAILABLE)
+    if not unavailable:
+        return None
+    return 503, f"the store is unavailable; try again shortly: {reason}"

@@ -37,11 +37,6 @@ from server.store.models import Cloud, Job, Reading
 pytestmark = pytest.mark.slow
 
 DISK_MB = 4
-JOBS_BUG = (
-    "server/jobs.py: JobManager._finish writes a job's end once (and once more as 'storing "
-    "the result failed'); when the store refuses both, the row stays running until the next "
-    "start's recover()"
-)
 
 
 @contextmanager
@@ -150,7 +145,6 @@ def test_fault_data_folder_full_during_an_upload(tmp_path: Path) -> None:
         moves_again(api)
 
 
-@pytest.mark.xfail(strict=True, reason=JOBS_BUG)
 def test_fault_data_folder_full_the_drives_job_row_ends(tmp_path: Path) -> None:
     with small_tmpfs(tmp_path / "data", DISK_MB) as data, open_api(data) as api:
         cache_tokens(api)

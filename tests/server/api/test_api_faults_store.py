@@ -48,15 +48,6 @@ from server.store.models import Job, Plot, Reading
 pytestmark = pytest.mark.slow
 
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
-JOBS_BUG = (
-    "server/jobs.py: JobManager._finish writes a job's end once (and once more as 'storing "
-    "the result failed'); when the store refuses both, the row stays running until the next "
-    "start's recover()"
-)
-ROBOT_BUG = (
-    "server/api/robot.py: move/jog/measure start the motion (started()) before jobs.submit "
-    "commits the job's row; when that commit fails the client gets 503 and the robot moves"
-)
 
 
 @dataclass
@@ -199,7 +190,6 @@ def test_fault_postgres_stopped_during_a_drive(pg: PrivateCluster, pg_up: Api) -
     assert api.ok("POST", "/api/plots", json={"row": "pg", "plot": "3"})["plot"] == "3"
 
 
-@pytest.mark.xfail(strict=True, reason=JOBS_BUG)
 def test_fault_postgres_stopped_the_drives_job_row_ends(pg: PrivateCluster, pg_up: Api) -> None:
     api = pg_up
     with Heartbeat(api):
@@ -217,7 +207,6 @@ def test_fault_postgres_stopped_the_drives_job_row_ends(pg: PrivateCluster, pg_u
     assert job["status"] == "failed" and "estop" in job["error"], job
 
 
-@pytest.mark.xfail(strict=True, reason=ROBOT_BUG)
 def test_fault_postgres_stopped_a_refused_jog_does_not_move(pg: PrivateCluster, pg_up: Api) -> None:
     api = pg_up
     q0 = float(state(api)["q"][0])

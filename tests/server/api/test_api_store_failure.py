@@ -1,4 +1,4 @@
-"""Which of the store's errors the app answers as an outage (:func:`server.app.store_failure`),
+"""Which of the store's errors the app answers as an outage (:func:`server.store.db.store_failure`),
 on real errors of each kind: a SQLite file another connection holds and a PostgreSQL port
 nobody listens on are 503, a full disk 507, a missing table stays the server's own fault (a
 500)."""
@@ -12,8 +12,8 @@ import psycopg.errors
 from sqlalchemy import create_engine, text
 from sqlalchemy.exc import OperationalError
 
-from server.app import store_failure
 from server.bench import free_port
+from server.store.db import store_failure
 
 
 def _raised(url: str, sql: str) -> OperationalError:
