@@ -32,7 +32,7 @@ from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from sqlmodel import Session
 
-from hardware.controller.process import ControllerProcess
+from hardware.controller.process import ChildProcess, ControllerProcess
 from pipeline.errors import StalkbotError
 from server.api import ROUTERS
 from server.api.robot_fast import RobotFastPath
@@ -110,6 +110,21 @@ def start_robot(
             str(settings.robot_url), settings.robot_token, on_event=store_event
         )
     return RobotService.start_child(process, on_event=store_event)
+
+
+def start_safety(settings: Settings, robot: RobotService) -> ChildProcess:
+    """The safety path (:mod:`server.safety`) on ``settings.safety_port``, linked to the
+    robot's controller, started."""
+    safety = ChildProcess(
+        "server.safety",
+        ["--robot-host", robot.host, "--robot-port", str(robot.port)],
+        what="safety path",
+        host=settings.host,
+        port=settings.safety_port,
+        env={"STALKBOT_ROBOT_TOKEN": robot.token or "", "DATABASE_URL": settings.database()},
+    )
+    safety.start()
+    return safety
 
 
 class RequestLog:
@@ -243,11 +258,17 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     events.start()
     try:
         app.state.robot = robot = start_robot(settings, controller, events)
+        app.state.safety = safety = start_safety(settings, robot)
     except BaseException:
         if controller is not None:
             controller.stop()
         raise
-    robot.extra_state = lambda: {"log_backlog": events.backlog, "log_error": events.error}
+
+    robot.extra_state = lambda: {
+        "log_backlog": events.backlog,
+        "log_error": events.error,
+        "safety_path": safety.exit_reason() is None,
+    }
     app.state.robot_plot = None
     app.state.viewer = None  # the 3-D view starts on first use (server/api/viewer.py)
     if settings.starter_field:
@@ -259,6 +280,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     try:
         yield
     finally:
+        safety.stop()
         robot.close()
         app.state.jobs.close()
         readings.close()

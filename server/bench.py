@@ -129,6 +129,7 @@ def _env(database_url: str | None, extra: dict[str, str] | None = None) -> dict[
         env.pop(key, None)
     # no starter twin field: its generation would load the machine while it is measured
     env["STALKBOT_STARTER_FIELD"] = "false"
+    env.setdefault("STALKBOT_SAFETY_PORT", "0")  # several servers at once (the tests)
     if database_url is not None:
         env["DATABASE_URL"] = database_url
     return env

@@ -11,7 +11,11 @@ after). Measured:
 - the control loop's period p50 / p99 / max over the phase (the controller's histograms at its
   start and end, ``GET /api/robot/loop``);
 - e-stop latency: from just before the request is sent to when the controller latched it (its
-  ``latched_at_s``, the machine's monotonic clock, which this process shares).
+  ``latched_at_s``, the machine's monotonic clock, which this process shares), through the
+  safety path (``POST {safety}/estop``, the console's first path) and, for comparison, through
+  the API's route (``POST /api/robot/estop``), the two taking turns.
+
+The heartbeats go to the safety path, as the console sends them.
 
 The loaded phase adds ``pollers`` clients polling ``GET /api/robot/state`` at ``poll_hz`` each,
 ``writers`` clients posting readings at ``write_hz`` each, and one pipeline B run at all times
@@ -23,6 +27,7 @@ machines, and should not take the server's CPU on this one as they would not in 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import multiprocessing
 import os
@@ -77,33 +82,38 @@ def control_bench(params: ControlBenchParams, cache: Path | None = None) -> dict
                 figures["realtime_priority"] = http.get("/api/robot/state").json()["loop"][
                     "realtime_priority"
                 ]
-                with Heartbeats(served, params.heartbeat_s):
-                    figures["idle"] = _phase(http, params)
+                safety = http.get("/api/robot/safety").json()["url"]
+                if safety is None:
+                    raise StalkbotError("the server's safety path is not running")
+                with Heartbeats(served, safety, params.heartbeat_s):
+                    figures["idle"] = _phase(http, safety, params)
                     if params.load:
                         cloud_id = _upload_cloud(http, params, work, cache)
                         plot = http.post("/api/plots", json={"row": "bench", "plot": "control"})
                         if plot.status_code != 201:
                             raise StalkbotError(f"POST /api/plots: {plot.status_code} {plot.text}")
                         with Load(served, params, cloud_id, int(plot.json()["id"])) as load:
-                            figures["loaded"] = _phase(http, params)
+                            figures["loaded"] = _phase(http, safety, params)
                         figures["loaded"]["load"] = load.figures()
     return figures
 
 
 class Heartbeats:
-    """The console's heartbeats: ``POST /api/robot/heartbeat`` every ``period_s``."""
+    """The console's heartbeats: ``POST {safety}/heartbeat`` every ``period_s``."""
 
-    def __init__(self, served: Served, period_s: float) -> None:
-        self.served, self.period_s = served, period_s
+    def __init__(self, served: Served, safety: str, period_s: float) -> None:
+        self.served, self.safety, self.period_s = served, safety, period_s
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._beat, name="bench-heartbeat", daemon=True)
 
     def _beat(self) -> None:
-        with httpx.Client(base_url=self.served.url, headers=self.served.headers()) as http:
+        with httpx.Client(base_url=self.safety, headers=self.served.headers()) as http:
             due = time.monotonic()
             while not self.stop.is_set():
-                http.post("/api/robot/heartbeat", timeout=5)
-                due += self.period_s
+                # a late answer: the next heartbeat goes on time
+                with contextlib.suppress(httpx.HTTPError):
+                    http.post("/heartbeat", timeout=5)
+                due = max(due + self.period_s, time.monotonic())
                 self.stop.wait(max(0.0, due - time.monotonic()))
 
     def __enter__(self) -> Heartbeats:
@@ -115,14 +125,14 @@ class Heartbeats:
         self.thread.join(timeout=10)
 
 
-def _phase(http: httpx.Client, params: ControlBenchParams) -> dict[str, Any]:
+def _phase(http: httpx.Client, safety: str, params: ControlBenchParams) -> dict[str, Any]:
     """Routines, e-stops between them, and what the controller and the event log say."""
     _ready(http)
     first_event = _newest_event_id(http)
     before = http.get("/api/robot/loop").json()
     outcomes: dict[str, int] = {}
     routine_faults: dict[str, int] = {}
-    latencies: list[float] = []
+    latencies: dict[str, list[float]] = {"safety": [], "api": []}
     t0 = time.monotonic()
     for i in range(params.routines):
         result = _routine(http, params)
@@ -133,8 +143,10 @@ def _phase(http: httpx.Client, params: ControlBenchParams) -> dict[str, Any]:
             _ready(http)
         # the phase's e-stops spread evenly over the gaps after the routines
         due = (i + 1) * params.estops // params.routines
-        while len(latencies) < due:
-            latencies.append(_estop_latency(http))
+        while (taken := len(latencies["safety"]) + len(latencies["api"])) < due:
+            path = "safety" if taken % 2 == 0 else "api"
+            url = f"{safety}/estop" if path == "safety" else "/api/robot/estop"
+            latencies[path].append(_estop_latency(http, url))
     elapsed = time.monotonic() - t0
     after = http.get("/api/robot/loop").json()
     events = _events_since(http, first_event)
@@ -149,7 +161,8 @@ def _phase(http: httpx.Client, params: ControlBenchParams) -> dict[str, Any]:
         "faults": faults,
         "routine_faults": routine_faults,
         "loop": _between(before, after),
-        "estop_ms": _summary([1000 * v for v in latencies]),
+        "estop_ms": _summary([1000 * v for v in latencies["safety"]]),
+        "estop_api_ms": _summary([1000 * v for v in latencies["api"]]),
     }
 
 
@@ -188,12 +201,12 @@ def _ready(http: httpx.Client) -> None:
         time.sleep(0.05)
 
 
-def _estop_latency(http: httpx.Client) -> float:
+def _estop_latency(http: httpx.Client, url: str) -> float:
     t0 = time.monotonic()
-    r = http.post("/api/robot/estop")
+    r = http.post(url)
     ack = r.json()
     if r.status_code != 200 or not ack.get("latched"):
-        raise StalkbotError(f"POST /api/robot/estop: {r.status_code} {r.text}")
+        raise StalkbotError(f"POST {url}: {r.status_code} {r.text}")
     latency = float(ack["latched_at_s"]) - t0
     _ready(http)
     return latency

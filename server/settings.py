@@ -43,6 +43,13 @@ class Settings(BaseSettings):
         None, description="the token the controller at robot_url asks for (STALKBOT_ROBOT_TOKEN)"
     )
     viewer_port: int = Field(8080, ge=0, le=65535)
+    safety_port: int = Field(
+        8001,
+        ge=0,
+        le=65535,
+        description="where the safety path (the e-stop and the heartbeat in a process of their "
+        "own) listens, on the API's host; 0: any free port",
+    )
     viewer_host: str | None = Field(
         None,
         description="the host name the browser should use for the 3-D view, which must be a "

@@ -1,8 +1,10 @@
-"""The controller as a child process of the server: started, watched, stopped.
+"""A server's helper processes: started, watched, stopped.
 
-:class:`ControllerProcess` runs ``python -m hardware.controller`` with a fresh token in its
-environment, learns the port it listens on through a pipe, and tells how it ended
-(``exit_reason``: "signal 9", "exit code 1") so the server can say why the robot is gone.
+:class:`ChildProcess` runs a Python module as a child with a token in its environment, learns
+the port it listens on through a pipe (``--ready-fd``), and tells how it ended
+(``exit_reason``: "signal 9", "exit code 1"), so the server can say why a part of it is gone.
+:class:`ControllerProcess` is the robot's controller (``python -m hardware.controller``). A
+process started again keeps its port and token, so whoever was connected to it can reconnect.
 """
 
 from __future__ import annotations
@@ -33,14 +35,26 @@ def check_backend(robot: str) -> None:
         raise StalkbotError(f"unknown robot backend {robot!r}: choose one of {', '.join(BACKENDS)}")
 
 
-class ControllerProcess:
-    """One controller process (module docstring), listening on ``host``."""
+class ChildProcess:
+    """``python -m MODULE ARGS --host HOST --port PORT --ready-fd N --parent-pid P`` with
+    ``token_env`` (if any) set to a fresh token and ``env`` added to its environment (module
+    docstring). ``what`` names it in errors."""
 
-    def __init__(self, robot: str = "sim", host: str = "127.0.0.1") -> None:
-        self.robot = robot
-        self.host = host
+    def __init__(
+        self,
+        module: str,
+        args: list[str],
+        *,
+        what: str,
+        token_env: str | None = None,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        env: dict[str, str] | None = None,
+    ) -> None:
+        self.module, self.args, self.what = module, args, what
+        self.token_env, self.host, self.port = token_env, host, port
+        self.env = env or {}
         self.token = secrets.token_urlsafe(24)
-        self.port = 0
         self._proc: subprocess.Popen[bytes] | None = None
         self._ready_fd: int | None = None
 
@@ -55,26 +69,25 @@ class ControllerProcess:
 
     def launch(self) -> None:
         """Start the process without waiting for it (:meth:`ready` waits): its start-up then
-        overlaps the caller's. A backend that cannot run is refused here."""
-        check_backend(self.robot)
+        overlaps the caller's."""
         read_fd, write_fd = os.pipe()
         cmd = [
             sys.executable,
             "-m",
-            "hardware.controller",
+            self.module,
+            *self.args,
             "--host",
             self.host,
             "--port",
-            "0",
-            "--robot",
-            self.robot,
+            str(self.port),
             "--ready-fd",
             str(write_fd),
             "--parent-pid",
             str(os.getpid()),
         ]
-        self.token = secrets.token_urlsafe(24)
-        env = {**os.environ, "STALKBOT_ROBOT_TOKEN": self.token}
+        env = {**os.environ, **self.env}
+        if self.token_env is not None:
+            env[self.token_env] = self.token
         try:
             self._proc = subprocess.Popen(cmd, pass_fds=(write_fd,), env=env)
         except BaseException:
@@ -85,7 +98,7 @@ class ControllerProcess:
         self._ready_fd = read_fd
 
     def ready(self, timeout_s: float = START_TIMEOUT_S) -> int:
-        """Wait for the launched process to listen; its port."""
+        """Wait for the launched process to listen; its port (kept for a start again)."""
         read_fd, self._ready_fd = self._ready_fd, None
         if read_fd is None:
             return self.port
@@ -97,7 +110,7 @@ class ControllerProcess:
             time.sleep(0.2)
             why = self.exit_reason() or f"no port within {timeout_s:g} s"
             self.stop()
-            raise StalkbotError(f"the robot's controller did not start ({why}); see its log above")
+            raise StalkbotError(f"the {self.what} did not start ({why}); see its log above")
         self.port = int(line)
         return self.port
 
@@ -120,7 +133,7 @@ class ControllerProcess:
         return self.exit_reason()
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """SIGTERM (the controller e-stops and winds down), then SIGKILL if it hangs."""
+        """SIGTERM (the process stops in order), then SIGKILL if it hangs."""
         proc = self._proc
         if proc is None or proc.poll() is not None:
             return
@@ -130,6 +143,25 @@ class ControllerProcess:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=5)
+
+
+class ControllerProcess(ChildProcess):
+    """The robot's controller of the ``robot`` backend, listening on ``host``."""
+
+    def __init__(self, robot: str = "sim", host: str = "127.0.0.1") -> None:
+        super().__init__(
+            "hardware.controller",
+            ["--robot", robot],
+            what="robot's controller",
+            token_env="STALKBOT_ROBOT_TOKEN",
+            host=host,
+        )
+        self.robot = robot
+
+    def launch(self) -> None:
+        """As :meth:`ChildProcess.launch`; a backend that cannot run is refused here."""
+        check_backend(self.robot)
+        super().launch()
 
 
 def _read_line(fd: int, timeout_s: float) -> str:

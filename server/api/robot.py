@@ -90,7 +90,8 @@ class RobotState(BaseModel):
     pose along the row (m, rad), the plunger's travel (m), the needle force (N), whether
     something is gripped, the field it stands in, the operator heartbeat's age (s), the
     loop's health, the controller process, the robot events still waiting for the store
-    (``log_backlog``) and why (``log_error``), and the snapshot's time (UNIX s)."""
+    (``log_backlog``) and why (``log_error``), whether the safety path runs, and the
+    snapshot's time (UNIX s)."""
 
     state: str
     fault: str | None
@@ -112,6 +113,7 @@ class RobotState(BaseModel):
     controller: ControllerLink | None = None
     log_backlog: int = 0
     log_error: str | None = None
+    safety_path: bool = True
     t: float
 
 
@@ -222,6 +224,26 @@ async def robot_state(request: Request, user: CurrentUser) -> Response:
     return Response(robot_service(request).state_json(), media_type="application/json")
 
 
+class SafetyPath(BaseModel):
+    """Where the safety path listens (the e-stop and the heartbeat in a process of their own,
+    :mod:`server.safety.gateway`): ``url`` on the host the client reached the API by, None
+    while it is not running (an operator's reset starts it again)."""
+
+    url: str | None
+    alive: bool
+
+
+@router.get("/safety", response_model=SafetyPath)
+async def safety_path(request: Request, user: CurrentUser) -> SafetyPath:
+    """The safety path's address: ``POST {url}/estop``, ``POST {url}/heartbeat``,
+    ``{url}/ws``; the console sends its e-stop and heartbeats there first."""
+    safety = request.app.state.safety
+    alive = safety.exit_reason() is None
+    host = request.url.hostname or request.app.state.settings.host
+    host = f"[{host}]" if ":" in host else host
+    return SafetyPath(url=f"http://{host}:{safety.port}" if alive else None, alive=alive)
+
+
 @router.get("/loop", response_model=LoopHistograms)
 def loop(request: Request, user: CurrentUser) -> LoopHistograms:
     """The controller loop's histograms of periods and lateness since it started (the state
@@ -242,10 +264,14 @@ async def estop(request: Request, user: CurrentUser) -> EstopAck:
 @router.post("/reset", response_model=Ack)
 def reset(request: Request, user: Operator) -> Ack:
     """Leave an e-stop or a fault (the robot is then inactive until a motion activates it); a
-    controller that was lost is started again."""
+    controller (or a safety path) that was lost is started again."""
     robot = robot_service(request)
+    safety = request.app.state.safety
     try:
         robot.reset()
+        if safety.exit_reason() is not None:
+            log.warning("the safety path had ended (%s): starting it again", safety.exit_reason())
+            safety.start()
     except StalkbotError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     state = str(robot.state()["state"])

@@ -87,9 +87,14 @@ def report(figures: dict[str, Any]) -> list[str]:
         if es["n"]:
             ok = es["p99"] <= t["estop_p99_ms"]
             lines.append(
-                f"{name}: e-stop request to latched p50 {es['p50']:.2f} ms, p99 {es['p99']:.2f} "
-                f"ms, max {es['max']:.2f} ms of {es['n']} ({_verdict(ok)} p99 <= "
+                f"{name}: e-stop request to latched, safety path: p50 {es['p50']:.2f} ms, p99 "
+                f"{es['p99']:.2f} ms, max {es['max']:.2f} ms of {es['n']} ({_verdict(ok)} p99 <= "
                 f"{t['estop_p99_ms']:g} ms)"
+            )
+        if (api := phase["estop_api_ms"])["n"]:
+            lines.append(
+                f"{name}: e-stop request to latched, API route: p50 {api['p50']:.2f} ms, p99 "
+                f"{api['p99']:.2f} ms, max {api['max']:.2f} ms of {api['n']}"
             )
         if "load" in phase:
             lines.append(f"{name}: load {json.dumps(phase['load'])}")

@@ -92,6 +92,7 @@ def open_api(data: Path, database_url: str | None = None, **settings: Any) -> It
     settings.setdefault("workers", 1)
     settings.setdefault("warm_workers", False)  # a test that runs jobs starts them itself
     settings.setdefault("starter_field", False)  # tests make the datasets they need
+    settings.setdefault("safety_port", 0)  # any free port: apps of several tests at once
     cfg = Settings(data=data, database_url=database_url, **settings)
     app = create_app(cfg)
     with TestClient(app) as client:

@@ -79,6 +79,7 @@ LEAST_ROLE: dict[tuple[str, str], str] = {
     ("GET", "/api/robot/state"): "viewer",
     ("GET", "/api/robot/events"): "viewer",
     ("GET", "/api/robot/loop"): "viewer",
+    ("GET", "/api/robot/safety"): "viewer",
     ("POST", "/api/robot/estop"): "viewer",
     ("POST", "/api/robot/reset"): "operator",
     ("POST", "/api/robot/heartbeat"): "operator",
