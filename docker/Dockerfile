@@ -1,6 +1,6 @@
 # stalkbot's operator console and API in a container (docker/compose.yaml adds PostgreSQL).
 # Build from the repository root:  docker build -f docker/Dockerfile -t stalkbot .
-# Run alone (SQLite in the /data volume):  docker run -p 8000:8000 -p 8080:8080 -v stalkbot:/data stalkbot
+# Run alone (SQLite in the /data volume):  docker run -p 8000:8000 -p 8001:8001 -p 8080:8080 -v stalkbot:/data stalkbot
 FROM python:3.11-slim-bookworm
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -31,12 +31,14 @@ RUN groupadd --gid 10001 stalkbot \
 USER 10001:10001
 VOLUME ["/data"]
 
-# Listen on every address inside the container; the 3-D view (viser) has its own port.
+# Listen on every address inside the container; the 3-D view (viser) and the safety path (the
+# e-stop's own process) have ports of their own.
 ENV STALKBOT_DATA=/data \
     STALKBOT_HOST=0.0.0.0 \
     STALKBOT_PORT=8000 \
+    STALKBOT_SAFETY_PORT=8001 \
     STALKBOT_VIEWER_PORT=8080
-EXPOSE 8000 8080
+EXPOSE 8000 8001 8080
 
 # The first start makes a small twin field (about a minute) before /api/health answers.
 HEALTHCHECK --interval=30s --timeout=5s --start-period=180s --retries=3 \

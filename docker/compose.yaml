@@ -32,6 +32,7 @@ services:
         condition: service_healthy
     ports:
       - "8000:8000"
+      - "8001:8001"
       - "8080:8080"
     volumes:
       - data:/data

@@ -9,7 +9,7 @@ const RANK = { viewer: 0, labeller: 1, operator: 2 };
 const HEARTBEAT_MS = 150; // the supervisor stops a motion after 0.5 s of silence
 const WS_RATE_HZ = 25;
 
-const app = { token: null, user: null, robot: null, motion: 0, run: null, lost: false };
+const app = { token: null, user: null, robot: null, motion: 0, run: null, lost: false, safety: null, safetyUrl: null };
 
 // -- talking to the server ---------------------------------------------------------------------
 
@@ -116,24 +116,34 @@ async function login(token) {
     for (const el of document.querySelectorAll(`.${role}-only`)) el.hidden = RANK[app.user.role] < rank;
   }
   connectState();
+  connectSafety();
   await refreshAll();
   return true;
 }
 
 // -- the e-stop, on every page -------------------------------------------------------------------
 
-// Both paths at once: a message on the open state stream (no new connection, no queue) and the
-// route; the controller latches on the first and acknowledges both.
+// Every path at once: the safety path (a process of its own beside the API: its WebSocket, and a
+// POST that carries the token as its body, which a browser sends without asking first), the
+// state stream's WebSocket and the API's route. The controller latches on the first to arrive.
 async function estop() {
-  const ws = app.ws;
-  const onStream = ws && ws.readyState === WebSocket.OPEN;
-  if (onStream) ws.send(JSON.stringify({ op: "estop" }));
-  try {
-    const ack = await api("POST", "/api/robot/estop");
-    if (!ack.latched) banner("The robot's controller is not running: nothing moves. Use the hardware e-stop if in doubt.");
-  } catch (err) {
-    if (!onStream) banner(`E-stop request failed: ${err.message}. Use the hardware e-stop.`);
+  const sent = [];
+  for (const ws of [app.safety, app.ws]) {
+    if (ws && ws.readyState === WebSocket.OPEN) {
+      ws.send(JSON.stringify({ op: "estop" }));
+      sent.push(ws);
+    }
   }
+  const direct = app.safetyUrl ? fetch(`${app.safetyUrl}/estop`, { method: "POST", body: app.token }).then((r) => r.ok) : Promise.resolve(false);
+  const routed = api("POST", "/api/robot/estop").then(
+    (ack) => {
+      if (!ack.latched) banner("The robot's controller is not running: nothing moves. Use the hardware e-stop if in doubt.");
+      return true;
+    },
+    () => false,
+  );
+  const [viaSafety, viaApi] = await Promise.all([direct.catch(() => false), routed]);
+  if (!viaSafety && !viaApi && !sent.length) banner("E-stop request failed on every path. Use the hardware e-stop.");
 }
 
 document.addEventListener("keydown", (ev) => {
@@ -198,6 +208,7 @@ function showRobot(s) {
     ["loop period p50 / p99 / max (ms)", `${num(loop.period_p50_ms, 2)} / ${num(loop.period_p99_ms, 2)} / ${num(loop.period_max_ms, 2)}`],
     ["missed deadlines", `${loop.missed ?? "-"} of ${loop.ticks ?? "-"} periods${loop.realtime_priority === false ? " (normal priority)" : ""}`],
     ["controller", ctl.alive === false ? `lost: ${ctl.lost}` : `running${ctl.pid ? `, pid ${ctl.pid}` : ""}${ctl.external ? ", apart" : ""}`],
+    ["safety path", s.safety_path === false ? "not running (a reset starts it)" : app.safety && app.safety.readyState === WebSocket.OPEN ? "connected" : "connecting"],
   ];
   // text nodes, never markup: a fault's detail carries user names
   const body = document.createDocumentFragment();
@@ -241,10 +252,40 @@ function liveForce(s) {
 }
 
 // On the state stream when it is open (the route otherwise): straight to the controller.
+// The safety path's WebSocket when it is open, else the state stream's, else the route.
 function heartbeat() {
-  const ws = app.ws;
-  if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ op: "heartbeat" }));
-  else api("POST", "/api/robot/heartbeat").catch(() => {});
+  for (const ws of [app.safety, app.ws]) {
+    if (ws && ws.readyState === WebSocket.OPEN) {
+      ws.send(JSON.stringify({ op: "heartbeat" }));
+      return;
+    }
+  }
+  api("POST", "/api/robot/heartbeat").catch(() => {});
+}
+
+// The safety path (GET /api/robot/safety): its address and a WebSocket to it, opened again
+// when it closes.
+async function connectSafety() {
+  if (app.safety || !app.token) return;
+  try {
+    app.safetyUrl = (await api("GET", "/api/robot/safety")).url;
+  } catch {
+    app.safetyUrl = null;
+  }
+  if (!app.safetyUrl) {
+    setTimeout(connectSafety, 2000);
+    return;
+  }
+  const ws = new WebSocket(`${app.safetyUrl.replace(/^http/, "ws")}/ws?token=${encodeURIComponent(app.token)}`);
+  app.safety = ws;
+  ws.onmessage = (ev) => {
+    const ack = JSON.parse(ev.data);
+    if (ack.op === "estop" && !ack.ok) banner(`The safety path could not stop the robot: ${ack.error}. Use the hardware e-stop.`);
+  };
+  ws.onclose = () => {
+    app.safety = null;
+    if (app.token) setTimeout(connectSafety, 1000);
+  };
 }
 
 setInterval(() => {

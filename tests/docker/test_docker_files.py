@@ -109,7 +109,7 @@ def test_the_compose_file_runs_the_console_on_postgresql(monkeypatch: pytest.Mon
     assert settings.database() == app["environment"]["DATABASE_URL"]
     assert settings.host == "0.0.0.0"
     published = {p.split(":")[1] for p in app["ports"]}
-    assert published == {str(settings.port), str(settings.viewer_port)}
+    assert published == {str(settings.port), str(settings.safety_port), str(settings.viewer_port)}
     mounts = {v.split(":")[0]: v.split(":")[1] for v in app["volumes"] + db["volumes"]}
     assert mounts["data"] == str(settings.data)
     assert set(mounts) <= set(doc["volumes"])
