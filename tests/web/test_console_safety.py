@@ -236,3 +236,29 @@ def test_console_estop_during_a_measure(
     else:
         assert job["status"] == "failed" and "estop" in job["error"], job
     _reset_from_the_page(page, http)
+
+
+def test_console_store_banner_while_the_store_is_locked(
+    served: Served, page: Any, http: httpx.Client
+) -> None:
+    """The store refusing writes (another process holds SQLite's write lock): the page shows the
+    degraded store in a banner, and its E-STOP still latches; the banner goes once the robot's
+    events are stored again."""
+    import sqlite3
+
+    banner = page.get_by_test_id("store-banner")
+    assert banner.is_hidden()
+    conn = sqlite3.connect(served.data / "stalkbot.db", timeout=30, isolation_level=None)
+    try:
+        conn.execute("BEGIN EXCLUSIVE")
+        page.get_by_test_id("estop").click()
+        _wait(lambda: _ok(http.get("/api/robot/state"))["state"] == "estopped", 5, "latched")
+        banner.get_by_text("The store is refusing writes").wait_for(timeout=30_000)
+        assert "The e-stop still works" in (banner.text_content() or "")
+        http.post("/api/robot/reset")
+        page.keyboard.press("Space")
+        _wait(lambda: _ok(http.get("/api/robot/state"))["state"] == "estopped", 5, "latched")
+    finally:
+        conn.execute("ROLLBACK")
+        conn.close()
+    banner.wait_for(state="hidden", timeout=30_000)

@@ -10,10 +10,10 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
-from typing import Any
+from pathlib import Path
 
 import pytest
-from api_support import CYLINDER_FAST, Api, Heartbeat
+from api_support import CYLINDER_FAST, Api, Heartbeat, upload
 
 
 @pytest.fixture
@@ -248,13 +248,12 @@ def test_the_event_log_keeps_estops_resets_and_faults(robot: Api) -> None:
     assert _state(api)["log_backlog"] == 0 and _state(api)["log_error"] is None
 
 
-def test_routines_hold_while_the_api_process_is_busy(
-    robot: Api, cylinder_run: dict[str, Any]
-) -> None:
+def test_routines_hold_while_the_api_process_is_busy(robot: Api, stalk_ply: Path) -> None:
     """The app runs in this process: threads hammering it and a pipeline run (its job) keep it
     busy, and the routines still see no comm or heartbeat fault (the loop is elsewhere)."""
     api = robot
     plot = api.ok("POST", "/api/plots", json={"row": "busy", "plot": "1"})
+    cloud = upload(api, stalk_ply, name="busy.ply").json()  # its own: others count their runs
     stop = threading.Event()
     first_event = api.ok("GET", "/api/robot/events?limit=1", "viewer")["items"][0]["id"]
 
@@ -270,7 +269,7 @@ def test_routines_hold_while_the_api_process_is_busy(
             j += 1
 
     def detect() -> None:
-        body = {"cloud_id": cylinder_run["cloud_id"], "pipeline": "cylinder",
+        body = {"cloud_id": cloud["id"], "pipeline": "cylinder",
                 "params": CYLINDER_FAST, "up": [0, -1, 0]}  # fmt: skip
         while not stop.is_set():
             api.wait(api.ok("POST", "/api/runs", json=body)["id"])
@@ -296,3 +295,12 @@ def test_routines_hold_while_the_api_process_is_busy(
     events = api.ok("GET", "/api/robot/events?limit=1000", "viewer")["items"]
     faults = [e for e in events if e["id"] > first_event and e["state"] == "fault"]
     assert faults == [], faults
+
+
+def test_a_viewers_heartbeats_do_not_keep_a_drive_going(robot: Api) -> None:
+    api = robot
+    x0 = float(_state(api)["x_m"])  # type: ignore[arg-type]
+    with Heartbeat(api, role="viewer"):  # refused (403): they never reach the controller
+        job = api.wait(api.ok("POST", "/api/robot/move", json={"x": x0 + 3.0})["id"], 10)
+    assert job["status"] == "failed" and "heartbeat lost" in job["error"], job
+    assert _state(api)["fault"] == "heartbeat_timeout"
