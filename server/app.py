@@ -12,6 +12,7 @@ be reached or written (PostgreSQL down, SQLite locked by another process or read
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import gc
 import logging
@@ -112,9 +113,9 @@ def start_robot(
     return RobotService.start_child(process, on_event=store_event)
 
 
-def start_safety(settings: Settings, robot: RobotService) -> ChildProcess:
+def launch_safety(settings: Settings, robot: RobotService) -> ChildProcess:
     """The safety path (:mod:`server.safety`) on ``settings.safety_port``, linked to the
-    robot's controller, started."""
+    robot's controller, launched (its ``ready`` waits for it)."""
     safety = ChildProcess(
         "server.safety",
         ["--robot-host", robot.host, "--robot-port", str(robot.port)],
@@ -123,7 +124,7 @@ def start_safety(settings: Settings, robot: RobotService) -> ChildProcess:
         port=settings.safety_port,
         env={"STALKBOT_ROBOT_TOKEN": robot.token or "", "DATABASE_URL": settings.database()},
     )
-    safety.start()
+    safety.launch()
     return safety
 
 
@@ -235,59 +236,60 @@ def stand_in_starter_field(app: FastAPI) -> None:
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
     settings.data.mkdir(parents=True, exist_ok=True)
-    controller = launch_controller(settings)  # it starts while the store migrates
-    engine = make_engine(settings.database())
-    migrate(engine)
-    failed = recover(engine)
-    if failed:
-        log.warning("marked jobs of a previous server process failed", extra={"jobs": failed})
-    app.state.engine = engine
-    app.state.users = {}
-    app.state.jobs = JobManager(
-        engine,
-        settings.workers,
-        settings.data,
-        max_jobs_per_user=settings.max_jobs_per_user,
-        max_jobs_total=settings.max_jobs_total,
-    )
-    if settings.warm_workers:
-        app.state.jobs.warm_up()
-    app.state.readings = readings = ReadingWriter(engine)
-    readings.start()
-    app.state.events = events = EventLog(engine)
-    events.start()
-    try:
-        app.state.robot = robot = start_robot(settings, controller, events)
-        app.state.safety = safety = start_safety(settings, robot)
-    except BaseException:
+    # each part is stopped, in reverse order, when the server stops or a later part fails
+    with contextlib.ExitStack() as parts:
+        controller = launch_controller(settings)  # it starts while the store migrates
         if controller is not None:
-            controller.stop()
-        raise
-
-    robot.extra_state = lambda: {
-        "log_backlog": events.backlog,
-        "log_error": events.error,
-        "safety_path": safety.exit_reason() is None,
-    }
-    app.state.robot_plot = None
-    app.state.viewer = None  # the 3-D view starts on first use (server/api/viewer.py)
-    if settings.starter_field:
-        stand_in_starter_field(app)
-    # What the start-up made (the modules, the app, the store's metadata) lives as long as the
-    # process; a full collection walking it held every request back by a tenth of a second.
-    gc.collect()
-    gc.freeze()
-    try:
+            parts.callback(controller.stop)
+        engine = make_engine(settings.database())
+        parts.callback(engine.dispose)
+        migrate(engine)
+        failed = recover(engine)
+        if failed:
+            log.warning("marked jobs of a previous server process failed", extra={"jobs": failed})
+        app.state.engine = engine
+        app.state.users = {}
+        app.state.jobs = jobs = JobManager(
+            engine,
+            settings.workers,
+            settings.data,
+            max_jobs_per_user=settings.max_jobs_per_user,
+            max_jobs_total=settings.max_jobs_total,
+        )
+        parts.callback(jobs.close)
+        if settings.warm_workers:
+            jobs.warm_up()
+        app.state.readings = readings = ReadingWriter(engine)
+        readings.start()
+        parts.callback(readings.close)
+        app.state.events = events = EventLog(engine)
+        events.start()
+        parts.callback(events.close)
+        app.state.robot = robot = start_robot(settings, controller, events)
+        parts.callback(robot.close)
+        app.state.safety = safety = launch_safety(settings, robot)  # ready below
+        parts.callback(safety.stop)
+        robot.extra_state = lambda: {
+            "log_backlog": events.backlog,
+            "log_error": events.error,
+            "safety_path": safety.exit_reason() is None,
+        }
+        app.state.robot_plot = None
+        app.state.viewer = None  # the 3-D view starts on first use (server/api/viewer.py)
+        parts.callback(_close_viewer, app)
+        if settings.starter_field:
+            stand_in_starter_field(app)
+        safety.ready()  # it started while the rest did
+        # What the start-up made (the modules, the app, the store's metadata) lives as long as
+        # the process; full collections walking it would hold requests back.
+        gc.collect()
+        gc.freeze()
         yield
-    finally:
-        safety.stop()
-        robot.close()
-        app.state.jobs.close()
-        readings.close()
-        events.close()
-        if getattr(app.state, "viewer", None) is not None:
-            app.state.viewer.close()
-        engine.dispose()
+
+
+def _close_viewer(app: FastAPI) -> None:
+    if getattr(app.state, "viewer", None) is not None:
+        app.state.viewer.close()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

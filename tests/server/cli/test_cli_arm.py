@@ -113,7 +113,7 @@ def test_simulate_on_a_twin_field(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_bench_arm_prints_the_figures() -> None:
     p = run("bench", "arm", "--ik-batch", "20000", "--loop-s", "0.5", "--estop-runs", "1",
-            "--estop-sweep", "2")  # fmt: skip
+            "--estop-sweep", "2", "--targets", "3", "--estop-targets", "1")  # fmt: skip
     assert p.returncode == 0, p.stderr
     for words in ("M solves/s", "period error p50", "time to target", "e-stop", "sweep"):
         assert words in p.stdout
