@@ -243,6 +243,8 @@ class ControllerClient:
             if motion is not None and motion.progress is not None:
                 motion.progress(float(message.get("fraction", 0.0)), str(message.get("message")))
         elif kind == "done":
+            if isinstance(message.get("snapshot"), dict):
+                self._adopt(message["snapshot"])
             with self._lock:
                 motion = self._motions.pop(message.get("id") or -1, None)
             if motion is not None:

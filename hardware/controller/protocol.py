@@ -5,7 +5,8 @@ token); every command carries an ``id`` the client chose and is answered by an `
 the same id, at once: accepted (``ok`` true) or refused with the reason (``error``). A motion
 (``move``, ``sweep``, ``jog``, ``measure``) that was accepted later sends ``progress`` messages
 and ends with one ``done`` (``ok`` and its ``result``, or ``error`` with the ``kind`` of
-ending: ``refused``, ``stopped``, ``cancelled``). Unasked, the controller streams ``state``
+ending: ``refused``, ``stopped``, ``cancelled``) and the ``snapshot`` of the robot as the motion
+left it, as an ``ack`` carries the one it was accepted in. Unasked, the controller streams ``state``
 snapshots (the robot, the loop's health) at the state rate and every supervisor ``event``.
 
 Numeric arrays (a reading's force trace, its joint record) travel as base64 of their bytes
