@@ -187,12 +187,16 @@ def _wait(http: httpx.Client, job_id: int, timeout_s: float = 120.0) -> dict[str
         time.sleep(0.05)
 
 
-def _ready(http: httpx.Client) -> None:
-    """Reset a stopped robot and wait until it is idle."""
+def _ready(http: httpx.Client, after_s: float = 0.0) -> None:
+    """Reset a stopped robot and wait until it is idle, reading only states the controller made
+    after ``after_s`` (monotonic clock): an e-stop latched through the safety path reaches the
+    API's copy of the state with the next state message."""
     deadline = time.monotonic() + 30
     while True:
         state = http.get("/api/robot/state").json()
-        if state["busy"] is None and state["state"] in ("fault", "estopped"):
+        if float(state["t_monotonic_s"]) < after_s:
+            pass
+        elif state["busy"] is None and state["state"] in ("fault", "estopped"):
             http.post("/api/robot/reset")
         elif state["busy"] is None:
             return
@@ -208,7 +212,7 @@ def _estop_latency(http: httpx.Client, url: str) -> float:
     if r.status_code != 200 or not ack.get("latched"):
         raise StalkbotError(f"POST {url}: {r.status_code} {r.text}")
     latency = float(ack["latched_at_s"]) - t0
-    _ready(http)
+    _ready(http, after_s=float(ack["latched_at_s"]))
     return latency
 
 

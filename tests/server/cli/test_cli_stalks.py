@@ -112,22 +112,23 @@ def test_detect_stalks_user_errors(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_bench_stalks_on_a_twin_scene(tmp_path: Path) -> None:
-    """One small twin flash scene (generated, 5 frames stitched by ICP) through both sets."""
+    """One small twin flash scene (generated, 5 frames stitched by ICP) through both sets (the
+    clumps variant's own scenes are test_clumps's)."""
     out = tmp_path / "bench.json"
     cache = str(tmp_path / "twin")
     proc = run("bench", "stalks", "--scenes", "1", "--first-seed", "7", "--train-scenes", "1",
-               "--train-seed", "3", "--variant", "baseline", "--variant", "clumps", "--scale",
+               "--train-seed", "3", "--variant", "baseline", "--scale",
                "0.25", "--row-length", "0", "--thin-points", "300000", "--cache", cache,
                "--json", str(out))  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "published discrete baseline/held_out" in proc.stdout
-    assert "default   discrete clumps/train" in proc.stdout
+    assert "default   discrete baseline/train" in proc.stdout
     assert "default   thin 300k" in proc.stdout
     figures = json.loads(out.read_text())
     assert {k for k in figures["default"] if k.startswith("discrete ")} == {
-        f"discrete {v}/{s}" for v in ("baseline", "clumps") for s in ("train", "held_out")
+        f"discrete baseline/{s}" for s in ("train", "held_out")
     }
-    assert (tmp_path / "twin" / "flash_seed3_frames5_scale0.25_clumps" / "manifest.json").exists()
+    assert (tmp_path / "twin" / "flash_seed3_frames5_scale0.25" / "manifest.json").exists()
     pub = figures["published"]["discrete baseline/held_out"]
     dflt = figures["default"]["discrete baseline/held_out"]
     thin = figures["default"]["discrete_thinned"]
