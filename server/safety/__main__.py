@@ -3,22 +3,48 @@
 It listens on ``--host``/``--port`` (0: any free port, written to ``--ready-fd``), links to the
 controller at ``--robot-host``/``--robot-port`` (its token in ``STALKBOT_ROBOT_TOKEN``), reads
 users from the store at ``DATABASE_URL`` (kept out of the command line, which any user of the
-machine can read), and stops when the server process ``--parent-pid`` is gone. It
-runs at a raised priority where permitted: it does little, and that little must not wait.
+machine can read), and stops when the server process ``--parent-pid`` is gone.
+
+It does little, and that little must not wait: it runs under SCHED_FIFO where permitted, below
+the controller's threads (so the loop still comes first) and above everything of the web side
+(the API process and its workers, which cannot then delay an e-stop however busy they are);
+otherwise at a raised nice level, otherwise as the server does, saying so.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
 import os
 import socket
 import sys
 import threading
 
+SAFETY_PRIORITY = 20
+"""SCHED_FIFO priority: under the controller's (hardware.controller.run), over any normal task."""
 SAFETY_NICENESS = -10
 PARENT_POLL_S = 0.2
+
+
+def _raise_priority() -> None:
+    """Before any thread starts, so that every thread of the process inherits it."""
+    from hardware.clock import set_realtime_priority
+
+    if set_realtime_priority(SAFETY_PRIORITY):
+        return
+    try:
+        os.nice(SAFETY_NICENESS)
+    except OSError:
+        logging.getLogger("stalkbot.safety").warning(
+            "the safety path runs at normal priority (SCHED_FIFO or a raised nice level needs "
+            "root or CAP_SYS_NICE): a busy machine can delay its e-stops"
+        )
+        return
+    logging.getLogger("stalkbot.safety").warning(
+        "the safety path runs at nice %d, not real-time priority: a busy machine can delay its "
+        "e-stops a little",
+        SAFETY_NICENESS,
+    )
 
 
 def main() -> int:
@@ -33,8 +59,7 @@ def main() -> int:
     logging.basicConfig(
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
     )
-    with contextlib.suppress(OSError):  # not permitted: it runs as the server does
-        os.nice(SAFETY_NICENESS)
+    _raise_priority()
     import uvicorn
 
     from server.safety.gateway import Link, Users, build_app, wait_linked

@@ -16,7 +16,9 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
+from hardware.controller.run import CONNECTIONS_PRIORITY
 from server.bench import Served, add_user, serve
+from server.safety.__main__ import SAFETY_PRIORITY
 
 pytestmark = pytest.mark.slow
 
@@ -102,6 +104,21 @@ def test_fault_api_frozen_the_safety_path_still_latches(served: Served) -> None:
         os.kill(served.process.pid, signal.SIGCONT)
     assert _state(served)["state"] == "estopped"
     _api(served, "POST", "/api/robot/reset")
+
+
+def test_every_thread_of_the_safety_path_runs_under_the_controller_and_over_the_api(
+    served: Served,
+) -> None:
+    pid = _safety_pid(served)
+    if os.geteuid() != 0:
+        pytest.skip("real-time priority needs root (CI runs as root)")
+    threads = [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
+    assert len(threads) > 1  # the server's and the controller link's at least
+    for tid in threads:
+        assert os.sched_getscheduler(tid) == os.SCHED_FIFO, tid
+        assert os.sched_getparam(tid).sched_priority == SAFETY_PRIORITY, tid
+    assert 0 < SAFETY_PRIORITY < CONNECTIONS_PRIORITY
+    assert os.sched_getscheduler(served.process.pid) == os.SCHED_OTHER  # the API process
 
 
 def test_fault_safety_path_killed_is_reported_and_reset_starts_it(served: Served) -> None:
