@@ -133,17 +133,20 @@ def test_fault_server_sigkill_during_a_drive_stops_a_controller_run_apart(
 def test_fault_server_sigkill_ends_its_child_controller(tmp_path: Path) -> None:
     with serve(tmp_path / "data") as served:
         with httpx.Client(base_url=served.url, headers=served.headers(), timeout=10) as http:
-            pid = http.get("/api/robot/state").json()["controller"]["pid"]
+            controller = http.get("/api/robot/state").json()["controller"]
+        pid = controller["pid"]
+
+        def gone() -> bool:
+            try:
+                status = Path(f"/proc/{pid}/status").read_text()
+            except FileNotFoundError:
+                return True
+            return "State:\tZ" in status  # ended, waiting to be reaped
+
+        assert controller["alive"] and not controller["external"] and not gone(), controller
         served.kill()
-
-    def gone() -> bool:
-        try:
-            status = Path(f"/proc/{pid}/status").read_text()
-        except FileNotFoundError:
-            return True
-        return "State:\tZ" in status  # ended, waiting to be reaped
-
-    _wait(gone, 5.0, "the child controller ended")
+    assert _wait(gone, 5.0, "the child controller ended") < 5.0
+    assert gone()
 
 
 def test_a_robot_run_needs_a_token_off_loopback() -> None:
