@@ -194,12 +194,10 @@ def _ready(http: httpx.Client, after_s: float = 0.0) -> None:
     deadline = time.monotonic() + 30
     while True:
         state = http.get("/api/robot/state").json()
-        if float(state["t_monotonic_s"]) < after_s:
-            pass
-        elif state["busy"] is None and state["state"] in ("fault", "estopped"):
+        if float(state["t_monotonic_s"]) >= after_s and state["busy"] is None:
+            if state["state"] not in ("fault", "estopped"):
+                return
             http.post("/api/robot/reset")
-        elif state["busy"] is None:
-            return
         if time.monotonic() > deadline:
             raise StalkbotError(f"the robot did not come back to idle: {state}")
         time.sleep(0.05)

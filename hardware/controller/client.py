@@ -221,14 +221,15 @@ class ControllerClient:
 
     def _dispatch(self, message: dict[str, Any]) -> None:
         kind = message.get("type")
+        # an ack's or a motion's end's snapshot, kept before any waiter wakes
+        if isinstance(message.get("snapshot"), dict):
+            self._adopt(message["snapshot"])
         if kind == "state":
             self._adopt(message)
         elif kind == "event":
             if self.on_event is not None:
                 self.on_event(message)
         elif kind == "ack":
-            if isinstance(message.get("snapshot"), dict):
-                self._adopt(message["snapshot"])
             with self._lock:
                 ack = self._acks.pop(message.get("id") or -1, None)
                 if not message.get("ok"):
@@ -243,8 +244,6 @@ class ControllerClient:
             if motion is not None and motion.progress is not None:
                 motion.progress(float(message.get("fraction", 0.0)), str(message.get("message")))
         elif kind == "done":
-            if isinstance(message.get("snapshot"), dict):
-                self._adopt(message["snapshot"])
             with self._lock:
                 motion = self._motions.pop(message.get("id") or -1, None)
             if motion is not None:

@@ -244,8 +244,6 @@ class Controller:
         finally:
             with self._lock:
                 self._busy = None
-        # the state as the motion left it, so that whoever reads its end reads the robot idle
-        reply["snapshot"] = self.snapshot()
         motion.send(reply)
 
     def _after_tick(self) -> None:

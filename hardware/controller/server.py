@@ -180,6 +180,8 @@ class ControllerServer:
                 continue
             if callable(message.get("result")):  # a motion's result, made JSON here
                 message["result"] = message["result"]()
+            if message.get("type") == "done":  # the robot as the motion left it, as an ack
+                message.setdefault("snapshot", self.controller.snapshot())
             data = encode(message)
             for session in [target] if target is not None else list(self._sessions):
                 if session.greeted and not session.closed:
