@@ -5,7 +5,7 @@ A run is the same run when its dataset, its pipeline and its validated parameter
 same: :func:`run_key` hashes the dataset's checksum (the SHA-256 of its manifest), the
 pipeline's name and the parameters as canonical JSON (keys sorted, no spaces), so a batch that
 resumes finds what an interrupted one finished, whatever order the datasets come in and however
-the parameter file was written. The server keeps the key on each run (``server/batch/``).
+the parameter file was written. The server keeps the key on each run (``server/services/batch/``).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ At start-up it creates the data directory, applies the database migrations, mark
 previous process left running as failed, and starts the job manager (and the robot); at
 shutdown it stops them. A user's mistake (:class:`pipeline.errors.StalkbotError`) answers 400
 with its message; a job over the bounds on queued and running jobs
-(:class:`server.jobs.TooManyJobs`) 429 with Retry-After; a request body larger than the
+(:class:`server.services.jobs.TooManyJobs`) 429 with Retry-After; a request body larger than the
 settings allow is refused (413) from its declared size, before it is read. A store that cannot
 be reached or written (PostgreSQL down, SQLite locked by another process or read-only) answers
 503 in one line, its disk full 507; the data folder full answers 507.
@@ -37,8 +37,8 @@ from hardware.controller.process import ChildProcess, ControllerProcess
 from pipeline.errors import StalkbotError
 from server.api import ROUTERS
 from server.api.robot_fast import RobotFastPath
-from server.jobs import JobManager, TooManyJobs, recover
-from server.robot import RobotService
+from server.services.jobs import JobManager, TooManyJobs, recover
+from server.services.robot import RobotService
 from server.settings import Settings
 from server.store.db import make_engine, migrate, store_failure
 from server.store.event_log import EventLog, LoggedEvent
@@ -187,9 +187,9 @@ def stand_in_starter_field(app: FastAPI) -> None:
     the starter field first (a job) and stand it there once it is stored."""
     from sqlmodel import select
 
-    from server.api.datasets import submit_twin
-    from server.robot import load_twin_field
-    from server.schemas import TwinCreate
+    from server.api.schemas import TwinCreate
+    from server.services.datasets import submit_twin
+    from server.services.robot import load_twin_field
     from server.store.models import Dataset, JobStatus
 
     robot, settings, engine = app.state.robot, app.state.settings, app.state.engine

@@ -19,7 +19,7 @@ from urllib.parse import parse_qs, urlsplit
 from pydantic import BaseModel, TypeAdapter, ValidationError
 from sqlmodel import Session
 
-from server.export.brapi import (
+from server.services.export.brapi import (
     Observation,
     ObservationNewRequest,
     ObservationUnit,

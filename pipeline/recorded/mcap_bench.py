@@ -4,7 +4,8 @@ frames, issue 14).
 
 The dataset is generated into a cache folder on first use and reused after; the caller runs the
 pipeline on it (``stalkbot bench mcap`` runs the server's own dataset run,
-:func:`server.tasks.detect_on_dataset`), so this module needs neither the server nor the arm.
+:func:`server.services.tasks.detect_on_dataset`), so this module needs neither the server nor the
+arm.
 
 Measured (2 cores, shared with other work; ``stalkbot bench mcap --data-dir CACHE [--compression
 C]``): 5 frames, 2.54 M points, pipeline C's 9 stalks and 34 grasp points, 5 runs: LZ4 (the

@@ -22,7 +22,8 @@ topic                      schema                    what
 Frames: ``world`` (the dataset's, +z up) and one per dataset frame, ``camera_<index>`` (or
 ``<sensor_frame>_<index>`` for a recording that names its sensor), placed by the frame's pose
 ``T_world_sensor``. The result is in the frame of the cloud it was found in (a run on a
-dataset: the first frame's, :func:`server.tasks.detect_on_dataset`); a label names its frame.
+dataset: the first frame's, :func:`server.services.tasks.detect_on_dataset`); a label names its
+frame.
 
 Times: a frame's ``stamp_ns`` when every frame has one (a recording), else ``start_ns`` plus
 :attr:`McapParams.frame_spacing_s` per frame (the twin). The scene updates are logged at the

@@ -1,5 +1,5 @@
 """``/api/batches``: one pipeline over many stored datasets, as a job (``stalkbot batch``'s
-runner, :mod:`server.batch.runner`).
+runner, :mod:`server.services.batch.runner`).
 
 ``POST`` checks the parameters and that every dataset exists at once (a bad one is a 4xx,
 nothing is queued), makes the batch's row and queues the batch as a job of kind ``batch`` on a
@@ -22,11 +22,11 @@ from sqlmodel import Session, select
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback
 from pipeline.results import PipelineName
-from server.batch.engines import EngineParams, error_text
-from server.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
-from server.schemas import MAX_ID, Id, Page
+from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
+from server.api.schemas import MAX_ID, Id, Page
+from server.services.batch.engines import EngineParams, error_text
+from server.services.tasks import pipeline_params
 from server.store.models import Batch, BatchItem, Dataset, Job, JobStatus
-from server.tasks import pipeline_params
 
 router = APIRouter(prefix="/batches", tags=["batches"])
 
@@ -123,7 +123,7 @@ def start_batch(
     body: BatchCreate, session: SessionDep, user: Operator, jobs: JobsDep, settings: SettingsDep
 ) -> BatchStarted:
     """Queue a batch; poll ``GET /api/batches/{batch_id}`` (or the job)."""
-    from server.batch.runner import BatchInput, BatchSpec, mark_ended, run_batch
+    from server.services.batch.runner import BatchInput, BatchSpec, mark_ended, run_batch
 
     try:
         pipeline_params(body.pipeline, body.preset, body.params)

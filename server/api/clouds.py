@@ -14,11 +14,11 @@ from sqlmodel import select
 
 from pipeline.cloud import CLOUD_SUFFIXES
 from pipeline.errors import InputFileError
+from server.api.deps import CloudDep, CurrentUser, Labeller, PagingDep, SessionDep, SettingsDep
+from server.api.schemas import CloudCreated, CloudPublic, Id, Page
 from server.api.uploads import save_upload
-from server.deps import CloudDep, CurrentUser, Labeller, PagingDep, SessionDep, SettingsDep
-from server.schemas import CloudCreated, CloudPublic, Id, Page
+from server.services.tasks import cloud_facts
 from server.store.models import Cloud, utcnow
-from server.tasks import cloud_facts
 
 router = APIRouter(prefix="/clouds", tags=["clouds"])
 

@@ -6,13 +6,11 @@ dataset, its frames' clouds and their checksums are recorded in one transaction.
 """
 
 import json
-import uuid
-from typing import Any
 
 from fastapi import APIRouter, status
-from sqlmodel import Session, select
+from sqlmodel import select
 
-from server.deps import (
+from server.api.deps import (
     CurrentUser,
     DatasetDep,
     JobsDep,
@@ -21,73 +19,18 @@ from server.deps import (
     SessionDep,
     SettingsDep,
 )
-from server.jobs import JobManager
-from server.schemas import DatasetDetail, DatasetPublic, FramePublic, JobStarted, Page, TwinCreate
-from server.settings import Settings
-from server.store.models import Cloud, Dataset, Job
-from server.tasks import generate_twin
+from server.api.schemas import (
+    DatasetDetail,
+    DatasetPublic,
+    FramePublic,
+    JobStarted,
+    Page,
+    TwinCreate,
+)
+from server.services.datasets import submit_twin
+from server.store.models import Cloud, Dataset
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
-
-
-def record_dataset(
-    session: Session, job: Job, facts: dict[str, Any], rel: str, name: str, kind: str
-) -> Dataset:
-    """The dataset row and one cloud row per frame, from :func:`server.tasks.dataset_facts`."""
-    ds = Dataset(
-        name=name,
-        kind=kind,
-        path=rel,
-        profile=facts["profile"],
-        seed=facts["seed"],
-        frames=len(facts["frames"]),
-        manifest_sha256=facts["manifest_sha256"],
-        has_truth=facts["has_truth"],
-        generator=facts["generator"],
-        job_id=job.id,
-        user_id=job.user_id,
-    )
-    session.add(ds)
-    session.flush()
-    for f in facts["frames"]:
-        cloud_facts = {k: v for k, v in f.items() if k not in ("index", "cloud", "pose")}
-        session.add(
-            Cloud(
-                name=f"{name} frame {f['index']}",
-                path=f"{rel}/{f['cloud']}",
-                dataset_id=ds.id,
-                frame_index=f["index"],
-                pose=f["pose"],
-                user_id=job.user_id,
-                **cloud_facts,
-            )
-        )
-    return ds
-
-
-def submit_twin(
-    jobs: JobManager,
-    settings: Settings,
-    body: TwinCreate,
-    user_id: int | None,
-) -> Job:
-    """Start generating the twin ``body`` asks for as a job (its result names the dataset)."""
-    rel = f"datasets/{uuid.uuid4().hex}"
-    (settings.data / "datasets").mkdir(parents=True, exist_ok=True)
-    name = f"twin {body.profile} seed {body.seed}"
-
-    def store(session: Session, job: Job, facts: dict[str, Any]) -> dict[str, Any]:
-        ds = record_dataset(session, job, facts, rel, name, "twin")
-        return {"dataset_id": ds.id}
-
-    return jobs.submit(
-        "twin",
-        generate_twin,
-        (body.model_dump(), str(settings.data / rel)),
-        store,
-        params=body.model_dump(),
-        user_id=user_id,
-    )
 
 
 @router.post("/twin", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)

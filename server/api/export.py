@@ -1,8 +1,8 @@
 """``/api/export``: the store in other systems' formats.
 
 ``GET /api/export/brapi`` answers the penetrometer readings and stalk counts as BrAPI v2.1
-(:mod:`server.export.brapi_export` says what becomes what): without ``?resource=``, one JSON
-object ``{"observationVariables", "observationUnits", "observations"}`` of three BrAPI list
+(:mod:`server.services.export.brapi_export` says what becomes what): without ``?resource=``, one
+JSON object ``{"observationVariables", "observationUnits", "observations"}`` of three BrAPI list
 responses; with ``?resource=observationvariables|observationunits|observations``, that list
 response alone. ``?page=`` (from 0) and ``?pageSize=`` (default 1000, BrAPI's) page each list
 as BrAPI does: ``metadata.pagination`` has the page, its size, the total count and pages. The
@@ -18,16 +18,16 @@ from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
-from server.deps import CurrentUser, SessionDep
-from server.export.brapi import (
+from server.api.deps import CurrentUser, SessionDep
+from server.api.schemas import MAX_ID
+from server.services.export.brapi import (
     ListResponse,
     Observation,
     ObservationUnit,
     ObservationVariable,
     dump,
 )
-from server.export.brapi_export import export_store
-from server.schemas import MAX_ID
+from server.services.export.brapi_export import export_store
 
 router = APIRouter(prefix="/export", tags=["export"])
 

@@ -2,8 +2,8 @@
 
 from fastapi import APIRouter
 
-from server.deps import CurrentUser
-from server.schemas import Health, Me
+from server.api.deps import CurrentUser
+from server.api.schemas import Health, Me
 
 router = APIRouter(tags=["health"])
 

@@ -18,12 +18,12 @@ from sqlmodel import Session
 from pipeline.recorded.ingest import IngestParams
 from pipeline.recorded.topics import IngestTopics
 from pipeline.results import first_validation_error
-from server.api.datasets import record_dataset
+from server.api.deps import JobsDep, Operator, SettingsDep
+from server.api.schemas import JobStarted
 from server.api.uploads import save_upload
-from server.deps import JobsDep, Operator, SettingsDep
-from server.schemas import JobStarted
+from server.services.tasks import ingest_recording
+from server.store.datasets import record_dataset
 from server.store.models import Job
-from server.tasks import ingest_recording
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
 

@@ -5,8 +5,8 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Query, status
 from sqlmodel import select
 
-from server.deps import CurrentUser, JobDep, JobsDep, Operator, PagingDep, SessionDep
-from server.schemas import JobPublic, JobStarted, Page
+from server.api.deps import CurrentUser, JobDep, JobsDep, Operator, PagingDep, SessionDep
+from server.api.schemas import JobPublic, JobStarted, Page
 from server.store.models import Job, JobStatus
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])

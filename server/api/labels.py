@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException, Path, Query, status
 from fastapi.responses import Response
 from sqlmodel import Session, func, select
 
-from server.deps import (
+from server.api.deps import (
     CurrentUser,
     LabelDep,
     Labeller,
@@ -19,7 +19,15 @@ from server.deps import (
     SessionDep,
     one_or_404,
 )
-from server.schemas import MAX_ID, Id, LabelCreate, LabelPublic, LabelUpdate, Page
+from server.api.schemas import (
+    MAX_ID,
+    TYPICAL_RADIUS_M,
+    Id,
+    LabelCreate,
+    LabelPublic,
+    LabelUpdate,
+    Page,
+)
 from server.store.models import (
     Cloud,
     Detection,
@@ -35,10 +43,6 @@ from server.store.models import (
 )
 
 router = APIRouter(tags=["labels"])
-
-TYPICAL_RADIUS_M = 0.011
-"""A detection accepted without a radius (pipeline C sizes no stalks) gets the thesis's typical
-stalk, 22 mm across (Appendix E); the labeller adjusts it."""
 
 
 def label_public(session: Session, label: Label) -> LabelPublic:

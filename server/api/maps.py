@@ -17,10 +17,18 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from sqlmodel import Session
 
 from pipeline.stalks.rowmap import RowMap, RowMapParams, csv_text
-from server.deps import CurrentUser, JobDep, JobsDep, Operator, SessionDep, SettingsDep, one_or_404
-from server.schemas import Id, JobStarted
+from server.api.deps import (
+    CurrentUser,
+    JobDep,
+    JobsDep,
+    Operator,
+    SessionDep,
+    SettingsDep,
+    one_or_404,
+)
+from server.api.schemas import Id, JobStarted
+from server.services.tasks import row_map_job
 from server.store.models import Dataset, Job, JobStatus
-from server.tasks import row_map_job
 
 router = APIRouter(prefix="/maps", tags=["maps"])
 

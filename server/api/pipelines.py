@@ -6,8 +6,8 @@ from typing import Any, Literal
 from fastapi import APIRouter
 from pydantic import BaseModel
 
-from server.deps import CurrentUser
-from server.tasks import presets
+from server.api.deps import CurrentUser
+from server.services.tasks import presets
 
 router = APIRouter(prefix="/pipelines", tags=["pipelines"])
 

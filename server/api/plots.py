@@ -3,8 +3,8 @@
 from fastapi import APIRouter, HTTPException, status
 from sqlmodel import select
 
-from server.deps import CurrentUser, Labeller, PagingDep, PlotDep, SessionDep
-from server.schemas import Page, PlotCreate, PlotPublic
+from server.api.deps import CurrentUser, Labeller, PagingDep, PlotDep, SessionDep
+from server.api.schemas import Page, PlotCreate, PlotPublic
 from server.store.models import Plot
 
 router = APIRouter(prefix="/plots", tags=["plots"])

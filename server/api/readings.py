@@ -15,8 +15,8 @@ from pydantic import BaseModel, ValidationError
 from sqlmodel import Session, select
 
 from pipeline.results import first_validation_error
-from server.deps import CurrentUser, Labeller, PagingDep, ReadingDep, SessionDep, one_or_404
-from server.schemas import Id, Page, ReadingCreate, ReadingDetail, ReadingPublic
+from server.api.deps import CurrentUser, Labeller, PagingDep, ReadingDep, SessionDep, one_or_404
+from server.api.schemas import Id, Page, ReadingCreate, ReadingDetail, ReadingPublic
 from server.store.models import Label, Plot, Reading, ReadingSource, User, utcnow
 
 router = APIRouter(prefix="/readings", tags=["readings"])

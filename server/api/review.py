@@ -10,7 +10,7 @@ from sqlmodel import select
 
 from pipeline.evaluate import MatchParams, Truth, TruthStalk, evaluate_result
 from pipeline.results import DetectionResult
-from server.deps import CurrentUser, RunDep, SessionDep
+from server.api.deps import CurrentUser, RunDep, SessionDep
 from server.store.models import Cloud, Job, JobStatus, Label, LabelStatus, Reading, ReadingSource
 
 router = APIRouter(prefix="/review", tags=["review"])

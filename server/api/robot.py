@@ -26,18 +26,25 @@ from fastapi import (
     status,
 )
 from fastapi.concurrency import run_in_threadpool
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlmodel import Session, select
 
 from hardware.controller.client import Motion
 from hardware.reach import to_robot
 from pipeline.errors import StalkbotError
-from server.api.labels import TYPICAL_RADIUS_M
-from server.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, one_or_404
-from server.robot import RobotService, reading_from
-from server.schemas import MAX_ID, Finite, Id, JobStarted, Page, RobotEventPublic, Vec3
-from server.security import hash_token
-from server.store.event_log import LoggedEvent
+from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, one_or_404
+from server.api.robot_deps import latch_estop, log_event, robot_service, started
+from server.api.robot_models import (
+    Ack,
+    EstopAck,
+    JogRequest,
+    LoopHistograms,
+    MeasureRequest,
+    MoveRequest,
+    RobotState,
+    SafetyPath,
+)
+from server.api.schemas import TYPICAL_RADIUS_M, JobStarted, Page, RobotEventPublic
+from server.services.robot import RobotService, reading_from
 from server.store.models import (
     Cloud,
     Job,
@@ -52,185 +59,16 @@ from server.store.models import (
     Run,
     User,
 )
+from server.store.users import hash_token
 
 log = logging.getLogger("stalkbot.robot")
 router = APIRouter(prefix="/robot", tags=["robot"])
-
-
-class LoopHealth(BaseModel):
-    """The controller's loop: periods (ms) at the 50th and 99th percentiles and the longest,
-    over ``ticks`` periods since it started; how late the 99th percentile of wakes came (ms);
-    ``missed`` deadlines (a period that started more than 1 ms late), ``skipped`` periods, and
-    whether the loop runs at real-time priority."""
-
-    ticks: int
-    period_p50_ms: float
-    period_p99_ms: float
-    period_max_ms: float
-    late_p99_ms: float
-    missed: int
-    skipped: int
-    realtime_priority: bool
-
-
-class ControllerLink(BaseModel):
-    """The controller process: ``alive``, its ``pid`` (None when it runs apart, ``external``),
-    and why it was lost (``lost``)."""
-
-    alive: bool
-    pid: int | None
-    external: bool
-    lost: str | None
-
-
-class RobotState(BaseModel):
-    """The robot now: supervisor ``state`` (unconfigured, inactive, active, fault, estopped)
-    with the fault or e-stop's name and what it said, what motion runs, joints ``q`` (stage
-    height m, shoulder rad, elbow rad; None without feedback) and their rates, the platform's
-    pose along the row (m, rad), the plunger's travel (m), the needle force (N), whether
-    something is gripped, the field it stands in, the operator heartbeat's age (s), the
-    loop's health, the controller process, the robot events still waiting for the store
-    (``log_backlog``) and why (``log_error``), whether the safety path runs, and the
-    snapshot's time (UNIX s)."""
-
-    state: str
-    fault: str | None
-    fault_detail: str = ""
-    busy: str | None
-    q: list[float | None]
-    qd: list[float | None]
-    x_m: float
-    y_m: float
-    z_m: float = 0.0
-    yaw_rad: float
-    plunger_m: float | None
-    force_n: float | None
-    gripping: bool | None
-    field_dataset_id: int | None
-    heartbeat_age_s: float
-    loop: LoopHealth | None = None
-    backend: str = "sim"
-    controller: ControllerLink | None = None
-    log_backlog: int = 0
-    log_error: str | None = None
-    safety_path: bool = True
-    t: float
-
-
-class Ack(BaseModel):
-    ok: bool = True
-    state: str
-
-
-class EstopAck(Ack):
-    """The e-stop latched in the controller (``latched``; False only when the controller is
-    not running, and then nothing moves) at ``latched_at_s`` (the machine's monotonic clock, s;
-    a client on the same machine measures the latency with it); ``log_pending``: its entry in
-    the event log still waits for the store."""
-
-    latched: bool
-    latched_at_s: float | None = None
-    log_pending: bool = False
-
-
-class LoopHistograms(BaseModel):
-    """The controller loop's distribution since it started: ``bin_ms`` wide bins, the counts
-    of the non-empty ones by bin index (``periods``: time between wakes; ``lateness``: how late
-    each wake came after its deadline), missed deadlines, skipped periods, the longest period."""
-
-    bin_ms: float
-    periods: dict[str, int]
-    lateness: dict[str, int]
-    missed: int
-    skipped: int
-    max_period_ms: float
-
-
-class MoveRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    x: Finite = Field(description="position along the row to drive to, metres (world x)")
-    plot_id: Id | None = Field(None, description="the plot the robot is in (for readings)")
-
-
-class JogRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    joint: int = Field(ge=0, le=2, description="0 the stage (m), 1 the shoulder, 2 the elbow (rad)")
-    delta: Finite = Field(ge=-0.5, le=0.5, description="how far: m for the stage, rad otherwise")
-
-
-class MeasureRequest(BaseModel):
-    """One of: ``target`` (robot frame, metres), ``run_id`` with ``grasp_index``, or
-    ``label_id``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    target: Vec3 | None = None
-    run_id: Id | None = None
-    grasp_index: int | None = Field(None, ge=0, le=MAX_ID)
-    label_id: Id | None = None
-    plot_id: Id | None = None
-
-    @model_validator(mode="after")
-    def _one(self) -> MeasureRequest:
-        given = [self.target is not None, self.run_id is not None, self.label_id is not None]
-        if sum(given) != 1:
-            raise ValueError("give one of target, run_id (with grasp_index) or label_id")
-        if (self.run_id is None) != (self.grasp_index is None):
-            raise ValueError("run_id and grasp_index go together")
-        return self
-
-
-def robot_service(request: Request) -> RobotService:
-    return request.app.state.robot  # type: ignore[no-any-return]
-
-
-def log_event(request: Request, name: str, state: str, user: User | None, detail: str = "") -> None:
-    """Queue a robot event for the store; never waits on it."""
-    user_id = None if user is None else user.id
-    request.app.state.events.put(LoggedEvent(name, state, detail, user_id))
-
-
-def started(robot: RobotService, op: str, **fields: Any) -> Motion:
-    """Start a motion; a refusal (stopped, busy, out of limits, no controller) is a 409 with
-    the controller's reason."""
-    try:
-        return robot.start(op, **fields)
-    except StalkbotError as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-
-
-async def latch_estop(app: Any, user: User) -> EstopAck:
-    """E-stop through the controller, awaited without holding a worker thread; the log entry
-    is queued after the latch."""
-    robot: RobotService = app.state.robot
-    who = user.name
-    try:
-        ack = await robot.estop_async(f"e-stop by {who}")
-        latched, state = True, str(ack.get("state", "estopped"))
-        at = ack.get("latched_monotonic_s")
-    except StalkbotError as exc:  # no controller: nothing is driven, say so
-        latched, state, at = False, robot.state()["state"], None
-        log.error("e-stop by %s could not reach the controller: %s", who, exc)
-    events = app.state.events
-    events.put(LoggedEvent("estop", state, f"api: {who}", user.id))
-    return EstopAck(state=state, latched=latched, latched_at_s=at, log_pending=events.backlog > 0)
 
 
 @router.get("/state", response_model=RobotState)
 async def robot_state(request: Request, user: CurrentUser) -> Response:
     """The latest state snapshot (the controller sends 50 a second)."""
     return Response(robot_service(request).state_json(), media_type="application/json")
-
-
-class SafetyPath(BaseModel):
-    """Where the safety path listens (the e-stop and the heartbeat in a process of their own,
-    :mod:`server.safety.gateway`): ``url`` on the host the client reached the API by, None
-    while it is not running (an operator's reset starts it again)."""
-
-    url: str | None
-    alive: bool
 
 
 @router.get("/safety", response_model=SafetyPath)

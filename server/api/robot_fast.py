@@ -14,9 +14,11 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 from pipeline.errors import StalkbotError
-from server.api.robot import Ack, RobotService, latch_estop
-from server.security import hash_token
+from server.api.robot_deps import latch_estop
+from server.api.robot_models import Ack
+from server.services.robot import RobotService
 from server.store.models import Role, User
+from server.store.users import hash_token
 
 Answer = Callable[[Any, User], Awaitable[bytes | None]]
 """What a fast route answers (JSON bytes), or None to leave the request to the route."""

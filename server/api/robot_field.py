@@ -18,10 +18,11 @@ from sqlmodel import Session
 
 from pipeline.errors import StalkbotError
 from pipeline.twin.request import TwinRequest
-from server.api.datasets import record_dataset
-from server.api.robot import RobotState, log_event, robot_service, started
-from server.deps import JobsDep, Operator, SessionDep, SettingsDep, one_or_404
-from server.schemas import Finite, Id, JobStarted
+from server.api.deps import JobsDep, Operator, SessionDep, SettingsDep, one_or_404
+from server.api.robot_deps import log_event, robot_service, started
+from server.api.robot_models import RobotState
+from server.api.schemas import Finite, Id, JobStarted
+from server.store.datasets import record_dataset
 from server.store.models import Dataset, Job
 
 router = APIRouter(prefix="/robot", tags=["robot"])
@@ -58,7 +59,7 @@ def stand_in_field(
 ) -> Response:
     """Stand the simulated robot in the twin field of a dataset (its stalks to grip, its leaves
     to miss), at ``x`` along the row; captures then image that field."""
-    from server.robot import load_twin_field
+    from server.services.robot import load_twin_field
 
     dataset = one_or_404(session, Dataset, body.dataset_id, "dataset")
     robot = robot_service(request)
@@ -95,7 +96,7 @@ def capture(
     from hardware.reach import MAST_CAMERA_IN_ROBOT, robot_pose
     from pipeline.twin.cameras import PROFILES
     from pipeline.twin.generate import first_frame_range_m
-    from server.tasks import capture_sweep
+    from server.services.tasks import capture_sweep
 
     robot = robot_service(request)
     field = robot.field

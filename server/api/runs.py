@@ -17,7 +17,7 @@ from sqlmodel import Session, select
 from starlette.background import BackgroundTask
 
 from pipeline.errors import StalkbotError
-from server.deps import (
+from server.api.deps import (
     CurrentUser,
     JobsDep,
     Operator,
@@ -27,10 +27,10 @@ from server.deps import (
     SettingsDep,
     one_or_404,
 )
-from server.schemas import Id, JobStarted, Page, RunCreate, RunPublic
+from server.api.schemas import Id, JobStarted, Page, RunCreate, RunPublic
+from server.services.tasks import detect_on_cloud, detect_on_dataset, pipeline_params
 from server.store.models import Cloud, Dataset, Job, JobStatus, Run
 from server.store.runs import store_run_output
-from server.tasks import detect_on_cloud, detect_on_dataset, pipeline_params
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -156,7 +156,7 @@ def run_mcap(
 ) -> FileResponse:
     """The run as an MCAP file for Foxglove: its clouds and poses, detections, grasp points,
     labels and readings (409 if it has no result yet)."""
-    from server.export.mcap_run import export_run_mcap
+    from server.services.export.mcap_run import export_run_mcap
 
     run_id = int(run.id)
     # A folder of the request's own: the file is sent after the handler returns, then removed.

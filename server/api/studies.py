@@ -3,9 +3,9 @@ clouds, list them, read one (its trials with their scores, the best set, the hel
 before and after), and take its best parameters, which ``POST /api/runs`` accepts as ``params``.
 
 A study's id is its job's. While it runs, its trials are read from its Optuna storage; when it
-is done, from the job's result (:mod:`server.tuning.study`). The request and response models
-are here rather than in :mod:`server.schemas`: they extend the tuning's own
-:class:`~server.tuning.space.TuneParams`.
+is done, from the job's result (:mod:`server.services.tuning.study`). The request and response
+models are here rather than in :mod:`server.api.schemas`: they extend the tuning's own
+:class:`~server.services.tuning.space.TuneParams`.
 """
 
 from datetime import datetime
@@ -16,17 +16,17 @@ from pydantic import BaseModel, Field
 from sqlmodel import Session, select
 
 from pipeline.errors import StalkbotError
-from server.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
-from server.schemas import MAX_ID, Id, JobStarted, Page
+from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
+from server.api.schemas import MAX_ID, Id, JobStarted, Page
+from server.services.tasks import pipeline_params, presets
+from server.services.tuning.space import TuneParams, search_space
 from server.store.models import Job, JobStatus
-from server.tasks import pipeline_params, presets
-from server.tuning.space import TuneParams, search_space
 
 router = APIRouter(prefix="/studies", tags=["studies"])
 
 MAX_STUDY_CLOUDS = 1000
 """The most labelled clouds one study may name (its trials: at most
-:data:`server.tuning.space.MAX_TRIALS`)."""
+:data:`server.services.tuning.space.MAX_TRIALS`)."""
 
 
 class StudyCreate(TuneParams):
@@ -119,7 +119,7 @@ def _live_trials(database_url: str, name: str | None) -> list[dict[str, Any]]:
         return []
     import optuna
 
-    from server.tuning.study import study_storage, trial_log
+    from server.services.tuning.study import study_storage, trial_log
 
     try:
         return trial_log(optuna.load_study(study_name=name, storage=study_storage(database_url)))
@@ -132,7 +132,7 @@ def start_study(
     body: StudyCreate, session: SessionDep, user: Operator, jobs: JobsDep, settings: SettingsDep
 ) -> JobStarted:
     """Queue a tuning study on the labelled clouds; poll ``GET /api/studies/{id}``."""
-    from server.tuning.data import labelled_clouds, new_study_name, tune_job
+    from server.services.tuning.data import labelled_clouds, new_study_name, tune_job
 
     try:
         start = pipeline_params(body.pipeline, body.preset, body.params)

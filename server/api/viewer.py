@@ -12,8 +12,8 @@ from fastapi import APIRouter, HTTPException, Request, status
 from pydantic import BaseModel, ConfigDict, model_validator
 from sqlmodel import select
 
-from server.deps import CurrentUser, SessionDep, SettingsDep, one_or_404
-from server.schemas import Id, Vec3
+from server.api.deps import CurrentUser, SessionDep, SettingsDep, one_or_404
+from server.api.schemas import Id, Vec3
 from server.store.models import Cloud, Job, JobStatus, Label, LabelStatus, Run
 
 log = logging.getLogger("stalkbot.viewer")
@@ -80,7 +80,7 @@ def viewer(request: Request, settings: Any) -> Any:
             except Exception:  # what crashed may not stop cleanly; the new one is what counts
                 log.debug("closing the stopped 3-D view failed", exc_info=True)
         if getattr(request.app.state, "viewer", None) is None:
-            from server.viewer import Viewer, listen_host
+            from server.services.viewer import Viewer, listen_host
 
             # On the API's own address (a container publishes both ports from 0.0.0.0), where
             # the console's other loopback name reaches it too.
@@ -97,10 +97,10 @@ def viewer(request: Request, settings: Any) -> Any:
 
 def viewer_url(request: Request, settings: Any) -> ViewerUrl:
     """The viewer's address as the client can reach it, on another site than the console's when
-    there is one (:func:`server.viewer.viewer_host`: the ``viewer_host`` setting, else the
+    there is one (:func:`server.services.viewer.viewer_host`: the ``viewer_host`` setting, else the
     other loopback name), else the host name the client reached the API by (the server may
     listen on 0.0.0.0, which no browser can open); and the viewer's port."""
-    from server.viewer import viewer_host
+    from server.services.viewer import viewer_host
 
     console = request.url.hostname or settings.host
     host, isolated = viewer_host(console, settings.viewer_host)

@@ -20,9 +20,9 @@ from typing import Annotated, Any
 import typer
 
 from pipeline.results import read_json
-from server.batch.bench import BatchBenchParams
-from server.batch.engines import EngineParams
+from server.bench.batch import BatchBenchParams
 from server.cli.common import Data, build_model, default, fail, open_store
+from server.services.batch.engines import EngineParams
 
 
 class ProgressBar:
@@ -78,9 +78,9 @@ def batch(
     data: Data = None,
 ) -> None:
     """Run a pipeline over many datasets; store and score each run, resume where it stopped."""
-    from server.batch.runner import BatchInput, BatchSpec, run_batch
+    from server.services.batch.runner import BatchInput, BatchSpec, run_batch
+    from server.services.tasks import pipeline_params
     from server.store.models import Job, JobStatus, utcnow
-    from server.tasks import pipeline_params
 
     overrides = _overrides(params)
     pipeline_params(pipeline, preset, overrides)  # a bad parameter stops here, before anything
@@ -92,7 +92,7 @@ def batch(
 
     settings, db = open_store(data, create=True)
     inputs = [BatchInput(name=str(p), folder=p.resolve()) for p in datasets]
-    from server.batch.engines import open_engine
+    from server.services.batch.engines import open_engine
 
     runner = open_engine(engine_params)  # an unreachable Ray fails here, before any row
     with Session(db) as session:
@@ -142,7 +142,7 @@ def bench_batch(
     ] = None,
 ) -> None:
     """Time batches on local Ray (1 and 2 workers) and the process pool; print throughput."""
-    from server.batch.bench import batch_bench
+    from server.bench.batch import batch_bench
 
     values: dict[str, Any] = {"datasets": datasets, "scale": scale, "frames": frames,
                               "pipeline": pipeline}  # fmt: skip

@@ -1,5 +1,5 @@
 """``stalkbot bench console``: the console's figures against issue 13's targets (the benchmark
-itself is :mod:`server.bench_console`; every option's default comes from
+itself is :mod:`server.bench.console`; every option's default comes from
 :class:`ConsoleBenchParams`)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from server.bench_console import TARGETS, ConsoleBenchParams
+from server.bench.console import TARGETS, ConsoleBenchParams
 from server.cli.common import build_model, default
 
 
@@ -31,7 +31,7 @@ def bench_console(
     Starts ``stalkbot serve`` with a temporary data folder and drives Debian's chromium
     (software WebGL) through Playwright, as an operator's browser on the same machine; the
     e-stops are clicked with the 3-D view drawing the cloud."""
-    from server.bench_console import console_bench
+    from server.bench.console import console_bench
 
     params = build_model(
         ConsoleBenchParams,

@@ -1,5 +1,5 @@
 """``stalkbot bench control``: the controller's faults, loop periods and e-stop latency, idle and
-under load, against issue 22's targets (the benchmark is :mod:`server.bench_control`; every
+under load, against issue 22's targets (the benchmark is :mod:`server.bench.control`; every
 option's default comes from :class:`ControlBenchParams`)."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 import typer
 
-from server.bench_control import TARGETS, ControlBenchParams
+from server.bench.control import TARGETS, ControlBenchParams
 from server.cli.common import build_model, default
 
 
@@ -41,7 +41,7 @@ def bench_control(
 
     Starts ``stalkbot serve`` with a temporary data folder; the load is state pollers, reading
     writers and a pipeline B run, from clients on this machine."""
-    from server.bench_control import control_bench
+    from server.bench.control import control_bench
 
     params = build_model(
         ControlBenchParams,

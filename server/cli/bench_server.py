@@ -1,5 +1,5 @@
 """``stalkbot bench server``: the server's figures against issue 12's targets (the benchmark itself
-is :mod:`server.bench`; every option's default comes from :class:`ServerBenchParams`)."""
+is :mod:`server.bench.server`; every option's default comes from :class:`ServerBenchParams`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from server.bench import TARGETS, ServerBenchParams
+from server.bench.server import TARGETS, ServerBenchParams
 from server.cli.common import build_model, default
 
 JsonOut = Annotated[Path | None, typer.Option("--json", help="also write the figures as JSON")]
@@ -76,7 +76,7 @@ def bench_server(
     import json
 
     from pipeline.cloud import atomic_write
-    from server.bench import server_bench
+    from server.bench.server import server_bench
 
     params = build_model(
         ServerBenchParams,

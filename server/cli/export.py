@@ -1,13 +1,13 @@
 """``stalkbot export``: the store in other systems' formats.
 
 ``stalkbot export brapi`` writes the penetrometer readings and stalk counts as BrAPI v2.1 JSON
-(:mod:`server.export.brapi_export`) to a folder, and/or posts them to a BrAPI server
-(:mod:`server.export.brapi_push`). The store is the server's: ``--data``, else
+(:mod:`server.services.export.brapi_export`) to a folder, and/or posts them to a BrAPI server
+(:mod:`server.services.export.brapi_push`). The store is the server's: ``--data``, else
 ``STALKBOT_DATA`` / ``DATABASE_URL``, else the user's data folder.
 
 ``stalkbot export mcap`` writes a dataset (with a result JSON) or a stored run (with its labels
 and readings) as an MCAP file for Foxglove (:mod:`pipeline.recorded.mcap_export`,
-:mod:`server.export.mcap_run`); ``stalkbot bench mcap`` times that export.
+:mod:`server.services.export.mcap_run`); ``stalkbot bench mcap`` times that export.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import typer
 from pipeline.recorded.mcap_bench import McapBenchParams
 from pipeline.recorded.mcap_export import McapParams, McapSummary
 from server.cli.common import Data, build_model, default, fail, open_store
-from server.export.brapi_push import PushParams
+from server.services.export.brapi_push import PushParams
 
 
 def export_brapi(
@@ -58,9 +58,9 @@ def export_brapi(
     """
     from sqlmodel import Session
 
-    from server.export.brapi_export import export_store, level_of, write_folder
-    from server.export.brapi_push import base_url
-    from server.export.brapi_push import push as post
+    from server.services.export.brapi_export import export_store, level_of, write_folder
+    from server.services.export.brapi_push import base_url
+    from server.services.export.brapi_push import push as post
 
     if out is None and push is None:
         fail("give --out DIR to write the export, --push URL to post it, or both")
@@ -147,7 +147,7 @@ def export_mcap(
     else:
         from sqlmodel import Session
 
-        from server.export.mcap_run import export_run_mcap
+        from server.services.export.mcap_run import export_run_mcap
 
         if result is not None or result_frame is not None:
             fail("--result and --result-frame go with DATASET; a run brings its own result")
@@ -188,7 +188,7 @@ def bench_mcap(
     """Time the MCAP export of a twin s7 dataset with its run: median, min, max s, size (< 2 s).
 
     See :mod:`pipeline.recorded.mcap_bench`. The dataset is generated and the run made (the
-    server's dataset run, :func:`server.tasks.detect_on_dataset`) once per --data-dir.
+    server's dataset run, :func:`server.services.tasks.detect_on_dataset`) once per --data-dir.
     """
     import json
     import tempfile
@@ -197,7 +197,7 @@ def bench_mcap(
     from pipeline.progress import CancelToken
     from pipeline.recorded.mcap_bench import bench_dataset, time_exports
     from pipeline.results import DetectionResult
-    from server.tasks import detect_on_dataset
+    from server.services.tasks import detect_on_dataset
 
     bench = build_model(McapBenchParams, "benchmark settings", frames=frames, scale=scale,
                         seed=seed, runs=runs, pipeline=pipeline)  # fmt: skip

@@ -38,9 +38,9 @@ def serve(
     from sqlmodel import Session
 
     from server.app import create_app
-    from server.logs import configure
-    from server.security import add_user, has_users
+    from server.cli.logs import configure
     from server.store.db import make_engine, migrate
+    from server.store.users import add_user, has_users
 
     settings = server_settings(host=host, port=port, data=data, robot=robot, robot_url=robot_url)
     configure(settings.log_level)
@@ -84,7 +84,7 @@ def user_add(
     """Add a user with a role and print their token (shown once, stored hashed)."""
     from sqlmodel import Session
 
-    from server.security import add_user
+    from server.store.users import add_user
 
     _, engine = open_store(data, create=True)
     with Session(engine) as session:

@@ -7,8 +7,8 @@ trials from the starting parameters (``--params FILE``, else ``--set``, else the
 default set; for pipeline B start from ``--set published`` to tune the thesis's method) on the
 rest, one at a time (``--engine local``) or ``--workers`` at once on a local Ray
 (``--engine ray``), and scores the held-out clouds before and after (see
-:mod:`server.tuning.study`). The study is kept beside the store (Optuna's storage) and as a tune
-job of the store, which the console's review page shows. Each trial is a line on stderr; the
+:mod:`server.services.tuning.study`). The study is kept beside the store (Optuna's storage) and as a
+tune job of the store, which the console's review page shows. Each trial is a line on stderr; the
 summary is JSON on stdout; ``--out`` writes the best parameters as the file ``stalkbot detect
 ... --params`` reads (and ``POST /api/runs`` takes as ``params``). A ``--params`` file the model
 refuses (a value out of its bounds) stops the command before anything runs.
@@ -23,15 +23,15 @@ from typing import Annotated, Any
 
 import typer
 
+from server.bench.tuning import TuneBenchParams
 from server.cli.common import Data, build_model, default, fail, open_store, read_model
-from server.tuning.bench import TuneBenchParams
-from server.tuning.space import TuneParams
+from server.services.tuning.space import TuneParams
 
 
 def start_params(pipeline: str, params_file: Path | None, set_name: str | None) -> tuple[Any, str]:
     """The starting parameters and their name: a parameter file of the pipeline's model (a
     one-line error if the model refuses it), else a named set (default: the pipeline's)."""
-    from server.tasks import preset_params, presets
+    from server.services.tasks import preset_params, presets
 
     if params_file is not None:
         model = type(preset_params(pipeline, None))
@@ -44,7 +44,7 @@ def write_best(path: Path, pipeline: str, params: dict[str, Any]) -> None:
     """The best parameters as a parameter file, written atomically and read back (so the file
     is one ``--params`` takes)."""
     from pipeline.cloud import atomic_write
-    from server.tasks import preset_params
+    from server.services.tasks import preset_params
 
     model = type(preset_params(pipeline, None))
     text = model.model_validate(params).model_dump_json(indent=2)
@@ -101,7 +101,7 @@ def tune(
     data: Data = None,
 ) -> None:
     """Tune a pipeline's parameters on the labelled clouds (Optuna); write the best set."""
-    from server.tuning.data import tune_in_store
+    from server.services.tuning.data import tune_in_store
 
     settings_in = {"pipeline": pipeline, "trials": trials, "engine": engine, "workers": workers,
                    "metric": metric, "held_out": held_out, "seed": seed, "spread": spread,
@@ -115,7 +115,7 @@ def tune(
     start, start_name = start_params(t.pipeline, params, set_name)
     if out is not None and not out.parent.is_dir():
         fail(f"--out: folder {out.parent} does not exist")
-    from server.tuning.space import search_space
+    from server.services.tuning.space import search_space
 
     search_space(start, t.pipeline, t.fields, t.spread)
     settings, store = open_store(data)
@@ -181,7 +181,7 @@ def bench_tune(
     json_out: Annotated[Path | None, typer.Option("--json", help="also write the figures")] = None,
 ) -> None:
     """Time a tuning study of pipeline B on labelled twin clouds; print minutes and s/trial."""
-    from server.tuning.bench import tune_bench
+    from server.bench.tuning import tune_bench
 
     p = build_model(TuneBenchParams, "benchmark settings", clouds=clouds, trials=trials,
                     first_seed=first_seed, frames=frames, scale=scale, engine=engine,

@@ -39,8 +39,8 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from hardware.controller.client import ACK_TIMEOUT_S, ControllerClient
 from pipeline.errors import StalkbotError
-from server.security import hash_token
 from server.store.models import Role, User
+from server.store.users import hash_token
 
 log = logging.getLogger("stalkbot.safety")
 

@@ -2,7 +2,7 @@
 
 Files live in the data directory (clouds, datasets); the tables hold their paths relative to it,
 checksums and metadata. Vectors are JSON lists in metres in the frame of the cloud they belong
-to; times are UTC. The API's request and response models are in :mod:`server.schemas`.
+to; times are UTC. The API's request and response models are in :mod:`server.api.schemas`.
 """
 
 from __future__ import annotations

@@ -18,8 +18,8 @@ def store_run_output(
     stitched_path: str | None,
     user_id: int | None,
 ) -> None:
-    """Attach to ``run`` what :func:`server.tasks.detect_on_dataset` answered (``value``): the
-    stitched cloud at ``stitched_path`` (relative to the data directory; None if the run
+    """Attach to ``run`` what :func:`server.services.tasks.detect_on_dataset` answered (``value``):
+    the stitched cloud at ``stitched_path`` (relative to the data directory; None if the run
     stitched nothing) or else the dataset's frame cloud it ran on, its timings and its
     detections, in the caller's transaction."""
     result = value["result"]

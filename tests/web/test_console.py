@@ -19,8 +19,8 @@ import pytest
 from mcap_support import read_back
 from playwright.sync_api import sync_playwright
 
-from server.bench import Served, serve
-from server.bench_console import CHROMIUM, CHROMIUM_ARGS
+from server.bench.console import CHROMIUM, CHROMIUM_ARGS
+from server.bench.serving import Served, serve
 
 pytestmark = pytest.mark.slow
 

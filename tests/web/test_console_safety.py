@@ -25,8 +25,8 @@ import pytest
 from playwright.sync_api import sync_playwright
 
 from hardware.controller.field import planar_pose
-from server.bench import Served, serve
-from server.bench_console import CHROMIUM, CHROMIUM_ARGS
+from server.bench.console import CHROMIUM, CHROMIUM_ARGS
+from server.bench.serving import Served, serve
 
 pytestmark = pytest.mark.slow
 

@@ -16,8 +16,8 @@ import httpx
 import pytest
 from playwright.sync_api import sync_playwright
 
-from server.bench import Served, serve
-from server.bench_console import CHROMIUM, CHROMIUM_ARGS, DRAWN_JS, _centre, _cloud
+from server.bench.console import CHROMIUM, CHROMIUM_ARGS, DRAWN_JS, _centre, _cloud
+from server.bench.serving import Served, serve
 
 pytestmark = pytest.mark.slow
 

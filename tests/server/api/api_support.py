@@ -26,9 +26,9 @@ from sqlmodel import Session
 
 from pipeline.cloud import PointCloud, write_cloud
 from server.app import create_app
-from server.security import add_user
 from server.settings import Settings
 from server.store.models import Role
+from server.store.users import add_user
 
 POSTGRES_ENV = "STALKBOT_TEST_POSTGRES_URL"
 IN_CI = os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")

@@ -15,8 +15,13 @@ import pytest
 from api_support import Api, open_api, upload
 
 from pipeline.cloud import PointCloud, write_cloud
-from server.export.brapi import ListResponse, Observation, ObservationUnit, ObservationVariable
-from server.schemas import MAX_ID
+from server.api.schemas import MAX_ID
+from server.services.export.brapi import (
+    ListResponse,
+    Observation,
+    ObservationUnit,
+    ObservationVariable,
+)
 
 URL = "/api/export/brapi"
 

@@ -8,7 +8,7 @@ it) answer 503 in one line with a Retry-After, a job is refused, and nothing of 
 is kept. Afterwards the event log drains, the routes work, the robot resets and moves.
 
 Two faults of the server are kept here as strict expected failures until they are fixed where
-they live: a job that ends during the outage stays ``running`` (``server/jobs.py``), and a
+they live: a job that ends during the outage stays ``running`` (``server/services/jobs.py``), and a
 motion refused 503 because its job row cannot be written has started all the same
 (``server/api/robot.py``)."""
 
@@ -42,7 +42,7 @@ from fault_support import (
 )
 from sqlmodel import Session, func, select
 
-from server.bench import free_port
+from server.bench.serving import free_port
 from server.store.models import Job, Plot, Reading
 
 pytestmark = pytest.mark.slow
@@ -279,7 +279,7 @@ def test_fault_sqlite_locked_during_a_drive(tmp_path: Path) -> None:
         # the refused twin job left no row: only the drive's is new
         assert _count(api, Job) == counts[Job] + 1
         # its end was refused once and stored at JobManager's second try (with that refusal as
-        # its error, not the e-stop's: server/jobs.py)
+        # its error, not the e-stop's: server/services/jobs.py)
         ended = api.wait(drive, timeout_s=30)
         assert ended["status"] == "failed", ended
         moves_again(api)

@@ -1,5 +1,5 @@
 """The 3-D view dying underneath the API, for real: the viser server runs in the API's process
-(server/viewer.py), so "killed" is the nearest an in-process server comes to it: its event
+(server/services/viewer.py), so "killed" is the nearest an in-process server comes to it: its event
 loop stopped from outside, as a crash in it would (the thread ends, its port answers no more),
 or its server stopped. The API keeps serving, the e-stop latches, and the next
 ``GET /api/viewer`` and ``POST /api/viewer/show`` bring the view back with the cloud in it."""
@@ -13,7 +13,7 @@ import pytest
 from api_support import open_api, stalk_cloud, upload
 from fault_support import estop_holds, moves_again, reset_robot, wait_for
 
-from server.viewer import Viewer
+from server.services.viewer import Viewer
 
 pytestmark = pytest.mark.slow
 

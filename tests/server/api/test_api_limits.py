@@ -1,6 +1,6 @@
 """The server's limits over HTTP: a job over the bounds on queued and running jobs is 429 with
-Retry-After (server/jobs.py's admission, server/app.py's handler), and a request over a cost
-bound is 422 naming the limit before anything is queued (server/schemas.py, the routes)."""
+Retry-After (server/services/jobs.py's admission, server/app.py's handler), and a request over a
+cost bound is 422 naming the limit before anything is queued (server/api/schemas.py, the routes)."""
 
 from __future__ import annotations
 

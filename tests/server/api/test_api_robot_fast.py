@@ -8,7 +8,7 @@ import pytest
 from api_support import Api
 
 from server.api.robot import Ack, EstopAck, RobotState
-from server.security import hash_token
+from server.store.users import hash_token
 
 
 @pytest.fixture

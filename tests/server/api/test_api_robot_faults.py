@@ -17,7 +17,7 @@ import pytest
 from api_support import Heartbeat, open_api
 
 from hardware.controller.client import ControllerClient
-from server.bench import REPO, free_port, serve, stalkbot_command
+from server.bench.serving import REPO, free_port, serve, stalkbot_command
 
 pytestmark = pytest.mark.slow
 

@@ -13,7 +13,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from server.bench import TARGETS, serve
+from server.bench.server import TARGETS
+from server.bench.serving import serve
 
 HEALTH_BOUND_S = 10.0
 """Generous for a loaded test machine; the target (3 s) is the benchmark's."""

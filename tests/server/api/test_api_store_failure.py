@@ -12,7 +12,7 @@ import psycopg.errors
 from sqlalchemy import create_engine, text
 from sqlalchemy.exc import OperationalError
 
-from server.bench import free_port
+from server.bench.serving import free_port
 from server.store.db import store_failure
 
 

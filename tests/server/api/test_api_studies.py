@@ -13,8 +13,8 @@ import pytest
 from api_support import Api, open_api
 from sqlalchemy import inspect
 
-from server.tuning.data import add_twin_clouds
-from server.tuning.study import study_storage
+from server.services.tuning.data import add_twin_clouds
+from server.services.tuning.study import study_storage
 
 
 @pytest.fixture(scope="module")

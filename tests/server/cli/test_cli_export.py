@@ -14,7 +14,12 @@ from pathlib import Path
 import pytest
 from brapi_support import fake_brapi, fill_store
 
-from server.export.brapi import ListResponse, Observation, ObservationUnit, ObservationVariable
+from server.services.export.brapi import (
+    ListResponse,
+    Observation,
+    ObservationUnit,
+    ObservationVariable,
+)
 
 STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
 TOKEN = "brapi-secret"

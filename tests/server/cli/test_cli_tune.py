@@ -28,12 +28,12 @@ from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth
 from pipeline.results import DetectionResult
 from pipeline.stalks.detect import StalkParams
+from server.services.tuning.data import add_twin_clouds
+from server.services.tuning.space import search_space, start_values, with_values
+from server.services.tuning.study import TuneCloud, split_clouds, study_storage
 from server.settings import Settings
 from server.store.db import make_engine, migrate
 from server.store.models import Cloud, Job
-from server.tuning.data import add_twin_clouds
-from server.tuning.space import search_space, start_values, with_values
-from server.tuning.study import TuneCloud, split_clouds, study_storage
 
 STALKBOT = [sys.executable, "-c", "from server.cli import main; main()"]
 SEEDS = [300, 301, 302, 303]

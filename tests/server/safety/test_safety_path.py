@@ -17,7 +17,7 @@ import pytest
 from websockets.sync.client import connect
 
 from hardware.controller.run import CONNECTIONS_PRIORITY
-from server.bench import Served, add_user, serve
+from server.bench.serving import Served, add_user, serve
 from server.safety.__main__ import SAFETY_PRIORITY
 
 pytestmark = pytest.mark.slow

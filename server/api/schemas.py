@@ -1,0 +1,325 @@
+"""The API's request and response models (the store's tables are in
+:mod:`server.store.models`). Lengths are metres, forces newtons, times UTC; vectors are in the
+frame of the cloud they belong to. Every list answers ``{"items": [...], "total": N}``."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline.results import DetectionResult, PipelineName
+from pipeline.twin.cameras import PROFILES
+from pipeline.twin.request import TwinRequest
+from server.store.models import JobStatus, LabelStatus, ReadingSource, Role
+
+Item = TypeVar("Item")
+
+TYPICAL_RADIUS_M = 0.011
+"""A detection accepted without a radius (pipeline C sizes no stalks) gets the thesis's typical
+stalk, 22 mm across (Appendix E); the labeller adjusts it."""
+
+MAX_ID = 2**31 - 1
+"""The largest id (and count) a request may give: PostgreSQL's ``integer``, the store's id type
+(SQLite's are wider). A larger one is a 422 naming the field, not a database error."""
+Id = Annotated[int, Field(ge=1, le=MAX_ID)]
+"""A row id in a request."""
+MAX_TWIN_FRAMES = 200
+"""The most frames a twin job may render, at any scale: each grows its stretch of the field and
+writes its files."""
+MAX_TWIN_MEGAPIXELS = 1000
+"""The most image pixels a twin job may render, in millions: frames x 2 views (left and right)
+x the camera's width x height at ``scale``. 54 frames of the flash camera (9 MP) at full
+resolution fit, so the console's largest twin (50 frames at scale 1) does."""
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+"""x, y, z in metres; NaN and infinities are refused."""
+
+
+class Page(BaseModel, Generic[Item]):
+    """A page of a list: ``items`` from ``?offset=`` (at most ``?limit=``), ``total`` in all."""
+
+    items: list[Item]
+    total: int
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Me(BaseModel):
+    id: int
+    name: str
+    role: Role
+
+
+class RobotEventPublic(BaseModel):
+    """A robot event: a supervisor transition or fault (``name``: estop, reset, activate, a
+    fault's name ...), or an operator's command, with the state it left the robot in."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    time: datetime
+    name: str
+    state: str
+    detail: str
+    user_id: int | None
+
+
+class JobStarted(BaseModel):
+    """A job was queued: poll ``GET /api/jobs/{id}``."""
+
+    id: int
+    status: JobStatus
+
+
+class JobPublic(BaseModel):
+    """A job of any kind; ``progress`` is the fraction done in [0, 1]."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    kind: str
+    status: JobStatus
+    progress: float
+    message: str
+    result: dict[str, Any] | None
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
+class CloudPublic(BaseModel):
+    """A stored cloud: its points, file format, checksum and bounding box (metres), and where
+    its frame is: ``pose`` is T_world_cloud (4x4, metres), for a dataset's frame its camera's
+    true pose, for a stitched run cloud its first camera's; None when not known (an upload)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    format: str
+    points: int
+    sha256: str
+    size_bytes: int
+    has_rgb: bool
+    has_normals: bool
+    bounds_min: list[float] | None
+    bounds_max: list[float] | None
+    dataset_id: int | None
+    frame_index: int | None
+    pose: list[list[float]] | None
+    created_at: datetime
+
+
+class CloudCreated(BaseModel):
+    id: int
+    points: int
+
+
+def twin_megapixels(request: TwinRequest) -> float:
+    """The image pixels a twin generation renders, in millions (see MAX_TWIN_MEGAPIXELS)."""
+    _, width_px, height_px = PROFILES[request.profile].intrinsics(request.scale)
+    return request.frames * 2 * width_px * height_px / 1e6
+
+
+class TwinCreate(TwinRequest):
+    """A twin field to generate (:class:`pipeline.twin.request.TwinRequest`: the command line's
+    defaults), within what the server stores and takes on: a seed that fits its integer
+    column, at most ``MAX_TWIN_FRAMES`` frames and ``MAX_TWIN_MEGAPIXELS`` rendered."""
+
+    @model_validator(mode="after")
+    def _server_bounds(self) -> TwinCreate:
+        if self.seed > MAX_ID:
+            raise ValueError(f"seed must be at most {MAX_ID}, got {self.seed}")
+        if self.frames > MAX_TWIN_FRAMES:
+            raise ValueError(f"frames must be at most {MAX_TWIN_FRAMES}, got {self.frames}")
+        megapixels = twin_megapixels(self)
+        if megapixels > MAX_TWIN_MEGAPIXELS:
+            raise ValueError(
+                f"{self.frames} frames of the {self.profile} camera at scale {self.scale} render "
+                f"{megapixels:,.0f} megapixels (2 views a frame); a twin job renders at most "
+                f"{MAX_TWIN_MEGAPIXELS:,} (MAX_TWIN_MEGAPIXELS): ask for fewer frames or a "
+                "smaller scale"
+            )
+        return self
+
+
+class FramePublic(BaseModel):
+    index: int
+    cloud_id: int | None
+    pose: list[list[float]] | None
+
+
+class DatasetPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    kind: str
+    profile: str
+    seed: int | None
+    frames: int
+    has_truth: bool
+    created_at: datetime
+
+
+class DatasetDetail(DatasetPublic):
+    """A dataset with its frames (each frame's cloud and true pose) and its truth, if any."""
+
+    frame_list: list[FramePublic]
+    truth: dict[str, Any] | None
+
+
+class RunCreate(BaseModel):
+    """A detection run on a stored cloud, or on a dataset's frames (stitched by the run);
+    ``params`` override the pipeline's defaults (``GET /api/pipelines/{name}/params``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    cloud_id: Id | None = None
+    dataset_id: Id | None = None
+    pipeline: PipelineName
+    preset: str | None = Field(None, description="named parameter set (default: the CLI's)")
+    params: dict[str, Any] = Field(default_factory=dict, description="overrides of the set")
+    up: Vec3 | None = Field(
+        None,
+        description="the vertical in the cloud's frame (default: the pipeline's; for a "
+        "dataset, world +z seen from its first frame)",
+    )
+
+    @model_validator(mode="after")
+    def _one_input(self) -> RunCreate:
+        if (self.cloud_id is None) == (self.dataset_id is None):
+            raise ValueError("give exactly one of cloud_id and dataset_id")
+        return self
+
+
+class RunPublic(BaseModel):
+    """A run and its job's state; ``result`` is the result JSON of SPEC section 3, in the frame
+    of ``cloud_id`` (for a dataset run: the stitched cloud the run stored)."""
+
+    id: int
+    status: JobStatus
+    progress: float
+    message: str
+    pipeline: PipelineName
+    cloud_id: int | None
+    dataset_id: int | None
+    params: dict[str, Any] | None
+    timings_s: dict[str, float] | None
+    result: DetectionResult | None
+    error: str | None
+    created_at: datetime
+    finished_at: datetime | None
+
+
+class LabelCreate(BaseModel):
+    """A true stalk in a cloud: axis from ``base`` to ``top`` (metres, the cloud's frame),
+    ``radius`` in metres."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    cloud_id: Id
+    base: Vec3
+    top: Vec3
+    radius: Finite = Field(gt=0.0, le=0.1)
+    status: LabelStatus = LabelStatus.proposed
+    plot_id: Id | None = None
+
+
+class LabelUpdate(BaseModel):
+    """What a labeller may change; absent fields stay."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    base: Vec3 | None = None
+    top: Vec3 | None = None
+    radius: Finite | None = Field(None, gt=0.0, le=0.1)
+    status: LabelStatus | None = None
+    plot_id: Id | None = None
+
+
+class LabelPublic(BaseModel):
+    id: int
+    cloud_id: int
+    base: Vec3
+    top: Vec3
+    radius: float
+    status: LabelStatus
+    plot_id: int | None
+    detection_id: int | None
+    author: str | None
+    created_at: datetime
+    updated_at: datetime
+
+
+class PlotCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    row: str = Field(min_length=1, max_length=64)
+    plot: str = Field(min_length=1, max_length=64)
+    accession: str | None = Field(None, max_length=128)
+
+
+class PlotPublic(PlotCreate):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+
+
+class ReadingCreate(BaseModel):
+    """A penetrometer reading of a labelled stalk or of a plot: peak ``force_n`` (N) and stalk
+    ``diameter_m`` (m). ``request_id`` makes a retried POST store one reading."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    label_id: Id | None = None
+    plot_id: Id | None = None
+    source: ReadingSource = ReadingSource.manual
+    force_n: Finite | None = Field(None, ge=0.0, le=2000.0)
+    diameter_m: Finite | None = Field(None, gt=0.0, le=0.2)
+    force_trace_n: list[Finite] | None = Field(None, max_length=200_000)
+    trace_t_s: list[Finite] | None = Field(None, max_length=200_000)
+    taken_by: str | None = Field(None, max_length=64, description="default: the user")
+    taken_at: datetime | None = Field(None, description="default: now")
+    notes: str = Field("", max_length=2000)
+    request_id: str | None = Field(None, min_length=1, max_length=64)
+
+    @model_validator(mode="after")
+    def _linked(self) -> ReadingCreate:
+        if self.label_id is None and self.plot_id is None:
+            raise ValueError("a reading belongs to a label or a plot: give label_id or plot_id")
+        if (self.force_trace_n is None) != (self.trace_t_s is None) or (
+            self.force_trace_n is not None and len(self.force_trace_n) != len(self.trace_t_s or [])
+        ):
+            raise ValueError("force_trace_n and trace_t_s go together, one time per force")
+        if self.taken_at is not None and self.taken_at.tzinfo is None:
+            raise ValueError("taken_at needs a time zone, e.g. 2026-06-01T10:00:00Z")
+        return self
+
+
+class ReadingPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    source: ReadingSource
+    label_id: int | None
+    plot_id: int | None
+    force_n: float | None
+    diameter_m: float | None
+    outcome: str | None
+    notes: str
+    taken_by: str
+    taken_at: datetime
+    job_id: int | None
+    request_id: str | None
+
+
+class ReadingDetail(ReadingPublic):
+    force_trace_n: list[float] | None
+    trace_t_s: list[float] | None
