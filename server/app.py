@@ -37,11 +37,12 @@ from hardware.controller.process import ChildProcess, ControllerProcess
 from pipeline.errors import StalkbotError
 from server.api import ROUTERS
 from server.api.robot_fast import RobotFastPath
-from server.services.jobs import JobManager, TooManyJobs, recover
+from server.services.jobs import JobManager, TooManyJobs
 from server.services.robot import RobotService
 from server.settings import Settings
 from server.store.db import make_engine, migrate, store_failure
 from server.store.event_log import EventLog, LoggedEvent
+from server.store.jobs import recover
 from server.store.writer import ReadingWriter
 
 log = logging.getLogger("stalkbot.server")

@@ -60,7 +60,7 @@ def time_batch(folders: list[Path], pipeline: str, engine: str, workers: int) ->
     """One batch of ``folders`` on a warmed-up engine, into a fresh store; its figures."""
     from server.services.batch.engines import EngineParams, open_engine
     from server.services.batch.runner import BatchInput, BatchSpec, run_batch
-    from server.services.jobs import WORKER_MODULES
+    from server.services.workers import WORKER_MODULES
     from server.store.db import make_engine, migrate
 
     spec = BatchSpec(pipeline=pipeline, engine=EngineParams(engine=engine, workers=workers))  # type: ignore[arg-type]

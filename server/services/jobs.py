@@ -21,18 +21,19 @@ Healing: a worker process that ends under a job (killed, crashed) fails that job
 status; the pool, which breaks with it, is rebuilt, and the calls it broke under without being
 their cause (queued behind the worker that ended, or running beside it) are started again in
 the new pool.
+
+Long because the manager is one state machine: admission, the pool's calls, progress and a
+job's end share its lock and its entries, and split across modules that lock would be too.
+What runs in the worker processes is :mod:`server.services.workers`; the job rows' own reads
+and writes are :mod:`server.store.jobs`.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
 import math
 import multiprocessing
 import multiprocessing.connection
-import os
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -43,13 +44,21 @@ from multiprocessing.managers import SyncManager
 from pathlib import Path
 from typing import Any, Literal
 
-from sqlalchemy import Engine, update
+from sqlalchemy import Engine
 from sqlmodel import Session, select
 
-from pipeline.cloud import atomic_write
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken
+from server.services.workers import (
+    Reporter,
+    call_in_worker,
+    exit_with_parent,
+    init_worker,
+    warm,
+    why_ended,
+)
 from server.store.db import store_failure
+from server.store.jobs import first_line, keep_failed_result, mark_running, store_progress
 from server.store.models import Job, JobStatus, utcnow
 
 log = logging.getLogger("stalkbot.jobs")
@@ -57,18 +66,6 @@ log = logging.getLogger("stalkbot.jobs")
 Store = Callable[[Session, Job, Any], Any]
 """Called in the server's process with the session that will mark the job done, the job and
 what the function returned; returns the job's result JSON."""
-
-WORKER_MODULES = (
-    "pipeline.cylinder.detect",
-    "pipeline.stalks.detect",
-    "pipeline.grasp.detect",
-    "pipeline.frontend.stitch",
-    "pipeline.twin.generate",
-)
-"""Imported by every worker process when it starts, so a job does not wait for them."""
-
-WORKER_NICENESS = 10
-"""How much lower than the server's the worker processes' CPU priority is (``os.nice``)."""
 
 ROBOT_KINDS = frozenset({"move", "jog", "measure", "capture"})
 """Kinds of the robot's routines, which admission neither counts nor refuses: each drives the
@@ -90,12 +87,6 @@ MAX_POOL_STARTS = 3
 its own worker lives (or it had none yet), is given to the rebuilt pool, this many times in
 all; a pool that keeps breaking (a worker that cannot start) then fails the job."""
 
-FAILED_RESULTS = "failed-results"
-"""The data folder's subfolder where a job whose ``store`` failed keeps what its function
-returned, as ``job-<id>.json``."""
-
-_queue: Any = None
-
 
 class TooManyJobs(Exception):
     """A submit over a bound on queued and running jobs (the user's or the server's):
@@ -109,89 +100,6 @@ class TooManyJobs(Exception):
 class WorkerEnded(Exception):
     """The worker process running a job's call ended under it (killed, crashed); the message
     is the job's error."""
-
-
-def exit_with_parent() -> None:
-    """In a worker process (or the manager's): exit as soon as the server's process is gone, so
-    a server killed mid-job leaves no processes behind (a worker would finish its job for no
-    one, then wait for work forever)."""
-    parent = multiprocessing.parent_process()
-    if parent is None:
-        return
-
-    def watch() -> None:
-        parent.join()  # returns when the server's end of the spawn pipe closes: it died
-        os._exit(1)
-
-    threading.Thread(target=watch, name="stalkbot-parent-watch", daemon=True).start()
-
-
-def _worker_init(queue: Any) -> None:
-    global _queue
-    exit_with_parent()
-    # Pipeline work is bulk CPU: at a lower priority it gets the cores the server's process
-    # leaves idle, so a twin render or a study never delays a request, a heartbeat or the
-    # robot's control thread, which all run in the server's process. The SyncManager's process
-    # keeps the server's priority: it does no work of its own, it answers the cancel flags a
-    # request sets and waits on.
-    with contextlib.suppress(OSError):  # not permitted (a container's policy): run as is
-        os.nice(WORKER_NICENESS)
-    _queue = queue
-    from importlib import import_module
-
-    from pipeline.o3d import open3d
-
-    open3d()
-    for name in WORKER_MODULES:
-        import_module(name)
-
-
-def _warm() -> int:
-    time.sleep(0.2)  # long enough for the pool to start every worker, not reuse one
-    return multiprocessing.current_process().pid or 0
-
-
-class _Reporter:
-    """Progress callback of a job: posts (job, fraction, message) at most ``rate_hz`` times a
-    second, and always the last one."""
-
-    def __init__(self, post: Callable[[int, float, str], None], job_id: int, rate_hz: float = 10):
-        self.post, self.job_id, self.period = post, job_id, 1.0 / rate_hz
-        self.last = 0.0
-
-    def __call__(self, fraction: float, message: str) -> None:
-        now = time.monotonic()
-        if now - self.last >= self.period or fraction >= 1.0:
-            self.last = now
-            self.post(self.job_id, fraction, message)
-
-
-def _in_worker(
-    fn: Callable[..., Any], job_id: int, args: tuple[Any, ...], flag: Any, pids: Any
-) -> Any:
-    """A job's call in a worker process: not started if it was cancelled while it waited; the
-    worker's pid noted in the manager's ``pids`` (a synchronous call, so it is known before the
-    function runs: if this worker ends, its job is the one that fails); progress sent back
-    through the queue."""
-    if flag.is_set():
-        raise Cancelled("cancelled before it started")
-    pids[job_id] = os.getpid()
-    _queue.put((job_id, 0.0, "started"))
-    progress = _Reporter(lambda j, f, m: _queue.put((j, f, m)), job_id)
-    return fn(*args, progress=progress, cancel=CancelToken(flag))
-
-
-def _why_ended(exitcode: int | None) -> str:
-    """A job's error when its worker process ended with ``exitcode`` (negative: the signal)."""
-    if exitcode is None:
-        return "worker process ended unexpectedly"
-    if exitcode < 0:
-        try:
-            name = f" ({signal.Signals(-exitcode).name})"
-        except ValueError:
-            name = ""
-        return f"worker process ended: signal {-exitcode}{name}"
-    return f"worker process ended: exit code {exitcode}"
 
 
 @dataclass
@@ -237,23 +145,6 @@ def _retry_after_s(entries: list[_Entry]) -> int:
     if not left:
         return RETRY_AFTER_S
     return min(MAX_RETRY_AFTER_S, max(1, math.ceil(min(left))))
-
-
-def recover(engine: Engine) -> int:
-    """Mark every job left queued or running by a previous server process as failed; returns
-    how many."""
-    with Session(engine) as session:
-        res = session.exec(  # type: ignore[call-overload]
-            update(Job)
-            .where(Job.status.in_([JobStatus.queued, JobStatus.running]))  # type: ignore[attr-defined]
-            .values(
-                status=JobStatus.failed,
-                error="the server stopped while this job was queued or running; start it again",
-                finished_at=utcnow(),
-            )
-        )
-        session.commit()
-        return int(res.rowcount or 0)
 
 
 class JobManager:
@@ -309,7 +200,7 @@ class JobManager:
                 self._pool = ProcessPoolExecutor(
                     max_workers=self.workers,
                     mp_context=self._ctx,
-                    initializer=_worker_init,
+                    initializer=init_worker,
                     initargs=(self._queue,),
                 )
                 # Every worker at once: the pool watches only the workers it had when it last
@@ -317,7 +208,7 @@ class JobManager:
                 # left running) until another result or submit wakes it; the warm calls'
                 # results wake it once all are there.
                 for _ in range(self.workers):
-                    self._pool.submit(_warm)
+                    self._pool.submit(warm)
             return self._pool
 
     def _discard_pool(self, pool: ProcessPoolExecutor) -> None:
@@ -443,11 +334,11 @@ class JobManager:
         work = (call.fn, call.job_id, call.args, call.flag, self._pids)
         pool = self._process_pool()
         try:
-            attempt = pool.submit(_in_worker, *work)
+            attempt = pool.submit(call_in_worker, *work)
         except BrokenProcessPool:  # it broke since the last call: a rebuilt one takes this
             self._discard_pool(pool)
             pool = self._process_pool()
-            attempt = pool.submit(_in_worker, *work)
+            attempt = pool.submit(call_in_worker, *work)
         call.attempt = attempt
         call.starts += 1
         attempt.add_done_callback(lambda f: self._settle(call, pool, f))
@@ -516,17 +407,17 @@ class JobManager:
         # alive, so a worker found ended here is one that ended by itself.
         process = getattr(pool, "_processes", {}).get(pid)
         if process is None:
-            return _why_ended(None)
+            return why_ended(None)
         if not multiprocessing.connection.wait([process.sentinel], timeout=0):
             return None
         process.join(timeout=1.0)  # it has ended; reaping it gives its exit status
-        return _why_ended(process.exitcode)
+        return why_ended(process.exitcode)
 
     def _in_thread(
         self, fn: Callable[..., Any], job_id: int, args: tuple[Any, ...], flag: Any
     ) -> Any:
         self._note(job_id, 0.0, "started")
-        progress = _Reporter(self._note, job_id)
+        progress = Reporter(self._note, job_id)
         self._local.job_id = job_id
         try:
             return fn(*args, progress=progress, cancel=CancelToken(flag))
@@ -585,15 +476,9 @@ class JobManager:
 
     def _mark_running(self, job_id: int) -> None:
         try:
-            with Session(self.engine) as session:
-                session.exec(  # type: ignore[call-overload]
-                    update(Job)
-                    .where(Job.id == job_id, Job.status == JobStatus.queued)  # type: ignore[arg-type]
-                    .values(status=JobStatus.running, started_at=utcnow())
-                )
-                session.commit()
+            mark_running(self.engine, job_id)
         except Exception as exc:  # progress is a courtesy: a store that refuses it stops no job
-            log.warning("job %s runs, but the store did not take it: %s", job_id, _first_line(exc))
+            log.warning("job %s runs, but the store did not take it: %s", job_id, first_line(exc))
 
     def _flush(self) -> None:
         with self._lock:
@@ -601,16 +486,9 @@ class JobManager:
         if not pending:
             return
         try:
-            with Session(self.engine) as session:
-                for job_id, (fraction, message) in pending.items():
-                    session.exec(  # type: ignore[call-overload]
-                        update(Job)
-                        .where(Job.id == job_id, Job.status == JobStatus.running)  # type: ignore[arg-type]
-                        .values(progress=min(1.0, max(0.0, fraction)), message=message[:200])
-                    )
-                session.commit()
+            store_progress(self.engine, pending)
         except Exception as exc:  # the next flush writes the newest progress
-            log.warning("jobs' progress was not stored: %s", _first_line(exc))
+            log.warning("jobs' progress was not stored: %s", first_line(exc))
 
     # -- the end of a job --------------------------------------------------------------------
 
@@ -661,7 +539,7 @@ class JobManager:
             if store_failure(exc) is not None and not self._stopping.is_set():
                 log.warning(
                     "job %s ended %s; its end waits for the store (again in %.1f s): %s",
-                    job_id, status, retry_s, _first_line(exc),
+                    job_id, status, retry_s, first_line(exc),
                 )  # fmt: skip
                 again = (job_id, status, error, value, store, min(2 * retry_s, END_RETRY_MAX_S))
                 timer = threading.Timer(retry_s, self._end, args=again)
@@ -672,24 +550,9 @@ class JobManager:
                 log.exception("the end of job %s could not be stored", job_id)
                 return
             log.exception("storing the result of job %s failed", job_id)
-            kept = self._keep_failed_result(job_id, value)
+            kept = keep_failed_result(self.data, job_id, value)
             why = f"storing the result failed: {type(exc).__name__}: {exc}; {kept}"
             self._end(job_id, JobStatus.failed, why, None, None, retry_s)
-
-    def _keep_failed_result(self, job_id: int, value: Any) -> str:
-        """Write what job ``job_id``'s function returned (its ``store`` failed) to
-        ``failed-results/job-<id>.json`` in the data folder, for inspection; says where, or
-        why it could not."""
-        path = self.data / FAILED_RESULTS / f"job-{job_id}.json"
-        try:
-            text = json.dumps(value, indent=1, default=repr)  # repr: nothing stops the file
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_write(path) as f:
-                f.write(text.encode())
-        except Exception as exc:  # a full disk, or a value json cannot write (a cycle)
-            log.exception("the result of job %s could not be kept", job_id)
-            return f"its result could not be kept: {type(exc).__name__}: {exc}"
-        return f"its result is kept in {path}"
 
     def cancel(self, job_id: int) -> bool:
         """Ask a queued or running job to stop (one that has not started never does); False if
@@ -733,8 +596,3 @@ class JobManager:
         self._stopping.set()
         self._drain.join(timeout=2)
         self._flush()
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(getattr(exc, "orig", None) or exc)
-    return text.splitlines()[0] if text else type(exc).__name__

@@ -171,7 +171,7 @@ def _local_init() -> None:
     # Before the task's modules (and NumPy) are imported in this fresh spawned process.
     for name in ONE_THREAD:
         os.environ[name] = "1"
-    from server.services.jobs import exit_with_parent
+    from server.services.workers import exit_with_parent
 
     exit_with_parent()  # a killed batch leaves no workers behind
 

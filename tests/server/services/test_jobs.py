@@ -21,8 +21,10 @@ from jobs_support import hold, keep, niceness
 from sqlalchemy import Engine
 from sqlmodel import Session, select
 
-from server.services.jobs import FAILED_RESULTS, WORKER_NICENESS, JobManager, TooManyJobs
+from server.services.jobs import JobManager, TooManyJobs
+from server.services.workers import WORKER_NICENESS
 from server.store.db import make_engine, migrate
+from server.store.jobs import FAILED_RESULTS
 from server.store.models import Job, JobStatus
 from server.store.users import add_user
 
