@@ -28,7 +28,8 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.cloud import PointCloud, write_cloud
-from pipeline.cylinder.detect import CylinderParams, detect_cylinders
+from pipeline.cylinder.detect import detect_cylinders
+from pipeline.cylinder.params import CylinderParams
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, match_stalks, score_grasp_points
 from pipeline.results import GraspPoint, Stalk

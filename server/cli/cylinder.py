@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from pipeline.cylinder.detect import CylinderParams
+from pipeline.cylinder.params import CylinderParams
 from server.cli.common import read_model
 
 

@@ -9,8 +9,9 @@ import pytest
 from pydantic import ValidationError
 
 from pipeline.cloud import PointCloud
-from pipeline.cylinder.detect import CylinderParams, cluster, detect_cylinders, vote
+from pipeline.cylinder.detect import cluster, detect_cylinders, vote
 from pipeline.cylinder.fit import Cylinder, PairSampler, refine, two_point_hypotheses
+from pipeline.cylinder.params import CylinderParams
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken
 

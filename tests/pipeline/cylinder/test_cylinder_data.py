@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from pipeline.cloud import PointCloud
-from pipeline.cylinder.detect import CylinderParams, detect_cylinders
+from pipeline.cylinder.detect import detect_cylinders
+from pipeline.cylinder.params import CylinderParams
 
 pytestmark = pytest.mark.slow
 
