@@ -203,8 +203,7 @@ class Controller:
             raise StalkbotError("a pose is a 4x4 matrix of finite numbers")
         if self.sim is not None and self.field is not None:
             stalks, leaves = self.field.near(pose)
-            with self.sim._lock:
-                self.sim.stalks, self.sim.leaves = stalks, leaves
+            self.sim.set_scene(stalks, leaves)
         self.pose = pose
 
     # -- the loop -----------------------------------------------------------------------------

@@ -129,6 +129,12 @@ class SimRobot:
         # A lost link comes back after an outage; the other faults persist.
         return name != "comm_timeout" or self.t < self.params.fault_at_s + self.params.outage_s
 
+    def set_scene(self, stalks: list[StalkGeometry], leaves: list[LeafGeometry]) -> None:
+        """Replace the stalks and leaves the arm can touch (robot frame), between two steps of
+        the physics (thread-safe)."""
+        with self._lock:
+            self.stalks, self.leaves = stalks, leaves
+
     def command_log(self) -> list[tuple[float, np.ndarray]]:
         """A snapshot of the joint commands kept (time s, velocity rad/s), oldest first; safe
         while a control thread is still sending."""
