@@ -23,7 +23,8 @@ from pipeline.frontend.filters import color_threshold
 from pipeline.frontend.normals import estimate_normals
 from pipeline.grasp.params import CloudStage, GraspParams, Reachability, unit_up
 from pipeline.results import Stalk, Vec3
-from pipeline.stalks.slices import SliceParams, slice_histograms
+from pipeline.stalks.params import SliceParams
+from pipeline.stalks.slices import slice_histograms
 
 
 def level_basis(up: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -1,10 +1,11 @@
 """Pipeline B (thesis chapter 6, Algorithm 2, Table 6.1): stalks in a stitched cloud.
 
-:func:`detect_stalks` with :class:`StalkParams` in :mod:`.detect` (levelling with fallbacks in
-:mod:`.level`, slices and histograms in :mod:`.slices`, shared with pipeline C, the cylinder
-check in :mod:`.fit`); stalks tracked along a row and the row's stalk map in :mod:`.tracking`
-(6.2.2), the row map of a traversal's datasets in :mod:`.rowmap`; the twin benchmark in
-:mod:`.bench`. Names are imported on first use (:mod:`pipeline.lazy`).
+:func:`detect_stalks` in :mod:`.detect` (levelling with fallbacks in :mod:`.level`, slices and
+histograms in :mod:`.slices`, shared with pipeline C, the cylinder check in :mod:`.fit`), its
+parameter models and named sets (:class:`StalkParams`) in :mod:`.params`; stalks tracked along
+a row and the row's stalk map in :mod:`.tracking` (6.2.2), the row map of a traversal's
+datasets in :mod:`.rowmap`; the twin benchmark in :mod:`.bench`. Names are imported on first
+use (:mod:`pipeline.lazy`).
 """
 
 from pipeline.lazy import lazy_exports
@@ -12,8 +13,9 @@ from pipeline.lazy import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
-        "detect": ["PARAMETER_SETS", "StalkParams", "detect_stalks", "extract_stalks"],
-        "slices": ["SliceParams", "slice_histograms"],
+        "detect": ["detect_stalks", "extract_stalks"],
+        "params": ["PARAMETER_SETS", "SliceParams", "StalkParams"],
+        "slices": ["slice_histograms"],
         "tracking": ["StalkMap", "TrackParams", "stalk_map", "track_stalks"],
         "rowmap": ["RowMap", "RowMapParams", "row_map"],
     },

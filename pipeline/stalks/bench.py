@@ -60,7 +60,8 @@ from pipeline.evaluate import Scores, Truth, match_stalks
 from pipeline.frontend.stitch import stitch_clouds
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import Stalk
-from pipeline.stalks.detect import PARAMETER_SETS, StalkParams, detect_stalks
+from pipeline.stalks.detect import detect_stalks
+from pipeline.stalks.params import PARAMETER_SETS, StalkParams
 from pipeline.stalks.tracking import StalkMap, TrackParams, stalk_map, track_stalks, tracked_stalks
 from pipeline.twin.cameras import PROFILES
 from pipeline.twin.dataset import TwinDataset, TwinFrame, load_dataset
@@ -342,7 +343,7 @@ def stalk_bench(
     ``discrete_thinned``, the baseline's held-out ones thinned) with the scenes' median points
     and stage times, and ``continuous`` scores with the row's stalk map and its
     truth; datasets are generated into ``cache`` on first use and reused after."""
-    from pipeline.stalks.detect import PARAMETER_SETS
+    from pipeline.stalks.params import PARAMETER_SETS
 
     report(progress, 0.0, "twin datasets")
     groups = {f"{v}/{split}": [scene_dataset(cache, s, scale=params.scale, variant=v)

@@ -19,41 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field
 from scipy import ndimage
 
-
-class CircleSplitParams(BaseModel):
-    """Splitting merged slice regions by normal votes for stalk axes (module docstring)."""
-
-    vote_radius_m: float = Field(
-        default=0.013, gt=0.0, description="stalk radius the votes step back by (p - r n), m"
-    )
-    min_extent_m: float = Field(
-        default=0.035, gt=0.0, description="try regions whose points span at least this, m"
-    )
-    max_extent_m: float = Field(
-        default=0.12, gt=0.0, description="... and at most this (wider: leaves), m"
-    )
-    min_vote_spread_m: float = Field(
-        default=0.007, ge=0.0, description="... whose votes spread at least this (sd), m"
-    )
-    min_separation_m: float = Field(
-        default=0.018, gt=0.0, description="modes (axes) at least this far apart, m"
-    )
-    grid_m: float = Field(default=0.003, gt=0.0, description="vote histogram bin, m")
-    sigma_m: float = Field(default=0.003, ge=0.0, description="vote histogram smoothing, m")
-    min_share: float = Field(
-        default=0.2, gt=0.0, lt=0.5, description="least share of a region's votes per part"
-    )
-    max_mode_spread_m: float = Field(
-        default=0.015, gt=0.0, description="rms distance of a part's votes to its mode, at most"
-    )
-    min_points: int = Field(default=20, ge=3, description="least points voting for a part")
-    max_normal_z: float = Field(
-        default=0.5, ge=0.0, le=1.0, description="only points with |n_z| below this vote"
-    )
-    max_parts: int = Field(default=3, ge=2, le=5, description="parts a region splits into")
+from pipeline.stalks.params import CircleSplitParams
 
 
 @dataclass(frozen=True, eq=False)

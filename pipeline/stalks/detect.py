@@ -82,7 +82,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, Field
 
 from pipeline.cloud import PointCloud
 from pipeline.cylinder.fit import Cylinder
@@ -90,9 +89,8 @@ from pipeline.frontend.filters import voxel_downsample
 from pipeline.frontend.normals import estimate_normals
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import DetectionResult, Stalk
-from pipeline.stalks.clumps import CircleSplitParams
-from pipeline.stalks.fit import CloudIndex, CylinderCheckParams, fit_stalk_cylinder
-from pipeline.stalks.level import GroundParams, level_transform
+from pipeline.stalks.fit import CloudIndex, fit_stalk_cylinder
+from pipeline.stalks.level import level_transform
 from pipeline.stalks.lines import (
     StalkLine,
     dedupe_lines,
@@ -100,120 +98,10 @@ from pipeline.stalks.lines import (
     find_stalk_lines,
     short_stalk_lines,
 )
-from pipeline.stalks.slices import SliceParams, SliceResult, slice_histograms
-
-
-class StalkParams(BaseModel):
-    """Pipeline B parameters; defaults are thesis Table 6.1 (the published method)."""
-
-    slices: SliceParams = Field(default_factory=SliceParams)
-    base_slices: int = Field(default=2, ge=1, description="slices 0..base_slices-1 give bases")
-    cone_angle_rad: float = Field(default=0.2, gt=0.0, lt=1.5, description="Table 6.1 theta")
-    inlier_m: float = Field(default=0.025, gt=0.0, description="Table 6.1 rho, metres")
-    min_inliers: int = Field(default=4, ge=2, description="Table 6.1 inliers_min")
-    short_min_inliers: int = Field(
-        default=0,
-        ge=0,
-        description="lines with this many inliers (below min_inliers) are stalks if their "
-        "cylinder check is strong (needs cylinder; 0: off)",
-    )
-    normal_radius_m: float = Field(default=0.02, gt=0.0, description="normal patch radius, m")
-    normal_max_nn: int = Field(default=12, ge=3, description="neighbour cap for normals")
-    voxel_m: float = Field(
-        default=0.0, ge=0.0, description="voxel size the cloud is thinned to first, m (0: none)"
-    )
-    refit_line: bool = Field(default=False, description="least-squares line through inliers")
-    one_per_slice: bool = Field(default=False, description="a line takes one centroid a slice")
-    best_first: bool = Field(
-        default=False, description="accept the best line over all bases first (not bottom-up)"
-    )
-    msac: bool = Field(default=False, description="score lines by sum of 1 - (d/rho)^2")
-    refit_inlier_m: float = Field(
-        default=0.0, ge=0.0, description="trim the refit to centroids this near, m (0: off)"
-    )
-    region_height: bool = Field(default=False, description="centroid z = region points' mean")
-    dedupe_m: float = Field(default=0.0, ge=0.0, description="merge axes closer than this, m")
-    dedupe_fitted_m: float = Field(
-        default=0.0,
-        ge=0.0,
-        description="after the cylinder check, merge stalks whose fitted axes are closer, m",
-    )
-    cylinder: CylinderCheckParams | None = Field(
-        default=None, description="cylinder confirmation and sizing (None: off)"
-    )
-    report_axis: bool = Field(
-        default=False, description="report the fitted cylinder's axis, not the centroid line"
-    )
-    ground: GroundParams = Field(default_factory=GroundParams)
-
-    @staticmethod
-    def thesis() -> StalkParams:
-        """Table 6.1 literally: alpha = 40 and beta = 80 points, whatever the cloud's density."""
-        return StalkParams()
-
-    @staticmethod
-    def published() -> StalkParams:
-        """The published method with alpha and beta carried over to the cloud's size.
-
-        As chapter 7 does (alpha = N / noise_factor, beta = N / hotspot_factor), with factors
-        that give Table 6.1's 40 and 80 for a chapter-6 stitched cloud: about 500,000 points
-        (chapter 7 calls its 1 M point S7 clouds "approximately twice as large"). The cloud is
-        first thinned to 4 mm voxels, as the default set does (the thesis thinned its images
-        4x instead); on the twin's 5-frame clouds that leaves about the thesis's 500,000.
-        """
-        n_thesis = 500_000
-        return StalkParams(
-            slices=SliceParams(
-                threshold_mode="cloud_size",
-                noise_factor=n_thesis / 40,
-                hotspot_factor=n_thesis / 80,
-            ),
-            voxel_m=0.004,
-        )
-
-    @staticmethod
-    def improved() -> StalkParams:
-        """Our default: the published method plus the improvements in the module docstring.
-
-        Tuned on twin flash seeds 0-19 only (held out: 100 on, which ``bench stalks`` reports),
-        checked on twin variants (lower resolution, crowded and leafy, weedy and dim).
-        """
-        return StalkParams(
-            slices=SliceParams(
-                threshold_mode="density",
-                alpha_strips=0.15,
-                beta_strips=0.3,
-                split_distance_m=0.02,
-                centroid="peak",
-                step_m=0.05,
-                thickness_m=0.1,
-                n_slices=16,
-                circle_split=CircleSplitParams(),
-            ),
-            base_slices=8,
-            min_inliers=5,
-            short_min_inliers=2,
-            voxel_m=0.004,
-            msac=True,
-            best_first=True,
-            refit_line=True,
-            refit_inlier_m=0.01,
-            region_height=True,
-            dedupe_m=0.015,
-            dedupe_fitted_m=0.008,
-            cylinder=CylinderCheckParams(max_points=800),
-            report_axis=True,
-        )
-
-
-PARAMETER_SETS = {
-    "thesis": StalkParams.thesis,
-    "published": StalkParams.published,
-    "default": StalkParams.improved,
-}
-"""Named parameter sets (the CLI's ``--set``)."""
-DEFAULT_SET = "default"
-"""The set the command line, the server and the benchmark run unless told otherwise."""
+from pipeline.stalks.params import (
+    StalkParams,
+)
+from pipeline.stalks.slices import SliceResult, slice_histograms
 
 
 def slice_centroids(

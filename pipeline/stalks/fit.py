@@ -15,55 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field, model_validator
 
 from pipeline.arrays import column_max, column_min
 from pipeline.cloud import PointCloud
 from pipeline.cylinder.fit import Cylinder, refine
-
-
-class CylinderCheckParams(BaseModel):
-    """Cylinder confirmation of a stalk line (our improvement; not in the thesis).
-
-    Radius limits follow SPEC's reading of Table 5.1 (20-30 mm diameters) widened for the
-    thinner young stalks of chapter 6.
-    """
-
-    search_m: float = Field(default=0.025, gt=0.0, description="points this near the line, m")
-    min_radius_m: float = Field(default=0.004, gt=0.0, description="smallest stalk radius, m")
-    max_radius_m: float = Field(default=0.03, gt=0.0, description="largest stalk radius, m")
-    surface_tol_m: float = Field(default=0.004, gt=0.0, description="inlier band, m")
-    cos_normal: float = Field(default=0.7, ge=0.0, le=1.0, description="normal vs radial")
-    min_inlier_fraction: float = Field(default=0.3, ge=0.0, le=1.0)
-    min_inliers: int = Field(default=30, ge=6)
-    max_shift_m: float = Field(default=0.025, gt=0.0, description="fitted axis vs line, m")
-    max_tilt_rad: float = Field(default=0.25, gt=0.0, description="fitted axis vs line, rad")
-    max_normal_alignment: float = Field(
-        default=0.75, ge=0.0, le=1.0, description="axial resultant of inlier normals, at most"
-    )
-    max_points: int = Field(default=1500, ge=10, description="points used by the fit")
-    short_min_inliers: int = Field(
-        default=60, ge=6, description="a short stalk's least surface inliers (strong check)"
-    )
-    short_min_inlier_fraction: float = Field(
-        default=0.5, ge=0.0, le=1.0, description="a short stalk's least inlier fraction"
-    )
-    short_min_radius_m: float = Field(
-        default=0.009, gt=0.0, description="a short stalk's smallest fitted radius, m"
-    )
-    short_max_lean_rad: float = Field(
-        default=0.2, gt=0.0, description="a short stalk's fitted axis from vertical, at most"
-    )
-    seed: int = 0
-
-    @model_validator(mode="after")
-    def _ordered(self) -> CylinderCheckParams:
-        if self.min_radius_m >= self.max_radius_m:
-            raise ValueError(
-                f"min_radius_m ({self.min_radius_m}) must be below max_radius_m "
-                f"({self.max_radius_m})"
-            )
-        return self
+from pipeline.stalks.params import CylinderCheckParams
 
 
 @dataclass(frozen=True)

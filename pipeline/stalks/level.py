@@ -10,25 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, Field
 
 from pipeline.arrays import column_min, group_heads
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
-from pipeline.frontend.level import LevelParams, fit_plane_ransac, level_ground, rotation_between
-
-
-class GroundParams(BaseModel):
-    """How pipeline B finds its ground (ours; the thesis only says RANSAC on brown points)."""
-
-    level: LevelParams = Field(default_factory=LevelParams)
-    max_tilt_rad: float = Field(
-        default=0.6, gt=0.0, le=3.15, description="ground normal vs the given up, at most"
-    )
-    cell_m: float = Field(default=0.05, gt=0.0, description="cell of the lowest-points fallback, m")
-    fallback_percentile: float = Field(
-        default=1.0, ge=0.0, le=50.0, description="last fallback: this height is z = 0"
-    )
+from pipeline.frontend.level import fit_plane_ransac, level_ground, rotation_between
+from pipeline.stalks.params import GroundParams
 
 
 def level_transform(

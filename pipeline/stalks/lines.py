@@ -2,21 +2,18 @@
 Algorithm 2 lines 14-21), and the merging of near-duplicate lines and stalks.
 
 The method and our readings of it are described in :mod:`pipeline.stalks.detect`, whose
-:class:`~pipeline.stalks.detect.StalkParams` parameterise it.
+:class:`~pipeline.stalks.params.StalkParams` parameterise it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.results import Stalk
-
-if TYPE_CHECKING:
-    from pipeline.stalks.detect import StalkParams
+from pipeline.stalks.params import StalkParams
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,8 +149,6 @@ def find_stalk_lines(
     centroids of a neighbour and leave that neighbour too few.
     """
     if params is None:
-        from pipeline.stalks.detect import StalkParams  # detect imports this module
-
         params = StalkParams()
     p = params
     c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)

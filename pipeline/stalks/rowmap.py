@@ -83,7 +83,7 @@ class RowMapParams(BaseModel):
     @field_validator("stalk_set")
     @classmethod
     def _known_set(cls, v: str | None) -> str | None:
-        from pipeline.stalks.detect import PARAMETER_SETS
+        from pipeline.stalks.params import PARAMETER_SETS
 
         if v is not None and v not in PARAMETER_SETS:
             raise ValueError(
@@ -419,7 +419,7 @@ def row_map(
 
     A stitched cloud pipeline B fails on (too few points, no ground) is left out with a
     warning; if every one fails, or no stalk of the imaged row is found, that is an error."""
-    from pipeline.stalks.detect import DEFAULT_SET, PARAMETER_SETS
+    from pipeline.stalks.params import DEFAULT_SET, PARAMETER_SETS
     from pipeline.stalks.tracking import track_stalks
 
     p = params or RowMapParams()

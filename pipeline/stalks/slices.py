@@ -39,77 +39,21 @@ points) both use :func:`slice_histograms` and :func:`region_centroids`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field, model_validator
 from scipy import ndimage
 
 from pipeline.arrays import column_max, column_min
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
-from pipeline.stalks.clumps import CircleSplitParams, split_point_regions
-
-ThresholdMode = Literal["absolute", "density", "cloud_size"]
+from pipeline.stalks.clumps import split_point_regions
+from pipeline.stalks.params import SliceParams
 
 MAX_GRID_BINS = 20_000_000
 """Largest histogram (bins) a slice may need; a wider cloud should be cropped first."""
 
 _EIGHT_CONNECTED = np.ones((3, 3), dtype=bool)
-
-
-class SliceParams(BaseModel):
-    """Slicing and histogram parameters; defaults are thesis Table 6.1 (and 7.1 for factors)."""
-
-    n_slices: int = Field(default=6, ge=1, le=100, description="Table 6.1 N_slices")
-    step_m: float = Field(default=0.1, gt=0.0, description="Table 6.1 step: slice spacing, m")
-    thickness_m: float = Field(default=0.2, gt=0.0, description="layer thickness, m (6.1.3)")
-    bin_m: float = Field(default=0.01, gt=0.0, le=0.5, description="histogram bin side, m")
-    base_z_m: float = Field(default=0.0, description="height of the bottom of slice 0, m")
-    normal_weighting: bool = Field(
-        default=True, description="weight each point by 1 - |n_z| (needs normals)"
-    )
-    threshold_mode: ThresholdMode = "absolute"
-    alpha: float = Field(default=40.0, ge=0.0, description="Table 6.1 noise threshold (counts)")
-    beta: float = Field(default=80.0, ge=0.0, description="Table 6.1 seed threshold (counts)")
-    alpha_strips: float = Field(default=0.3, ge=0.0, description="noise threshold, strips")
-    beta_strips: float = Field(default=0.6, ge=0.0, description="seed threshold, strips")
-    noise_factor: float = Field(default=200.0, gt=0.0, description="Table 7.1 noise_factor")
-    hotspot_factor: float = Field(default=100.0, gt=0.0, description="Table 7.1 hotspot_factor")
-    split_distance_m: float = Field(
-        default=0.0, ge=0.0, description="split regions at peaks this far apart, m (0: off)"
-    )
-    split_sigma_m: float = Field(default=0.01, ge=0.0, description="peak smoothing, m")
-    centroid: Literal["mean", "peak"] = Field(
-        default="mean", description="region centre: value-weighted mean (thesis) or densest spot"
-    )
-    circle_split: CircleSplitParams | None = Field(
-        default=None,
-        description="split regions whose points' normals vote for several stalk axes "
-        "(pipeline.stalks.clumps; needs normals; None: off)",
-    )
-
-    @model_validator(mode="after")
-    def _ordered(self) -> SliceParams:
-        if self.alpha > self.beta:
-            raise ValueError(f"alpha ({self.alpha}) must not exceed beta ({self.beta})")
-        if self.alpha_strips > self.beta_strips:
-            raise ValueError(
-                f"alpha_strips ({self.alpha_strips}) must not exceed beta_strips "
-                f"({self.beta_strips})"
-            )
-        if self.hotspot_factor > self.noise_factor:
-            raise ValueError(
-                f"hotspot_factor ({self.hotspot_factor}) must not exceed noise_factor "
-                f"({self.noise_factor}): the seed threshold N/hotspot must be >= the noise one"
-            )
-        return self
-
-    def slice_bounds(self, index: int) -> tuple[float, float]:
-        """(bottom, top) heights of slice ``index`` in metres."""
-        lo = self.base_z_m + index * self.step_m
-        return lo, lo + self.thickness_m
 
 
 @dataclass(frozen=True, eq=False)

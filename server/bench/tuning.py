@@ -49,7 +49,7 @@ def tune_bench(
     p: TuneBenchParams, cache: Path | None = None, *, log: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """Run the benchmark; its figures."""
-    from pipeline.stalks.detect import StalkParams
+    from pipeline.stalks.params import StalkParams
     from server.services.tuning.data import add_twin_clouds, tune_in_store
     from server.services.tuning.space import TuneParams
     from server.settings import Settings

@@ -71,7 +71,8 @@ def demo(
     from pipeline.grasp import detect_grasp_points_in_frames
     from pipeline.grasp.params import GraspParams
     from pipeline.stalks.bench import scored_truth
-    from pipeline.stalks.detect import StalkParams, detect_stalks
+    from pipeline.stalks.detect import detect_stalks
+    from pipeline.stalks.params import StalkParams
     from pipeline.twin import generate_dataset
 
     build_model(DemoParams, "demo settings", seed=seed, scale=scale, stereo=stereo)

@@ -20,7 +20,7 @@ from typing import Annotated
 
 import typer
 
-from pipeline.stalks.detect import DEFAULT_SET, PARAMETER_SETS, StalkParams
+from pipeline.stalks.params import DEFAULT_SET, PARAMETER_SETS, StalkParams
 from server.cli.common import fail, read_model
 
 

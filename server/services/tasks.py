@@ -72,7 +72,7 @@ def presets(pipeline: str) -> dict[str, Any]:
             "sets": {"default": CylinderParams, "thesis": CylinderParams.thesis},
         }
     if pipeline == "stalks":
-        from pipeline.stalks.detect import DEFAULT_SET, PARAMETER_SETS
+        from pipeline.stalks.params import DEFAULT_SET, PARAMETER_SETS
 
         return {"default": DEFAULT_SET, "sets": dict(PARAMETER_SETS)}
     if pipeline == "grasp":

@@ -38,6 +38,7 @@ def test_one_module_of_a_stage_does_not_import_the_others() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, check=True)  # fmt: skip
     loaded = set(json.loads(out.stdout))
-    assert "pipeline.stalks.detect" in loaded
-    assert not loaded & {"pipeline.stalks.tracking", "pipeline.stalks.bench", "scipy.optimize",
-                         "pipeline.twin.render", "pipeline.grasp.detect"}  # fmt: skip
+    assert "pipeline.stalks.params" in loaded
+    assert not loaded & {"pipeline.stalks.detect", "pipeline.stalks.tracking",
+                         "pipeline.stalks.bench", "scipy.optimize", "pipeline.twin.render",
+                         "pipeline.grasp.detect"}  # fmt: skip

@@ -5,8 +5,9 @@ import pytest
 
 from pipeline.cloud import PointCloud
 from pipeline.evaluate import Truth, TruthStalk, match_stalks
-from pipeline.stalks.clumps import CircleSplitParams, split_point_regions
-from pipeline.stalks.detect import StalkParams, detect_stalks
+from pipeline.stalks.clumps import split_point_regions
+from pipeline.stalks.detect import detect_stalks
+from pipeline.stalks.params import CircleSplitParams, StalkParams
 from pipeline.stalks.slices import slice_histograms
 
 R = 0.012

@@ -7,7 +7,8 @@ from scipy import ndimage
 
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
-from pipeline.stalks.slices import SliceParams, peak_centres, region_centroids, slice_histograms
+from pipeline.stalks.params import SliceParams
+from pipeline.stalks.slices import peak_centres, region_centroids, slice_histograms
 
 
 def cylinder(x: float, y: float, r: float, h: float, n: int, rng: np.random.Generator):

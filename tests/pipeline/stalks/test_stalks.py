@@ -8,14 +8,10 @@ import pytest
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk, match_stalks
-from pipeline.stalks.detect import (
-    PARAMETER_SETS,
-    StalkParams,
-    detect_stalks,
-    find_stalk_lines,
-)
+from pipeline.stalks.detect import detect_stalks, find_stalk_lines
 from pipeline.stalks.fit import CloudIndex, near_paths
 from pipeline.stalks.level import level_transform
+from pipeline.stalks.params import PARAMETER_SETS, StalkParams
 
 BROWN = (120, 90, 50)
 

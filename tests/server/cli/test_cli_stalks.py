@@ -12,7 +12,7 @@ from pipeline.cloud import PointCloud, write_cloud
 from pipeline.evaluate import match_stalks
 from pipeline.results import DetectionResult
 from pipeline.stalks.bench import evaluate_row, run_cloud, scene_dataset, scored_truth
-from pipeline.stalks.detect import StalkParams
+from pipeline.stalks.params import StalkParams
 
 VERTICAL = [(0.0, 0.0), (0.15, 0.02), (0.4, -0.03)]
 

@@ -27,7 +27,7 @@ from sqlmodel import Session, select
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth
 from pipeline.results import DetectionResult
-from pipeline.stalks.detect import StalkParams
+from pipeline.stalks.params import StalkParams
 from server.services.tuning.data import add_twin_clouds
 from server.services.tuning.space import search_space, start_values, with_values
 from server.services.tuning.study import TuneCloud, split_clouds, study_storage
