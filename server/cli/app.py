@@ -121,7 +121,7 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "Precision, coverage and per-stage median times of pipeline C on twin s7 scenes.",
         ),
         "arm": (
-            "bench:bench_arm",
+            "bench_arm:bench_arm",
             "Print IK solves/s, real-time loop period error, time to target and e-stop stopping.",
         ),
         "server": (
@@ -160,6 +160,10 @@ COMMANDS: dict[str, dict[str, Entry]] = {
         "tune": (
             "tune:bench_tune",
             "Time a tuning study of pipeline B on labelled twin clouds; print minutes and s/trial.",
+        ),
+        "report": (
+            "bench_records:bench_report",
+            "Write BENCHMARKS.md from the benchmark records (benchmarks/*.json).",
         ),
     },
     "user": {

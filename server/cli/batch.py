@@ -21,6 +21,8 @@ import typer
 
 from pipeline.results import read_json
 from server.bench.batch import BatchBenchParams
+from server.bench.records import RECORDS_DIR
+from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import Data, build_model, default, fail, open_store
 from server.services.batch.engines import EngineParams
 
@@ -140,6 +142,8 @@ def bench_batch(
     json_out: Annotated[
         Path | None, typer.Option("--json", help="also write the figures as JSON")
     ] = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Time batches on local Ray (1 and 2 workers) and the process pool; print throughput."""
     from server.bench.batch import batch_bench
@@ -153,3 +157,7 @@ def bench_batch(
     print(json.dumps(figures, indent=2))
     if json_out is not None:
         json_out.write_text(json.dumps(figures, indent=2))
+    runs = {f"{r['engine']}_{r['workers']}": r for r in figures["runs"]}
+    record_run("batch", bp.model_dump(mode="json", exclude={"cache"}), {**figures, "runs": runs},
+               [f"runs.{k}.throughput_per_s" for k in runs], record=record,
+               records_dir=records_dir)  # fmt: skip

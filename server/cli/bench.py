@@ -10,7 +10,6 @@ from typing import Annotated, Any
 
 import typer
 
-from hardware.bench import ArmBenchParams
 from pipeline.cloud import atomic_write
 from pipeline.cylinder.bench import CylinderBenchParams
 from pipeline.frontend.bench import FrontendBenchParams
@@ -18,6 +17,8 @@ from pipeline.grasp.bench import GraspBenchParams
 from pipeline.grasp.params import DEFAULT_PRESET
 from pipeline.stalks.bench import StalkBenchParams
 from pipeline.twin.bench import TwinBenchParams
+from server.bench.records import RECORDS_DIR
+from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import build_model, default, fail
 from server.cli.cylinder import ParamsOption, load_params
 from server.cli.grasp import GraspParamsOption, PresetOption
@@ -56,6 +57,8 @@ def bench_frontend(
     noisy_seed: Annotated[
         int, typer.Option(min=0, help="seed of the first of them (the tests use 4)")
     ] = default(FrontendBenchParams, "noisy_seed"),
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Time each front-end stage on twin data (and the real aloe pair); print medians."""
     from pipeline.frontend.bench import frontend_bench
@@ -68,6 +71,10 @@ def bench_frontend(
     print(f"{'stage':<{width}}  wall s   CPU s  notes   (medians of {runs} runs)")
     for r in rows:
         print(f"{r.stage:<{width}}  {r.wall_s:6.3f}  {r.cpu_s:6.3f}  {r.note}")
+    figures = {r.stage: {"wall_s": r.wall_s, "cpu_s": r.cpu_s, "note": r.note} for r in rows}
+    record_run("frontend", params.model_dump(mode="json"), figures,
+               [f"{r.stage}.wall_s" for r in rows[:4]], record=record,
+               records_dir=records_dir)  # fmt: skip
 
 
 def bench_cylinder(
@@ -86,6 +93,8 @@ def bench_cylinder(
         CylinderBenchParams, "peer_timeout_s"
     ),
     json_out: JsonOut = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Hit rate, radius error and stage times of pipeline A on twin duo3d scenes (and PCL's)."""
     from pipeline.cylinder.bench import scene_rows, summary
@@ -106,6 +115,12 @@ def bench_cylinder(
     for line in _cylinder_summary(figures, binary is not None):
         print(line)
     _write_json(json_out, {"summary": figures, "scenes": rows})
+    parameters = {**bench.model_dump(mode="json"), "peer": None if binary is None else "pcl",
+                  "params": None if params is None else str(params)}  # fmt: skip
+    record_run("cylinder", parameters, figures,
+               ["stalkbot.hit_rate", "stalkbot.median_radius_error_m",
+                "stalkbot.median_times_s.ransac"], record=record,
+               records_dir=records_dir)  # fmt: skip
 
 
 def _cylinder_row(row: dict[str, Any]) -> str:
@@ -198,6 +213,8 @@ def bench_stalks(
         ),
     ] = default(StalkBenchParams, "thin_points"),
     json_out: JsonOut = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Discrete and continuous precision/recall/F1 of pipeline B on the twin, stage times."""
     import tempfile
@@ -236,6 +253,9 @@ def bench_stalks(
             times = ", ".join(f"{k} {v:.2f}" for k, v in d["median_times_s"].items())
             print(f"{'':9s} times (median s): {times}")
     _write_json(json_out, figures)
+    keys = [f"{name}.{key}.f1" for name, out in figures.items() for key in out]
+    record_run("stalks", params.model_dump(mode="json"), figures, keys[:6], record=record,
+               records_dir=records_dir)  # fmt: skip
 
 
 def _scores(d: dict[str, Any]) -> str:
@@ -269,6 +289,8 @@ def bench_grasp(
         Path | None, typer.Option(help="keep/reuse the generated datasets here (default: temp)")
     ] = None,
     json_out: JsonOut = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Precision, coverage and per-stage median times of pipeline C on twin s7 scenes.
 
@@ -312,118 +334,9 @@ def bench_grasp(
                    f"{g['grasp_points']}), coverage {g['coverage']:.3f}, median "
                    f"{g['median_wall_s'].get('total', 0.0):.3f} s a scene")  # fmt: skip
     _write_json(json_out, figures)
-
-
-def bench_arm(
-    ik_batch: Annotated[int, typer.Option(help="targets per IK batch")] = default(
-        ArmBenchParams, "ik_batch"
-    ),
-    loop_s: Annotated[float, typer.Option(help="real-time control loop run, s")] = default(
-        ArmBenchParams, "loop_s"
-    ),
-    targets: Annotated[int, typer.Option(help="random workspace targets timed")] = default(
-        ArmBenchParams, "targets"
-    ),
-    estop_runs: Annotated[int, typer.Option(help="real-time e-stop trials (median)")] = default(
-        ArmBenchParams, "estop_runs"
-    ),
-    estop_sweep: Annotated[int, typer.Option(help="simulated e-stops per target")] = default(
-        ArmBenchParams, "estop_sweep"
-    ),
-    estop_targets: Annotated[int, typer.Option(help="workspace targets of the sweep")] = default(
-        ArmBenchParams, "estop_targets"
-    ),
-    seed: Annotated[int, typer.Option(help="seed of the random targets")] = default(
-        ArmBenchParams, "seed"
-    ),
-    rt_priority: Annotated[
-        int | None, typer.Option(help="also run the loop under SCHED_FIFO at this priority")
-    ] = default(ArmBenchParams, "rt_priority"),
-) -> None:
-    """Print IK solves/s, real-time loop period error, time to target and e-stop stopping."""
-    import statistics
-
-    import numpy as np
-
-    from hardware import bench
-    from hardware.config import RobotConfig
-
-    p = build_model(ArmBenchParams, "benchmark settings", ik_batch=ik_batch, loop_s=loop_s,
-                    targets=targets, estop_runs=estop_runs, estop_sweep=estop_sweep,
-                    estop_targets=estop_targets, seed=seed, rt_priority=rt_priority)  # fmt: skip
-    cfg = RobotConfig()
-    rate = bench.ik_rate(cfg, p.ik_batch)
-    print(f"IK (batched, {p.ik_batch} targets, median of 5): {rate / 1e6:.2f} M solves/s")
-    for prio in (None, p.rt_priority) if p.rt_priority is not None else (None,):
-        lp = bench.loop_periods(cfg, p.loop_s, prio)
-        how = (
-            "normal priority"
-            if prio is None
-            else (
-                f"SCHED_FIFO {prio}" if lp["realtime_priority"] else "SCHED_FIFO refused by the OS"
-            )
-        )
-        print(
-            f"control loop at {cfg.gains.rate_hz:.0f} Hz, real time, {how}, {int(lp['ticks'])} "
-            f"periods: period error p50 {lp['error_p50_s'] * 1e3:.3f} ms, p99 "
-            f"{lp['error_p99_s'] * 1e3:.3f} ms, max {lp['error_max_s'] * 1e3:.3f} ms; wake-up "
-            f"lateness p50 {lp['late_p50_s'] * 1e3:.3f} ms, p99 {lp['late_p99_s'] * 1e3:.3f} ms, "
-            f"max {lp['late_max_s'] * 1e3:.3f} ms; missed periods {int(lp['missed'])}"
-            + ("; a stall faulted the supervisor" if lp["faulted"] else "")
-        )
-        gaps = bench.busy_loop_gaps(1.0, prio)
-        print(
-            f"  machine check ({how}): a busy loop lost the CPU for up to "
-            f"{gaps['max_s'] * 1e3:.1f} ms, {int(gaps['over_2ms'])} times over 2 ms in 1 s"
-        )
-    times = bench.time_to_target(cfg)
-    print(
-        "time to target (after the imaging hold), thesis targets: "
-        + ", ".join(f"{t:.2f} s" for t in times)
-    )
-    for stalks_only in (True, False) if p.targets > 0 else ():
-        ws = bench.workspace_targets(cfg, p.targets, p.seed, stalks_only=stalks_only)
-        t_ws = np.asarray(bench.time_to_target(cfg, ws))
-        where = (
-            f"where stalks stand (|y| > {cfg.trajectory.corridor_half_width_m:.2f} m, outside "
-            "the robot's corridor)"
-            if stalks_only
-            else "anywhere in reach (also above the robot's own corridor)"
-        )
-        print(
-            f"time to target over {p.targets} random targets {where}: median "
-            f"{np.median(t_ws):.2f} s, p90 {np.percentile(t_ws, 90):.2f} s, worst "
-            f"{t_ws.max():.2f} s at {_xyz(ws[np.argmax(t_ws)])}"
-        )
-    runs = [bench.estop_stop(cfg) for _ in range(p.estop_runs)]
-    lat = statistics.median(r["zero_command_latency_s"] for r in runs)
-    slow = statistics.median(r["time_to_1pct_s"] for r in runs)
-    v0 = statistics.median(r["joint_speed_at_estop_rad_s"] for r in runs)
-    print(
-        f"e-stop, real time (median of {len(runs)}, at {v0:.2f} rad/s): zero velocity commanded "
-        f"after {lat * 1e3:.3f} ms (period {cfg.period_s * 1e3:.1f} ms); joints below 1 % of "
-        f"their limit after {slow * 1e3:.0f} ms"
-    )
-    sweep_targets = np.vstack(
-        [bench.TARGETS_M, bench.workspace_targets(cfg, p.estop_targets, p.seed + 1)]
-    )
-    sweep = bench.estop_sweep(cfg, p.estop_sweep, sweep_targets)
-    stops = np.array([tr.joints_stop_s for tr in sweep])
-    worst = sweep[int(np.argmax(stops))]
-    stage = np.array([tr.stage_stop_s for tr in sweep])
-    zero = max(tr.zero_command_s for tr in sweep)
-    print(
-        f"e-stop sweep ({len(sweep)} e-stops over the approach to {len(sweep_targets)} targets, "
-        f"simulated time): zero velocity commanded within {zero * 1e3:.1f} ms; arm joints below "
-        f"1 % of their limit after median {np.median(stops) * 1e3:.0f} ms, worst "
-        f"{worst.joints_stop_s * 1e3:.0f} ms (from {worst.joint_speed_rad_s:.2f} rad/s); stage "
-        f"below 1 % after median {np.median(stage) * 1e3:.0f} ms, worst {stage.max() * 1e3:.0f} "
-        "ms (8 m/s^2, Appendix D)"
-    )
-
-
-def _xyz(p: Any) -> str:
-    return "(" + ", ".join(f"{v:.2f}" for v in p) + ") m"
+    keys = [f"groups.{k}.{f}" for k in groups for f in ("precision", "coverage")]
+    record_run("grasp", {**bench.model_dump(mode="json"), "preset": figures["preset"]}, figures,
+               keys[:6], record=record, records_dir=records_dir)  # fmt: skip
 
 
 def bench_twin(
@@ -445,10 +358,16 @@ def bench_twin(
     stereo: Annotated[bool, typer.Option(help="include OpenCV stereo clouds")] = default(
         TwinBenchParams, "stereo"
     ),
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Time twin generation (median of runs), dataset size, and stereo depth error on stalks."""
     from pipeline.twin.bench import twin_bench
 
     params = build_model(TwinBenchParams, "benchmark settings", profile=profile, scale=scale,
                          frames=frames, runs=runs, seed=seed, stereo=stereo)  # fmt: skip
-    print(json.dumps(twin_bench(params)))
+    figures = twin_bench(params)
+    print(json.dumps(figures))
+    record_run("twin", params.model_dump(mode="json"), figures,
+               ["wall_s_median", "size_mb_median", "stereo_median_rel_depth_error_on_stalks"],
+               record=record, records_dir=records_dir)  # fmt: skip

@@ -9,6 +9,8 @@ from typing import Annotated, Any
 import typer
 
 from server.bench.console import TARGETS, ConsoleBenchParams
+from server.bench.records import RECORDS_DIR
+from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import build_model, default
 
 
@@ -25,6 +27,8 @@ def bench_console(
             min=0, help="points of the cloud the 3-D view shows during the e-stops (0: none)"
         ),
     ] = default(ConsoleBenchParams, "cloud_points"),
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Time the console in headless Chromium: first paint, robot panel rate, e-stop, 3-D view.
 
@@ -40,8 +44,12 @@ def bench_console(
         estops=estops,
         cloud_points=cloud_points,
     )
-    for line in report(console_bench(params)):
+    figures = console_bench(params)
+    for line in report(figures):
         print(line)
+    record_run("console", params.model_dump(mode="json"), figures,
+               ["first_paint_s.median", "robot_hz", "estop_s.p99", "cloud.show_s"],
+               record=record, records_dir=records_dir)  # fmt: skip
 
 
 def _verdict(ok: bool) -> str:

@@ -11,6 +11,8 @@ from typing import Annotated, Any
 import typer
 
 from server.bench.control import TARGETS, ControlBenchParams
+from server.bench.records import RECORDS_DIR
+from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import build_model, default
 
 
@@ -36,6 +38,8 @@ def bench_control(
     json_out: Annotated[
         Path | None, typer.Option("--json", help="write every figure as JSON here")
     ] = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Run routines idle and under load; print faults by kind, loop p50/p99/max, e-stop latency.
 
@@ -57,6 +61,10 @@ def bench_control(
         print(line)
     if json_out is not None:
         json_out.write_text(json.dumps(figures, indent=2))
+    keys = [f"{phase}.{k}" for phase in ("idle", "loaded")
+            for k in ("loop.period_p99_ms", "estop_ms.p99")]  # fmt: skip
+    record_run("control", params.model_dump(mode="json"), figures, keys, record=record,
+               records_dir=records_dir)  # fmt: skip
 
 
 def _verdict(ok: bool) -> str:

@@ -8,7 +8,9 @@ from typing import Annotated, Any
 
 import typer
 
+from server.bench.records import RECORDS_DIR
 from server.bench.server import TARGETS, ServerBenchParams
+from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import build_model, default
 
 JsonOut = Annotated[Path | None, typer.Option("--json", help="also write the figures as JSON")]
@@ -66,6 +68,8 @@ def bench_server(
         Path | None, typer.Option(help="keep the generated twin scene here and reuse it")
     ] = None,
     json_out: JsonOut = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Time a real stalkbot serve: start-up, state under load, WebSocket rate, inserts, a run.
 
@@ -101,6 +105,15 @@ def bench_server(
     if json_out is not None:
         with atomic_write(json_out, "w") as f:
             f.write(json.dumps(figures, indent=2))  # type: ignore[arg-type]
+    # A database URL may hold a password: the record names only its kind.
+    parameters = {
+        **params.model_dump(mode="json", exclude={"database_url"}),
+        "database": None if database_url is None else database_url.split(":")[0],
+    }
+    record_run("server", parameters, figures,
+               ["startup_s", "state.p99_ms", "state_saturated.per_s", "websocket.min_hz",
+                "readings.sqlite.concurrent_per_s", "detection.warm.overhead_s"],
+               record=record, records_dir=records_dir)  # fmt: skip
 
 
 def _verdict(ok: bool) -> str:

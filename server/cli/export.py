@@ -21,6 +21,8 @@ import typer
 
 from pipeline.recorded.mcap_bench import McapBenchParams
 from pipeline.recorded.mcap_export import McapParams, McapSummary
+from server.bench.records import RECORDS_DIR
+from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import Data, build_model, default, fail, open_store
 from server.services.export.brapi_push import PushParams
 
@@ -184,6 +186,8 @@ def bench_mcap(
     json_out: Annotated[
         Path | None, typer.Option("--json", help="also write the figures as JSON")
     ] = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Time the MCAP export of a twin s7 dataset with its run: median, min, max s, size (< 2 s).
 
@@ -222,3 +226,6 @@ def bench_mcap(
     if json_out is not None:
         with atomic_write(json_out, "w") as f:
             f.write(json.dumps(figures, indent=2))  # type: ignore[arg-type]
+    record_run("mcap", {**bench.model_dump(mode="json"), **params.model_dump(mode="json")},
+               figures, ["median_s", "max_s", "size_mb"], record=record,
+               records_dir=records_dir)  # fmt: skip

@@ -19,6 +19,8 @@ import typer
 
 from pipeline.recorded.bench import IngestBenchParams
 from pipeline.recorded.ingest import IngestParams
+from server.bench.records import RECORDS_DIR
+from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import build_model, default, fail, read_model
 
 
@@ -132,6 +134,8 @@ def bench_ingest(
         Path | None, typer.Option(help="where the temporary recordings go [system temp]")
     ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="also write the figures")] = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Time ingest of synthetic lidar PointCloud2 bags (ROS 1, MCAP); print median MB/s."""
     from pipeline.cloud import atomic_write
@@ -145,3 +149,6 @@ def bench_ingest(
     if json_out is not None:
         with atomic_write(json_out, "w") as f:
             f.write(json.dumps(result, indent=1))  # type: ignore[arg-type]
+    record_run("ingest", params.model_dump(mode="json", exclude={"folder"}), result,
+               [f"formats.{f}.median_mb_s" for f in result["formats"]], record=record,
+               records_dir=records_dir)  # fmt: skip

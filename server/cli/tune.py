@@ -23,7 +23,9 @@ from typing import Annotated, Any
 
 import typer
 
+from server.bench.records import RECORDS_DIR
 from server.bench.tuning import TuneBenchParams
+from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import Data, build_model, default, fail, open_store, read_model
 from server.services.tuning.space import TuneParams
 
@@ -179,6 +181,8 @@ def bench_tune(
         Path | None, typer.Option(help="keep the generated twin scenes here (default: temporary)")
     ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="also write the figures")] = None,
+    record: RecordOption = False,
+    records_dir: RecordsDir = RECORDS_DIR,
 ) -> None:
     """Time a tuning study of pipeline B on labelled twin clouds; print minutes and s/trial."""
     from server.bench.tuning import tune_bench
@@ -193,3 +197,6 @@ def bench_tune(
         with atomic_write(json_out, "w") as f:
             f.write(json.dumps(figures, indent=2))  # type: ignore[arg-type]
     print(json.dumps(figures))
+    record_run("tune", p.model_dump(mode="json"), figures,
+               ["study_min", "trial_s_median", "trial_s_wall"], record=record,
+               records_dir=records_dir)  # fmt: skip
