@@ -41,7 +41,7 @@ Parameter sets: ``thesis`` (Table 6.1 as printed, alpha/beta absolute point coun
   (:func:`pipeline.stalks.fit.fit_stalk_cylinder`): a candidate whose nearby points do not
   wrap around a thin axis (a vertical leaf) is dropped, the fitted radius is reported, and so
   is the fitted axis (``report_axis``; the centroids lie on the visible surface, a radius in
-  front of it: on training scenes the median offset to the true axis drops from 11 to 1 mm);
+  front of it, so the fitted axis lies much nearer the true one);
 - clumps (issue 16): a slice region wider than one stalk whose points' normals vote for two or
   three stalk axes is split into one centroid per axis (``slices.circle_split``,
   :mod:`pipeline.stalks.clumps`; the density-peak split cannot part stalks under 4 cm apart,
@@ -54,25 +54,16 @@ Parameter sets: ``thesis`` (Table 6.1 as printed, alpha/beta absolute point coun
   check (``CylinderCheckParams.short_*``: half its points on the surface, a stalk's radius,
   near vertical) and not cut into a stalk already found.
 
-What the training misses are (twin flash seeds 0-19, improved set before issue 16, 77 of 427
-stalks): 28 seen over less than 0.3 m of their height (the rest hidden by leaves or
-neighbours, or out of view), 23 found as a line but rejected by the cylinder check (mostly in
+What the training misses are: stalks seen over less than 0.3 m of their height (the rest
+hidden by leaves or neighbours, or out of view), lines the cylinder check rejects (mostly in
 clumps: the leaves and neighbours within its 2.5 cm lower the fraction of points on the
-surface), 25 in clumps of stalks under 4 cm apart whose histogram regions merge or whose
-centroids a line through two crossing stalks took, 1 other. After issue 16 (training seeds
-0-19, ``measure.py`` of the issue's notes): today's twin P 0.975 R 0.820 -> P 0.972 R 0.883
-(50 missed); the ``clumps`` variant P 0.974 R 0.732 -> P 0.971 R 0.820; ``stretches``
-P 0.988 R 0.269 -> P 0.968 R 0.574, whose misses are still nearly all stalks seen over one or
-two slices (fewer than 2 centroids, or too few points for the strong check). The split and the
-short lines' search and fits cost about 0.4 s a scene; faster shared stages (the voxel grid,
-region statistics, the cylinder check's index, the best-first search's bookkeeping) pay most of
-it back: on held-out seeds 100-109 of today's twin the median detection is 2.64 s before issue
-16 and 2.70 s after (+2 %, medians of eight alternating runs of ``bench stalks`` on 2 idle
-cores, which spread over 2.4-3.1 s; one run before the speed-ups: 3.01 s). Held out once (seeds
-100-119, 20 scenes a variant), before -> after: baseline P 0.983 R 0.824 -> P 0.985 R 0.892 (F1
-0.897 -> 0.936); clumps P 0.993 R 0.801 -> P 0.992 R 0.872 (0.887 -> 0.928); stretches P 0.982
-R 0.565 -> P 0.983 R 0.759 (0.717 -> 0.857); leaves P 0.936 R 0.824 -> P 0.926 R 0.885 (0.877
--> 0.905); mixed P 0.984 R 0.699 -> P 0.966 R 0.811 (0.817 -> 0.882).
+surface), and clumps of stalks under 4 cm apart whose histogram regions merge or whose
+centroids a line through two crossing stalks took. The clump split and the short lines' search
+(issue 16) recover many of the last two kinds; the stalks they still miss are nearly all seen
+over one or two slices (fewer than 2 centroids, or too few points for the strong check). Their
+cost is paid back by faster shared stages (the voxel grid, region statistics, the cylinder
+check's index, the best-first search's bookkeeping). Scores per twin variant and stage times:
+``stalkbot bench stalks`` (recorded in BENCHMARKS.md).
 """
 
 from __future__ import annotations
