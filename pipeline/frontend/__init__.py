@@ -38,10 +38,9 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "disparity_to_cloud",
             "read_image",
         ],
+        "params": ["IcpStage", "StitchParams"],
         "stitch": [
-            "IcpStage",
             "PairFit",
-            "StitchParams",
             "StitchResult",
             "register_clouds",
             "read_poses",

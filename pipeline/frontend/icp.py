@@ -1,14 +1,13 @@
 """The mechanics of registering one frame onto another for :mod:`pipeline.frontend.stitch`:
 filtering a frame for matching, coarse-to-fine point-to-plane ICP with a Tukey kernel measured
 on the pair, residuals and robust fitness, and the FFT translation search used without
-odometry. :class:`~pipeline.frontend.stitch.StitchParams` holds every setting and documents
+odometry. :class:`~pipeline.frontend.params.StitchParams` holds every setting and documents
 the method.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,10 +15,8 @@ from numpy.typing import NDArray
 from pipeline.arrays import column_max, column_min
 from pipeline.cloud import PointCloud
 from pipeline.frontend.filters import remove_statistical_outliers
+from pipeline.frontend.params import IcpStage, StitchParams
 from pipeline.o3d import open3d
-
-if TYPE_CHECKING:
-    from pipeline.frontend.stitch import IcpStage, StitchParams
 
 F64 = NDArray[np.float64]
 # Consistent estimate of a normal distribution's sigma from the median absolute deviation.
@@ -63,7 +60,7 @@ class PreparedFrame:
 
 def prepare_frame(cloud: PointCloud, params: StitchParams) -> PreparedFrame:
     """``cloud`` filtered for matching and downsampled to every stage's voxel (see
-    :class:`~pipeline.frontend.stitch.StitchParams`)."""
+    :class:`~pipeline.frontend.params.StitchParams`)."""
     o3d = open3d()
     z = cloud.xyz[:, 2]
     keep = (z >= params.min_depth_m) & (z <= params.max_depth_m)

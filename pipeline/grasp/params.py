@@ -17,8 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from pipeline.errors import StalkbotError
-from pipeline.frontend.stitch import IcpStage, StitchParams
-from pipeline.grasp.check import GraspCheckParams
+from pipeline.frontend.params import IcpStage, StitchParams
 from pipeline.results import Vec3
 
 Rgb = tuple[int, int, int]
@@ -73,6 +72,99 @@ class ReachCylinder(BaseModel):
 Reach = Annotated[ReachSphere | ReachCylinder, Field(discriminator="kind")]
 
 
+class GraspCheckParams(BaseModel):
+    """Bounds of the grasp-point check (:mod:`pipeline.grasp.check`). No thesis values (the
+    thesis has no such check): chosen on twin s7 training seeds 1-10 of the baseline, ``leaves`` and
+    ``mixed`` variants (:mod:`pipeline.twin.variants`) for precision first, coverage second,
+    and checked on seeds 11-30 (the second fit behind the surface and the radius agreement
+    left off were chosen on both). Tighter bounds buy little more precision there for much
+    coverage."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    search_m: float = Field(
+        0.022,
+        gt=0.0,
+        le=0.2,
+        description="neighbours this far across, m: the largest radius and a margin, so a clump "
+        "neighbour 2 cm off the surface stays out of a stalk's fit",
+    )
+    half_height_m: float = Field(0.04, gt=0.0, le=0.5, description="and this far along up, m")
+    min_points: int = Field(20, ge=5, description="points the check needs to run")
+    max_points: int = Field(
+        300, ge=20, description="fit at most this many of them (an even stride through them)"
+    )
+    radius_m: tuple[float, float] = Field(
+        (0.004, 0.025),
+        description="stalk radius range, m (young 5 mm to mature 17.5 mm, and noise): the fit "
+        "holds the radius inside it, and a leaf or a blob then fits badly",
+    )
+    inlier_m: float = Field(0.005, gt=0.0, description="radial distance of a surface inlier, m")
+    max_residual_m: float = Field(0.0025, gt=0.0, description="RMS radial residual, m")
+    max_outside_m: float = Field(
+        0.015,
+        gt=0.0,
+        description="how far outside the fitted stalk the grasp point may lie, m (step 4 put "
+        "it on the surface or the axis; a leaf's or a gap's point lies centimetres outside)",
+    )
+    min_inlier_fraction: float = Field(0.3, gt=0.0, le=1.0, description="of the neighbours")
+    min_arc_rad: float = Field(
+        0.3, ge=0.0, le=2 * math.pi, description="spread of the inliers' normals across, rad"
+    )
+    min_arc_flat_rad: float = Field(
+        1.0,
+        ge=0.0,
+        le=2 * math.pi,
+        description="the spread needed when the fit is held at the largest radius, rad: points "
+        "flatter than any stalk are a leaf's face unless their normals clearly turn (on the "
+        "training seeds every wrong grasp point the check let through was such a fit with "
+        "less than 1 rad)",
+    )
+    max_tilt_rad: float = Field(0.6, gt=0.0, le=math.pi / 2, description="axis to up")
+    front_max_rad: float = Field(
+        1.75,
+        gt=0.0,
+        le=math.pi,
+        description="a surface point seen lies within this angle, around the axis, of the "
+        "direction to a camera that saw the cloud (90 degrees and a margin for noise)",
+    )
+    min_front_fraction: float = Field(
+        0.8, gt=0.0, le=1.0, description="of the circle's points, within front_max_rad"
+    )
+    max_slice_offset_m: float = Field(
+        0.04, gt=0.0, description="a grasp point to its stalk's line through the others, m"
+    )
+    slice_lean_rad: float = Field(
+        0.2,
+        ge=0.0,
+        lt=math.pi / 2,
+        description="lean allowed between slices (Table 6.1's cone angle theta, as the grouping)",
+    )
+    max_radius_ratio: float | None = Field(
+        None,
+        ge=1.0,
+        description="a grasp point's fitted radius to its stalk's in the next slice, at most; "
+        "None: off, as by default (on the training seeds the local radii of one stalk varied "
+        "3-6 times between slices, and this test dropped only right grasp points)",
+    )
+    min_red_green_ratio: float | None = Field(
+        0.65, ge=0.0, le=5.0, description="the neighbours' mean red over mean green; None: off"
+    )
+    min_confidence: float = Field(0.5, ge=0.0, le=1.0, description="keep at or above this")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> GraspCheckParams:
+        lo, hi = self.radius_m
+        if not 0.0 < lo < hi:
+            raise ValueError(f"radius_m must be (low, high) with 0 < low < high, got {lo, hi}")
+        if self.inlier_m < self.max_residual_m:
+            raise ValueError(
+                f"inlier_m ({self.inlier_m}) must be at least max_residual_m "
+                f"({self.max_residual_m})"
+            )
+        return self
+
+
 THESIS_ICP_STAGE = IcpStage(voxel_m=0.03, max_correspondence_m=0.15, max_iterations=30)
 """The thesis's ICP (6.1.2): 3 cm voxels, 0.15 m maximum correspondence distance."""
 
@@ -87,7 +179,7 @@ class GraspParams(BaseModel):
     centroids into stalks reuses Table 6.1's cone angle theta (0.2 rad) and inlier distance rho
     (0.025 m). Stitching defaults to the thesis's single ICP stage (6.1.2: 3 cm voxels, 0.15 m
     correspondences) with the library's filters, measured kernel and keep-the-odometry test
-    (:class:`~pipeline.frontend.stitch.StitchParams`, none of them in the thesis). The
+    (:class:`~pipeline.frontend.params.StitchParams`, none of them in the thesis). The
     other fields after ``reach`` are this implementation's choices; their defaults reproduce
     the thesis's method (see :meth:`tuned` for the set measured on the twin).
     """

@@ -11,10 +11,9 @@ from scipy.spatial import cKDTree
 from pipeline.cloud import PointCloud
 from pipeline.errors import StalkbotError
 from pipeline.frontend.icp import kernel_m, prepare_frame
+from pipeline.frontend.params import IcpStage, StitchParams
 from pipeline.frontend.stitch import (
-    IcpStage,
     PairFit,
-    StitchParams,
     check_rigid,
     read_poses,
     register_clouds,

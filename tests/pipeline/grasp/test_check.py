@@ -9,7 +9,8 @@ import pytest
 from pipeline.cloud import PointCloud
 from pipeline.frontend.normals import estimate_normals
 from pipeline.grasp import GraspParams, detect_grasp_points, level_basis
-from pipeline.grasp.check import GraspCheckParams, check_grasp_points, fit_local
+from pipeline.grasp.check import check_grasp_points, fit_local
+from pipeline.grasp.params import GraspCheckParams
 
 STALK_RGB = (150, 190, 90)
 LEAF_RGB = (70, 110, 40)  # a leaf's red/green (0.64) is below a stalk's (0.79)

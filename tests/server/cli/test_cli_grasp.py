@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from pipeline.cloud import PointCloud, write_cloud
-from pipeline.grasp.check import GraspCheckParams
+from pipeline.grasp.params import GraspCheckParams
 from pipeline.results import DetectionResult
 
 # Every test here starts the CLI in a subprocess (a few seconds each for the imports).
