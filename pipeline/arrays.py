@@ -1,8 +1,8 @@
 """Array helpers for gridding point clouds: the per-column minimum and maximum of an (N, D)
 array, and the first member of each group of equal keys.
 
-numpy reduces ``a.min(axis=0)`` of a C-ordered (N, 3) array one row at a time, without SIMD:
-on 2.6 M points that takes 0.1 s, where the three strided column reductions take 0.013 s. The
+numpy reduces ``a.min(axis=0)`` of a C-ordered (N, 3) array one row at a time, without SIMD,
+several times slower on a stitched cloud than the three strided column reductions. The
 results are identical (a minimum does not depend on the order it is taken in)."""
 
 from __future__ import annotations

@@ -299,8 +299,8 @@ def apply_rigid(
     """(N, 3) points (or with ``rotate_only`` directions) mapped by a rigid 4x4 ``transform``.
 
     einsum, not ``xyz @ R.T``: an (N, 3) x (3, 3) matmul goes through multithreaded BLAS,
-    which spent several times the CPU of this plain loop (36 ms against 7 ms for 180k points,
-    ~10x slower on a busy 2-core machine).
+    which spends several times the CPU of this plain loop, and is slower still on a busy
+    machine.
     """
     t = np.asarray(transform, dtype=np.float64)
     out = np.einsum("nj,ij->ni", np.asarray(xyz, dtype=np.float64), t[:3, :3])

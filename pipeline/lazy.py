@@ -2,8 +2,8 @@
 
 Each stage package (``pipeline.frontend``, ``pipeline.cylinder``, ...) names its entry points
 in its ``__init__``, but importing them all eagerly would make ``import pipeline.stalks.slices``
-pay for SciPy's optimiser (0.4 s) through the tracking module, and a command line that starts
-in 0.3 s could not import any parameter model. A name is imported from its module the first time
+pay for SciPy's optimiser through the tracking module, and a command line that must start at
+once could not import any parameter model. A name is imported from its module the first time
 it is asked for, and then kept on the package like any other attribute.
 """
 

@@ -1,7 +1,7 @@
 """Open3D without its visualisation: every module of the library gets Open3D from here.
 
 ``import open3d`` runs ``import open3d.visualization``, which imports dash, plotly and werkzeug
-for its web viewer: 0.3 s of a command's start-up (0.9 s in all), for nothing the library uses
+for its web viewer: about a third of a command's start-up, for nothing the library uses
 (geometry, k-d trees, registration, ray casting). :func:`open3d` first puts a stand-in module
 under that name, so Open3D's own ``import open3d.visualization`` finds it and moves on; the
 stand-in imports the real visualisation the first time anything asks it for a name, so code that

@@ -170,7 +170,7 @@ def remove_statistical_outliers(
 
     The neighbours come from pykdtree's OpenMP k-d tree in float32 about the centroid: on a
     300k-point twin frame it keeps exactly the points Open3D's ``remove_statistical_outlier``
-    keeps, in three quarters of the time (0.22 against 0.30 s on 2 idle cores).
+    keeps, in less time.
     """
     if k < 1:
         raise StalkbotError(f"outlier removal needs k >= 1, got {k}")

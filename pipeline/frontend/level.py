@@ -48,19 +48,17 @@ class LevelParams(BaseModel):
     ``normal_radius_m``; an inlier must also have its normal within ``max_normal_angle_rad`` of
     the plane's (as PCL's normal-plane model; None: distance only). That keeps dead leaves
     that a candidate plane merely cuts through from counting: on twin flash frames with rough,
-    ridged soil the residual tilt drops from 6-12 to 0.5-1.9 degrees.
+    ridged soil the residual tilt drops several-fold.
 
     The plane is then refitted by least squares to every point from ``refit_below_m`` under it
     to ``refit_above_m`` over it, the band above capped at ``refit_above_sigmas`` robust
     standard deviations of the points' offsets, until it settles (at most ``refit_iterations``
     times; without an up hint "under" is unknown and both sides get the capped band). The band
     spans a tilled soil's furrows and ridges; the cap keeps dead leaves lying on smooth soil
-    out. Tilt left in the soil (:func:`surface_tilt_rad`) on twin flash frames, before (refit
-    on the RANSAC inliers only) and after: default rough, ridged soil, seeds 0-23 (chosen on)
-    median 0.50 / worst 2.81 -> 0.08 / 0.49 degrees, held-out seeds 100-111 0.30 / 4.73 ->
-    0.11 / 0.79; held-out variants (seeds 300-307): 3 cm roughness with 4 cm ridges 1.01 /
-    9.73 -> 0.29 / 1.58, near-flat soil 0.03 / 0.08 -> 0.03 / 0.08, fields tilted up to
-    0.1 rad 0.21 / 0.71 -> 0.12 / 0.26.
+    out. Against a refit on the RANSAC inliers only, it leaves several times less tilt in the
+    soil (:func:`surface_tilt_rad`) on twin flash frames of rough, ridged soil, on the seeds it
+    was chosen on (0-23) and on held-out seeds and soil variants alike, and no more on
+    near-flat soil (``stalkbot bench frontend --level-frames N`` measures it).
     """
 
     model_config = ConfigDict(extra="forbid")

@@ -53,9 +53,9 @@ def estimate_normals(
     else:
         param = o3d.geometry.KDTreeSearchParamKNN(knn=int(k))  # type: ignore[arg-type]
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.xyz))
-    # Open3D's closed-form 3x3 eigensolver (robust since its PR 1011) is 12 % faster than the
-    # iterative one; on a 300k-point twin frame the two differ by more than 2.6 degrees on
-    # 0.03 % of the points.
+    # Open3D's closed-form 3x3 eigensolver (robust since its PR 1011) is faster than the
+    # iterative one, and on a twin frame the two differ by more than a few degrees on almost
+    # no point.
     pcd.estimate_normals(param, fast_normal_computation=True)
     normals = np.asarray(pcd.normals, dtype=np.float64).copy()
 

@@ -61,7 +61,7 @@ class SgbmParams(BaseModel):
     front end's 5 % without it. ``fill_max_px``: afterwards fill
     holes of at most that width along a row when both ends agree within ``fill_max_jump_px``
     (0, the default, disables). Mode 3WAY is the default: on the Aloe pair it is as accurate
-    as HH and about five times faster. Measured on the Aloe pair (full resolution, 1282x1110,
+    as HH and several times faster. Measured on the Aloe pair (full resolution, 1282x1110,
     against its ground truth; time on its 1.1 MP top): ``stalkbot bench frontend`` prints
     defaults, ``lr_check``, ``match_colour`` and ``downsample=2`` side by side.
     """

@@ -12,7 +12,7 @@ current estimate), so it follows the clouds' own noise rather than a fixed gate.
 stage is the thesis's 3 cm voxels and 0.15 m correspondences (6.1.2).
 
 Each pair starts from the relative odometry pose when wheel odometry is given (7.3: fewer local
-minima, 10 s -> 3.2 s), otherwise from identity refined by a translation search. A pair is then
+minima, and faster), otherwise from identity refined by a translation search. A pair is then
 judged by whether ICP improved on that start: its robust fitness at the finest scale (share of
 points with a correspondence whose point-to-plane residual is within the finest kernel) must
 beat the start's, and with odometry ICP must not have moved the pair further than odometry

@@ -7,11 +7,9 @@ pipeline on it (``stalkbot bench mcap`` runs the server's own dataset run,
 :func:`server.services.tasks.detect_on_dataset`), so this module needs neither the server nor the
 arm.
 
-Measured (2 cores, shared with other work; ``stalkbot bench mcap --data-dir CACHE [--compression
-C]``): 5 frames, 2.54 M points, pipeline C's 9 stalks and 34 grasp points, 5 runs: LZ4 (the
-default) median 0.31 s (0.30-0.50), 40.6 MB; zstd 0.81 s (0.68-0.92), 36.5 MB; none 0.32 s,
-40.6 MB. At ``--scale 1`` the S7's clouds are as many points (its clouds are downsampled), and
-the median is 0.40 s. All under the 2 s target.
+``stalkbot bench mcap --data-dir CACHE [--compression C] --record`` keeps a run's figures in
+BENCHMARKS.md. At ``--scale 1`` the S7's clouds are as many points as at the default scale (its
+clouds are downsampled).
 """
 
 from __future__ import annotations

@@ -102,8 +102,8 @@ class McapParams(BaseModel):
     """How an export times and draws things. Ours (no thesis table covers a viewer): a 0.1 s
     frame spacing plays a twin row at the twin's 1 m/s over its 0.1 m frame steps; sizes are
     what reads well around a 10 mm stalk at the mast camera's 1 m. Chunks are LZ4: float32
-    coordinates hardly compress, and zstd saved 10 % of a 5-frame s7 export (36.5 MB against
-    40.6 MB) for 2.6 times the time (0.81 s against 0.31 s, ``stalkbot bench mcap``)."""
+    coordinates hardly compress, and zstd saves little of a twin s7 export's size for several
+    times the time (compare with ``stalkbot bench mcap --compression``)."""
 
     model_config = ConfigDict(extra="forbid")
 

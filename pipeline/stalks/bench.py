@@ -19,25 +19,10 @@ a false positive, missing one not a false negative. ``rows="all"`` scores every 
 
 Datasets are generated on first use into a cache directory and reused after.
 
-Measured (2 cores, the machine lightly shared; ``stalkbot bench stalks --cache DIR`` with
-``--scenes 20 --first-seed 100 --row-length 0`` for the held-out scenes, ``--first-seed 0`` for
-the training ones, ``--scenes 0 --row-length 20 [--stitch poses]`` for the row), default
-(improved) set first, published second:
-
-- held-out scenes 100-119, ~2.6 M points: P 0.994 R 0.820 F1 0.899; P 0.835 R 0.630 F1 0.718;
-- the same thinned to 800k points: P 0.991 R 0.810 F1 0.892; P 0.813 R 0.590 F1 0.684;
-- training scenes 0-19: P 0.980 R 0.810 F1 0.887; P 0.791 R 0.585 F1 0.673;
-- 20 m row, ICP stitching: P 0.972 R 0.988 F1 0.980; P 0.876 R 0.934 F1 0.904;
-- 20 m row, true poses: P 0.967 R 0.983 F1 0.975; P 0.886 R 0.934 F1 0.909;
-- detection per cloud, median (default set): 2.0 s at 2.6 M points, 1.0 s at 800k (CPU 1.2 s);
-- the row's stalk map (default set, ICP): 237 stalks, 12.4 per metre, mean diameter 26.4 mm;
-  truth 233, 12.2 per metre, 26.4 mm.
-
-These figures predate the noise-robust stitching (filters before matching, measured kernel,
-pairs judged against their odometry). With it, default set: held-out scenes 100-119 P 0.983
-R 0.824 F1 0.897 (2 more stalks found, 4 more false ones; its poses are 2.5 times closer to
-the truth, and the true poses give P 0.992 R 0.834 F1 0.906); the 20 m row P 0.972 R 0.992
-F1 0.982, map 238 stalks, 12.5 per metre; median stitching 1.1 s a scene against 1.4 s.
+The commands behind the figures: ``stalkbot bench stalks --cache DIR`` with ``--scenes 20
+--first-seed 100 --row-length 0`` for the held-out scenes, ``--first-seed 0`` for the training
+ones, ``--scenes 0 --row-length 20 [--stitch poses]`` for the row; ``--record`` keeps a run's
+figures in BENCHMARKS.md.
 """
 
 from __future__ import annotations

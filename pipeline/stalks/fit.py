@@ -44,7 +44,7 @@ class CloudIndex:
     return for those segments within that radius. The sort is along the longer horizontal
     extent (the row), so a near-vertical stalk's slab of it holds few points: a binary search
     and one distance test over them, where a k-d tree took a ball query every radius along the
-    segment and the union of their answers (1.4 against 0.6 ms a fit on twin scenes).
+    segment and the union of their answers, more than twice the time a fit.
     """
 
     def __init__(

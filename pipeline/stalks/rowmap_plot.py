@@ -2,7 +2,8 @@
 server and the console's review page.
 
 matplotlib draws off-screen (a bare Figure saved through Agg: no display on a robot or a
-server), and is imported only to draw: it costs a command's start-up 0.3 s.
+server), and is imported only to draw: importing it is a noticeable part of a command's
+start-up.
 """
 
 from __future__ import annotations

@@ -103,7 +103,7 @@ def track_stalks(
     detections: Sequence[Sequence[Stalk]], params: TrackParams | None = None
 ) -> list[Track]:
     """Merge per-cloud detections (world frame, clouds in driving order) into tracks."""
-    # Imported here: SciPy's optimiser costs 0.4 s, and the server imports TrackParams (the
+    # Imported here: SciPy's optimiser is slow to import, and the server imports TrackParams (the
     # row map's request model) at start-up without tracking anything.
     from scipy.optimize import linear_sum_assignment
 

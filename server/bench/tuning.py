@@ -7,12 +7,8 @@ stitched and put in a temporary store with accepted labels from their truth
 set and runs
 as ``stalkbot tune`` runs it (:func:`server.services.tuning.data.tune_in_store`). Reported: the
 study's minutes (trials and the held-out scoring; the scenes' generation is timed apart),
-seconds per trial, the held-out F1 before and after, and the machine's load average.
-
-Measured (2 cores shared with other work, load average 4.9 falling to 3.3; the scenes cached):
-20 trials in 1.7 min, 4.1 s a trial (median), held-out F1 0.485 to 0.537 from the published
-set (the default set: 0.711); ``--engine ray --workers 2`` (load 4.1 to 7.3) 2.2 min with
-Ray's start, 9.7 s a trial two at a time, held-out F1 0.629.
+seconds per trial, the held-out F1 before and after, and the machine's load average
+(``--record`` keeps them in BENCHMARKS.md).
 """
 
 from __future__ import annotations
