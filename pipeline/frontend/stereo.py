@@ -48,12 +48,12 @@ class SgbmParams(BaseModel):
     8*channels*block^2 and 32*channels*block^2.
 
     ``match_colour``: match on all three channels instead of the pair's grey (luma) images.
-    Off by default: on the Aloe pair grey matching costs a third less time for the same
-    quality (85.4 % coverage, 2.4 % off by more than 2 px, median error 0.19 px); the cloud
-    is coloured from the left image either way.
+    Off by default: on the Aloe pair grey matching costs less time for the same quality
+    (coverage, share off by more than 2 px, median error); the cloud is coloured from the
+    left image either way.
 
     ``pad_left``: pad the pair on the left by the search range so the leftmost columns, which
-    OpenCV leaves unmatched, are searched too (on the Aloe pair coverage 69 -> 86 %).
+    OpenCV leaves unmatched, are searched too (on the Aloe pair a large gain in coverage).
     ``lr_check``: also match right-to-left and drop left pixels whose disparity disagrees with the
     right view by more than ``lr_max_diff_px``. It is off by default: on the Aloe pair it more
     than doubles the CPU time (the two matches run side by side, on two threads) to remove

@@ -299,10 +299,9 @@ class GraspParams(BaseModel):
           0.15 m stage alone slides between neighbouring stalks (5-12 cm apart) and ended
           5-13 cm off on the twin, whose odometry is 1-4 cm off; the library's three stages
           are more accurate but slower. On five default and five real-stereo-noise twin scenes
-          the tuned stages give pairs within 0.63 mm / 0.09 deg and the fifth frame within
-          1.1 mm / 0.17 deg (the single 6 mm stage used before: 0.90 mm / 0.19 deg and
-          3.3 mm / 0.45 deg), in less time. Each frame's ICP copy is thinned to 40k points (by
-          stride) first: the 6 mm grid needs no more.
+          the tuned stages register each pair, and the fifth frame, more closely than the
+          single 6 mm stage used before, in less time. Each frame's ICP copy is thinned to
+          40k points (by stride) first: the 6 mm grid needs no more.
         - Before stitching, each frame loses points deeper than 0.7 m (beyond the arm's 0.62 m
           reach from a stage below the camera); after stitching the bright points are thinned
           to 3 mm voxels, which gives the thesis's ~40k points.

@@ -31,8 +31,8 @@ Table = TypeVar("Table", bound=SQLModel)
 
 async def get_session(request: Request) -> AsyncIterator[Session]:
     # Async, though the session is used by sync handlers on worker threads: a plain generator
-    # dependency is entered and left on a thread of its own, two thread hops that cost a
-    # request about 2 ms here. Making a Session does no I/O (it connects on first use, in the
+    # dependency is entered and left on a thread of its own, two thread hops that cost every
+    # request a noticeable delay. Making a Session does no I/O (it connects on first use, in the
     # handler), and closing one hands its connection back to the pool.
     # Rows keep their values after a commit, so a response is built without reloading them.
     with Session(request.app.state.engine, expire_on_commit=False) as session:

@@ -226,8 +226,8 @@ class LazyGroup(TyperGroup):
 
     While the group prints its own help, a command not yet imported is listed from its entry
     (name and one-line help) without being imported. Groups print plain help (no rich
-    formatting): importing rich's renderer costs a group's ``--help`` 0.1 s; each command's own
-    help is rich."""
+    formatting): importing rich's renderer would be most of a group's ``--help`` time; each
+    command's own help is rich."""
 
     key: ClassVar[str] = ""
     _listing = False

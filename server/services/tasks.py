@@ -32,7 +32,7 @@ def cloud_facts(path: Path, cloud: Any = None) -> dict[str, Any]:
     from pipeline.cloud import read_cloud
 
     cloud = read_cloud(path) if cloud is None else cloud
-    # Column by column: NumPy reduces an (N, 3) array along axis 0 seven times slower.
+    # Column by column: NumPy reduces an (N, 3) array along axis 0 several times slower.
     cols = [cloud.xyz[:, k] for k in range(3)] if len(cloud) else None
     lo = None if cols is None else [float(c.min()) for c in cols]
     hi = None if cols is None else [float(c.max()) for c in cols]

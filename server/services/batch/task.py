@@ -113,7 +113,8 @@ def run_dataset(
 def _one_core() -> None:
     """Open3D's own thread pool down to one thread: a batch worker is one core (OpenMP and
     BLAS are one thread already, engines.py), or two workers on two cores would each run a
-    second thread in the other's way (measured: 25 % slower each, 1.5x for 2 workers)."""
+    second thread in the other's way (each slower, and two well short of twice one's
+    throughput: ``stalkbot bench batch`` shows it)."""
     from pipeline.o3d import open3d
 
     utility = open3d().utility
