@@ -141,7 +141,7 @@ def append_record(
 
 
 def _flatten(value: Any, prefix: str = "") -> Iterable[tuple[str, Any]]:
-    if isinstance(value, dict) and value:
+    if isinstance(value, dict) and value:  # an empty dict is a leaf: shown as {}
         for k, v in value.items():
             yield from _flatten(v, f"{prefix}.{k}" if prefix else str(k))
     else:
@@ -163,12 +163,8 @@ def _text(value: Any) -> str:
 
 
 def _figure(figures: dict[str, Any], path: str) -> Any:
-    value: Any = figures
-    for part in path.split("."):
-        if not isinstance(value, dict) or part not in value:
-            return None
-        value = value[part]
-    return value
+    # Looked up among the flattened paths: a key may hold a dot itself ("SGBM, 1.1 MP").
+    return dict(_flatten(figures)).get(path)
 
 
 def _commit(record: dict[str, Any]) -> str:

@@ -72,8 +72,9 @@ def bench_frontend(
     for r in rows:
         print(f"{r.stage:<{width}}  {r.wall_s:6.3f}  {r.cpu_s:6.3f}  {r.note}")
     figures = {r.stage: {"wall_s": r.wall_s, "cpu_s": r.cpu_s, "note": r.note} for r in rows}
+    shown = [rows[0], *[r for r in rows if "SGBM" not in r.stage][:3]]  # stereo, then the rest
     record_run("frontend", params.model_dump(mode="json"), figures,
-               [f"{r.stage}.wall_s" for r in rows[:4]], record=record,
+               [f"{r.stage}.wall_s" for r in shown], record=record,
                records_dir=records_dir)  # fmt: skip
 
 

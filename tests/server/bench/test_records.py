@@ -64,6 +64,14 @@ def test_append_twice_then_render(tmp_path: Path) -> None:
     )
 
 
+def test_a_key_figure_whose_name_holds_a_dot(tmp_path: Path) -> None:
+    figures = {"SGBM, 1.1 MP": {"wall_s": 0.5}}
+    append_record(tmp_path, "frontend", "stalkbot bench frontend", {}, figures,
+                  ["SGBM, 1.1 MP.wall_s"])  # fmt: skip
+    history = render_report(tmp_path).split("History", 1)[1]
+    assert history.splitlines()[-1].endswith("| 0.5 |")
+
+
 def test_a_failed_write_leaves_the_file_whole(tmp_path: Path) -> None:
     path = _append(tmp_path, 12.5, 1)
     before = path.read_bytes()
