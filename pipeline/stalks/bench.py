@@ -19,10 +19,10 @@ a false positive, missing one not a false negative. ``rows="all"`` scores every 
 
 Datasets are generated on first use into a cache directory and reused after.
 
-The commands behind the figures: ``stalkbot bench stalks --cache DIR`` with ``--scenes 20
---first-seed 100 --row-length 0`` for the held-out scenes, ``--first-seed 0`` for the training
-ones, ``--scenes 0 --row-length 20 [--stitch poses]`` for the row; ``--record`` keeps a run's
-figures in BENCHMARKS.md.
+Run as ``stalkbot bench stalks --cache DIR`` with ``--scenes 20 --first-seed 100
+--row-length 0`` for the held-out scenes, ``--first-seed 0`` for the training ones, ``--scenes 0
+--row-length 20 [--stitch poses]`` for the row; ``--record`` keeps a run's figures in
+BENCHMARKS.md.
 """
 
 from __future__ import annotations
