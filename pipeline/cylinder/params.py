@@ -91,3 +91,7 @@ class CylinderParams(BaseModel):
             refine_robust_scale_m=None,
             msac=False,
         )
+
+
+PARAMETER_SETS = {"default": CylinderParams, "thesis": CylinderParams.thesis}
+"""Named parameter sets: the defaults and Table 5.1 as printed (:meth:`CylinderParams.thesis`)."""

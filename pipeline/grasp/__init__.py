@@ -18,6 +18,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "up_from_pose",
         ],
         "params": [
+            "PARAMETER_SETS",
             "PRESETS",
             "GraspParams",
             "ReachCylinder",

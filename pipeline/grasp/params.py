@@ -342,18 +342,20 @@ class GraspParams(BaseModel):
         )
 
 
-PRESETS = ("thesis", "tuned")
+PARAMETER_SETS = {"thesis": GraspParams.published, "tuned": GraspParams.tuned}
+"""Named parameter sets: ``thesis`` (Table 7.1) and ``tuned`` (:meth:`GraspParams.tuned`)."""
+PRESETS = tuple(PARAMETER_SETS)
 DEFAULT_PRESET = "tuned"
 """What the command line, the server and the benchmark run unless told otherwise."""
 
 
 def preset(name: str) -> GraspParams:
-    """The named parameter set: ``thesis`` (Table 7.1) or ``tuned`` (:meth:`GraspParams.tuned`)."""
-    if name == "thesis":
-        return GraspParams.published()
-    if name == "tuned":
-        return GraspParams.tuned()
-    raise StalkbotError(f"unknown grasp parameter preset {name!r}; use one of {', '.join(PRESETS)}")
+    """The named parameter set (:data:`PARAMETER_SETS`)."""
+    if name not in PARAMETER_SETS:
+        raise StalkbotError(
+            f"unknown grasp parameter preset {name!r}; use one of {', '.join(PRESETS)}"
+        )
+    return PARAMETER_SETS[name]()
 
 
 def unit_up(up: ArrayLike) -> NDArray[np.float64]:

@@ -21,11 +21,10 @@ from sqlmodel import Session, select
 
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback
-from pipeline.results import PipelineName
+from pipeline.registry import PipelineChoice, with_params
 from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
 from server.api.schemas import MAX_ID, Id, Page
 from server.services.batch.engines import EngineParams, error_text
-from server.services.tasks import pipeline_params
 from server.store.models import Batch, BatchItem, Dataset, Job, JobStatus
 
 router = APIRouter(prefix="/batches", tags=["batches"])
@@ -38,18 +37,19 @@ MAX_API_WORKERS = 16
 _one_at_a_time = threading.Lock()
 
 
-class BatchCreate(BaseModel):
-    """A batch over stored datasets; ``params`` override the pipeline's set (``preset``)."""
+class BatchRequest(PipelineChoice):
+    """A batch over stored datasets; ``params`` over the pipeline's set (``preset``)."""
 
     model_config = ConfigDict(extra="forbid")
 
     dataset_ids: list[Id] = Field(min_length=1, max_length=MAX_BATCH_DATASETS)
-    pipeline: PipelineName
-    preset: str | None = Field(None, max_length=64, description="named parameter set")
-    params: dict[str, Any] = Field(default_factory=dict, description="overrides of the set")
     engine: Literal["local", "ray"] = EngineParams.model_fields["engine"].default
     workers: int = Field(EngineParams.model_fields["workers"].default, ge=1, le=MAX_API_WORKERS)
     address: str | None = Field(None, max_length=200, description="Ray cluster host:port")
+
+
+BatchCreate = with_params(BatchRequest, "BatchCreate")
+"""A batch's request: one model per pipeline, told apart by ``pipeline``."""
 
 
 class BatchStarted(BaseModel):
@@ -126,7 +126,6 @@ def start_batch(
     from server.services.batch.runner import BatchInput, BatchSpec, mark_ended, run_batch
 
     try:
-        pipeline_params(body.pipeline, body.preset, body.params)
         engine = EngineParams(engine=body.engine, workers=body.workers, address=body.address)
     except (StalkbotError, ValueError) as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
@@ -138,7 +137,7 @@ def start_batch(
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT, f"no dataset {', '.join(map(str, missing))}"
         )
-    spec = BatchSpec(pipeline=body.pipeline, preset=body.preset, params=body.params,
+    spec = BatchSpec(pipeline=body.pipeline, preset=body.preset, params=body.model(),
                      engine=engine)  # fmt: skip
     inputs = [BatchInput(name=f"dataset {i}", dataset_id=i) for i in body.dataset_ids]
     made: dict[str, int] = {}

@@ -1,22 +1,16 @@
 """``GET /api/pipelines`` and ``GET /api/pipelines/{name}/params``: each pipeline's parameter
 model as JSON schema, its named sets and their values (the console builds its form from it)."""
 
-from typing import Any, Literal
+from typing import Any
 
 from fastapi import APIRouter
 from pydantic import BaseModel
 
+from pipeline.registry import PIPELINES
+from pipeline.results import PipelineName
 from server.api.deps import CurrentUser
-from server.services.tasks import presets
 
 router = APIRouter(prefix="/pipelines", tags=["pipelines"])
-
-PipelineName = Literal["cylinder", "stalks", "grasp"]
-DESCRIPTIONS = {
-    "cylinder": "A: cylinder RANSAC on an arm-camera cloud (thesis ch. 5, Table 5.1)",
-    "stalks": "B: stalks in a stitched cloud (thesis ch. 6, Algorithm 2, Table 6.1)",
-    "grasp": "C: grasp points in mast-camera frames (thesis ch. 7, Table 7.1)",
-}
 
 
 class PipelineInfo(BaseModel):
@@ -38,20 +32,19 @@ class PipelineParams(BaseModel):
 
 @router.get("", response_model=list[PipelineInfo])
 def list_pipelines(user: CurrentUser) -> list[PipelineInfo]:
-    """The three detection pipelines."""
-    return [PipelineInfo(name=n, description=d) for n, d in DESCRIPTIONS.items()]  # type: ignore[arg-type]
+    """The detection pipelines."""
+    return [PipelineInfo(name=p.name, description=p.description) for p in PIPELINES.values()]
 
 
 @router.get("/{name}/params", response_model=PipelineParams)
 def pipeline_params(name: PipelineName, user: CurrentUser) -> PipelineParams:
     """The parameter model of pipeline ``name``: JSON schema, named sets, defaults."""
-    known = presets(name)
-    sets = {k: make().model_dump(mode="json") for k, make in known["sets"].items()}
-    model = type(known["sets"][known["default"]]())
+    entry = PIPELINES[name]
+    sets = {k: make().model_dump(mode="json") for k, make in entry.parameter_sets.items()}
     return PipelineParams(
         name=name,
-        default_set=known["default"],
-        defaults=sets[known["default"]],
+        default_set=entry.default_set,
+        defaults=sets[entry.default_set],
         sets=sets,
-        json_schema=model.model_json_schema(),
+        json_schema=entry.params_model.model_json_schema(),
     )

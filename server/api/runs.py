@@ -28,7 +28,7 @@ from server.api.deps import (
     one_or_404,
 )
 from server.api.schemas import Id, JobStarted, Page, RunCreate, RunPublic
-from server.services.tasks import detect_on_cloud, detect_on_dataset, pipeline_params
+from server.services.tasks import detect_on_cloud, detect_on_dataset
 from server.store.models import Cloud, Dataset, Job, JobStatus, Run
 from server.store.runs import store_run_output
 
@@ -59,17 +59,14 @@ def start_run(
     body: RunCreate, session: SessionDep, user: Operator, jobs: JobsDep, settings: SettingsDep
 ) -> JobStarted:
     """Queue a detection run; poll ``GET /api/runs/{id}`` (or ``/api/jobs/{id}``)."""
-    try:
-        params = pipeline_params(body.pipeline, body.preset, body.params)
-    except StalkbotError as exc:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
+    params = body.model()  # validated once, with the request: it goes to the worker as it is
     up = None if body.up is None else list(body.up)
     record = {"preset": body.preset, **params.model_dump(mode="json")}
     if body.cloud_id is not None:
         cloud = one_or_404(session, Cloud, body.cloud_id, "cloud")
         fn, args = (
             detect_on_cloud,
-            (body.pipeline, body.preset, body.params, str(settings.data / cloud.path), up),
+            (body.pipeline, params, str(settings.data / cloud.path), up),
         )
     else:
         dataset = one_or_404(session, Dataset, body.dataset_id or 0, "dataset")
@@ -79,8 +76,7 @@ def start_run(
             detect_on_dataset,
             (
                 body.pipeline,
-                body.preset,
-                body.params,
+                params,
                 str(settings.data / dataset.path),
                 str(settings.data / stitched),
                 up,

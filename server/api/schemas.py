@@ -9,6 +9,7 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from pipeline.registry import PipelineChoice, with_params
 from pipeline.results import DetectionResult, PipelineName
 from pipeline.twin.cameras import PROFILES
 from pipeline.twin.request import TwinRequest
@@ -175,17 +176,15 @@ class DatasetDetail(DatasetPublic):
     truth: dict[str, Any] | None
 
 
-class RunCreate(BaseModel):
-    """A detection run on a stored cloud, or on a dataset's frames (stitched by the run);
-    ``params`` override the pipeline's defaults (``GET /api/pipelines/{name}/params``)."""
+class RunRequest(PipelineChoice):
+    """A detection run on a stored cloud, or on a dataset's frames (stitched by the run); its
+    ``params`` over the values of the pipeline's named set ``preset``
+    (``GET /api/pipelines/{name}/params``)."""
 
     model_config = ConfigDict(extra="forbid")
 
     cloud_id: Id | None = None
     dataset_id: Id | None = None
-    pipeline: PipelineName
-    preset: str | None = Field(None, description="named parameter set (default: the CLI's)")
-    params: dict[str, Any] = Field(default_factory=dict, description="overrides of the set")
     up: Vec3 | None = Field(
         None,
         description="the vertical in the cloud's frame (default: the pipeline's; for a "
@@ -193,10 +192,15 @@ class RunCreate(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _one_input(self) -> RunCreate:
+    def _one_input(self) -> RunRequest:
         if (self.cloud_id is None) == (self.dataset_id is None):
             raise ValueError("give exactly one of cloud_id and dataset_id")
         return self
+
+
+RunCreate = with_params(RunRequest, "RunCreate")
+"""A run's request: one model per pipeline, told apart by ``pipeline``, whose ``params`` is
+that pipeline's parameter model."""
 
 
 class RunPublic(BaseModel):

@@ -16,9 +16,9 @@ from pydantic import BaseModel, Field
 from sqlmodel import Session, select
 
 from pipeline.errors import StalkbotError
+from pipeline.registry import PIPELINES, PipelineChoice, with_params
 from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
 from server.api.schemas import MAX_ID, Id, JobStarted, Page
-from server.services.tasks import pipeline_params, presets
 from server.services.tuning.space import TuneParams, search_space
 from server.store.models import Job, JobStatus
 
@@ -29,14 +29,16 @@ MAX_STUDY_CLOUDS = 1000
 :data:`server.services.tuning.space.MAX_TRIALS`)."""
 
 
-class StudyCreate(TuneParams):
+class StudyRequest(TuneParams, PipelineChoice):
     """A study: the tuning settings, the starting set (``preset``, default the pipeline's, with
-    ``params`` overriding it, as ``POST /api/runs`` takes them) and the labelled clouds to use
+    ``params`` over it, as ``POST /api/runs`` takes them) and the labelled clouds to use
     (``cloud_ids``; default: every cloud with accepted labels)."""
 
-    preset: str | None = Field(None, description="starting parameter set")
-    params: dict[str, Any] = Field(default_factory=dict, description="overrides of the set")
     cloud_ids: list[Id] | None = Field(None, max_length=MAX_STUDY_CLOUDS)
+
+
+StudyCreate = with_params(StudyRequest, "StudyCreate")
+"""A study's request: one model per pipeline, told apart by ``pipeline``."""
 
 
 class StudySummary(BaseModel):
@@ -134,8 +136,8 @@ def start_study(
     """Queue a tuning study on the labelled clouds; poll ``GET /api/studies/{id}``."""
     from server.services.tuning.data import labelled_clouds, new_study_name, tune_job
 
+    start = body.model()  # validated once, with the request
     try:
-        start = pipeline_params(body.pipeline, body.preset, body.params)
         search_space(start, body.pipeline, body.fields, body.spread)
     except StalkbotError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
@@ -145,14 +147,14 @@ def start_study(
             status.HTTP_409_CONFLICT,
             f"a study needs at least 2 clouds with accepted labels; {len(clouds)} found",
         )
-    tune = TuneParams.model_validate(body.model_dump(include=set(TuneParams.model_fields)))
-    start_name = body.preset or presets(body.pipeline)["default"]
-    if body.params:
+    # The request validated these already: taken over, not validated again.
+    tune = TuneParams.model_construct(**{k: getattr(body, k) for k in TuneParams.model_fields})
+    entry = PIPELINES[body.pipeline]
+    start_name = body.preset or entry.default_set
+    if start != entry.preset(body.preset):
         start_name += " with overrides"
     name = new_study_name()
-    model = {"module": type(start).__module__, "name": type(start).__name__}
-    args = (tune.model_dump(mode="json"), model, start.model_dump(mode="json"), start_name,
-            [c.model_dump(mode="json") for c in clouds], settings.database(), name)  # fmt: skip
+    args = (tune, start, start_name, clouds, settings.database(), name)
     record = {**tune.model_dump(mode="json"), "start": start_name, "study_name": name,
               "cloud_ids": [c.id for c in clouds]}  # fmt: skip
 

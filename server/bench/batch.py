@@ -23,7 +23,8 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
-PROFILE = {"cylinder": "duo3d", "stalks": "flash", "grasp": "s7"}
+from pipeline.registry import PIPELINES
+from pipeline.results import PipelineName
 
 
 class BatchBenchParams(BaseModel):
@@ -32,7 +33,7 @@ class BatchBenchParams(BaseModel):
     datasets: int = Field(default=12, ge=2, le=100)
     scale: float = Field(default=0.25, gt=0.0, le=1.0)
     frames: int = Field(default=2, ge=1, le=20)
-    pipeline: str = Field(default="stalks", pattern="^(cylinder|stalks|grasp)$")
+    pipeline: PipelineName = "stalks"
     seed: int = Field(default=0, ge=0)
     cache: Path = Field(default_factory=lambda: Path(tempfile.gettempdir()) / "stalkbot-batch")
     engines: list[tuple[str, int]] = Field(
@@ -44,7 +45,7 @@ def bench_datasets(p: BatchBenchParams) -> list[Path]:
     """The benchmark's twin datasets, generated into ``p.cache`` unless there already."""
     from pipeline.twin.generate import generate_dataset
 
-    profile = PROFILE[p.pipeline]
+    profile = PIPELINES[p.pipeline].twin_profile
     p.cache.mkdir(parents=True, exist_ok=True)
     out = []
     for k in range(p.datasets):
@@ -63,7 +64,8 @@ def time_batch(folders: list[Path], pipeline: str, engine: str, workers: int) ->
     from server.services.workers import WORKER_MODULES
     from server.store.db import make_engine, migrate
 
-    spec = BatchSpec(pipeline=pipeline, engine=EngineParams(engine=engine, workers=workers))  # type: ignore[arg-type]
+    spec = BatchSpec(pipeline=pipeline, params=PIPELINES[pipeline].preset(),
+                     engine=EngineParams(engine=engine, workers=workers))  # type: ignore[arg-type]  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="stalkbot-bench-batch-") as tmp:
         data = Path(tmp)
         db = make_engine(f"sqlite:///{data / 'stalkbot.db'}")

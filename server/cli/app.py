@@ -20,8 +20,16 @@ import typer
 from typer.core import TyperCommand, TyperGroup
 
 from pipeline.errors import StalkbotError
+from pipeline.registry import PIPELINES
 
 EXIT_USER_ERROR = 1
+
+DETECT_COMMANDS = {
+    "cylinder": "cylinder:detect_cylinder",
+    "stalks": "stalks:detect_stalks",
+    "grasp": "grasp:detect_grasp",
+}
+"""Where each pipeline's ``stalkbot detect`` command is (each has its own options)."""
 
 Entry = tuple[str, str]
 """Where a command is (``"module:function"`` under :mod:`server.cli`) and its one-line help,
@@ -88,20 +96,8 @@ COMMANDS: dict[str, dict[str, Entry]] = {
             "Rectify (unless the camera is already rectified), match and reproject to a cloud.",
         ),
     },
-    "detect": {
-        "cylinder": (
-            "cylinder:detect_cylinder",
-            "Pipeline A (thesis ch. 5): find stalks as cylinders and pick the one to grasp.",
-        ),
-        "stalks": (
-            "stalks:detect_stalks",
-            "Find the stalks of a stitched cloud; print a summary, write the result JSON.",
-        ),
-        "grasp": (
-            "grasp:detect_grasp",
-            "Grasp points of a mast-camera cloud (or stitched frames), as result JSON.",
-        ),
-    },
+    # one command per pipeline, its help the pipeline's own (pipeline.registry)
+    "detect": {name: (DETECT_COMMANDS[name], p.command_help) for name, p in PIPELINES.items()},
     "bench": {
         "frontend": (
             "bench:bench_frontend",

@@ -19,6 +19,7 @@ from typing import Annotated, Any
 
 import typer
 
+from pipeline.registry import PIPELINES
 from pipeline.results import read_json
 from server.bench.batch import BatchBenchParams
 from server.bench.records import RECORDS_DIR
@@ -63,7 +64,7 @@ def _overrides(path: Path | None) -> dict[str, Any]:
 
 def batch(
     datasets: Annotated[list[Path], typer.Argument(help="dataset folders (twin format)")],
-    pipeline: Annotated[str, typer.Option(help="cylinder, stalks or grasp")],
+    pipeline: Annotated[str, typer.Option(help=" or ".join(PIPELINES))],
     params: Annotated[
         Path | None, typer.Option(help="JSON file of parameters over the preset's")
     ] = None,
@@ -80,16 +81,16 @@ def batch(
     data: Data = None,
 ) -> None:
     """Run a pipeline over many datasets; store and score each run, resume where it stopped."""
+    from pipeline.registry import pipeline_named
     from server.services.batch.runner import BatchInput, BatchSpec, run_batch
-    from server.services.tasks import pipeline_params
     from server.store.models import Job, JobStatus, utcnow
 
-    overrides = _overrides(params)
-    pipeline_params(pipeline, preset, overrides)  # a bad parameter stops here, before anything
+    # A bad parameter stops here, before anything; validated once, the spec carries them.
+    values = pipeline_named(pipeline).params_with(preset, _overrides(params))
     engine_params = build_model(
         EngineParams, "engine options", engine=engine, address=address, workers=workers
     )
-    spec = BatchSpec(pipeline=pipeline, preset=preset, params=overrides, engine=engine_params)
+    spec = BatchSpec(pipeline=pipeline, preset=preset, params=values, engine=engine_params)  # type: ignore[arg-type]
     from sqlmodel import Session
 
     settings, db = open_store(data, create=True)

@@ -200,6 +200,7 @@ def bench_mcap(
     from pipeline.cloud import atomic_write
     from pipeline.progress import CancelToken
     from pipeline.recorded.mcap_bench import bench_dataset, time_exports
+    from pipeline.registry import PIPELINES
     from pipeline.results import DetectionResult
     from server.services.tasks import detect_on_dataset
 
@@ -215,7 +216,8 @@ def bench_mcap(
             found = DetectionResult.read(cached)
         else:
             value = detect_on_dataset(
-                bench.pipeline, None, {}, str(ds.root), str(Path(tmp) / "stitched.ply"), None,
+                bench.pipeline, PIPELINES[bench.pipeline].preset(), str(ds.root),
+                str(Path(tmp) / "stitched.ply"), None,
                 progress=lambda f, m: None, cancel=CancelToken(),
             )  # fmt: skip
             found = DetectionResult.model_validate(value["result"])

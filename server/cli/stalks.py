@@ -5,7 +5,7 @@ camera at the origin above it) and levelled, and the stalks are reported in the 
 ``--up`` gives the cloud's rough vertical: a plane far from it is not taken for the ground, and
 if no ground is found the lowest points along ``--up`` are (without ``--up`` that is an error).
 Given a dataset folder (a twin, a capture, an ingested recording), its frames are stitched by
-ICP from their odometry (as a run on a dataset is, :func:`server.services.tasks.stitch_frames`) and
+ICP from their odometry (as a run on a dataset is, :func:`pipeline.registry.stitched_frames`) and
 ``--up`` defaults to the world's +z in the first frame, where the result is.
 ``--set published`` runs the thesis's method and values (Table 6.1), ``--set default`` (the
 default) our improved one; ``--params FILE`` reads a StalkParams JSON.
@@ -65,17 +65,18 @@ def detect_stalks(
     frames = None
     stitch: dict[str, float] = {}
     if cloud.is_dir() and (cloud / MANIFEST).is_file():
+        from pipeline.registry import stitched_frames
         from pipeline.twin.dataset import load_dataset
-        from server.services.tasks import dataset_frames, stitch_frames
+        from server.services.tasks import dataset_frames
 
         ds = load_dataset(cloud)
-        clouds, odometry, world_up = dataset_frames(ds)
-        frames = len(clouds)
+        loaded = dataset_frames(ds)
+        frames = len(loaded.clouds)
         load_s = time.perf_counter() - t0
-        pc, stitch_s = stitch_frames(clouds, odometry)
+        pc, stitch_s = stitched_frames(loaded)
         stitch = {"stitch": stitch_s}
         if up_vec is None:
-            up_vec = np.asarray(world_up)
+            up_vec = np.asarray(loaded.world_up)
     else:
         pc = read_cloud(cloud)
         load_s = time.perf_counter() - t0

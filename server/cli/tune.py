@@ -23,6 +23,7 @@ from typing import Annotated, Any
 
 import typer
 
+from pipeline.registry import PIPELINES
 from server.bench.records import RECORDS_DIR
 from server.bench.tuning import TuneBenchParams
 from server.cli.bench_records import RecordOption, RecordsDir, record_run
@@ -33,22 +34,23 @@ from server.services.tuning.space import TuneParams
 def start_params(pipeline: str, params_file: Path | None, set_name: str | None) -> tuple[Any, str]:
     """The starting parameters and their name: a parameter file of the pipeline's model (a
     one-line error if the model refuses it), else a named set (default: the pipeline's)."""
-    from server.services.tasks import preset_params, presets
+    from pipeline.registry import pipeline_named
 
+    entry = pipeline_named(pipeline)
     if params_file is not None:
-        model = type(preset_params(pipeline, None))
+        model = entry.params_model
         return read_model(params_file, model, f"{pipeline} parameters"), params_file.name
-    name = set_name or presets(pipeline)["default"]
-    return preset_params(pipeline, name), name
+    name = set_name or entry.default_set
+    return entry.preset(name), name
 
 
 def write_best(path: Path, pipeline: str, params: dict[str, Any]) -> None:
     """The best parameters as a parameter file, written atomically and read back (so the file
     is one ``--params`` takes)."""
     from pipeline.cloud import atomic_write
-    from server.services.tasks import preset_params
+    from pipeline.registry import pipeline_named
 
-    model = type(preset_params(pipeline, None))
+    model = pipeline_named(pipeline).params_model
     text = model.model_validate(params).model_dump_json(indent=2)
     with atomic_write(path, "w") as f:
         f.write(text)  # type: ignore[arg-type]
@@ -56,7 +58,7 @@ def write_best(path: Path, pipeline: str, params: dict[str, Any]) -> None:
 
 
 def tune(
-    pipeline: Annotated[str, typer.Option(help="cylinder, stalks or grasp")] = default(
+    pipeline: Annotated[str, typer.Option(help=" or ".join(PIPELINES))] = default(
         TuneParams, "pipeline"
     ),
     labels: Annotated[

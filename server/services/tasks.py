@@ -1,21 +1,24 @@
 """What jobs run in the worker processes: detection on a cloud or a dataset, twin generation.
 
-Each function takes plain arguments (paths, JSON-able parameters), calls the library with the
-job's ``progress`` and ``cancel``, writes any file it makes atomically under the data directory,
-and returns plain data for the server's process to store. Nothing here touches the database.
+Each function takes plain arguments (paths, JSON-able or validated parameters), calls the
+library with the job's ``progress`` and ``cancel``, writes any file it makes atomically under
+the data directory, and returns plain data for the server's process to store. Nothing here
+touches the database.
 """
 
 from __future__ import annotations
 
 import hashlib
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import NDArray
+from pydantic import BaseModel
 
-from pipeline.errors import StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback
+
+if TYPE_CHECKING:
+    from pipeline.registry import Frames
 
 
 def sha256_file(path: Path) -> str:
@@ -48,117 +51,46 @@ def cloud_facts(path: Path, cloud: Any = None) -> dict[str, Any]:
     }
 
 
-def pipeline_params(pipeline: str, preset: str | None, overrides: dict[str, Any]) -> Any:
-    """The parameter model of ``pipeline``: the named ``preset`` (default: the command line's)
-    with ``overrides`` applied and validated; a :class:`StalkbotError` names a bad one."""
-    from pydantic import ValidationError
-
-    from pipeline.results import first_validation_error
-
-    base = preset_params(pipeline, preset)
-    try:
-        return type(base).model_validate({**base.model_dump(), **overrides})
-    except ValidationError as exc:
-        raise StalkbotError(f"bad {pipeline} parameters: {first_validation_error(exc)}") from exc
-
-
-def presets(pipeline: str) -> dict[str, Any]:
-    """The named parameter sets of ``pipeline`` and which one runs by default."""
-    if pipeline == "cylinder":
-        from pipeline.cylinder.detect import CylinderParams
-
-        return {
-            "default": "default",
-            "sets": {"default": CylinderParams, "thesis": CylinderParams.thesis},
-        }
-    if pipeline == "stalks":
-        from pipeline.stalks.params import DEFAULT_SET, PARAMETER_SETS
-
-        return {"default": DEFAULT_SET, "sets": dict(PARAMETER_SETS)}
-    if pipeline == "grasp":
-        from pipeline.grasp.params import DEFAULT_PRESET, PRESETS, preset
-
-        return {"default": DEFAULT_PRESET, "sets": {n: (lambda n=n: preset(n)) for n in PRESETS}}
-    raise StalkbotError(f"unknown pipeline {pipeline!r}; use cylinder, stalks or grasp")
-
-
-def preset_params(pipeline: str, name: str | None) -> Any:
-    known = presets(pipeline)
-    name = name or known["default"]
-    if name not in known["sets"]:
-        raise StalkbotError(
-            f"unknown {pipeline} parameter set {name!r}; use one of {', '.join(known['sets'])}"
-        )
-    return known["sets"][name]()
-
-
 def detect_on_cloud(
     pipeline: str,
-    preset: str | None,
-    overrides: dict[str, Any],
+    params: BaseModel,
     cloud_path: str,
     up: list[float] | None,
     *,
     progress: ProgressCallback,
     cancel: CancelToken,
 ) -> dict[str, Any]:
-    """A pipeline on one stored cloud; the result JSON (SPEC section 3)."""
+    """A pipeline with its validated ``params`` on one stored cloud; the result JSON (SPEC
+    section 3)."""
     import time
 
-    from pipeline.cloud import CAMERA_UP, WORLD_UP, read_cloud
+    from pipeline.cloud import read_cloud
+    from pipeline.registry import PIPELINES
 
-    params = pipeline_params(pipeline, preset, overrides)
     t0 = time.perf_counter()
     cloud = read_cloud(cloud_path)
     load_s = time.perf_counter() - t0
-    if pipeline == "cylinder":
-        from pipeline.cylinder.detect import detect_cylinders
-
-        result = detect_cylinders(
-            cloud, up=up or WORLD_UP, params=params, seed=0, progress=progress, cancel=cancel
-        ).result
-    elif pipeline == "stalks":
-        from pipeline.stalks.detect import detect_stalks
-
-        result = detect_stalks(cloud, params, up=up, progress=progress, cancel=cancel)
-    else:
-        from pipeline.grasp.detect import detect_grasp_points
-
-        result = detect_grasp_points(
-            cloud, params, up=up or CAMERA_UP, progress=progress, cancel=cancel
-        )
+    vertical = None if up is None else (up[0], up[1], up[2])
+    result = PIPELINES[pipeline].run(cloud, params, up=vertical, progress=progress, cancel=cancel)
     result.timings_s = {"load": load_s, **result.timings_s}
     return {"result": result.model_dump(mode="json")}
 
 
-def dataset_frames(ds: Any) -> tuple[list[Any], NDArray[np.float64], list[float]]:
-    """A loaded dataset's clouds, each frame's odometry (its pose where it has none: the
-    stitching start) and the world's +z in the first frame's sensor frame (the up of a run on
-    the dataset, whose results are in that frame)."""
+def dataset_frames(ds: Any) -> Frames:
+    """A loaded dataset's frames as a run takes them: its clouds, each frame's odometry (its
+    pose where it has none: the stitching start) and the world's +z in the first frame's
+    sensor frame (the up of a run on the dataset, whose results are in that frame)."""
+    from pipeline.registry import Frames
+
     clouds = [f.cloud() for f in ds.frames]
     odometry = np.stack([f.odometry if f.odometry is not None else f.pose for f in ds.frames])
-    first = ds.frames[0].pose
-    return clouds, odometry, (first[:3, :3].T @ np.array([0.0, 0.0, 1.0])).tolist()
-
-
-def stitch_frames(
-    clouds: list[Any], odometry: NDArray[np.float64], cancel: CancelToken | None = None
-) -> tuple[Any, float]:
-    """Pipeline B's input: the frames stitched by ICP from their odometry, in the first frame;
-    and the seconds it took."""
-    import time
-
-    from pipeline.frontend.stitch import stitch_clouds
-
-    t0 = time.perf_counter()
-    stitched = stitch_clouds(clouds, odometry, cancel=cancel).cloud
-    return stitched, time.perf_counter() - t0
+    up = ds.frames[0].pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    return Frames(clouds, odometry, (float(up[0]), float(up[1]), float(up[2])))
 
 
 def detect_on_dataset(
     pipeline: str,
-    preset: str | None,
-    overrides: dict[str, Any],
+    params: BaseModel,
     dataset_dir: str,
     stitched_path: str,
     up: list[float] | None,
@@ -167,64 +99,41 @@ def detect_on_dataset(
     cancel: CancelToken,
     with_facts: bool = False,
 ) -> dict[str, Any]:
-    """A pipeline on a dataset's frames: pipeline A on the first frame, B on the frames
-    stitched from odometry, C on the frames with the arm's reach (the robot at the last
-    frame). The stitched cloud (B, C) is written to ``stitched_path``; the result is in the
-    first frame's camera frame. ``with_facts`` adds the dataset's :func:`dataset_facts` (from
-    the clouds already read) as ``facts``, and the seconds they took as ``facts_s``."""
+    """A pipeline with its validated ``params`` on a dataset's frames, each its way
+    (:meth:`pipeline.registry.Pipeline.run_frames`; pipeline C with the arm's reach, the robot
+    at the last frame). The cloud it ran on, when not one frame (the stitched frames), is
+    written to ``stitched_path``; the result is in the first frame's camera frame.
+    ``with_facts`` adds the dataset's :func:`dataset_facts` (from the clouds already read) as
+    ``facts``, and the seconds they took as ``facts_s``."""
     import time
 
-    from pipeline.cloud import PointCloud, write_cloud
+    from hardware.reach import arm_reachability
+    from pipeline.cloud import write_cloud
+    from pipeline.registry import PIPELINES
     from pipeline.twin.dataset import load_dataset
 
-    params = pipeline_params(pipeline, preset, overrides)
     t0 = time.perf_counter()
     ds = load_dataset(dataset_dir)
-    clouds, odometry, world_up = dataset_frames(ds)
+    frames = dataset_frames(ds)
     load_s = time.perf_counter() - t0
-    first = ds.frames[0].pose
-    up_first = up or world_up
-    stitched: PointCloud | None = None
-    if pipeline == "cylinder":
-        from pipeline.cylinder.detect import detect_cylinders
-
-        result = detect_cylinders(
-            clouds[0], up=up_first, params=params, seed=0, progress=progress, cancel=cancel
-        ).result
-    elif pipeline == "stalks":
-        from pipeline.stalks.detect import detect_stalks
-
-        stitched, stitch_s = stitch_frames(clouds, odometry, cancel)
-        result = detect_stalks(stitched, params, up=up_first, progress=progress, cancel=cancel)
-        result.timings_s = {"stitch": stitch_s, **result.timings_s}
-    else:
-        from hardware.reach import arm_reachability
-        from pipeline.grasp.detect import detect_grasp_points_in_frames
-
-        result = detect_grasp_points_in_frames(
-            clouds,
-            odometry,
-            params,
-            up=up,
-            reachable=arm_reachability(),
-            reach_frame=-1,
-            progress=progress,
-            cancel=cancel,
-        )
-        inv0 = np.linalg.inv(odometry[0])
-        stitched = PointCloud.concatenate(
-            [c.transformed(inv0 @ o) for c, o in zip(clouds, odometry, strict=True)]
-        )
+    vertical = None if up is None else (up[0], up[1], up[2])
+    # The arm's reach (a closure over the IK) is given to every pipeline; C prunes with it.
+    ran = PIPELINES[pipeline].run_frames(
+        frames, params, up=vertical, reachable=arm_reachability(), progress=progress,
+        cancel=cancel,
+    )  # fmt: skip
+    result = ran.result
     result.timings_s = {"load": load_s, **result.timings_s}
+    first = ds.frames[0].pose
     out: dict[str, Any] = {"result": result.model_dump(mode="json"), "pose": first.tolist()}
-    if stitched is not None:
-        path = write_cloud(stitched, stitched_path)
+    if ran.stitched is not None:
+        path = write_cloud(ran.stitched, stitched_path)
         out["stitched"] = {"path": stitched_path, **cloud_facts(path)}
     else:
         out["frame_cloud"] = 0
     if with_facts:
         t0 = time.perf_counter()
-        out["facts"] = dataset_facts(Path(dataset_dir), ds, clouds)
+        out["facts"] = dataset_facts(Path(dataset_dir), ds, frames.clouds)
         out["facts_s"] = time.perf_counter() - t0
     return out
 

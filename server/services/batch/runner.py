@@ -1,8 +1,8 @@
 """A batch: one pipeline with one set of parameters over many datasets, every run stored, each
 scored where the dataset has truth or accepted labels, resumable.
 
-:func:`run_batch` validates the parameters and opens the engine before it writes anything (a
-bad parameter or a Ray that does not answer stops the batch before it starts). Each dataset is
+:func:`run_batch` opens the engine before it writes anything (a Ray that does not answer
+stops the batch before it starts; the parameters come validated in the spec). Each dataset is
 keyed (:func:`pipeline.batch.run_key`: its manifest's checksum, the pipeline, the parameters);
 a dataset whose key already has a finished run in the store is *skipped*, so a batch started
 again after an interruption does only what is left. The others run on the engine; as each ends
@@ -24,16 +24,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, SerializeAsAny
 from sqlalchemy import Engine
 from sqlmodel import Session, select
 
 from pipeline.batch import Eta, run_key
 from pipeline.cloud import atomic_directory, atomic_write
 from pipeline.progress import CancelToken, ProgressCallback, report
+from pipeline.registry import PIPELINES
+from pipeline.results import PipelineName
 from server.services.batch.engines import BatchEngine, EngineParams, error_text, open_engine
 from server.services.batch.task import pack_dataset, run_dataset
-from server.services.tasks import pipeline_params, sha256_file
+from server.services.tasks import sha256_file
 from server.store.datasets import record_dataset
 from server.store.models import (
     Batch,
@@ -51,11 +53,13 @@ from server.store.runs import store_run_output
 
 
 class BatchSpec(BaseModel):
-    """What a batch runs: the pipeline, its parameter set and overrides, and the engine."""
+    """What a batch runs: the pipeline, the name of the parameter set its ``params`` (the
+    pipeline's parameter model, validated once by whoever made the spec) started from, and
+    the engine."""
 
-    pipeline: str
+    pipeline: PipelineName
     preset: str | None = None
-    params: dict[str, Any] = Field(default_factory=dict)
+    params: SerializeAsAny[BaseModel]
     engine: EngineParams = Field(default_factory=EngineParams)
 
 
@@ -146,11 +150,7 @@ def _truth(session: Session, item: _Item, pipeline: str, pose: Any) -> Any:
 
     path = None if item.folder is None else item.folder / "truth.json"
     if path is not None and path.is_file() and pose is not None:
-        truth = Truth.read(path)
-        if pipeline == "stalks":  # far-row stalks seen through the gaps count as optional
-            from pipeline.stalks.bench import scored_truth
-
-            truth = scored_truth(truth)
+        truth = PIPELINES[pipeline].scored_truth(Truth.read(path))
         return "truth", truth.transformed(np.linalg.inv(np.asarray(pose)), "camera0")
     if item.dataset_id is None:
         return None, None
@@ -289,7 +289,7 @@ def run_batch(
     """Run the batch (module docstring) and return its summary; ``engine`` (default: the one
     ``spec`` names, opened and closed here) may be a caller's, kept open across batches;
     ``batch_id`` is a batch row made beforehand (the API's), else one is made here."""
-    params = pipeline_params(spec.pipeline, spec.preset, spec.params)  # refused before anything
+    params = spec.params
     record = {"preset": spec.preset, **params.model_dump(mode="json")}
     own_engine = engine is None
     engine = engine if engine is not None else open_engine(spec.engine)
@@ -329,7 +329,7 @@ def run_batch(
         ctx = {"pipeline": spec.pipeline, "record": record, "batch_id": batch_id,
                "user_id": user_id}  # fmt: skip
         (data / "clouds").mkdir(parents=True, exist_ok=True)
-        head = (spec.pipeline, spec.preset, spec.params)
+        head = (spec.pipeline, params)
         calls = [
             (*head, str(it.folder), None, it.dataset_id is None, _new_cloud_path(data))
             for it in todo
@@ -340,7 +340,7 @@ def run_batch(
             # comes back with its result.
             folder = todo[i].folder
             assert folder is not None
-            return (*args[:3], None, pack_dataset(folder), args[5], None)
+            return (*args[:2], None, pack_dataset(folder), args[4], None)
 
         prepare = ship if engine.ships_files else None
         for out in engine.map_unordered(run_dataset, calls, cancel, prepare):

@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel
+
 from pipeline.errors import StalkbotError
 from pipeline.progress import CancelToken
 
@@ -53,20 +55,19 @@ def _noop(fraction: float, message: str) -> None:
 
 def run_dataset(
     pipeline: str,
-    preset: str | None,
-    overrides: dict[str, Any],
+    params: BaseModel,
     folder: str | None,
     archive: dict[str, Any] | None,
     with_facts: bool,
     stitched_to: str | None = None,
 ) -> dict[str, Any]:
-    """The pipeline on one dataset: ``folder`` (a path this worker can read) or ``archive``
-    (its files, :func:`pack_dataset`). Returns the detection output of ``detect_on_dataset``
-    (without its worker-side path), ``stitched_bytes`` (the stitched cloud's file as a uint8
-    array, or None), ``facts``
-    (what the store records of a new dataset, when ``with_facts``), the pipeline's
-    ``seconds`` and the ``worker`` that ran it. With ``stitched_to`` (a worker that sees the
-    caller's disk) the stitched cloud is written there instead of sent back."""
+    """The pipeline with its validated ``params`` on one dataset: ``folder`` (a path this
+    worker can read) or ``archive`` (its files, :func:`pack_dataset`). Returns the detection
+    output of ``detect_on_dataset`` (without its worker-side path), ``stitched_bytes`` (the
+    stitched cloud's file as a uint8 array, or None), ``facts`` (what the store records of a
+    new dataset, when ``with_facts``), the pipeline's ``seconds`` and the ``worker`` that ran
+    it. With ``stitched_to`` (a worker that sees the caller's disk) the stitched cloud is
+    written there instead of sent back."""
     from server.services.tasks import detect_on_dataset
 
     _one_core()
@@ -82,8 +83,7 @@ def run_dataset(
         t0 = time.perf_counter()
         out = detect_on_dataset(
             pipeline,
-            preset,
-            overrides,
+            params,
             str(root),
             str(stitched_path),
             None,

@@ -172,19 +172,16 @@ def add_twin_clouds(
 
 
 def tune_job(
-    tune: dict[str, Any], model: dict[str, str], start: dict[str, Any], start_name: str,
-    clouds: list[dict[str, Any]], database_url: str, study_name: str, *,
-    progress: Callable[[float, str], None], cancel: Any,
+    tune: TuneParams, start: BaseModel, start_name: str, clouds: list[TuneCloud],
+    database_url: str, study_name: str, *, progress: Callable[[float, str], None], cancel: Any,
 ) -> dict[str, Any]:  # fmt: skip
     """A tune job of the server (in a worker process): the study on the labelled clouds the
-    request picked, kept beside the server's store; its summary."""
-    from importlib import import_module
-
-    cls = getattr(import_module(model["module"]), model["name"])
+    request picked, from the validated starting parameters, kept beside the server's store;
+    its summary."""
     return run_study(
-        TuneParams.model_validate(tune),
-        cls.model_validate(start),
-        [TuneCloud.model_validate(c) for c in clouds],
+        tune,
+        start,
+        clouds,
         study_storage(database_url),
         study_name,
         start_name=start_name,

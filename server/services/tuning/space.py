@@ -12,15 +12,15 @@ multiplicative), integers as integers, booleans and ``Literal`` choices as categ
 whose starting value is 0 or None (a switched-off option) has no scale to search around: it
 is searched over its model bounds when both are finite, and refused otherwise.
 
-The default fields (:func:`default_fields`) are the few that decide what each pipeline finds,
-so that a study of 20 trials can move them:
+The default fields (each pipeline's ``tune_fields``, :mod:`pipeline.registry`) are the few
+that decide what each pipeline finds, so that a study of 20 trials can move them:
 
 - pipeline B (stalks): the histogram thresholds of the start's threshold mode (which bins are
   stalk: the published set's false stalks are clutter above its thresholds), Table 6.1's line
   search (cone angle theta, inlier distance rho, inliers_min, the base slices) and the cheap
   switches of our improved set (MSAC scoring, best line first, refit, region heights, the
   densest-spot centroid). Left out: the slice geometry (it changes what ``min_inliers`` and
-  ``base_slices`` mean; their ranges end at the start's slice count, :data:`STRUCTURAL_CAPS`),
+  ``base_slices`` mean; their ranges end at the start's slice count, the entry's ``tune_caps``),
   the ground and the normals (rarely what goes wrong), the voxel size (speed, not quality).
 - pipeline A (cylinder): the RANSAC tolerances (axis angle, inlier distance, vote radius,
   normal angle, arc) and the inliers a cylinder needs; not the iteration counts (time).
@@ -40,67 +40,28 @@ import annotated_types as at
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from pipeline.errors import StalkbotError
+from pipeline.registry import PIPELINES
 from pipeline.results import PipelineName, first_validation_error
 
-Metric = Literal["f1", "grasp_precision", "grasp_coverage", "grasp_f1"]
-"""What a trial scores: the stalks' F1 against the labels (pipelines A, B), or the grasp
-points' precision, coverage (share of labelled stalks with a correct point) or the harmonic
-mean of the two (pipeline C)."""
+Metric = Literal[tuple(dict.fromkeys(m for p in PIPELINES.values() for m in p.metrics))]  # type: ignore[valid-type]
+"""What a trial scores: one of its pipeline's ``metrics`` (:mod:`pipeline.registry`): the
+stalks' F1 against the labels (pipelines A, B), or the grasp points' precision, coverage
+(share of labelled stalks with a correct point) or the harmonic mean of the two (pipeline
+C)."""
 Engine = Literal["local", "ray"]
 
 MAX_TRIALS = 500
 """Most trials one study may run (the API refuses more)."""
-
-STALK_COMMON = (
-    "cone_angle_rad",
-    "inlier_m",
-    "min_inliers",
-    "base_slices",
-    "msac",
-    "best_first",
-    "refit_line",
-    "region_height",
-    "slices.centroid",
-)
-STALK_THRESHOLDS = {
-    "absolute": ("slices.alpha", "slices.beta"),
-    "density": ("slices.alpha_strips", "slices.beta_strips"),
-    "cloud_size": ("slices.noise_factor", "slices.hotspot_factor"),
-}
-STRUCTURAL_CAPS = {
-    "stalks": {"min_inliers": ("slices.n_slices", 0), "base_slices": ("slices.n_slices", -1)}
-}
-"""Upper ends a field's range takes from another field of the start (path, offset): a stalk
-line has at most one centroid a slice, so more inliers than slices finds nothing, and a base
-needs a slice above it. Without them most of a small study's trials would find no stalk."""
-CYLINDER_FIELDS = (
-    "max_axis_angle_rad",
-    "inlier_distance_m",
-    "vote_radius_m",
-    "inlier_normal_angle_rad",
-    "min_arc_rad",
-    "min_inliers",
-)
-GRASP_FIELDS = (
-    "max_normal_up",
-    "neighbor_radius_m",
-    "hotspot_factor",
-    "noise_factor",
-    "group_link_m",
-    "group_cone_rad",
-    "min_group_size",
-    "min_neighbors",
-    "brightness_factor",
-)
 
 
 class TuneParams(BaseModel):
     """A tuning study: ``trials`` trials of ``pipeline`` scored by ``metric`` (None: F1 for A
     and B, ``grasp_f1`` for C) on the labelled clouds less a ``held_out`` share of them (at
     least one cloud, chosen once with ``seed``, which also seeds the sampler); ``fields`` to
-    search (None: :func:`default_fields`) within a factor ``spread`` of the start; Optuna's
-    TPE sampler after ``startup_trials`` random ones; on the ``local`` engine one trial at a
-    time, on ``ray`` ``workers`` at once; a trial stops after ``trial_timeout_s``."""
+    search (None: the pipeline's, :meth:`~pipeline.registry.Pipeline.search_fields`) within
+    a factor ``spread`` of the start; Optuna's TPE sampler after ``startup_trials`` random
+    ones; on the ``local`` engine one trial at a time, on ``ray`` ``workers`` at once; a trial
+    stops after ``trial_timeout_s``."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -118,12 +79,11 @@ class TuneParams(BaseModel):
 
     @model_validator(mode="after")
     def _metric_fits(self) -> TuneParams:
-        if self.metric is not None and (self.pipeline == "grasp") != self.metric.startswith(
-            "grasp"
-        ):
+        metrics = PIPELINES[self.pipeline].metrics
+        if self.metric is not None and self.metric not in metrics:
             raise ValueError(
-                f"metric {self.metric} does not score pipeline {self.pipeline}: use f1 for "
-                "cylinder and stalks, grasp_precision, grasp_coverage or grasp_f1 for grasp"
+                f"metric {self.metric} does not score pipeline {self.pipeline}: use "
+                f"{' or '.join(metrics)}"
             )
         return self
 
@@ -131,7 +91,7 @@ class TuneParams(BaseModel):
         """The metric, the pipeline's own when none was named."""
         if self.metric is not None:
             return self.metric
-        return "grasp_f1" if self.pipeline == "grasp" else "f1"
+        return PIPELINES[self.pipeline].metrics[0]  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -164,16 +124,6 @@ class Dimension:
             return {"path": self.path, "kind": self.kind, "choices": list(self.choices)}
         return {"path": self.path, "kind": self.kind, "low": self.low, "high": self.high,
                 "log": self.log}  # fmt: skip
-
-
-def default_fields(pipeline: str, start: BaseModel) -> list[str]:
-    """The fields a study of ``pipeline`` searches unless told (module docstring)."""
-    if pipeline == "stalks":
-        mode = start.slices.threshold_mode  # type: ignore[attr-defined]
-        return [*STALK_THRESHOLDS[mode], *STALK_COMMON]
-    fields = list(CYLINDER_FIELDS) if pipeline == "cylinder" else list(GRASP_FIELDS)
-    # A field switched off in the start (None) has no range; it stays as it is.
-    return [f for f in fields if _value(start, f) is not None]
 
 
 def _value(model: BaseModel, path: str) -> Any:
@@ -269,13 +219,13 @@ def search_space(
     start: BaseModel, pipeline: str, fields: list[str] | None, spread: float
 ) -> list[Dimension]:
     """The dimensions a study searches from ``start``; a one-line error for a field it cannot."""
-    names = fields if fields is not None else default_fields(pipeline, start)
+    entry = PIPELINES[pipeline]
+    names = fields if fields is not None else entry.search_fields(start)
     if not names:
         raise StalkbotError("no fields to search")
     if len(set(names)) != len(names):
         raise StalkbotError("a field is named twice in the fields to search")
-    caps = STRUCTURAL_CAPS.get(pipeline, {})
-    return [dimension(start, name, spread, caps.get(name)) for name in names]
+    return [dimension(start, name, spread, entry.tune_caps.get(name)) for name in names]
 
 
 def start_values(start: BaseModel, space: list[Dimension]) -> dict[str, Any]:

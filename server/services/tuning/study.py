@@ -37,6 +37,7 @@ from pydantic import BaseModel
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.evaluate import Scores, Truth, match_stalks, score_grasp_points
 from pipeline.progress import CancelToken, check
+from pipeline.registry import PIPELINES
 from pipeline.results import Vec3
 from server.services.tuning.space import TuneParams, search_space, start_values, with_values
 
@@ -101,40 +102,27 @@ def _cloud(path: str) -> Any:
     return _CLOUDS[path]
 
 
-def detect(pipeline: str, params: BaseModel, cloud: Any, up: Vec3, cancel: CancelToken) -> Any:
-    """The pipeline's result on one cloud, as a server run on a stored cloud gets it."""
-    if pipeline == "cylinder":
-        from pipeline.cylinder.detect import detect_cylinders
-
-        return detect_cylinders(cloud, up=up, params=params, seed=0, cancel=cancel).result  # type: ignore[arg-type]
-    if pipeline == "stalks":
-        from pipeline.stalks.detect import detect_stalks
-
-        return detect_stalks(cloud, params, up=up, cancel=cancel)  # type: ignore[arg-type]
-    from pipeline.grasp.detect import detect_grasp_points
-
-    return detect_grasp_points(cloud, params, up=up, cancel=cancel)  # type: ignore[arg-type]
-
-
 def score(
     pipeline: str, metric: str, params: BaseModel, clouds: list[TuneCloud],
     cancel: CancelToken | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """``params`` on ``clouds`` against their labels: ``{"score": metric value, "stalks":
-    summed counts and P/R/F1, "grasp": precision and coverage (pipeline C)}``."""
+    summed counts and P/R/F1, "grasp": precision and coverage (a pipeline scored by its grasp
+    points)}``. Each cloud is run as a server run on a stored cloud is."""
+    entry = PIPELINES[pipeline]
     total = Scores.from_counts(0, 0, 0)
     correct = points = covered = required = 0
     for c in clouds:
         check(cancel)
-        result = detect(pipeline, params, _cloud(c.path), c.up, cancel or CancelToken())
+        result = entry.run(_cloud(c.path), params, up=c.up, cancel=cancel or CancelToken())
         total = total + match_stalks(result.stalks, c.truth).scores
-        if pipeline == "grasp":
+        if entry.scores_grasp_points:
             g = score_grasp_points(result.grasp_points, c.truth)
             correct, points = correct + g.correct, points + g.correct + g.wrong
             covered, required = covered + len(g.covered_truth_ids), required + len(c.truth.stalks)
     out: dict[str, Any] = {"stalks": total.model_dump()}
     value = total.f1
-    if pipeline == "grasp":
+    if entry.scores_grasp_points:
         precision = correct / points if points else 0.0
         coverage = covered / required if required else 1.0
         both = 2 * precision * coverage / (precision + coverage) if precision + coverage else 0.0
@@ -221,12 +209,6 @@ def trial_log(study: Any) -> list[dict[str, Any]]:
 Log = Callable[[str], None]
 
 
-def _reference_sets(pipeline: str) -> list[str]:
-    """The named sets the held-out clouds are also scored with, to compare against."""
-    return {"stalks": ["published", "default"], "cylinder": ["default"],
-            "grasp": ["thesis", "tuned"]}[pipeline]  # fmt: skip
-
-
 def run_study(
     tune: TuneParams,
     start: BaseModel,
@@ -244,7 +226,6 @@ def run_study(
     import optuna
 
     from pipeline.progress import report
-    from server.services.tasks import preset_params
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # the trial lines are ours
     t_start = time.perf_counter()
@@ -325,9 +306,10 @@ def run_study(
     best = with_values(start, best_trial.params)
     report(progress, 0.92, "scoring the held-out clouds")
     before = {start_name: score(pipeline, metric, start, held, cancel)}
-    for name in _reference_sets(pipeline):
+    entry = PIPELINES[pipeline]
+    for name in entry.reference_sets:  # the named sets, to compare against
         if name != start_name:
-            before[name] = score(pipeline, metric, preset_params(pipeline, name), held, cancel)
+            before[name] = score(pipeline, metric, entry.preset(name), held, cancel)
     after = score(pipeline, metric, best, held, cancel)
     summary = {
         "study_name": study_name,

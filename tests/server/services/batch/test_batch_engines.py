@@ -18,6 +18,7 @@ from sqlmodel import Session, select
 
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import match_stalks
+from pipeline.registry import PIPELINES
 from pipeline.results import DetectionResult
 from pipeline.twin.dataset import load_dataset
 from server.services.batch.engines import EngineParams, open_engine
@@ -31,7 +32,8 @@ def _batch(
 ) -> dict[str, Any]:
     db = make_engine(f"sqlite:///{data / 'stalkbot.db'}")
     migrate(db)
-    spec = BatchSpec(pipeline=pipeline, params=FAST if pipeline == "cylinder" else {},
+    params = PIPELINES[pipeline].params_with(None, FAST if pipeline == "cylinder" else {})
+    spec = BatchSpec(pipeline=pipeline, params=params,
                      engine=EngineParams(engine=engine, workers=workers))  # type: ignore[arg-type]  # fmt: skip
     try:
         return run_batch(db, data, [BatchInput(str(f), folder=f) for f in folders], spec)
