@@ -16,6 +16,9 @@ pipelines without importing NumPy's users.
 discriminated by ``pipeline`` whose ``params`` is that pipeline's parameter model, with the
 named set (``preset``) applied under the request's ``params`` before the model validates them
 once.
+
+Over 450 lines: the entries, the runs they name and the fields a study searches are one table
+of facts about the pipelines, kept in one module so that adding a pipeline is one place.
 """
 
 from __future__ import annotations
