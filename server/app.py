@@ -2,7 +2,9 @@
 
 At start-up it creates the data directory, applies the database migrations, marks the jobs a
 previous process left running as failed, and starts the job manager (and the robot); at
-shutdown it stops them. A user's mistake (:class:`pipeline.errors.StalkbotError`) answers 400
+shutdown it stops them. Every error answers ``{"detail": str}`` but a 422, which answers
+FastAPI's validation shape (``detail``: a list of ``{loc, msg, type}``): a value the store
+refuses is one too. A user's mistake (:class:`pipeline.errors.StalkbotError`) answers 400
 with its message; a job over the bounds on queued and running jobs
 (:class:`server.services.jobs.TooManyJobs`) 429 with Retry-After; a request body larger than the
 settings allow is refused (413) from its declared size, before it is read. A store that cannot
@@ -16,6 +18,7 @@ import contextlib
 import errno
 import gc
 import logging
+import re
 import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -25,17 +28,24 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
-from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.exception_handlers import (
+    http_exception_handler,
+    request_validation_exception_handler,
+)
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from sqlmodel import Session
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match, Mount
 
 from hardware.controller.process import ChildProcess, ControllerProcess
 from pipeline.errors import StalkbotError
 from server.api import ROUTERS
+from server.api.responses import invalid
 from server.api.robot_fast import RobotFastPath
 from server.services.jobs import JobManager, TooManyJobs
 from server.services.robot import RobotService
@@ -86,6 +96,31 @@ class BodyLimit:
                 await response(scope, receive, send)
                 return
         await self.app(scope, receive, send)
+
+
+class Console(Mount):
+    """The console's static files at ``/``, for every path outside ``/api/``: a path there that
+    no route takes is the API's 404 (or its 405 with the methods the path has), in JSON."""
+
+    def matches(self, scope: dict[str, Any]) -> tuple[Match, dict[str, Any]]:
+        if scope["type"] == "http" and scope["path"].startswith("/api/"):
+            return Match.NONE, {}
+        return super().matches(scope)
+
+
+def allowed_methods(app: FastAPI, path: str) -> set[str]:
+    """Every method the API's document has at ``path`` (HEAD with GET)."""
+    methods: set[str] = set()
+    for template, operations in app.openapi()["paths"].items():
+        if re.fullmatch(re.sub(r"\{[^}]+\}", "[^/]+", template), path):
+            methods |= {m.upper() for m in operations}
+    return methods | ({"HEAD"} if "GET" in methods else set())
+
+
+def operation_id(route: APIRoute) -> str:
+    """A route's operationId: its function's name (``get_run``), what a generated client
+    calls it."""
+    return route.name
 
 
 def launch_controller(settings: Settings) -> ControllerProcess | None:
@@ -300,6 +335,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         summary="Find sorghum stalks in stereo point clouds, grasp them, measure rind strength.",
         lifespan=_lifespan,
+        generate_unique_id_function=operation_id,
     )
     app.state.settings = settings or Settings()
     for router in ROUTERS:
@@ -319,7 +355,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # PostgreSQL refuses what SQLite keeps: a NUL character in a text, a text longer than
         # its column (a file name), a number out of its column's range
         reason = str(getattr(exc, "orig", None) or exc).splitlines()[0]
-        return JSONResponse({"detail": f"a value cannot be stored: {reason}"}, status_code=422)
+        return await _invalid(request, invalid(("body",), f"a value cannot be stored: {reason}"))
 
     @app.exception_handler(OperationalError)
     @app.exception_handler(PoolTimeout)
@@ -349,8 +385,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             errors = [{k: v for k, v in e.items() if k != "input"} for e in exc.errors()]
             return JSONResponse({"detail": jsonable_encoder(errors)}, status_code=422)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 405:  # Starlette's Allow names the first route of the path only
+            allow = ", ".join(sorted(allowed_methods(app, request.url.path)))
+            exc = StarletteHTTPException(405, exc.detail, headers={"Allow": allow})
+        return await http_exception_handler(request, exc)
+
     # the console's static files at /, after the API's routes so they never shadow one
-    app.mount("/", StaticFiles(directory=WEB, html=True), name="console")
+    app.router.routes.append(Console("/", StaticFiles(directory=WEB, html=True), name="console"))
     app.add_middleware(RobotFastPath)  # inside the body limit, outside the routers
     app.add_middleware(BodyLimit, limit_bytes=app.state.settings.max_upload_bytes)
     app.add_middleware(RequestLog)

@@ -23,11 +23,21 @@ from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback
 from pipeline.registry import PipelineChoice, with_params
 from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
+from server.api.responses import (
+    BODY,
+    JOB,
+    OPERATOR,
+    PATH_ID,
+    SIGNED_IN,
+    answers,
+    invalid,
+    not_found,
+)
 from server.api.schemas import MAX_ID, Id, Page
 from server.services.batch.engines import EngineParams, error_text
 from server.store.models import Batch, BatchItem, Dataset, Job, JobStatus
 
-router = APIRouter(prefix="/batches", tags=["batches"])
+router = APIRouter(prefix="/batches", tags=["batches"], responses=SIGNED_IN)
 
 MAX_BATCH_DATASETS = 500
 """The most datasets one batch may name."""
@@ -36,11 +46,18 @@ MAX_API_WORKERS = 16
 
 _one_at_a_time = threading.Lock()
 
+ADDRESS_FOR_RAY = [
+    {"required": ["engine"], "properties": {"engine": {"const": "ray"}}},
+    {"properties": {"address": {"anyOf": [{"type": "null"}, {"const": ""}]}}},
+]
+"""The batch's rule in JSON Schema: the ray engine, or no address."""
+
 
 class BatchRequest(PipelineChoice):
-    """A batch over stored datasets; ``params`` over the pipeline's set (``preset``)."""
+    """A batch over stored datasets; ``params`` over the pipeline's set (``preset``);
+    ``address`` is for the ray engine only."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"anyOf": ADDRESS_FOR_RAY})
 
     dataset_ids: list[Id] = Field(min_length=1, max_length=MAX_BATCH_DATASETS)
     engine: Literal["local", "ray"] = EngineParams.model_fields["engine"].default
@@ -118,7 +135,12 @@ def _public(batch: Batch, job: Job | None) -> BatchPublic:
     )
 
 
-@router.post("", response_model=BatchStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "",
+    response_model=BatchStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(OPERATOR, BODY, JOB, not_found("a dataset the batch names does not exist")),
+)
 def start_batch(
     body: BatchCreate, session: SessionDep, user: Operator, jobs: JobsDep, settings: SettingsDep
 ) -> BatchStarted:
@@ -130,12 +152,12 @@ def start_batch(
     except (StalkbotError, ValueError) as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
     if body.address and body.engine != "ray":
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "address is for the ray engine")
+        raise invalid(("body", "address"), "address is for the ray engine")
     found = session.exec(select(Dataset.id).where(Dataset.id.in_(body.dataset_ids))).all()  # type: ignore[union-attr]
     missing = sorted(set(body.dataset_ids) - set(found))
     if missing:
         raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT, f"no dataset {', '.join(map(str, missing))}"
+            status.HTTP_404_NOT_FOUND, f"dataset {', '.join(map(str, missing))} does not exist"
         )
     spec = BatchSpec(pipeline=body.pipeline, preset=body.preset, params=body.model(),
                      engine=engine)  # fmt: skip
@@ -191,7 +213,7 @@ def list_batches(session: SessionDep, user: CurrentUser, paging: PagingDep) -> P
     return Page(items=[_public(b, jobs.get(b.job_id)) for b in rows], total=total)
 
 
-@router.get("/{batch_id}", response_model=BatchDetail)
+@router.get("/{batch_id}", response_model=BatchDetail, responses=PATH_ID)
 def get_batch(
     batch_id: Annotated[int, Path(ge=1, le=MAX_ID)], session: SessionDep, user: CurrentUser
 ) -> BatchDetail:

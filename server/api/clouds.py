@@ -15,15 +15,29 @@ from sqlmodel import select
 from pipeline.cloud import CLOUD_SUFFIXES
 from pipeline.errors import InputFileError
 from server.api.deps import CloudDep, CurrentUser, Labeller, PagingDep, SessionDep, SettingsDep
+from server.api.responses import (
+    FILE_GONE,
+    LABELLER,
+    PATH_ID,
+    SIGNED_IN,
+    UPLOAD,
+    answers,
+    binary_file,
+)
 from server.api.schemas import CloudCreated, CloudPublic, Id, Page
 from server.api.uploads import save_upload
 from server.services.tasks import cloud_facts
 from server.store.models import Cloud, utcnow
 
-router = APIRouter(prefix="/clouds", tags=["clouds"])
+router = APIRouter(prefix="/clouds", tags=["clouds"], responses=SIGNED_IN)
 
 
-@router.post("", response_model=CloudCreated, status_code=status.HTTP_201_CREATED)
+@router.post(
+    "",
+    response_model=CloudCreated,
+    status_code=status.HTTP_201_CREATED,
+    responses=answers(LABELLER, UPLOAD),
+)
 def upload_cloud(
     file: UploadFile, session: SessionDep, user: Labeller, settings: SettingsDep
 ) -> CloudCreated:
@@ -69,13 +83,19 @@ def list_clouds(
     return Page(items=[CloudPublic.model_validate(c) for c in rows], total=total)
 
 
-@router.get("/{cloud_id}", response_model=CloudPublic)
+@router.get("/{cloud_id}", response_model=CloudPublic, responses=PATH_ID)
 def get_cloud(cloud: CloudDep, user: CurrentUser) -> CloudPublic:
     """A cloud's points, format, checksum and bounds (metres)."""
     return CloudPublic.model_validate(cloud)
 
 
-@router.get("/{cloud_id}/file", response_class=FileResponse)
+@router.get(
+    "/{cloud_id}/file",
+    response_class=FileResponse,
+    responses=answers(
+        binary_file("the cloud's file as stored (PLY, PCD or NPZ)"), PATH_ID, FILE_GONE
+    ),
+)
 def cloud_file(cloud: CloudDep, user: CurrentUser, settings: SettingsDep) -> FileResponse:
     """The cloud's file as stored."""
     path = settings.data / cloud.path
@@ -84,7 +104,9 @@ def cloud_file(cloud: CloudDep, user: CurrentUser, settings: SettingsDep) -> Fil
     return FileResponse(path, filename=cloud.name, media_type="application/octet-stream")
 
 
-@router.delete("/{cloud_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete(
+    "/{cloud_id}", status_code=status.HTTP_204_NO_CONTENT, responses=answers(LABELLER, PATH_ID)
+)
 def delete_cloud(cloud: CloudDep, session: SessionDep, user: Labeller) -> None:
     """Hide a cloud: it is no longer listed and takes no new labels or runs; its labels,
     runs and readings are kept."""

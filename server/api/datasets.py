@@ -19,6 +19,7 @@ from server.api.deps import (
     SessionDep,
     SettingsDep,
 )
+from server.api.responses import BODY, JOB, OPERATOR, PATH_ID, SIGNED_IN, answers
 from server.api.schemas import (
     DatasetDetail,
     DatasetPublic,
@@ -30,10 +31,15 @@ from server.api.schemas import (
 from server.services.datasets import submit_twin
 from server.store.models import Cloud, Dataset
 
-router = APIRouter(prefix="/datasets", tags=["datasets"])
+router = APIRouter(prefix="/datasets", tags=["datasets"], responses=SIGNED_IN)
 
 
-@router.post("/twin", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/twin",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(OPERATOR, BODY, JOB),
+)
 def generate(body: TwinCreate, user: Operator, jobs: JobsDep, settings: SettingsDep) -> JobStarted:
     """Generate a digital-twin field as a job; its result names the new dataset (an unknown
     profile is refused by :class:`TwinCreate`)."""
@@ -48,7 +54,7 @@ def list_datasets(session: SessionDep, user: CurrentUser, paging: PagingDep) -> 
     return Page(items=[DatasetPublic.model_validate(d) for d in rows], total=total)
 
 
-@router.get("/{dataset_id}", response_model=DatasetDetail)
+@router.get("/{dataset_id}", response_model=DatasetDetail, responses=PATH_ID)
 def get_dataset(
     dataset: DatasetDep, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> DatasetDetail:

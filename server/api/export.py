@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
 from server.api.deps import CurrentUser, SessionDep
+from server.api.responses import SIGNED_IN
 from server.api.schemas import MAX_ID
 from server.services.export.brapi import (
     ListResponse,
@@ -29,7 +30,7 @@ from server.services.export.brapi import (
 )
 from server.services.export.brapi_export import export_store
 
-router = APIRouter(prefix="/export", tags=["export"])
+router = APIRouter(prefix="/export", tags=["export"], responses=SIGNED_IN)
 
 MAX_PAGE_SIZE = 10_000
 BrapiResource = Literal["observationvariables", "observationunits", "observations"]

@@ -17,23 +17,30 @@ from sqlmodel import Session
 
 from pipeline.recorded.ingest import IngestParams
 from pipeline.recorded.topics import IngestTopics
-from pipeline.results import first_validation_error
 from server.api.deps import JobsDep, Operator, SettingsDep
+from server.api.responses import JOB, OPERATOR, SIGNED_IN, UPLOAD, answers, invalid
 from server.api.schemas import JobStarted
 from server.api.uploads import save_upload
 from server.services.tasks import ingest_recording
 from server.store.datasets import record_dataset
 from server.store.models import Job
 
-router = APIRouter(prefix="/datasets", tags=["datasets"])
+router = APIRouter(prefix="/datasets", tags=["datasets"], responses=SIGNED_IN)
 
 UPLOAD_SUFFIXES = (".bag", ".mcap")
 """Single-file recordings an upload may be (a ROS 2 bag folder is not one file)."""
 
 Topic = Annotated[str | None, Form(max_length=256)]
+FORM_FIELDS = {"sync_tolerance_s": "tolerance_s", "max_range_m": "max_range_m"}
+"""The form's field of each :class:`IngestParams` field it sets."""
 
 
-@router.post("/ingest", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/ingest",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(OPERATOR, UPLOAD, JOB),
+)
 def ingest(
     file: UploadFile,
     user: Operator,
@@ -42,7 +49,9 @@ def ingest(
     cloud_topic: Topic = None,
     left_topic: Topic = None,
     right_topic: Topic = None,
-    camera_info_topic: Annotated[list[str] | None, Form()] = None,
+    camera_info_topic: Annotated[
+        list[str] | None, Form(max_length=2, description="the left camera's, then the right's")
+    ] = None,
     odometry_topic: Topic = None,
     joint_topic: Topic = None,
     tolerance_s: Annotated[float | None, Form()] = None,
@@ -55,23 +64,18 @@ def ingest(
     suffix = Path(name).suffix.lower()
     if suffix not in UPLOAD_SUFFIXES:
         raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
             f"{name or 'the upload'}: a recording to ingest ends in "
             f"{' or '.join(UPLOAD_SUFFIXES)} (a ROS 2 bag folder: upload its .mcap file)",
         )
     infos = [t for t in (camera_info_topic or []) if t]
-    if len(infos) > 2:
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT,
-            f"camera_info_topic: at most two (left, right), got {len(infos)}",
-        )
     values: dict[str, Any] = {"sync_tolerance_s": tolerance_s, "max_range_m": max_range_m}
     try:
         params = IngestParams(**{k: v for k, v in values.items() if v is not None})
     except ValidationError as exc:
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT, first_validation_error(exc)
-        ) from exc
+        err = exc.errors()[0]
+        field = FORM_FIELDS[str(err["loc"][0])]
+        raise invalid(("body", field), err["msg"], err["type"]) from exc
     topics = IngestTopics(
         cloud=cloud_topic or None,
         left=left_topic or None,

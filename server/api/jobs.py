@@ -6,10 +6,11 @@ from fastapi import APIRouter, HTTPException, Query, status
 from sqlmodel import select
 
 from server.api.deps import CurrentUser, JobDep, JobsDep, Operator, PagingDep, SessionDep
+from server.api.responses import BODY, OPERATOR, PATH_ID, SIGNED_IN, answers, conflict
 from server.api.schemas import JobPublic, JobStarted, Page
 from server.store.models import Job, JobStatus
 
-router = APIRouter(prefix="/jobs", tags=["jobs"])
+router = APIRouter(prefix="/jobs", tags=["jobs"], responses=SIGNED_IN)
 
 
 @router.get("", response_model=Page[JobPublic])
@@ -30,13 +31,20 @@ def list_jobs(
     return Page(items=[JobPublic.model_validate(j) for j in rows], total=total)
 
 
-@router.get("/{job_id}", response_model=JobPublic)
+@router.get("/{job_id}", response_model=JobPublic, responses=PATH_ID)
 def get_job(job: JobDep, user: CurrentUser) -> JobPublic:
     """A job's kind, status, progress in [0, 1], result when done, error when failed."""
     return JobPublic.model_validate(job)
 
 
-@router.post("/{job_id}/cancel", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/{job_id}/cancel",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(
+        OPERATOR, PATH_ID, BODY, conflict("the job has ended, or runs in another server process")
+    ),
+)
 def cancel_job(job: JobDep, user: Operator, jobs: JobsDep) -> JobStarted:
     """Ask a queued or running job to stop; it ends as ``cancelled`` at its next check."""
     if job.status not in (JobStatus.queued, JobStatus.running):

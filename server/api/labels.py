@@ -19,6 +19,17 @@ from server.api.deps import (
     SessionDep,
     one_or_404,
 )
+from server.api.responses import (
+    BODY,
+    LABELLER,
+    PATH_ID,
+    SIGNED_IN,
+    answers,
+    conflict,
+    csv_file,
+    invalid,
+    not_found,
+)
 from server.api.schemas import (
     MAX_ID,
     TYPICAL_RADIUS_M,
@@ -42,7 +53,7 @@ from server.store.models import (
     utcnow,
 )
 
-router = APIRouter(tags=["labels"])
+router = APIRouter(tags=["labels"], responses=SIGNED_IN)
 
 
 def label_public(session: Session, label: Label) -> LabelPublic:
@@ -64,9 +75,7 @@ def label_public(session: Session, label: Label) -> LabelPublic:
 
 def _check_axis(base: tuple[float, ...], top: tuple[float, ...]) -> None:
     if math.dist(base, top) < 1e-4:  # not a sum of squares: 1e200 squared overflows
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT, "base and top must be different points"
-        )
+        raise invalid(("body", "top"), "base and top must be different points (0.1 mm apart)")
 
 
 @router.get("/labels", response_model=Page[LabelPublic])
@@ -91,7 +100,12 @@ def list_labels(
     return Page(items=[label_public(session, r) for r in rows], total=total)
 
 
-@router.post("/labels", response_model=LabelPublic, status_code=status.HTTP_201_CREATED)
+@router.post(
+    "/labels",
+    response_model=LabelPublic,
+    status_code=status.HTTP_201_CREATED,
+    responses=answers(LABELLER, BODY, not_found("the cloud or the plot named does not exist")),
+)
 def create_label(body: LabelCreate, session: SessionDep, user: Labeller) -> LabelPublic:
     """Mark a true stalk in a cloud (metres, the cloud's frame)."""
     one_or_404(session, Cloud, body.cloud_id, "cloud")
@@ -113,7 +127,7 @@ def create_label(body: LabelCreate, session: SessionDep, user: Labeller) -> Labe
     return label_public(session, label)
 
 
-@router.get("/labels/export.csv", response_class=Response)
+@router.get("/labels/export.csv", response_class=Response, responses=csv_file("every label"))
 def export_labels(session: SessionDep, user: CurrentUser) -> Response:
     """Every label as CSV (metres, each in its cloud's frame)."""
     out = io.StringIO()
@@ -159,12 +173,16 @@ def export_labels(session: SessionDep, user: CurrentUser) -> Response:
     )
 
 
-@router.get("/labels/{label_id}", response_model=LabelPublic)
+@router.get("/labels/{label_id}", response_model=LabelPublic, responses=PATH_ID)
 def get_label(label: LabelDep, session: SessionDep, user: CurrentUser) -> LabelPublic:
     return label_public(session, label)
 
 
-@router.patch("/labels/{label_id}", response_model=LabelPublic)
+@router.patch(
+    "/labels/{label_id}",
+    response_model=LabelPublic,
+    responses=answers(LABELLER, BODY, not_found("the label, or the plot named, does not exist")),
+)
 def update_label(
     label: LabelDep, body: LabelUpdate, session: SessionDep, user: Labeller
 ) -> LabelPublic:
@@ -188,7 +206,11 @@ def update_label(
     return label_public(session, label)
 
 
-@router.delete("/labels/{label_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete(
+    "/labels/{label_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=answers(LABELLER, PATH_ID, conflict("readings belong to the label")),
+)
 def delete_label(label: LabelDep, session: SessionDep, user: Labeller) -> None:
     """Delete a label; refused while readings belong to it (they would lose their stalk)."""
     readings = session.exec(select(func.count()).where(Reading.label_id == label.id)).one()
@@ -229,6 +251,13 @@ def _review_detection(
     return label_public(session, label)
 
 
+REVIEW = answers(
+    LABELLER,
+    BODY,
+    not_found("the run, its stalk k, or its cloud does not exist"),
+    conflict("the run has no result to review yet"),
+)
+
 DetectionIndex = Annotated[
     int, Path(ge=0, le=MAX_ID, description="the stalk's index in the result")
 ]
@@ -239,6 +268,7 @@ DetectionIndex = Annotated[
     response_model=LabelPublic,
     status_code=status.HTTP_201_CREATED,
     tags=["runs"],
+    responses=REVIEW,
 )
 def accept_detection(
     run: RunDep, k: DetectionIndex, session: SessionDep, user: Labeller
@@ -252,6 +282,7 @@ def accept_detection(
     response_model=LabelPublic,
     status_code=status.HTTP_201_CREATED,
     tags=["runs"],
+    responses=REVIEW,
 )
 def reject_detection(
     run: RunDep, k: DetectionIndex, session: SessionDep, user: Labeller

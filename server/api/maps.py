@@ -26,13 +26,27 @@ from server.api.deps import (
     SettingsDep,
     one_or_404,
 )
+from server.api.responses import (
+    BODY,
+    FILE_GONE,
+    JOB,
+    OPERATOR,
+    SIGNED_IN,
+    answers,
+    binary_file,
+    conflict,
+    csv_file,
+    not_found,
+)
 from server.api.schemas import Id, JobStarted
 from server.services.tasks import row_map_job
 from server.store.models import Dataset, Job, JobStatus
 
-router = APIRouter(prefix="/maps", tags=["maps"])
+router = APIRouter(prefix="/maps", tags=["maps"], responses=SIGNED_IN)
 
 KIND = "map"
+MAP = not_found("no job has the path's id, or it is not a row map")
+NOT_DONE = conflict("the map has not finished (or failed: the detail says why)")
 MAX_MAP_DATASETS = 100
 """Datasets one map may combine: a long row is a few drives, not hundreds."""
 
@@ -87,7 +101,12 @@ def _done(job: Job) -> dict[str, Any]:
     return job.result
 
 
-@router.post("", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(OPERATOR, BODY, JOB, not_found("a dataset the map names does not exist")),
+)
 def start_map(
     body: MapCreate, session: SessionDep, user: Operator, jobs: JobsDep, settings: SettingsDep
 ) -> JobStarted:
@@ -115,7 +134,7 @@ def start_map(
     return JobStarted(id=int(job.id or 0), status=job.status)
 
 
-@router.get("/{job_id}", response_model=MapPublic)
+@router.get("/{job_id}", response_model=MapPublic, responses=MAP)
 def get_map(job: JobDep, user: CurrentUser) -> MapPublic:
     """A row map's state, and when done the map and its summary."""
     _map_job(job)
@@ -139,7 +158,7 @@ def get_map(job: JobDep, user: CurrentUser) -> MapPublic:
 @router.get(
     "/{job_id}/plot.png",
     response_class=FileResponse,
-    responses={200: {"content": {"image/png": {}}, "description": "the map's plot"}},
+    responses=answers(binary_file("the map's plot", "image/png"), MAP, NOT_DONE, FILE_GONE),
 )
 def map_plot(job: JobDep, user: CurrentUser, settings: SettingsDep) -> FileResponse:
     """The map's plot: stalks along the row by diameter over the counts per metre (PNG)."""
@@ -150,7 +169,11 @@ def map_plot(job: JobDep, user: CurrentUser, settings: SettingsDep) -> FileRespo
     return FileResponse(path, media_type="image/png", filename=f"map-{job.id}.png")
 
 
-@router.get("/{job_id}/map.csv", response_class=Response)
+@router.get(
+    "/{job_id}/map.csv",
+    response_class=Response,
+    responses=answers(csv_file("the map's per-stalk table"), MAP, NOT_DONE),
+)
 def map_csv(job: JobDep, user: CurrentUser) -> Response:
     """The map's per-stalk table: position along and across the row, diameter, spacing."""
     m = RowMap.model_validate(_done(job)["map"])

@@ -9,8 +9,9 @@ from pydantic import BaseModel
 from pipeline.registry import PIPELINES
 from pipeline.results import PipelineName
 from server.api.deps import CurrentUser
+from server.api.responses import SIGNED_IN
 
-router = APIRouter(prefix="/pipelines", tags=["pipelines"])
+router = APIRouter(prefix="/pipelines", tags=["pipelines"], responses=SIGNED_IN)
 
 
 class PipelineInfo(BaseModel):

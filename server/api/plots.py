@@ -4,10 +4,11 @@ from fastapi import APIRouter, HTTPException, status
 from sqlmodel import select
 
 from server.api.deps import CurrentUser, Labeller, PagingDep, PlotDep, SessionDep
+from server.api.responses import BODY, LABELLER, PATH_ID, SIGNED_IN, answers, conflict
 from server.api.schemas import Page, PlotCreate, PlotPublic
 from server.store.models import Plot
 
-router = APIRouter(prefix="/plots", tags=["plots"])
+router = APIRouter(prefix="/plots", tags=["plots"], responses=SIGNED_IN)
 
 
 @router.get("", response_model=Page[PlotPublic])
@@ -16,7 +17,12 @@ def list_plots(session: SessionDep, user: CurrentUser, paging: PagingDep) -> Pag
     return Page(items=[PlotPublic.model_validate(p) for p in rows], total=total)
 
 
-@router.post("", response_model=PlotPublic, status_code=status.HTTP_201_CREATED)
+@router.post(
+    "",
+    response_model=PlotPublic,
+    status_code=status.HTTP_201_CREATED,
+    responses=answers(LABELLER, BODY, conflict("the row and plot are a plot already")),
+)
 def create_plot(body: PlotCreate, session: SessionDep, user: Labeller) -> PlotPublic:
     """Add a plot; a row and plot already known is a 409 naming the existing plot."""
     existing = session.exec(
@@ -34,6 +40,6 @@ def create_plot(body: PlotCreate, session: SessionDep, user: Labeller) -> PlotPu
     return PlotPublic.model_validate(plot)
 
 
-@router.get("/{plot_id}", response_model=PlotPublic)
+@router.get("/{plot_id}", response_model=PlotPublic, responses=PATH_ID)
 def get_plot(plot: PlotDep, user: CurrentUser) -> PlotPublic:
     return PlotPublic.model_validate(plot)

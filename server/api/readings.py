@@ -16,10 +16,20 @@ from sqlmodel import Session, select
 
 from pipeline.results import first_validation_error
 from server.api.deps import CurrentUser, Labeller, PagingDep, ReadingDep, SessionDep, one_or_404
+from server.api.responses import (
+    BODY,
+    LABELLER,
+    PATH_ID,
+    SIGNED_IN,
+    answers,
+    csv_file,
+    invalid,
+    not_found,
+)
 from server.api.schemas import Id, Page, ReadingCreate, ReadingDetail, ReadingPublic
 from server.store.models import Label, Plot, Reading, ReadingSource, User, utcnow
 
-router = APIRouter(prefix="/readings", tags=["readings"])
+router = APIRouter(prefix="/readings", tags=["readings"], responses=SIGNED_IN)
 
 CSV_COLUMNS = (
     "label_id",
@@ -59,7 +69,17 @@ def _existing(session: Session, request_id: str | None) -> Reading | None:
     return session.exec(select(Reading).where(Reading.request_id == request_id)).first()
 
 
-@router.post("", response_model=ReadingPublic, status_code=status.HTTP_201_CREATED)
+@router.post(
+    "",
+    response_model=ReadingPublic,
+    status_code=status.HTTP_201_CREATED,
+    responses=answers(
+        {200: {"model": ReadingPublic, "description": "the reading stored with this request_id"}},
+        LABELLER,
+        BODY,
+        not_found("the label or the plot named does not exist"),
+    ),
+)
 async def create_reading(
     body: ReadingCreate, response: Response, request: Request, user: Labeller
 ) -> ReadingPublic:
@@ -119,7 +139,7 @@ def _row_to_body(session: Session, row: dict[str, str]) -> ReadingCreate:
     return ReadingCreate(source=ReadingSource.manual, **values)
 
 
-@router.post("/import", response_model=ImportReport)
+@router.post("/import", response_model=ImportReport, responses=answers(LABELLER, BODY))
 def import_readings(file: UploadFile, session: SessionDep, user: Labeller) -> ImportReport:
     """Manual readings from a CSV with a header: ``plot_id`` (or ``row`` and ``plot``, or
     ``label_id``), ``force_n``, ``diameter_m`` (or ``diameter_mm``), and optionally
@@ -128,17 +148,15 @@ def import_readings(file: UploadFile, session: SessionDep, user: Labeller) -> Im
     try:
         text = file.file.read().decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT, f"{file.filename}: not UTF-8 text ({exc})"
-        ) from exc
+        raise invalid(("body", "file"), f"{file.filename}: not UTF-8 text ({exc})") from exc
     reader = csv.DictReader(io.StringIO(text))
     if reader.fieldnames is None or not set(reader.fieldnames) & {
         "force_n",
         "diameter_m",
         "diameter_mm",
     }:
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT,
+        raise invalid(
+            ("body", "file"),
             f"{file.filename}: expected a CSV header with force_n and diameter_m "
             f"(known columns: {', '.join(CSV_COLUMNS)})",
         )
@@ -168,7 +186,7 @@ def import_readings(file: UploadFile, session: SessionDep, user: Labeller) -> Im
     return ImportReport(taken=len(new), ids=[int(r.id or 0) for r in new], refused=refused)
 
 
-@router.get("/export.csv", response_class=Response)
+@router.get("/export.csv", response_class=Response, responses=csv_file("every reading"))
 def export_readings(session: SessionDep, user: CurrentUser) -> Response:
     """Every reading as CSV (force in N, diameter in m, times in UTC)."""
     out = io.StringIO()
@@ -217,7 +235,7 @@ def export_readings(session: SessionDep, user: CurrentUser) -> Response:
     )
 
 
-@router.get("/{reading_id}", response_model=ReadingDetail)
+@router.get("/{reading_id}", response_model=ReadingDetail, responses=PATH_ID)
 def get_reading(reading: ReadingDep, user: CurrentUser) -> ReadingDetail:
     """A reading with its force trace (N against s), when it has one."""
     return ReadingDetail.model_validate(reading)

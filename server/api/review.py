@@ -11,9 +11,10 @@ from sqlmodel import select
 from pipeline.evaluate import MatchParams, Truth, TruthStalk, evaluate_result
 from pipeline.results import DetectionResult
 from server.api.deps import CurrentUser, RunDep, SessionDep
+from server.api.responses import PATH_ID, SIGNED_IN, answers, conflict
 from server.store.models import Cloud, Job, JobStatus, Label, LabelStatus, Reading, ReadingSource
 
-router = APIRouter(prefix="/review", tags=["review"])
+router = APIRouter(prefix="/review", tags=["review"], responses=SIGNED_IN)
 
 
 class RunReview(BaseModel):
@@ -37,7 +38,13 @@ def _up(cloud: Cloud | None) -> tuple[float, float, float]:
     return (0.0, 0.0, 1.0)
 
 
-@router.get("/runs/{run_id}", response_model=RunReview)
+@router.get(
+    "/runs/{run_id}",
+    response_model=RunReview,
+    responses=answers(
+        PATH_ID, conflict("the run has not finished, or its cloud has no accepted labels")
+    ),
+)
 def review_run(run: RunDep, session: SessionDep, user: CurrentUser) -> RunReview:
     """Score a finished run against the accepted labels of its cloud."""
     job = session.get(Job, run.id)
@@ -93,7 +100,11 @@ class PenetrometerReview(BaseModel):
     equivalent: bool
 
 
-@router.get("/penetrometer", response_model=PenetrometerReview)
+@router.get(
+    "/penetrometer",
+    response_model=PenetrometerReview,
+    responses=conflict("too few stalks have both automated and manual readings"),
+)
 def review_penetrometer(session: SessionDep, user: CurrentUser) -> PenetrometerReview:
     """Are the automated readings equivalent to the manual ones (TOST, Appendix E)?"""
     from hardware.equivalence import compare_readings

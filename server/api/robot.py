@@ -32,6 +32,7 @@ from hardware.controller.client import Motion
 from hardware.reach import to_robot
 from pipeline.errors import StalkbotError
 from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, one_or_404
+from server.api.responses import BODY, JOB, OPERATOR, ROBOT, SIGNED_IN, answers, conflict, not_found
 from server.api.robot_deps import latch_estop, log_event, robot_service, started
 from server.api.robot_models import (
     Ack,
@@ -62,7 +63,7 @@ from server.store.models import (
 from server.store.users import hash_token
 
 log = logging.getLogger("stalkbot.robot")
-router = APIRouter(prefix="/robot", tags=["robot"])
+router = APIRouter(prefix="/robot", tags=["robot"], responses=SIGNED_IN)
 
 
 @router.get("/state", response_model=RobotState)
@@ -82,7 +83,7 @@ async def safety_path(request: Request, user: CurrentUser) -> SafetyPath:
     return SafetyPath(url=f"http://{host}:{safety.port}" if alive else None, alive=alive)
 
 
-@router.get("/loop", response_model=LoopHistograms)
+@router.get("/loop", response_model=LoopHistograms, responses=conflict("no controller"))
 def loop(request: Request, user: CurrentUser) -> LoopHistograms:
     """The controller loop's histograms of periods and lateness since it started (the state
     carries their percentiles); two of them apart give the distribution in between."""
@@ -92,14 +93,14 @@ def loop(request: Request, user: CurrentUser) -> LoopHistograms:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
-@router.post("/estop", response_model=EstopAck)
+@router.post("/estop", response_model=EstopAck, responses=BODY)
 async def estop(request: Request, user: CurrentUser) -> EstopAck:
     """Stop now: the controller latches the e-stop and commands zero velocity before it
     answers. Any user, always; the database is not involved."""
     return await latch_estop(request.app, user)
 
 
-@router.post("/reset", response_model=Ack)
+@router.post("/reset", response_model=Ack, responses=answers(OPERATOR, BODY, ROBOT))
 def reset(request: Request, user: Operator) -> Ack:
     """Leave an e-stop or a fault (the robot is then inactive until a motion activates it); a
     controller (or a safety path) that was lost is started again."""
@@ -117,7 +118,7 @@ def reset(request: Request, user: Operator) -> Ack:
     return Ack(state=state)
 
 
-@router.post("/heartbeat", response_model=Ack)
+@router.post("/heartbeat", response_model=Ack, responses=answers(OPERATOR, BODY, ROBOT))
 async def heartbeat(request: Request, user: Operator) -> Ack:
     """The operator is watching: a motion stops if these stop for longer than the
     supervisor's heartbeat timeout (0.5 s). Passed straight to the controller."""
@@ -164,7 +165,12 @@ def _as_is(s: Session, job: Job, result: dict[str, Any]) -> dict[str, Any]:
     return result
 
 
-@router.post("/move", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/move",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(OPERATOR, BODY, JOB, ROBOT, not_found("the plot named does not exist")),
+)
 def move(
     body: MoveRequest, request: Request, session: SessionDep, user: Operator, jobs: JobsDep
 ) -> JobStarted:
@@ -178,7 +184,12 @@ def move(
     return _job_of(jobs, "move", robot, motion, _as_is, body.model_dump(), user)
 
 
-@router.post("/jog", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/jog",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(OPERATOR, BODY, JOB, ROBOT),
+)
 def jog(body: JogRequest, request: Request, user: Operator, jobs: JobsDep) -> JobStarted:
     """Move one joint a little (a job); refused at once while e-stopped, faulted or busy, or
     past the joint's limits."""
@@ -222,7 +233,21 @@ def _target(session: Session, body: MeasureRequest, robot: Any) -> tuple[Any, in
     return to_robot(point, cloud.pose, robot.pose)[0], None
 
 
-@router.post("/measure", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/measure",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(
+        OPERATOR,
+        BODY,
+        JOB,
+        not_found("the run, its grasp point, the label, its cloud or the plot does not exist"),
+        conflict(
+            "the robot refused (e-stopped, faulted, busy, out of reach), the run has not "
+            "finished, or the cloud has no pose to place the target by"
+        ),
+    ),
+)
 def measure(
     body: MeasureRequest, request: Request, session: SessionDep, user: Operator, jobs: JobsDep
 ) -> JobStarted:

@@ -19,13 +19,14 @@ from sqlmodel import Session
 from pipeline.errors import StalkbotError
 from pipeline.twin.request import TwinRequest
 from server.api.deps import JobsDep, Operator, SessionDep, SettingsDep, one_or_404
+from server.api.responses import BODY, JOB, OPERATOR, SIGNED_IN, answers, conflict, not_found
 from server.api.robot_deps import log_event, robot_service, started
 from server.api.robot_models import RobotState
 from server.api.schemas import Finite, Id, JobStarted
 from server.store.datasets import record_dataset
 from server.store.models import Dataset, Job
 
-router = APIRouter(prefix="/robot", tags=["robot"])
+router = APIRouter(prefix="/robot", tags=["robot"], responses=SIGNED_IN)
 
 
 class FieldRequest(BaseModel):
@@ -49,7 +50,16 @@ class CaptureRequest(BaseModel):
     stereo: bool = False
 
 
-@router.post("/field", response_model=RobotState)
+@router.post(
+    "/field",
+    response_model=RobotState,
+    responses=answers(
+        OPERATOR,
+        BODY,
+        not_found("the dataset named does not exist"),
+        conflict("the robot is not simulated, the dataset has no truth, or it cannot stand there"),
+    ),
+)
 def stand_in_field(
     body: FieldRequest,
     request: Request,
@@ -79,7 +89,21 @@ def stand_in_field(
     return Response(robot.state_json(), media_type="application/json")
 
 
-@router.post("/capture", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/capture",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(
+        OPERATOR,
+        BODY,
+        JOB,
+        not_found("the dataset of the robot's field no longer exists"),
+        conflict(
+            "the robot refused (e-stopped, faulted, busy), stands in no S7 field, or the sweep "
+            "would leave the row"
+        ),
+    ),
+)
 def capture(
     body: CaptureRequest,
     request: Request,

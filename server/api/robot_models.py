@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from server.api.schemas import MAX_ID, Finite, Id, Vec3
+from server.api.schemas import MAX_ID, Finite, Id, Vec3, given
 
 
 class LoopHealth(BaseModel):
@@ -112,11 +112,19 @@ class JogRequest(BaseModel):
     delta: Finite = Field(ge=-0.5, le=0.5, description="how far: m for the stage, rad otherwise")
 
 
+MEASURE_ONE_OF = [
+    given("target", absent=("run_id", "grasp_index", "label_id")),
+    given("run_id", "grasp_index", absent=("target", "label_id")),
+    given("label_id", absent=("target", "run_id", "grasp_index")),
+]
+"""The request's rule in JSON Schema (its validator's, for a client to read)."""
+
+
 class MeasureRequest(BaseModel):
     """One of: ``target`` (robot frame, metres), ``run_id`` with ``grasp_index``, or
     ``label_id``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"oneOf": MEASURE_ONE_OF})
 
     target: Vec3 | None = None
     run_id: Id | None = None

@@ -27,12 +27,23 @@ from server.api.deps import (
     SettingsDep,
     one_or_404,
 )
+from server.api.responses import (
+    BODY,
+    JOB,
+    OPERATOR,
+    PATH_ID,
+    SIGNED_IN,
+    answers,
+    binary_file,
+    conflict,
+    not_found,
+)
 from server.api.schemas import Id, JobStarted, Page, RunCreate, RunPublic
 from server.services.tasks import detect_on_cloud, detect_on_dataset
 from server.store.models import Cloud, Dataset, Job, JobStatus, Run
 from server.store.runs import store_run_output
 
-router = APIRouter(prefix="/runs", tags=["runs"])
+router = APIRouter(prefix="/runs", tags=["runs"], responses=SIGNED_IN)
 
 
 def run_public(run: Run, job: Job) -> RunPublic:
@@ -54,7 +65,12 @@ def run_public(run: Run, job: Job) -> RunPublic:
     )
 
 
-@router.post("", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(OPERATOR, BODY, JOB, not_found("the cloud or dataset named does not exist")),
+)
 def start_run(
     body: RunCreate, session: SessionDep, user: Operator, jobs: JobsDep, settings: SettingsDep
 ) -> JobStarted:
@@ -138,7 +154,7 @@ def list_runs(
     return Page(items=[run_public(r, j) for r, j in rows], total=total)
 
 
-@router.get("/{run_id}", response_model=RunPublic)
+@router.get("/{run_id}", response_model=RunPublic, responses=PATH_ID)
 def get_run(run: RunDep, session: SessionDep, user: CurrentUser) -> RunPublic:
     """A run: status, progress in [0, 1], the result JSON when done, the error when failed."""
     job = session.get(Job, run.id)
@@ -146,7 +162,13 @@ def get_run(run: RunDep, session: SessionDep, user: CurrentUser) -> RunPublic:
     return run_public(run, job)
 
 
-@router.get("/{run_id}/mcap", response_class=FileResponse)
+@router.get(
+    "/{run_id}/mcap",
+    response_class=FileResponse,
+    responses=answers(
+        binary_file("the run as an MCAP file"), PATH_ID, conflict("the run has no result yet")
+    ),
+)
 def run_mcap(
     run: RunDep, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> FileResponse:

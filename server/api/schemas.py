@@ -7,12 +7,13 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from pipeline.registry import PipelineChoice, with_params
 from pipeline.results import DetectionResult, PipelineName
 from pipeline.twin.cameras import PROFILES
 from pipeline.twin.request import TwinRequest
+from pipeline.twin.variants import VARIANTS
 from server.store.models import JobStatus, LabelStatus, ReadingSource, Role
 
 Item = TypeVar("Item")
@@ -37,6 +38,26 @@ resolution fit, so the console's largest twin (50 frames at scale 1) does."""
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
 """x, y, z in metres; NaN and infinities are refused."""
+
+
+def given(*fields: str, absent: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A JSON Schema branch of a request's cross-field rule (for its ``oneOf`` or ``anyOf``):
+    ``fields`` given and not null, ``absent`` left out or null."""
+    return {
+        "required": list(fields),
+        "properties": {
+            **{f: {"not": {"type": "null"}} for f in fields},
+            **{f: {"type": "null"} for f in absent},
+        },
+    }
+
+
+class ErrorPublic(BaseModel):
+    """An error the API answers itself (every 4xx but 422, and 503, 507): what is wrong, and
+    what to do about it, in a sentence. A 422 answers FastAPI's ``HTTPValidationError``
+    instead: ``detail`` is a list of ``{loc, msg, type}``, ``loc`` naming the field."""
+
+    detail: str
 
 
 class Page(BaseModel, Generic[Item]):
@@ -131,14 +152,23 @@ def twin_megapixels(request: TwinRequest) -> float:
 class TwinCreate(TwinRequest):
     """A twin field to generate (:class:`pipeline.twin.request.TwinRequest`: the command line's
     defaults), within what the server stores and takes on: a seed that fits its integer
-    column, at most ``MAX_TWIN_FRAMES`` frames and ``MAX_TWIN_MEGAPIXELS`` rendered."""
+    column, at most 200 frames (``MAX_TWIN_FRAMES``), and at most 1000 megapixels rendered
+    (``MAX_TWIN_MEGAPIXELS``: frames x 2 views x the profile's width x height at ``scale``; the
+    flash camera is 9 MP at scale 1, the S7 and the DUO3D smaller), a 422 naming ``frames``."""
+
+    # the request's own bounds, stated here so the schema holds them (its validators still run)
+    profile: str = Field(
+        TwinRequest.model_fields["profile"].default, json_schema_extra={"enum": list(PROFILES)}
+    )
+    seed: int = Field(TwinRequest.model_fields["seed"].default, ge=0, le=MAX_ID)
+    frames: int = Field(TwinRequest.model_fields["frames"].default, ge=1, le=MAX_TWIN_FRAMES)
+    scale: float = Field(TwinRequest.model_fields["scale"].default, gt=0.0, le=1.0)
+    variant: str = Field(
+        TwinRequest.model_fields["variant"].default, json_schema_extra={"enum": list(VARIANTS)}
+    )
 
     @model_validator(mode="after")
     def _server_bounds(self) -> TwinCreate:
-        if self.seed > MAX_ID:
-            raise ValueError(f"seed must be at most {MAX_ID}, got {self.seed}")
-        if self.frames > MAX_TWIN_FRAMES:
-            raise ValueError(f"frames must be at most {MAX_TWIN_FRAMES}, got {self.frames}")
         megapixels = twin_megapixels(self)
         if megapixels > MAX_TWIN_MEGAPIXELS:
             raise ValueError(
@@ -277,10 +307,26 @@ class PlotPublic(PlotCreate):
 
 
 class ReadingCreate(BaseModel):
-    """A penetrometer reading of a labelled stalk or of a plot: peak ``force_n`` (N) and stalk
-    ``diameter_m`` (m). ``request_id`` makes a retried POST store one reading."""
+    """A penetrometer reading of a labelled stalk or of a plot (``label_id`` or ``plot_id``, or
+    both): peak ``force_n`` (N) and stalk ``diameter_m`` (m); a force trace is
+    ``force_trace_n`` with ``trace_t_s``, one time per force (the same length: a 422 naming
+    ``trace_t_s`` otherwise). ``taken_at`` has a time zone. ``request_id`` makes a retried POST
+    store one reading."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "allOf": [
+                {"anyOf": [given("label_id"), given("plot_id")]},
+                {
+                    "anyOf": [
+                        given("force_trace_n", "trace_t_s"),
+                        given(absent=("force_trace_n", "trace_t_s")),
+                    ]
+                },
+            ]
+        },
+    )
 
     label_id: Id | None = None
     plot_id: Id | None = None
@@ -288,22 +334,33 @@ class ReadingCreate(BaseModel):
     force_n: Finite | None = Field(None, ge=0.0, le=2000.0)
     diameter_m: Finite | None = Field(None, gt=0.0, le=0.2)
     force_trace_n: list[Finite] | None = Field(None, max_length=200_000)
-    trace_t_s: list[Finite] | None = Field(None, max_length=200_000)
+    trace_t_s: list[Finite] | None = Field(None, max_length=200_000, validate_default=True)
     taken_by: str | None = Field(None, max_length=64, description="default: the user")
     taken_at: datetime | None = Field(None, description="default: now")
     notes: str = Field("", max_length=2000)
     request_id: str | None = Field(None, min_length=1, max_length=64)
 
+    @field_validator("trace_t_s")
+    @classmethod
+    def _one_time_per_force(cls, v: list[float] | None, info: ValidationInfo) -> list[float] | None:
+        if "force_trace_n" not in info.data:  # refused already, with its own reason
+            return v
+        forces = info.data["force_trace_n"]
+        if (v is None) != (forces is None) or (v is not None and len(v) != len(forces)):
+            raise ValueError("force_trace_n and trace_t_s go together, one time per force")
+        return v
+
+    @field_validator("taken_at")
+    @classmethod
+    def _zoned(cls, v: datetime | None) -> datetime | None:
+        if v is not None and v.tzinfo is None:
+            raise ValueError("taken_at needs a time zone, e.g. 2026-06-01T10:00:00Z")
+        return v
+
     @model_validator(mode="after")
     def _linked(self) -> ReadingCreate:
         if self.label_id is None and self.plot_id is None:
             raise ValueError("a reading belongs to a label or a plot: give label_id or plot_id")
-        if (self.force_trace_n is None) != (self.trace_t_s is None) or (
-            self.force_trace_n is not None and len(self.force_trace_n) != len(self.trace_t_s or [])
-        ):
-            raise ValueError("force_trace_n and trace_t_s go together, one time per force")
-        if self.taken_at is not None and self.taken_at.tzinfo is None:
-            raise ValueError("taken_at needs a time zone, e.g. 2026-06-01T10:00:00Z")
         return self
 
 

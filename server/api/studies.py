@@ -18,11 +18,12 @@ from sqlmodel import Session, select
 from pipeline.errors import StalkbotError
 from pipeline.registry import PIPELINES, PipelineChoice, with_params
 from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
+from server.api.responses import BODY, JOB, OPERATOR, SIGNED_IN, answers, conflict, not_found
 from server.api.schemas import MAX_ID, Id, JobStarted, Page
 from server.services.tuning.space import TuneParams, search_space
 from server.store.models import Job, JobStatus
 
-router = APIRouter(prefix="/studies", tags=["studies"])
+router = APIRouter(prefix="/studies", tags=["studies"], responses=SIGNED_IN)
 
 MAX_STUDY_CLOUDS = 1000
 """The most labelled clouds one study may name (its trials: at most
@@ -112,6 +113,7 @@ def _study_job(session: Session, job_id: int) -> Job:
 
 
 StudyId = Annotated[int, Path(ge=1, le=MAX_ID)]
+STUDY = not_found("no tuning study has the path's id")
 
 
 def _live_trials(database_url: str, name: str | None) -> list[dict[str, Any]]:
@@ -129,7 +131,14 @@ def _live_trials(database_url: str, name: str | None) -> list[dict[str, Any]]:
         return []
 
 
-@router.post("", response_model=JobStarted, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "",
+    response_model=JobStarted,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=answers(
+        OPERATOR, BODY, JOB, conflict("fewer than 2 of the clouds have accepted labels")
+    ),
+)
 def start_study(
     body: StudyCreate, session: SessionDep, user: Operator, jobs: JobsDep, settings: SettingsDep
 ) -> JobStarted:
@@ -173,7 +182,7 @@ def list_studies(session: SessionDep, user: CurrentUser, paging: PagingDep) -> P
     return Page(items=[StudySummary(**_summary(j)) for j in rows], total=total)
 
 
-@router.get("/{job_id}", response_model=StudyPublic)
+@router.get("/{job_id}", response_model=StudyPublic, responses=STUDY)
 def get_study(
     job_id: StudyId, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> StudyPublic:
@@ -194,7 +203,11 @@ def get_study(
     )
 
 
-@router.get("/{job_id}/best", response_model=StudyBest)
+@router.get(
+    "/{job_id}/best",
+    response_model=StudyBest,
+    responses=answers(STUDY, conflict("the study has not finished")),
+)
 def study_best(job_id: StudyId, session: SessionDep, user: CurrentUser) -> StudyBest:
     """The best parameters of a finished study (409 before), to pass to a run as ``params``."""
     job = _study_job(session, job_id)

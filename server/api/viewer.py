@@ -13,11 +13,12 @@ from pydantic import BaseModel, ConfigDict, model_validator
 from sqlmodel import select
 
 from server.api.deps import CurrentUser, SessionDep, SettingsDep, one_or_404
-from server.api.schemas import Id, Vec3
+from server.api.responses import BODY, SIGNED_IN, answers, conflict, not_found
+from server.api.schemas import Id, Vec3, given
 from server.store.models import Cloud, Job, JobStatus, Label, LabelStatus, Run
 
 log = logging.getLogger("stalkbot.viewer")
-router = APIRouter(prefix="/viewer", tags=["viewer"])
+router = APIRouter(prefix="/viewer", tags=["viewer"], responses=SIGNED_IN)
 _starting = threading.Lock()
 
 
@@ -31,9 +32,15 @@ class ViewerUrl(BaseModel):
 
 
 class ShowRequest(BaseModel):
-    """A finished run (its cloud with its detections) or a cloud alone, with its labels."""
+    """A finished run (its cloud with its detections) or a cloud alone, with its labels: one
+    of ``run_id`` and ``cloud_id``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "oneOf": [given("run_id", absent=("cloud_id",)), given("cloud_id", absent=("run_id",))]
+        },
+    )
 
     run_id: Id | None = None
     cloud_id: Id | None = None
@@ -123,7 +130,15 @@ def where(request: Request, user: CurrentUser, settings: SettingsDep) -> ViewerU
     return viewer_url(request, settings)
 
 
-@router.post("/show", response_model=ShownPublic)
+@router.post(
+    "/show",
+    response_model=ShownPublic,
+    responses=answers(
+        BODY,
+        not_found("the run or the cloud named does not exist"),
+        conflict("the run has no result to show"),
+    ),
+)
 def show(
     body: ShowRequest,
     request: Request,
@@ -200,7 +215,7 @@ class FocusRequest(BaseModel):
     point: Vec3
 
 
-@router.post("/focus", response_model=ViewerUrl)
+@router.post("/focus", response_model=ViewerUrl, responses=BODY)
 def focus(
     body: FocusRequest, request: Request, user: CurrentUser, settings: SettingsDep
 ) -> ViewerUrl:
@@ -224,7 +239,11 @@ def moved_ends(request: Request, user: CurrentUser) -> list[MovedEnd]:
     return [MovedEnd(label_id=k, base=m.get("base"), top=m.get("top")) for k, m in moved.items()]
 
 
-@router.get("/pick", response_model=PickPublic)
+@router.get(
+    "/pick",
+    response_model=PickPublic,
+    responses=not_found("no point has been picked in the 3-D view yet"),
+)
 def last_pick(request: Request, user: CurrentUser) -> PickPublic:
     """The last point a click in the 3-D view picked on the shown cloud (404 if none yet)."""
     v = getattr(request.app.state, "viewer", None)

@@ -43,13 +43,13 @@ def test_a_batch_runs_stores_scores_and_resumes(api: Api) -> None:
 
 def test_bad_batches_are_refused_before_anything_is_queued(api: Api) -> None:
     jobs_before = api.ok("GET", "/api/jobs", "viewer")["total"]
-    for body, words in (
-        ({"dataset_ids": [999_999], "pipeline": "cylinder"}, "no dataset 999999"),
-        ({"dataset_ids": [1], "pipeline": "cylinder", "params": {"repeats": 0}}, "repeats"),
-        ({"dataset_ids": [1], "pipeline": "cylinder", "address": "h:1"}, "ray engine"),
+    for body, code, words in (
+        ({"dataset_ids": [999_999], "pipeline": "cylinder"}, 404, "dataset 999999 does not exist"),
+        ({"dataset_ids": [1], "pipeline": "cylinder", "params": {"repeats": 0}}, 422, "repeats"),
+        ({"dataset_ids": [1], "pipeline": "cylinder", "address": "h:1"}, 422, "ray engine"),
     ):
         r = api.client.post("/api/batches", json=body, headers=api.auth())
-        assert r.status_code == 422 and words in str(r.json()["detail"]), r.text
+        assert r.status_code == code and words in str(r.json()["detail"]), r.text
     r = api.client.post("/api/batches", json={"dataset_ids": [], "pipeline": "x"},
                         headers=api.auth())  # fmt: skip
     assert r.status_code == 422

@@ -95,8 +95,10 @@ def test_uploads_that_are_refused_at_once(api: Api, luminar: Path, tmp_path: Pat
     ply = tmp_path / "cloud.ply"
     ply.write_text("ply\n")
     r = post_ingest(api, ply)
-    assert r.status_code == 422 and "ends in .bag or .mcap" in r.json()["detail"]
+    assert r.status_code == 415 and "ends in .bag or .mcap" in r.json()["detail"]
     r = post_ingest(api, luminar, tolerance_s="0")
-    assert r.status_code == 422 and "sync_tolerance_s" in r.json()["detail"]
+    assert r.status_code == 422, r.text
+    (error,) = r.json()["detail"]
+    assert error["loc"] == ["body", "tolerance_s"] and "greater than 0" in error["msg"]
     r = post_ingest(api, luminar, role="labeller")
     assert r.status_code == 403

@@ -77,7 +77,8 @@ def test_a_request_over_a_cost_bound_is_422_naming_it(limited: Api) -> None:
     big = {"profile": "flash", "frames": 55, "scale": 1.0}
     text = refused("/api/datasets/twin", big)
     assert "1,004 megapixels" in text and "at most 1,000 (MAX_TWIN_MEGAPIXELS)" in text
-    assert "at most 200" in refused("/api/datasets/twin", {"profile": "duo3d", "frames": 201})
+    too_many = refused("/api/datasets/twin", {"profile": "duo3d", "frames": 201})
+    assert '"loc":["body","frames"]' in too_many and "less than or equal to 200" in too_many
     assert "at most 100 items" in refused("/api/maps", {"dataset_ids": list(range(1, 102))})
     batch = {"dataset_ids": list(range(1, 502)), "pipeline": "cylinder"}
     assert "at most 500 items" in refused("/api/batches", batch)

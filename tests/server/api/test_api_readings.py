@@ -142,13 +142,15 @@ def test_csv_import_reports_refused_lines_and_export(own: Api, cloud_id: int) ->
         files={"file": ("x.csv", b"a,b\n1,2\n", "text/csv")},
         headers=own.auth("labeller"),
     )
-    assert r.status_code == 422 and "force_n" in r.json()["detail"]
+    assert r.status_code == 422, r.text
+    (error,) = r.json()["detail"]
+    assert error["loc"] == ["body", "file"] and "force_n" in error["msg"]
     r = own.client.post(
         "/api/readings/import",
         files={"file": ("x.csv", b"\xff\xfe\x00bad", "text/csv")},
         headers=own.auth("labeller"),
     )
-    assert r.status_code == 422 and "UTF-8" in r.json()["detail"]
+    assert r.status_code == 422 and "UTF-8" in r.json()["detail"][0]["msg"]
 
     r = own.client.get("/api/readings/export.csv", headers=own.auth("viewer"))
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")

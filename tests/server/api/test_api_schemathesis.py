@@ -1,12 +1,17 @@
 """schemathesis against the app's own OpenAPI document: every operation, positive and negative
 examples (a bounded number each), sent with an operator's token to a real server (uvicorn on a
-free port of 127.0.0.1), and no answer may be a server error (5xx).
+free port of 127.0.0.1), every check schemathesis has: no server error, every status code,
+content type, header and body as documented, every schema-valid request accepted and every
+schema-invalid one refused, and a request without the token refused (401).
 
 Nothing is excluded: the state WebSocket is not in the OpenAPI document, and the rest can run
 here. A job an example starts (a twin, a run, a drive, a measurement) is cancelled at once, so
 the examples do not queue minutes of work; a drive or a measurement nobody sends heartbeats for
 stops itself within the supervisor's 0.5 s. Some objects exist before the examples run (a
-cloud, a label, a plot, a reading, a finished run), so small ids reach past the 404s."""
+cloud, a label, a plot, a reading, a finished run), so small ids reach past the 404s.
+
+A few rules are beyond JSON Schema (:data:`UNSTATED`); each is stated in its operation's
+description, and only there may a schema-valid request be refused, with the status named."""
 
 from __future__ import annotations
 
@@ -19,23 +24,56 @@ import pytest
 import schemathesis
 from api_support import CYLINDER_FAST, Api, live_server, open_api, stalk_cloud, upload
 from hypothesis import HealthCheck, settings
-from schemathesis.checks import not_a_server_error
+from schemathesis.config import SchemathesisConfig
 
 from pipeline.cloud import PointCloud, write_cloud
 from server.app import create_app
 from server.settings import Settings
 
 EXAMPLES = 12
-"""Per operation; 42 operations with positive and negative examples keep the test near 30 s."""
+"""Per operation; 67 operations with positive and negative examples keep the test near a
+minute."""
 
 JOB_ROUTES = {
     ("POST", "/api/datasets/twin"),
     ("POST", "/api/runs"),
     ("POST", "/api/robot/move"),
+    ("POST", "/api/robot/jog"),
     ("POST", "/api/robot/measure"),
+    ("POST", "/api/robot/capture"),
     ("POST", "/api/maps"),
     ("POST", "/api/batches"),
+    ("POST", "/api/studies"),
+    ("POST", "/api/datasets/ingest"),
 }
+
+UNSTATED: dict[tuple[str, str], tuple[list[int], str]] = {
+    ("POST", "/api/labels"): ([422], "base and top at least 0.1 mm apart"),
+    ("PATCH", "/api/labels/{label_id}"): ([422], "base and top at least 0.1 mm apart"),
+    ("POST", "/api/readings"): ([422], "force_trace_n and trace_t_s of the same length"),
+    ("POST", "/api/datasets/twin"): ([422], "at most MAX_TWIN_MEGAPIXELS rendered"),
+    ("POST", "/api/readings/import"): ([422], "the file is UTF-8 CSV with a known header"),
+    ("POST", "/api/clouds"): ([400, 415], "the file is a PLY, PCD or NPZ cloud"),
+    ("POST", "/api/datasets/ingest"): ([415], "the file is a .bag or an .mcap"),
+}
+"""What a schema-valid request may still be refused for: (method, path) -> (statuses, rule)."""
+
+
+def _config() -> SchemathesisConfig:
+    operations = [
+        {
+            "include-method": method,
+            "include-path": path,
+            "checks": {
+                "positive_data_acceptance": {
+                    "expected-statuses": ["2xx", "3xx", "401", "403", "404", "409", "429"]
+                    + [str(s) for s in statuses]
+                }
+            },
+        }
+        for (method, path), (statuses, _) in UNSTATED.items()
+    ]
+    return SchemathesisConfig.from_dict({"operations": operations})
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +101,7 @@ def _document() -> dict[str, Any]:
     return create_app(Settings(data=Path("unused"))).openapi()
 
 
-schema = schemathesis.openapi.from_dict(_document())
+schema = schemathesis.openapi.from_dict(_document(), config=_config())
 
 
 @pytest.mark.slow
@@ -75,12 +113,10 @@ schema = schemathesis.openapi.from_dict(_document())
     derandomize=True,
     database=None,
 )
-def test_no_operation_answers_a_server_error(case: Any, fuzzed: tuple[Api, str]) -> None:
+def test_every_operation_answers_as_documented(case: Any, fuzzed: tuple[Api, str]) -> None:
     api, url = fuzzed
-    response = case.call_and_validate(
-        base_url=url, headers=api.auth("operator"), checks=[not_a_server_error], timeout=30
-    )
-    assert response.status_code < 500, (case.method, case.path, response.text[:300])
+    # no checks named: every check schemathesis has (its configuration enables them all)
+    response = case.call_and_validate(base_url=url, headers=api.auth("operator"), timeout=30)
     if (case.method.upper(), case.path) in JOB_ROUTES and response.status_code == 202:
         job_id = response.json()["id"]
         api.client.post(f"/api/jobs/{job_id}/cancel", headers=api.auth())
@@ -90,11 +126,17 @@ def test_the_document_has_every_operation(fuzzed: tuple[Api, str]) -> None:
     api, _ = fuzzed
     paths = api.app.openapi()["paths"]
     operations = sum(len(ops) for ops in paths.values())
-    assert operations >= 40, operations
+    assert operations >= 60, operations
     for path, ops in paths.items():
         for method, op in ops.items():
             ok = [code for code in op["responses"] if code.startswith("2")]
             assert ok, (method, path)
+            if path != "/api/health":  # every other route needs a token
+                assert "401" in op["responses"], (method, path)
+            for code, answer in op["responses"].items():
+                if code.startswith("4") and code != "422":
+                    ref = answer["content"]["application/json"]["schema"]["$ref"]
+                    assert ref.endswith("/ErrorPublic"), (method, path, code)
             if method == "delete":
                 continue
             content = op["responses"][ok[0]].get("content") or {}
@@ -103,3 +145,13 @@ def test_the_document_has_every_operation(fuzzed: tuple[Api, str]) -> None:
                 assert content["application/json"].get("schema"), (method, path, "no model")
             else:  # a file (CSV, PNG, a cloud, an MCAP): only downloaded
                 assert method == "get", (method, path, "answers no JSON")
+                assert content, (method, path, "no content type")
+
+
+def test_each_unstated_rule_is_in_its_description(fuzzed: tuple[Api, str]) -> None:
+    api, _ = fuzzed
+    paths = api.app.openapi()["paths"]
+    for (method, path), (statuses, _) in UNSTATED.items():
+        op = paths[path][method.lower()]
+        for status in statuses:
+            assert str(status) in op["responses"], (method, path, status)
