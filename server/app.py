@@ -109,11 +109,18 @@ class Console(Mount):
 
 
 def allowed_methods(app: FastAPI, path: str) -> set[str]:
-    """Every method the API's document has at ``path`` (HEAD with GET)."""
-    methods: set[str] = set()
-    for template, operations in app.openapi()["paths"].items():
-        if re.fullmatch(re.sub(r"\{[^}]+\}", "[^/]+", template), path):
-            methods |= {m.upper() for m in operations}
+    """Every method the API's document has at ``path`` (HEAD with GET): a literal path's own, else
+    those of the templates it matches."""
+    paths = app.openapi()["paths"]
+    if path in paths:  # a literal path (/api/datasets/twin), not a template's id
+        matched = [paths[path]]
+    else:
+        matched = [
+            operations
+            for template, operations in paths.items()
+            if re.fullmatch(re.sub(r"\{[^}]+\}", "[^/]+", template), path)
+        ]
+    methods = {m.upper() for operations in matched for m in operations}
     return methods | ({"HEAD"} if "GET" in methods else set())
 
 

@@ -19,7 +19,7 @@ from fastapi import APIRouter, HTTPException, Path, status
 from pydantic import BaseModel, ConfigDict, Field
 from sqlmodel import Session, select
 
-from pipeline.errors import Cancelled, StalkbotError
+from pipeline.errors import Cancelled
 from pipeline.progress import CancelToken, ProgressCallback
 from pipeline.registry import PipelineChoice, with_params
 from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
@@ -147,12 +147,10 @@ def start_batch(
     """Queue a batch; poll ``GET /api/batches/{batch_id}`` (or the job)."""
     from server.services.batch.runner import BatchInput, BatchSpec, mark_ended, run_batch
 
-    try:
-        engine = EngineParams(engine=body.engine, workers=body.workers, address=body.address)
-    except (StalkbotError, ValueError) as exc:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
     if body.address and body.engine != "ray":
         raise invalid(("body", "address"), "address is for the ray engine")
+    # within BatchCreate's bounds, which are inside the engine's own
+    engine = EngineParams(engine=body.engine, workers=body.workers, address=body.address)
     found = session.exec(select(Dataset.id).where(Dataset.id.in_(body.dataset_ids))).all()  # type: ignore[union-attr]
     missing = sorted(set(body.dataset_ids) - set(found))
     if missing:

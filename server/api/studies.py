@@ -18,7 +18,16 @@ from sqlmodel import Session, select
 from pipeline.errors import StalkbotError
 from pipeline.registry import PIPELINES, PipelineChoice, with_params
 from server.api.deps import CurrentUser, JobsDep, Operator, PagingDep, SessionDep, SettingsDep
-from server.api.responses import BODY, JOB, OPERATOR, SIGNED_IN, answers, conflict, not_found
+from server.api.responses import (
+    BODY,
+    JOB,
+    OPERATOR,
+    SIGNED_IN,
+    answers,
+    conflict,
+    invalid,
+    not_found,
+)
 from server.api.schemas import MAX_ID, Id, JobStarted, Page
 from server.services.tuning.space import TuneParams, search_space
 from server.store.models import Job, JobStatus
@@ -149,7 +158,7 @@ def start_study(
     try:
         search_space(start, body.pipeline, body.fields, body.spread)
     except StalkbotError as exc:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
+        raise invalid(("body", "fields"), str(exc)) from exc
     clouds = labelled_clouds(session, settings.data, body.cloud_ids)
     if len(clouds) < 2:
         raise HTTPException(
