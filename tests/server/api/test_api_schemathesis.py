@@ -62,8 +62,7 @@ UNSTATED: dict[tuple[str, str], tuple[list[int], str]] = {
 def _config() -> SchemathesisConfig:
     operations = [
         {
-            "include-method": method,
-            "include-path": path,
+            "include-name": f"{method} {path}",  # method and path filters would be either
             "checks": {
                 "positive_data_acceptance": {
                     "expected-statuses": ["2xx", "3xx", "401", "403", "404", "409", "429"]
