@@ -23,6 +23,7 @@ of facts about the pipelines, kept in one module so that adding a pipeline is on
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -498,13 +499,12 @@ class PipelineChoice(BaseModel):
             return data
         entry = PIPELINES[data["pipeline"]]
         name = data.get("preset")
-        given = data.get("params")
-        if isinstance(given, BaseModel) or (name is not None and name not in entry.parameter_sets):
-            return data  # already a model; or the preset's own error is reported
-        if given is not None and not isinstance(given, dict):
-            return data  # the model says what params must be
+        given = data.get("params", {})
+        known = name is None or (isinstance(name, str) and name in entry.parameter_sets)
+        if not isinstance(given, dict) or not known:
+            return data  # the model says what params and preset must be (or takes a model)
         base = entry.preset(name).model_dump()
-        return {**data, "params": {**base, **(given or {})}}
+        return {**data, "params": {**base, **given}}
 
     def model(self) -> BaseModel:
         """The validated parameters (the pipeline's parameter model)."""
@@ -512,10 +512,19 @@ class PipelineChoice(BaseModel):
         return self.params
 
 
+BEYOND_THE_SCHEMA = (
+    "A parameter model also checks rules across its fields that its JSON Schema cannot state "
+    "(a range's low end below its high end, a threshold at most the one above it, at least "
+    "one ICP stage): a request breaking one is refused with 422 naming the field."
+)
+"""What each request :func:`with_params` makes says of its parameters' rules."""
+
+
 def with_params(base: type[PipelineChoice], name: str) -> Any:
     """``Annotated[Union[...], Field(discriminator="pipeline")]`` of one subclass of ``base``
     per pipeline, named ``<Pipeline><name>`` (e.g. ``CylinderRunCreate``), with ``pipeline``
     that pipeline's name, ``preset`` one of its sets and ``params`` its model."""
+    doc = f"{inspect.cleandoc(base.__doc__ or '')}\n\n{BEYOND_THE_SCHEMA}"
     variants = []
     for entry in PIPELINES.values():
         sets = tuple(entry.parameter_sets)
@@ -524,6 +533,7 @@ def with_params(base: type[PipelineChoice], name: str) -> Any:
                 f"{entry.name.capitalize()}{name}",
                 __base__=base,
                 __module__=base.__module__,
+                __doc__=doc,
                 pipeline=(Literal[entry.name], ...),  # type: ignore[valid-type]
                 preset=(
                     Literal[sets] | None,  # type: ignore[valid-type]

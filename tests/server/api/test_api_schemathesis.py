@@ -54,6 +54,9 @@ UNSTATED: dict[tuple[str, str], tuple[list[int], str]] = {
     ("POST", "/api/datasets/twin"): ([422], "at most MAX_TWIN_MEGAPIXELS rendered"),
     ("POST", "/api/readings/import"): ([422], "the file is UTF-8 CSV with a known header"),
     ("POST", "/api/clouds"): ([400, 415], "the file is a PLY, PCD or NPZ cloud"),
+    ("POST", "/api/runs"): ([422], "the parameter model's rules across its fields"),
+    ("POST", "/api/batches"): ([422], "the parameter model's rules across its fields"),
+    ("POST", "/api/studies"): ([422], "the parameter model's rules across its fields"),
     ("POST", "/api/datasets/ingest"): ([415], "the file is a .bag or an .mcap"),
 }
 """What a schema-valid request may still be refused for: (method, path) -> (statuses, rule)."""
