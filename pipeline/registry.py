@@ -17,7 +17,7 @@ discriminated by ``pipeline`` whose ``params`` is that pipeline's parameter mode
 named set (``preset``) applied under the request's ``params`` before the model validates them
 once.
 
-Over 450 lines: the entries, the runs they name and the fields a study searches are one table
+Long because the entries, the runs they name and the fields a study searches are one table
 of facts about the pipelines, kept in one module so that adding a pipeline is one place.
 """
 
