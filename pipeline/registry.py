@@ -107,11 +107,11 @@ class Pipeline:
 
     ``params`` and ``sets`` name (``"module:name"``) its parameter model and its named sets
     (a mapping of name to the function making the set); ``default_set`` runs unless another is
-    named. ``on_cloud`` and ``on_frames`` name its runs (:meth:`run`, :meth:`run_frames`).
+    named. ``on_cloud`` and ``on_frames`` are its runs (:meth:`run`, :meth:`run_frames`).
     ``description`` is its one line for the API, ``command_help`` that of its ``stalkbot
     detect`` command. A tuning study scores it by one of ``metrics`` (the first unless told),
     compares the best set on the held-out clouds with ``reference_sets``, and searches
-    ``tune_fields`` (``"module:name"`` of a function of the starting parameters) within the
+    ``tune_fields`` (a function of the starting parameters) within the
     ``tune_caps`` (a field's upper end from another field of the start: path, offset).
     ``truth_rule`` (``"module:name"`` of a function of a :class:`~pipeline.evaluate.Truth`)
     is how a twin's truth is read when the pipeline's results are scored, None as it is.
@@ -124,11 +124,11 @@ class Pipeline:
     params: str
     sets: str
     default_set: str
-    on_cloud: str
-    on_frames: str
+    on_cloud: RunOnCloud
+    on_frames: RunOnFrames
     metrics: tuple[str, ...]
     reference_sets: tuple[str, ...]
-    tune_fields: str
+    tune_fields: Callable[[Any], list[str]]
     twin_profile: str
     tune_caps: Mapping[str, tuple[str, int]] = field(default_factory=dict)
     truth_rule: str | None = None
@@ -171,7 +171,7 @@ class Pipeline:
 
     def search_fields(self, start: BaseModel) -> list[str]:
         """The fields a study searches from ``start`` unless told which."""
-        return list(_load(self.tune_fields)(start))
+        return list(self.tune_fields(start))
 
     def scored_truth(self, truth: Truth) -> Truth:
         """``truth`` as this pipeline's results are scored against it."""
@@ -190,8 +190,9 @@ class Pipeline:
         """The pipeline on one cloud, in its frame. ``up`` is the vertical in that frame (None:
         the pipeline's default); ``viewpoints`` (K, 3) the cameras that saw it, where the
         pipeline uses them (default: the frame's origin)."""
-        run: RunOnCloud = _load(self.on_cloud)
-        return run(cloud, params, up=up, viewpoints=viewpoints, progress=progress, cancel=cancel)
+        return self.on_cloud(
+            cloud, params, up=up, viewpoints=viewpoints, progress=progress, cancel=cancel
+        )
 
     def run_frames(
         self,
@@ -207,8 +208,9 @@ class Pipeline:
         frame, the frames stitched, the frames with the arm's reach at the last one);
         ``reachable`` is the arm's reach in the last frame's camera frame, where the pipeline
         uses it. The result is in the first frame's camera frame."""
-        run: RunOnFrames = _load(self.on_frames)
-        return run(frames, params, up=up, reachable=reachable, progress=progress, cancel=cancel)
+        return self.on_frames(
+            frames, params, up=up, reachable=reachable, progress=progress, cancel=cancel
+        )
 
 
 def stitched_frames(frames: Frames, cancel: CancelToken | None = None) -> tuple[PointCloud, float]:
@@ -426,11 +428,11 @@ PIPELINES: dict[str, Pipeline] = {
             params="pipeline.cylinder.params:CylinderParams",
             sets="pipeline.cylinder.params:PARAMETER_SETS",
             default_set="default",
-            on_cloud="pipeline.registry:cylinder_on_cloud",
-            on_frames="pipeline.registry:cylinder_on_frames",
+            on_cloud=cylinder_on_cloud,
+            on_frames=cylinder_on_frames,
             metrics=("f1",),
             reference_sets=("default",),
-            tune_fields="pipeline.registry:cylinder_fields",
+            tune_fields=cylinder_fields,
             twin_profile="duo3d",
         ),
         Pipeline(
@@ -441,11 +443,11 @@ PIPELINES: dict[str, Pipeline] = {
             params="pipeline.stalks.params:StalkParams",
             sets="pipeline.stalks.params:PARAMETER_SETS",
             default_set="default",
-            on_cloud="pipeline.registry:stalks_on_cloud",
-            on_frames="pipeline.registry:stalks_on_frames",
+            on_cloud=stalks_on_cloud,
+            on_frames=stalks_on_frames,
             metrics=("f1",),
             reference_sets=("published", "default"),
-            tune_fields="pipeline.registry:stalk_fields",
+            tune_fields=stalk_fields,
             # A stalk line has at most one centroid a slice, and a base needs a slice above.
             tune_caps={
                 "min_inliers": ("slices.n_slices", 0),
@@ -463,11 +465,11 @@ PIPELINES: dict[str, Pipeline] = {
             params="pipeline.grasp.params:GraspParams",
             sets="pipeline.grasp.params:PARAMETER_SETS",
             default_set="tuned",
-            on_cloud="pipeline.registry:grasp_on_cloud",
-            on_frames="pipeline.registry:grasp_on_frames",
+            on_cloud=grasp_on_cloud,
+            on_frames=grasp_on_frames,
             metrics=GRASP_METRICS,
             reference_sets=("thesis", "tuned"),
-            tune_fields="pipeline.registry:grasp_fields",
+            tune_fields=grasp_fields,
             twin_profile="s7",
         ),
     )
