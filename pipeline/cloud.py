@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, BinaryIO
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from pipeline import cloud_formats
 from pipeline.errors import InputFileError, StalkbotError
 from pipeline.o3d import open3d
 
@@ -140,12 +141,7 @@ class PointCloud:
 
     @staticmethod
     def from_open3d(pcd: o3d.geometry.PointCloud) -> PointCloud:
-        xyz = np.asarray(pcd.points, dtype=np.float64)
-        rgb = (
-            np.round(np.asarray(pcd.colors) * 255.0).astype(np.uint8) if pcd.has_colors() else None
-        )
-        normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
-        return PointCloud(xyz.copy(), rgb, None if normals is None else normals.copy())
+        return PointCloud(*cloud_formats.arrays_from_open3d(pcd))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -154,8 +150,6 @@ class PointCloud:
 
 def read_cloud(path: str | os.PathLike[str]) -> PointCloud:
     """Read a PLY, PCD or NPZ cloud, strictly (see the module docstring for what is refused)."""
-    from pipeline import cloud_formats  # imports this module: import it when first used
-
     p = Path(path)
     if not p.exists():
         raise InputFileError(p, "no such file")
@@ -164,11 +158,11 @@ def read_cloud(path: str | os.PathLike[str]) -> PointCloud:
     suffix = p.suffix.lower()
     try:
         if suffix == ".ply":
-            cloud = cloud_formats.read_ply(p)
+            arrays = cloud_formats.read_ply(p)
         elif suffix == ".pcd":
-            cloud = cloud_formats.read_pcd(p)
+            arrays = cloud_formats.read_pcd(p)
         elif suffix == ".npz":
-            cloud = cloud_formats.read_npz(p)
+            arrays = cloud_formats.read_npz(p)
         else:
             raise InputFileError(
                 p, f"unknown point cloud format {suffix!r}; use one of {', '.join(CLOUD_SUFFIXES)}"
@@ -177,6 +171,10 @@ def read_cloud(path: str | os.PathLike[str]) -> PointCloud:
         raise InputFileError(p, "permission denied") from exc
     except (OSError, EOFError) as exc:
         raise InputFileError(p, f"could not be read ({exc})") from exc
+    try:
+        cloud = PointCloud(*arrays)
+    except ValueError as exc:  # rows that do not line up (an NPZ's arrays of different lengths)
+        raise InputFileError(p, str(exc)) from exc
     return _finite_or_fail(p, cloud)
 
 
@@ -261,20 +259,19 @@ def atomic_directory(out: str | os.PathLike[str], what: str = "folder") -> Itera
 
 def write_cloud(cloud: PointCloud, path: str | os.PathLike[str], *, binary: bool = True) -> Path:
     """Write ``cloud`` as PLY, PCD or NPZ (by suffix), atomically. Returns the path written."""
-    from pipeline import cloud_formats  # imports this module: import it when first used
-
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix not in CLOUD_SUFFIXES:
         raise StalkbotError(
             f"{p}: unknown point cloud format {suffix!r}; use one of {', '.join(CLOUD_SUFFIXES)}"
         )
+    arrays = cloud_formats.CloudArrays(cloud.xyz, cloud.rgb, cloud.normals)
     try:
         with atomic_write(p) as f:
             if suffix == ".ply":
-                cloud_formats.write_ply(cloud, f, binary)
+                cloud_formats.write_ply(arrays, f, binary)
             elif suffix == ".pcd":
-                cloud_formats.write_pcd(cloud, f, binary)
+                cloud_formats.write_pcd(arrays, f, binary)
             else:
                 arrays = {"xyz": cloud.xyz}
                 if cloud.rgb is not None:

@@ -1,8 +1,10 @@
 """PLY, PCD and NPZ parsing and writing behind :func:`pipeline.cloud.read_cloud` and
 :func:`pipeline.cloud.write_cloud`.
 
-Parsers raise :class:`pipeline.errors.InputFileError` naming the file and the problem; writers
-write to an open binary file (the caller makes the write atomic).
+They work on a cloud's arrays (:class:`CloudArrays`), not on :class:`pipeline.cloud.PointCloud`,
+so the cloud module imports this one and never the other way round. Parsers raise
+:class:`pipeline.errors.InputFileError` naming the file and the problem; writers write to an
+open binary file (the caller makes the write atomic).
 """
 
 from __future__ import annotations
@@ -11,14 +13,16 @@ import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.cloud import PointCloud
 from pipeline.errors import InputFileError
 from pipeline.o3d import open3d
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -26,6 +30,16 @@ _PLY_TYPES = {
     "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }  # fmt: skip
+
+
+class CloudArrays(NamedTuple):
+    """A cloud's row-aligned arrays as a file holds them: ``xyz`` (N, 3), ``rgb`` (N, 3) of any
+    numeric type or None, ``normals`` (N, 3) or None; :class:`pipeline.cloud.PointCloud`
+    checks their shapes and converts their types."""
+
+    xyz: NDArray[np.float64]
+    rgb: NDArray[Any] | None
+    normals: NDArray[np.float64] | None
 
 
 @dataclass
@@ -36,7 +50,7 @@ class _PlyElement:
     has_list: bool
 
 
-def read_ply(path: Path) -> PointCloud:
+def read_ply(path: Path) -> CloudArrays:
     with path.open("rb") as f:
         magic = f.readline()
         if magic.strip() != b"ply":
@@ -102,10 +116,10 @@ def read_ply(path: Path) -> PointCloud:
                 )
             rec = np.frombuffer(data, dtype=dtype)
             columns = {n: rec[n] for n in names}
-    return _cloud_from_columns(columns)
+    return _arrays_from_columns(columns)
 
 
-def _cloud_from_columns(columns: dict[str, NDArray[np.generic]]) -> PointCloud:
+def _arrays_from_columns(columns: dict[str, NDArray[np.generic]]) -> CloudArrays:
     xyz = np.column_stack([columns["x"], columns["y"], columns["z"]]).astype(np.float64)
     rgb = None
     for keys in (
@@ -122,7 +136,7 @@ def _cloud_from_columns(columns: dict[str, NDArray[np.generic]]) -> PointCloud:
     normals = None
     if all(k in columns for k in ("nx", "ny", "nz")):
         normals = np.column_stack([columns["nx"], columns["ny"], columns["nz"]]).astype(np.float64)
-    return PointCloud(xyz, rgb, normals)
+    return CloudArrays(xyz, rgb, normals)
 
 
 def _header_lines(f: BinaryIO, path: Path, end: bytes, limit: int = 1000) -> Iterator[str]:
@@ -158,7 +172,7 @@ def _read_ascii_table(
     return values[: rows * cols].reshape(rows, cols)
 
 
-def read_pcd(path: Path) -> PointCloud:
+def read_pcd(path: Path) -> CloudArrays:
     with path.open("rb") as f:
         header: dict[str, list[str]] = {}
         while True:
@@ -236,16 +250,22 @@ def read_pcd(path: Path) -> PointCloud:
     for a, b in (("normal_x", "nx"), ("normal_y", "ny"), ("normal_z", "nz")):
         if a in columns:
             columns[b] = columns[a]
-    return _cloud_from_columns(columns)
+    return _arrays_from_columns(columns)
 
 
-def _read_with_open3d(path: Path) -> PointCloud:
-    o3d = open3d()
-    pcd = o3d.io.read_point_cloud(str(path))
-    return PointCloud.from_open3d(pcd)
+def _read_with_open3d(path: Path) -> CloudArrays:
+    return arrays_from_open3d(open3d().io.read_point_cloud(str(path)))
 
 
-def read_npz(path: Path) -> PointCloud:
+def arrays_from_open3d(pcd: o3d.geometry.PointCloud) -> CloudArrays:
+    """The arrays of an Open3D cloud, copied (colours from [0, 1] floats to 0..255 bytes)."""
+    xyz = np.asarray(pcd.points, dtype=np.float64)
+    rgb = np.round(np.asarray(pcd.colors) * 255.0).astype(np.uint8) if pcd.has_colors() else None
+    normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
+    return CloudArrays(xyz.copy(), rgb, None if normals is None else normals.copy())
+
+
+def read_npz(path: Path) -> CloudArrays:
     try:
         with np.load(path, allow_pickle=False) as z:
             if "xyz" not in z:
@@ -259,10 +279,7 @@ def read_npz(path: Path) -> PointCloud:
         raise InputFileError(path, f"not a readable NPZ archive ({exc})") from exc
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise InputFileError(path, f"'xyz' must have shape (N, 3), got {xyz.shape}")
-    try:
-        return PointCloud(xyz, rgb, normals)
-    except ValueError as exc:
-        raise InputFileError(path, str(exc)) from exc
+    return CloudArrays(xyz, rgb, normals)
 
 
 FLOAT32_SAFE_M = 1000.0
@@ -271,20 +288,20 @@ FLOAT32_SAFE_M = 1000.0
 farther ones, such as long stitched rows in a world frame, are written as double."""
 
 
-def _coordinate_type(cloud: PointCloud) -> tuple[str, str]:
+def _coordinate_type(cloud: CloudArrays) -> tuple[str, str]:
     """(PLY type name, numpy type) for the coordinates of ``cloud``."""
-    if len(cloud) == 0 or float(np.abs(cloud.xyz).max()) < FLOAT32_SAFE_M:
+    if len(cloud.xyz) == 0 or float(np.abs(cloud.xyz).max()) < FLOAT32_SAFE_M:
         return "float", "<f4"
     return "double", "<f8"
 
 
-def write_ply(cloud: PointCloud, f: BinaryIO, binary: bool) -> None:
+def write_ply(cloud: CloudArrays, f: BinaryIO, binary: bool) -> None:
     ply_type, np_type = _coordinate_type(cloud)
     lines = [
         "ply",
         f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
         "comment written by stalkbot; units: metres",
-        f"element vertex {len(cloud)}",
+        f"element vertex {len(cloud.xyz)}",
         f"property {ply_type} x",
         f"property {ply_type} y",
         f"property {ply_type} z",
@@ -298,7 +315,7 @@ def write_ply(cloud: PointCloud, f: BinaryIO, binary: bool) -> None:
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     lines.append("end_header")
     f.write(("\n".join(lines) + "\n").encode("ascii"))
-    rec = np.empty(len(cloud), dtype=fields)
+    rec = np.empty(len(cloud.xyz), dtype=fields)
     rec["x"], rec["y"], rec["z"] = cloud.xyz.T
     if cloud.rgb is not None:
         rec["red"], rec["green"], rec["blue"] = cloud.rgb.T
@@ -317,7 +334,7 @@ def _write_ascii_rows(f: BinaryIO, rec: NDArray[np.void]) -> None:
     np.savetxt(f, table, fmt=fmt)
 
 
-def write_pcd(cloud: PointCloud, f: BinaryIO, binary: bool) -> None:
+def write_pcd(cloud: CloudArrays, f: BinaryIO, binary: bool) -> None:
     _, np_type = _coordinate_type(cloud)
     size = str(np.dtype(np_type).itemsize)
     names = ["x", "y", "z"]
@@ -341,14 +358,14 @@ def write_pcd(cloud: PointCloud, f: BinaryIO, binary: bool) -> None:
         "SIZE " + " ".join(sizes),
         "TYPE " + " ".join(types),
         "COUNT " + " ".join("1" for _ in names),
-        f"WIDTH {len(cloud)}",
+        f"WIDTH {len(cloud.xyz)}",
         "HEIGHT 1",
         "VIEWPOINT 0 0 0 1 0 0 0",
-        f"POINTS {len(cloud)}",
+        f"POINTS {len(cloud.xyz)}",
         f"DATA {'binary' if binary else 'ascii'}",
     ]
     f.write(("\n".join(header) + "\n").encode("ascii"))
-    rec = np.empty(len(cloud), dtype=fields)
+    rec = np.empty(len(cloud.xyz), dtype=fields)
     rec["x"], rec["y"], rec["z"] = cloud.xyz.T
     if cloud.rgb is not None:
         c = cloud.rgb.astype(np.uint32)
