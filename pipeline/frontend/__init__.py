@@ -32,13 +32,11 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "level": ["LevelParams", "LevelResult", "level_ground"],
         "normals": ["estimate_normals"],
         "stereo": [
-            "BmParams",
-            "SgbmParams",
             "compute_disparity",
             "disparity_to_cloud",
             "read_image",
         ],
-        "params": ["IcpStage", "StitchParams"],
+        "params": ["BmParams", "IcpStage", "SgbmParams", "StitchParams"],
         "stitch": [
             "PairFit",
             "StitchResult",

@@ -26,7 +26,8 @@ from pipeline.cloud import PointCloud
 from pipeline.frontend.filters import remove_statistical_outliers
 from pipeline.frontend.level import LevelResult, level_ground, surface_tilt_rad
 from pipeline.frontend.normals import estimate_normals
-from pipeline.frontend.stereo import SgbmParams, compute_disparity, read_image
+from pipeline.frontend.params import SgbmParams
+from pipeline.frontend.stereo import compute_disparity, read_image
 from pipeline.frontend.stitch import stitch_clouds
 
 

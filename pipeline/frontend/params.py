@@ -1,14 +1,103 @@
-"""Parameter models of the front end shared by the stitching steps and the pipelines that
-stitch (:class:`StitchParams`, :class:`IcpStage`), apart from the steps so that the pair
-registration (:mod:`.icp`) and the stitching (:mod:`.stitch`) can both import them, and a
-parameter model (pipeline C's) can hold them without importing Open3D's ICP.
+"""Parameter models of the front end, apart from its steps: the stereo matchers'
+(:class:`SgbmParams`, :class:`BmParams`), so that a parameter model (the twin's, pipeline C's)
+can hold them without importing OpenCV, and the stitching's (:class:`StitchParams`,
+:class:`IcpStage`), shared by the pair registration (:mod:`.icp`), the stitching
+(:mod:`.stitch`) and the pipelines that stitch, without importing Open3D's ICP.
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Rgb = tuple[int, int, int]
+
+
+class SgbmParams(BaseModel):
+    """OpenCV StereoSGBM settings for colour pairs (thesis 6.1.2).
+
+    ``num_disparities`` and ``min_disparity`` are in pixels of the full-resolution input; with
+    ``downsample`` f > 1 the images are shrunk f times before matching (the thesis shrank its
+    9 MP images 4x) and the search range is scaled to match (rounded up to a multiple of 16).
+    The default ``downsample`` is 1 because our 1 MP cameras do not need it; set 4 to reproduce
+    the thesis's 9 MP setup. ``p1``/``p2`` default to OpenCV's recommended
+    8*channels*block^2 and 32*channels*block^2.
+
+    ``match_colour``: match on all three channels instead of the pair's grey (luma) images.
+    Off by default: on the Aloe pair grey matching costs less time for the same quality
+    (coverage, share off by more than 2 px, median error); the cloud is coloured from the
+    left image either way.
+
+    ``pad_left``: pad the pair on the left by the search range so the leftmost columns, which
+    OpenCV leaves unmatched, are searched too (on the Aloe pair a large gain in coverage).
+    ``lr_check``: also match right-to-left and drop left pixels whose disparity disagrees with the
+    right view by more than ``lr_max_diff_px``. It is off by default: on the Aloe pair it more
+    than doubles the CPU time (the two matches run side by side, on two threads) to remove
+    about one point of the share of pixels off by more than 2 px, which is well inside the
+    front end's 5 % without it. ``fill_max_px``: afterwards fill
+    holes of at most that width along a row when both ends agree within ``fill_max_jump_px``
+    (0, the default, disables). Mode 3WAY is the default: on the Aloe pair it is as accurate
+    as HH and several times faster. Measured on the Aloe pair (full resolution, 1282x1110,
+    against its ground truth; time on its 1.1 MP top): ``stalkbot bench frontend`` prints
+    defaults, ``lr_check``, ``match_colour`` and ``downsample=2`` side by side.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_disparity: int = Field(0, ge=-1024, le=1024)
+    num_disparities: int = Field(256, ge=16, le=1024)
+    block_size: int = Field(5, ge=1, le=31)
+    p1: int | None = Field(None, ge=0)
+    p2: int | None = Field(None, ge=0)
+    disp12_max_diff: int = Field(-1, ge=-1)
+    pre_filter_cap: int = Field(63, ge=1, le=63)
+    uniqueness_ratio: int = Field(10, ge=0, le=100)
+    speckle_window_size: int = Field(100, ge=0)
+    speckle_range: int = Field(2, ge=0)
+    mode: Literal["sgbm", "hh", "3way", "hh4"] = "3way"
+    match_colour: bool = False
+    downsample: int = Field(1, ge=1, le=16)
+    pad_left: bool = True
+    lr_check: bool = False
+    lr_max_diff_px: float = Field(1.0, ge=0.0)
+    fill_max_px: int = Field(0, ge=0, le=256)
+    fill_max_jump_px: float = Field(1.0, ge=0.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> SgbmParams:
+        if self.block_size % 2 == 0:
+            raise ValueError(f"block_size must be odd, got {self.block_size}")
+        if self.p1 is not None and self.p2 is not None and self.p2 <= self.p1:
+            raise ValueError(f"p2 must be greater than p1, got p1={self.p1} p2={self.p2}")
+        return self
+
+
+class BmParams(BaseModel):
+    """OpenCV StereoBM settings for grey pairs (the DUO3D camera of chapter 5, 640x480).
+
+    Search range in full-resolution pixels, as in :class:`SgbmParams`.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_disparity: int = Field(0, ge=-1024, le=1024)
+    num_disparities: int = Field(64, ge=16, le=1024)
+    block_size: int = Field(15, ge=5, le=255)
+    pre_filter_cap: int = Field(31, ge=1, le=63)
+    texture_threshold: int = Field(10, ge=0)
+    uniqueness_ratio: int = Field(15, ge=0, le=100)
+    speckle_window_size: int = Field(100, ge=0)
+    speckle_range: int = Field(2, ge=0)
+    disp12_max_diff: int = Field(1, ge=-1)
+    downsample: int = Field(1, ge=1, le=16)
+    pad_left: bool = True
+
+    @model_validator(mode="after")
+    def _check(self) -> BmParams:
+        if self.block_size % 2 == 0:
+            raise ValueError(f"block_size must be odd, got {self.block_size}")
+        return self
 
 
 class IcpStage(BaseModel):

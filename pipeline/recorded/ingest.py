@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.cloud import PointCloud, atomic_directory, atomic_write, write_cloud
 from pipeline.errors import Cancelled, InputFileError, StalkbotError
-from pipeline.frontend.stereo import SgbmParams
+from pipeline.frontend.params import SgbmParams
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.recorded.bag import Bag, RawMessage, open_bag
 from pipeline.recorded.sync import (

@@ -12,7 +12,8 @@ from numpy.typing import NDArray
 
 from pipeline.cloud import PointCloud, atomic_write, write_cloud
 from pipeline.errors import StalkbotError
-from pipeline.frontend.stereo import BmParams, SgbmParams, compute_disparity, disparity_to_cloud
+from pipeline.frontend.params import BmParams, SgbmParams
+from pipeline.frontend.stereo import compute_disparity, disparity_to_cloud
 from pipeline.twin.cameras import CameraProfile
 from pipeline.twin.dataset import FrameModel, write_image
 from pipeline.twin.render import RenderParams, Scene, View, render_view, sensor, shrink

@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pipeline.cloud import PointCloud, atomic_directory, atomic_write
 from pipeline.errors import StalkbotError
 from pipeline.evaluate import Truth, TruthStalk
-from pipeline.frontend.stereo import BmParams, SgbmParams
+from pipeline.frontend.params import BmParams, SgbmParams
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.twin import labels as lab
 from pipeline.twin.cameras import PROFILES, CameraProfile, q_matrix, shrink_intrinsics

@@ -14,7 +14,8 @@ from numpy.typing import NDArray
 from pydantic import BaseModel
 
 from pipeline.errors import StalkbotError
-from pipeline.frontend.stereo import BmParams, SgbmParams, compute_disparity
+from pipeline.frontend.params import BmParams, SgbmParams
+from pipeline.frontend.stereo import compute_disparity
 from pipeline.twin.cameras import PROFILES, shrink_intrinsics
 from pipeline.twin.dataset import TwinDataset
 from pipeline.twin.generate import stereo_matcher_params

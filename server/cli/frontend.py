@@ -16,8 +16,7 @@ import typer
 
 from pipeline.frontend.calibration import CalibrationParams
 from pipeline.frontend.level import LevelParams
-from pipeline.frontend.params import StitchParams
-from pipeline.frontend.stereo import SgbmParams
+from pipeline.frontend.params import SgbmParams, StitchParams
 from server.cli.common import build_model, default, fail, read_model, vector_text
 
 

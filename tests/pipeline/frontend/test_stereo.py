@@ -9,13 +9,8 @@ import pytest
 
 from pipeline.errors import InputFileError, StalkbotError
 from pipeline.frontend.calibration import StereoCalibration
-from pipeline.frontend.stereo import (
-    BmParams,
-    SgbmParams,
-    compute_disparity,
-    disparity_to_cloud,
-    read_image,
-)
+from pipeline.frontend.params import BmParams, SgbmParams
+from pipeline.frontend.stereo import compute_disparity, disparity_to_cloud, read_image
 
 
 def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:

@@ -31,7 +31,7 @@ from recorded_support import (
 
 from pipeline.cloud import NonFinitePointsWarning
 from pipeline.errors import InputFileError, StalkbotError
-from pipeline.frontend.stereo import SgbmParams
+from pipeline.frontend.params import SgbmParams
 from pipeline.recorded.bag import list_topics
 from pipeline.recorded.ingest import IngestParams, ingest_bag
 from pipeline.recorded.sync import R_BODY_OPTICAL, RecordingWarning

@@ -10,7 +10,7 @@ import pytest
 from pipeline.cloud import PointCloud
 from pipeline.errors import Cancelled, InputFileError, StalkbotError
 from pipeline.evaluate import Truth, distance_to_segments
-from pipeline.frontend.stereo import SgbmParams
+from pipeline.frontend.params import SgbmParams
 from pipeline.progress import CancelToken
 from pipeline.twin import (
     PROFILES,
