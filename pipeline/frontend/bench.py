@@ -168,9 +168,7 @@ def noisy_stitch_figures(tmp: Path, scenes: int, first_seed: int) -> StageFigure
     mismatches, dark background) and rough odometry, default parameters: the consecutive
     pairs' and the fifth frame's errors against the true poses, next to the odometry's."""
     from pipeline.twin import generate_dataset
-    from pipeline.twin.generate import TwinParams
-    from pipeline.twin.noise import NoiseParams
-    from pipeline.twin.poses import OdometryParams
+    from pipeline.twin.params import NoiseParams, OdometryParams, TwinParams
 
     twin = TwinParams(noise=NoiseParams.real_stereo(), odometry=OdometryParams.rough())
     pairs, fifth, odo_fifth, kept, wall, cpu = [], [], [], 0, 0.0, 0.0

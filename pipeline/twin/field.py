@@ -26,177 +26,17 @@ can see.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.twin import hard_cases, labels, organs
 from pipeline.twin.mesh import FieldMesh, Material, MeshBuilder, heightfield, strip, tube
 from pipeline.twin.organs import Organs
+from pipeline.twin.params import FieldParams
 from pipeline.twin.specs import CameraView, ClumpSpec, FieldGeometry, Ground, LeafSpec, StalkSpec
 
 F64 = NDArray[np.float64]
-Stage = Literal["young", "mature"]
-
-# Stalk diameters (m) by growth stage, from issue 2: young 10-25 mm, mature energy sorghum 20-35 mm.
-STAGE_DIAMETER_M: dict[str, tuple[float, float]] = {
-    "young": (0.010, 0.025),
-    "mature": (0.020, 0.035),
-}
-
-
-HARD_CASES = ("standing_leaf_probability", "clump_probability", "hidden_stalk_probability")
-"""The probabilities of the hard cases (issue 16); all 0: the field from before them."""
-
-
-class FieldParams(BaseModel):
-    """Everything that shapes the field. Defaults: issue 2 and thesis 3.1 / 5.3 / 6.1.
-
-    Rows 0.76 m apart, a plant every 5-12 cm, stalk lean up to 0.17 rad (the cylinder
-    pipeline's vertical limit, Table 5.1), nodes every 10-20 cm (issue 2). Rind strength
-    (76 N mean, 10 N sd) and the leaf, vine and ground shapes have no thesis values; they are
-    chosen to resemble the thesis's field images (Figure 6.7: a near-vertical leaf) and so
-    that about 70 % of the brown points a flash frame sees are ground, the rest dead leaves
-    (6.1.2).
-
-    The hard cases' defaults are the default mix (the variant ``mixed`` of
-    :mod:`pipeline.twin.variants`) at rates chosen to be realistic, not measured (the thesis
-    has no values): a standing leaf beside 15 % of the plants, a tight clump for a third of
-    them (issue 16's rate), and 5 % of the row-0 stalks hidden but for a window (the blades
-    hiding one span about 0.26 m of the row and half-hide its neighbours, so about 12 % of the
-    row loses most of its points); half the standing leaves are as pale as a stalk. With the three
-    probabilities at 0 (variant ``baseline``) the field is the one grown before they existed.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    stage: Stage = "mature"
-    row_spacing_m: float = Field(0.76, gt=0.2, le=2.0)
-    far_row: bool = True
-    plant_spacing_min_m: float = Field(0.05, gt=0.0)
-    plant_spacing_max_m: float = Field(0.12, gt=0.0)
-    lateral_scatter_m: float = Field(0.02, ge=0.0, le=0.2, description="sd across the row")
-    diameter_min_m: float | None = Field(None, gt=0.0, description="None: by stage")
-    diameter_max_m: float | None = Field(None, gt=0.0, description="None: by stage")
-    taper: float = Field(0.75, gt=0.1, le=1.0, description="top radius / base radius")
-    lean_max_rad: float = Field(0.17, ge=0.0, le=0.6)
-    tiller_probability: float = Field(0.25, ge=0.0, le=1.0)
-    tiller_spread_m: float = Field(0.015, ge=0.0, le=0.1)
-    node_spacing_min_m: float = Field(0.10, gt=0.0)
-    node_spacing_max_m: float = Field(0.20, gt=0.0)
-    first_node_m: float = Field(0.06, ge=0.0)
-    node_bulge: float = Field(0.06, ge=0.0, le=0.5, description="radius swelling at a node")
-    leaf_probability: float = Field(0.55, ge=0.0, le=1.0, description="per node")
-    leaf_length_min_m: float = Field(0.35, gt=0.0)
-    leaf_length_max_m: float = Field(0.80, gt=0.0)
-    leaf_width_min_m: float = Field(0.04, gt=0.0)
-    leaf_width_max_m: float = Field(0.08, gt=0.0)
-    leaf_droop_min_rad_per_m: float = Field(1.5, ge=0.0)
-    leaf_droop_max_rad_per_m: float = Field(4.5, ge=0.0)
-    leaf_twist_max_rad: float = Field(1.5, ge=0.0)
-    leaf_elevation_min_rad: float = Field(0.5, ge=-1.5, le=1.57, description="at the node")
-    leaf_elevation_max_rad: float = Field(1.15, ge=-1.5, le=1.57)
-    vertical_leaf_elevation_min_rad: float = Field(1.35, ge=0.0, le=1.57)
-    vertical_leaf_elevation_max_rad: float = Field(1.52, ge=0.0, le=1.57)
-    vertical_leaf_probability: float = Field(0.12, ge=0.0, le=1.0, description="per plant")
-    dead_leaf_max_height_m: float = Field(0.25, ge=0.0)
-    dead_leaf_probability: float = Field(0.35, ge=0.0, le=1.0, description="per low node")
-    dead_leaf_size: float = Field(
-        0.5, gt=0.0, le=2.0, description="length and width of a dead leaf / a green one's"
-    )
-    sheath_probability: float = Field(0.3, ge=0.0, le=1.0, description="per green leaf")
-    weeds_per_m2: float = Field(
-        0.0, ge=0.0, le=500.0, description="grass blades on the soil (e.g. 15 for a weedy plot)"
-    )
-    vine_probability: float = Field(0.05, ge=0.0, le=1.0, description="per stalk")
-    vine_height_min_m: float = Field(0.4, gt=0.0)
-    vine_height_max_m: float = Field(1.0, gt=0.0)
-    ground_roughness_m: float = Field(0.015, ge=0.0, le=0.2)
-    ground_tilt_max_rad: float = Field(0.04, ge=0.0, le=0.3)
-    ridge_height_m: float = Field(0.02, ge=0.0, le=0.2)
-    robot_clearance_m: float = Field(
-        0.2,
-        ge=0.0,
-        le=1.0,
-        description="no leaf reaches into this band beside the cameras' line of travel "
-        "(the robot's side brushes them away)",
-    )
-    standing_leaf_probability: float = Field(
-        0.15,
-        ge=0.0,
-        le=1.0,
-        description="per plant: a blade standing near-vertical beside one of its stalks, at a "
-        "height from the ground up to the top of the view",
-    )
-    standing_leaf_gap_min_m: float = Field(
-        0.02, ge=0.0, le=0.3, description="from the stalk's surface to the blade's foot"
-    )
-    standing_leaf_gap_max_m: float = Field(0.05, ge=0.0, le=0.3)
-    standing_leaf_tilt_max_rad: float = Field(
-        0.3, ge=0.02, le=1.0, description="from vertical, where the standing blade starts"
-    )
-    standing_leaf_pale_fraction: float = Field(
-        0.5,
-        ge=0.0,
-        le=1.0,
-        description="of the standing blades, those pale as a stalk (drying, or bleached by the "
-        "flash): the ones a colour test cannot tell from a stalk",
-    )
-    clump_probability: float = Field(
-        1.0 / 3.0,
-        ge=0.0,
-        le=1.0,
-        description="per plant: 2-3 near-parallel stalks on one root area instead (no tillers)",
-    )
-    clump_gap_min_m: float = Field(
-        0.02, ge=0.0, le=0.3, description="clear gap between neighbouring clump stalks' surfaces"
-    )
-    clump_gap_max_m: float = Field(0.04, ge=0.0, le=0.3)
-    clump_splay_max_rad: float = Field(
-        0.01, ge=0.0, le=0.2, description="each clump stalk's tilt from the clump's common lean"
-    )
-    hidden_stalk_probability: float = Field(
-        0.05,
-        ge=0.0,
-        le=1.0,
-        description="per row-0 stalk: leaves across it hide it from the cameras but for a window",
-    )
-    hidden_window_min_m: float = Field(
-        0.10, gt=0.0, le=1.0, description="height of a hidden stalk's open window"
-    )
-    hidden_window_max_m: float = Field(0.25, gt=0.0, le=1.0)
-    rind_strength_mean_n: float = Field(76.0, gt=0.0)
-    rind_strength_sd_n: float = Field(10.0, ge=0.0)
-    stalk_sides: int = Field(24, ge=6, le=256, description="tessellation around a stalk")
-
-    @model_validator(mode="after")
-    def _ranges(self) -> FieldParams:
-        for lo, hi in (
-            ("plant_spacing_min_m", "plant_spacing_max_m"),
-            ("diameter_min_m", "diameter_max_m"),
-            ("node_spacing_min_m", "node_spacing_max_m"),
-            ("leaf_length_min_m", "leaf_length_max_m"),
-            ("leaf_width_min_m", "leaf_width_max_m"),
-            ("leaf_droop_min_rad_per_m", "leaf_droop_max_rad_per_m"),
-            ("leaf_elevation_min_rad", "leaf_elevation_max_rad"),
-            ("vertical_leaf_elevation_min_rad", "vertical_leaf_elevation_max_rad"),
-            ("vine_height_min_m", "vine_height_max_m"),
-            ("standing_leaf_gap_min_m", "standing_leaf_gap_max_m"),
-            ("clump_gap_min_m", "clump_gap_max_m"),
-            ("hidden_window_min_m", "hidden_window_max_m"),
-        ):
-            a, b = getattr(self, lo), getattr(self, hi)
-            if a is not None and b is not None and a > b:
-                raise ValueError(f"{lo} ({a}) must not exceed {hi} ({b})")
-        return self
-
-    def diameter_range_m(self) -> tuple[float, float]:
-        lo, hi = STAGE_DIAMETER_M[self.stage]
-        return (self.diameter_min_m or lo, self.diameter_max_m or hi)
-
-
 SOIL_RGB = np.array([0.55, 0.40, 0.27])
 
 

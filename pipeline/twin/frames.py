@@ -16,7 +16,8 @@ from pipeline.frontend.params import BmParams, SgbmParams
 from pipeline.frontend.stereo import compute_disparity, disparity_to_cloud
 from pipeline.twin.cameras import CameraProfile
 from pipeline.twin.dataset import FrameModel, write_image
-from pipeline.twin.render import RenderParams, Scene, View, render_view, sensor, shrink
+from pipeline.twin.params import RenderParams
+from pipeline.twin.render import Scene, View, render_view, sensor, shrink
 
 F64 = NDArray[np.float64]
 DEPTH_SCALE_M = 1e-4

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import ValidationError
 
 from pipeline.cloud import PointCloud, atomic_directory, atomic_write
 from pipeline.errors import StalkbotError
@@ -35,64 +35,21 @@ from pipeline.twin.dataset import (
     TwinDataset,
     load_dataset,
 )
-from pipeline.twin.field import HARD_CASES, FieldParams, generate_field, mesh_field
+from pipeline.twin.field import generate_field, mesh_field
 from pipeline.twin.frames import DEPTH_SCALE_M, sensed_view, write_frame, write_stereo
-from pipeline.twin.noise import NoiseParams, noisy_cloud
-from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
-from pipeline.twin.render import (
-    RenderParams,
-    Scene,
-    View,
-    corner_attributes,
-    sensor_noise,
-    shrink,
+from pipeline.twin.noise import noisy_cloud
+from pipeline.twin.params import (
+    HARD_CASES,
+    FieldParams,
+    TwinParams,
 )
+from pipeline.twin.poses import odometry, trajectory
+from pipeline.twin.render import Scene, View, corner_attributes, sensor_noise, shrink
 from pipeline.twin.request import TwinRequest
 from pipeline.twin.specs import FieldGeometry
 
 F64 = NDArray[np.float64]
 MIN_VISIBLE_POINTS = 50
-
-
-class VariationParams(BaseModel):
-    """Per-seed randomisation of density, lean, occlusion and lighting, so pipelines are tuned
-    for fields in general, not one field. Each pair is a (low, high) uniform range; with
-    ``enabled`` false the parameters are used as given."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    enabled: bool = True
-    density: tuple[float, float] = (0.8, 1.25)
-    lean_max_rad: tuple[float, float] = (0.08, 0.17)
-    leaf_probability: tuple[float, float] = (0.35, 0.75)
-    tiller_probability: tuple[float, float] = (0.1, 0.4)
-    vine_probability: tuple[float, float] = (0.0, 0.1)
-    flash_gain: tuple[float, float] = (0.8, 1.25)
-    ambient: tuple[float, float] = (0.02, 0.08)
-    sky: tuple[float, float] = (0.1, 0.4)
-
-    @model_validator(mode="after")
-    def _ordered(self) -> VariationParams:
-        for name in type(self).model_fields:
-            v = getattr(self, name)
-            if isinstance(v, tuple) and v[0] > v[1]:
-                raise ValueError(f"{name}: low {v[0]} exceeds high {v[1]}")
-        return self
-
-
-class TwinParams(BaseModel):
-    """Every setting of a twin generation; the manifest records the one actually used."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    field: FieldParams = Field(default_factory=FieldParams)
-    render: RenderParams = Field(default_factory=RenderParams)
-    noise: NoiseParams = Field(default_factory=NoiseParams)
-    motion: MotionParams = Field(default_factory=MotionParams)
-    odometry: OdometryParams = Field(default_factory=OdometryParams)
-    variation: VariationParams = Field(default_factory=VariationParams)
-    sgbm: SgbmParams | None = Field(None, description="None: derived from the profile")
-    bm: BmParams | None = Field(None, description="None: derived from the profile")
 
 
 def apply_variation(params: TwinParams, rng: np.random.Generator) -> TwinParams:

@@ -24,8 +24,6 @@ never moves what the others drew.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -44,10 +42,8 @@ from pipeline.twin.organs import (
     node_positions,
     rind_strength,
 )
+from pipeline.twin.params import FieldParams
 from pipeline.twin.specs import CameraView, ClumpSpec, Ground, LeafSpec, StalkSpec
-
-if TYPE_CHECKING:
-    from pipeline.twin.field import FieldParams
 
 F64 = NDArray[np.float64]
 

@@ -20,56 +20,12 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.cloud import PointCloud
 from pipeline.twin import labels
+from pipeline.twin.params import NoiseParams
 
 F64 = NDArray[np.float64]
-
-
-class NoiseParams(BaseModel):
-    """Disparity noise and outliers of the truth-depth clouds (sub-pixel SGBM is good to a few
-    tenths of a pixel on textured surfaces).
-
-    ``mismatch_fraction`` of the pixels (not already outliers) get their depth multiplied by
-    ``1 + e``, ``e`` uniform in ``mismatch_depth_error``. ``background_fraction`` of the pixels
-    where the truth has no surface get a point at a depth uniform in ``background_depth_m``,
-    coloured as the (unlit, dark) image there; these are added after the range cut, since they
-    stand for what a matcher with a deeper search range finds beyond the rendered range.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    sigma_disparity_px: float = Field(0.3, ge=0.0, le=5.0)
-    outlier_fraction: float = Field(0.005, ge=0.0, le=0.5)
-    mismatch_fraction: float = Field(0.0, ge=0.0, le=0.5)
-    mismatch_depth_error: tuple[float, float] = (-0.40, 0.50)
-    background_fraction: float = Field(0.0, ge=0.0, le=1.0)
-    background_depth_m: tuple[float, float] = (1.4, 2.5)
-
-    @model_validator(mode="after")
-    def _ranges(self) -> NoiseParams:
-        lo, hi = self.mismatch_depth_error
-        if not -1.0 < lo <= hi:
-            raise ValueError(f"mismatch_depth_error must have -1 < low <= high, got {lo}, {hi}")
-        near, far = self.background_depth_m
-        if not 0.0 < near <= far:
-            raise ValueError(f"background_depth_m must have 0 < near <= far, got {near}, {far}")
-        return self
-
-    @classmethod
-    def real_stereo(cls) -> NoiseParams:
-        """What real mast-camera stereo frames carry (measured on five of them): 0.35 px of
-        disparity noise, 2 % of pixels mismatched by -40 % to +50 % of their depth, and sparse
-        dark background points 1.4-2.5 m away (a fifth of the pixels without a surface)."""
-        return cls(
-            sigma_disparity_px=0.35,
-            mismatch_fraction=0.02,
-            mismatch_depth_error=(-0.40, 0.50),
-            background_fraction=0.2,
-            background_depth_m=(1.4, 2.5),
-        )
 
 
 def depth_sigma_m(z_m: F64 | float, focal_px: float, baseline_m: float, sigma_px: float) -> F64:

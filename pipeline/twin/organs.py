@@ -8,16 +8,13 @@ streams (and so its files) depend on that order, so change it only knowingly.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.twin import labels
+from pipeline.twin.params import FieldParams
 from pipeline.twin.specs import Ground, LeafSpec, SheathSpec, StalkSpec, VineSpec
-
-if TYPE_CHECKING:
-    from pipeline.twin.field import FieldParams
 
 F64 = NDArray[np.float64]
 
@@ -25,7 +22,7 @@ STALK_RGB = np.array([0.62, 0.72, 0.45])
 LEAF_RGB = np.array([0.24, 0.42, 0.16])
 DEAD_RGB = np.array([0.50, 0.37, 0.22])
 VINE_RGB = np.array([0.26, 0.42, 0.16])
-# Stalk heights (m) by growth stage, from issue 2 (the diameters: pipeline.twin.field).
+# Stalk heights (m) by growth stage, from issue 2 (the diameters: pipeline.twin.params).
 STAGE_HEIGHT_M: dict[str, tuple[float, float]] = {"young": (0.8, 1.6), "mature": (2.5, 4.0)}
 
 

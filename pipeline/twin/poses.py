@@ -14,50 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.twin.cameras import CameraProfile
-from pipeline.twin.field import Ground
+from pipeline.twin.params import MotionParams, OdometryParams
+from pipeline.twin.specs import Ground
 
 F64 = NDArray[np.float64]
-
-
-class MotionParams(BaseModel):
-    """How the true path departs from a straight line (no thesis values)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    heading_wander_rad: float = Field(0.01, ge=0.0, le=0.3)
-    shake_rad: float = Field(0.004, ge=0.0, le=0.1)
-    shake_m: float = Field(0.002, ge=0.0, le=0.05)
-
-
-class OdometryParams(BaseModel):
-    """Wheel-odometry error model: scale error and heading drift accumulate with distance."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    scale_error_sd: float = Field(0.01, ge=0.0, le=0.2, description="fraction of distance")
-    step_noise_sd: float = Field(0.005, ge=0.0, le=0.2, description="fraction of each step")
-    yaw_drift_sd_rad_per_m: float = Field(0.01, ge=0.0, le=0.5)
-    yaw_noise_sd_rad_per_sqrt_m: float = Field(0.002, ge=0.0, le=0.5)
-    tilt_drift_sd_rad_per_m: float = Field(
-        0.0, ge=0.0, le=0.5, description="roll and pitch drift rates, drawn per run"
-    )
-
-    @classmethod
-    def rough(cls) -> OdometryParams:
-        """Odometry on rough ground: 5 % scale error, 0.03 rad/m heading and 0.02 rad/m tilt
-        drift. Over five frames (0.4 m) the fifth pose relative to the first is off by a median
-        12 mm / 0.95 deg against the true (shaken) poses, 30 mm / 1.5 deg at the 90th
-        percentile (200 runs)."""
-        return cls(
-            scale_error_sd=0.05,
-            step_noise_sd=0.01,
-            yaw_drift_sd_rad_per_m=0.03,
-            yaw_noise_sd_rad_per_sqrt_m=0.004,
-            tilt_drift_sd_rad_per_m=0.02,
-        )
 
 
 def rotation_camera_in_robot(pitch_rad: float) -> F64:

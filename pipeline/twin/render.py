@@ -18,10 +18,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.o3d import open3d
 from pipeline.twin.mesh import FieldMesh
+from pipeline.twin.params import RenderParams
 from pipeline.twin.texture import texture
 
 o3d = open3d()  # ray casting; loaded without its web viewer (pipeline/o3d.py)
@@ -31,35 +31,6 @@ F64 = NDArray[np.float64]
 
 _CHUNK_RAYS = 1 << 17  # small chunks stay in cache and off the kernel's page-fault path
 _INVALID = np.uint32(0xFFFFFFFF)
-
-
-class RenderParams(BaseModel):
-    """Lighting and sensor settings (no thesis values; chosen so that, at the camera's nominal
-    distance, stalks pass the chapter-7 colour rule RGB >= (70, 80, 40) and most leaves fail)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    flash_gain: float = Field(
-        1.0,
-        gt=0.0,
-        description="brightness of a facing white surface "
-        "at the nominal distance, as a fraction of full scale",
-    )
-    ambient: float = Field(0.04, ge=0.0, le=1.0)
-    sky: float = Field(
-        0.25,
-        ge=0.0,
-        le=1.0,
-        description="daylight on an upward-facing surface; half of it "
-        "on a vertical one, none on a downward-facing one",
-    )
-    background: float = Field(0.015, ge=0.0, le=1.0, description="grey level of empty sky")
-    flash_beam_power: float = Field(
-        2.0, ge=0.0, le=8.0, description="flash brightness falls as cos^p of the off-axis angle"
-    )
-    noise_sd: float = Field(1.5, ge=0.0, description="sensor noise, 8-bit levels")
-    knee: float = Field(0.8, gt=0.0, lt=1.0, description="highlights roll off above this level")
-    blur_sigma_px: float = Field(0.5, ge=0.0, le=5.0)
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, field_validator
 
 from pipeline.twin.cameras import PROFILES
+from pipeline.twin.variants import DEFAULT_VARIANT, known_variant
 
 
 class TwinRequest(BaseModel):
@@ -24,13 +25,11 @@ class TwinRequest(BaseModel):
     row_length_m: float | None = None
     scale: float = 0.5
     stereo: bool = True
-    variant: str = "mixed"  # variants.DEFAULT_VARIANT, not imported: that loads the field
+    variant: str = DEFAULT_VARIANT
 
     @field_validator("variant")
     @classmethod
     def _variant(cls, v: str) -> str:
-        from pipeline.twin.variants import known_variant
-
         return known_variant(v)
 
     @field_validator("profile")

@@ -1,25 +1,22 @@
 """Named twin fields: today's field and mixes of the hard cases (issue 16).
 
-A variant is a set of :class:`pipeline.twin.field.FieldParams` values (everything else as its
-defaults); :func:`variant_params` makes the :class:`pipeline.twin.generate.TwinParams` of one,
+A variant is a set of :class:`pipeline.twin.params.FieldParams` values (everything else as its
+defaults); :func:`variant_params` makes the :class:`pipeline.twin.params.TwinParams` of one,
 and ``stalkbot twin generate --variant NAME`` generates with it. ``mixed`` is the default mix:
 the defaults of :class:`FieldParams`, realistic (chosen, not measured) rates of all three hard
-cases. The per-seed variation (:class:`pipeline.twin.generate.VariationParams`) applies to
+cases. The per-seed variation (:class:`pipeline.twin.params.VariationParams`) applies to
 every variant as to the defaults; it touches none of the hard cases' settings.
 
-Importing this module is cheap (no renderer): the twin's generator is imported only when
-:func:`variant_params` is called.
+Importing this module is cheap: it needs only the parameter models (:mod:`pipeline.twin.params`),
+not the field or the renderer.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pipeline.errors import StalkbotError
-from pipeline.twin.field import HARD_CASES, FieldParams
-
-if TYPE_CHECKING:
-    from pipeline.twin.generate import TwinParams
+from pipeline.twin.params import HARD_CASES, FieldParams, TwinParams
 
 _NONE: dict[str, Any] = dict.fromkeys(HARD_CASES, 0.0)
 _DEFAULT = FieldParams()
@@ -81,7 +78,4 @@ def variant_field(name: str) -> FieldParams:
 
 def variant_params(name: str) -> TwinParams:
     """All generation settings of variant ``name`` (defaults but for its field)."""
-    field = variant_field(name)
-    from pipeline.twin.generate import TwinParams  # the generator imports the renderer
-
-    return TwinParams(field=field)
+    return TwinParams(field=variant_field(name))

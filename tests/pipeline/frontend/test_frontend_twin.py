@@ -13,10 +13,8 @@ from pipeline.cloud import PointCloud
 from pipeline.frontend.level import level_ground, surface_tilt_rad
 from pipeline.frontend.stitch import stitch_clouds
 from pipeline.twin import generate_dataset, variant_params
-from pipeline.twin.generate import TwinParams
 from pipeline.twin.labels import GROUND
-from pipeline.twin.noise import NoiseParams
-from pipeline.twin.poses import OdometryParams
+from pipeline.twin.params import NoiseParams, OdometryParams, TwinParams
 from pipeline.twin.variants import variant_field
 
 pytestmark = pytest.mark.slow

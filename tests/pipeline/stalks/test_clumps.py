@@ -140,8 +140,8 @@ def test_a_small_clumps_twin_scene_gains_stalks_and_keeps_precision(tmp_path) ->
     """A twin scene at scale 0.25 with a clump at every plant: the split and the short-stalk
     rule find more of its stalks than the default set without them, with few false ones."""
     from pipeline.stalks.bench import evaluate_discrete
-    from pipeline.twin.field import FieldParams
-    from pipeline.twin.generate import TwinParams, generate_dataset
+    from pipeline.twin.generate import generate_dataset
+    from pipeline.twin.params import FieldParams, TwinParams
 
     params = TwinParams(field=FieldParams(clump_probability=1.0))
     ds = generate_dataset(tmp_path / "twin", "flash", 7, frames=3, scale=0.25, stereo=False,

@@ -21,8 +21,9 @@ from pipeline.twin import (
 )
 from pipeline.twin.cameras import PROFILES
 from pipeline.twin.dataset import TwinDataset
-from pipeline.twin.field import HARD_CASES, generate_field
+from pipeline.twin.field import generate_field
 from pipeline.twin.generate import recorded_params
+from pipeline.twin.params import HARD_CASES
 from pipeline.twin.request import TwinRequest
 from pipeline.twin.specs import FieldGeometry, StalkSpec
 from pipeline.twin.variants import DEFAULT_VARIANT, VARIANT_FIELDS, variant_field

@@ -8,8 +8,9 @@ from scipy.spatial.transform import Rotation
 from pipeline.cloud import PointCloud
 from pipeline.twin import labels
 from pipeline.twin.cameras import PROFILES
-from pipeline.twin.noise import NoiseParams, depth_sigma_m, noisy_cloud
-from pipeline.twin.poses import MotionParams, OdometryParams, odometry, trajectory
+from pipeline.twin.noise import depth_sigma_m, noisy_cloud
+from pipeline.twin.params import MotionParams, NoiseParams, OdometryParams
+from pipeline.twin.poses import odometry, trajectory
 from pipeline.twin.specs import Ground
 
 K = np.array([[300.0, 0, 49.5], [0, 300.0, 39.5], [0, 0, 1]])

@@ -5,17 +5,18 @@ import pytest
 
 from pipeline.twin import labels
 from pipeline.twin.cameras import PROFILES, q_matrix, shrink_intrinsics
-from pipeline.twin.field import FieldParams, generate_field, mesh_field
+from pipeline.twin.field import generate_field, mesh_field
 from pipeline.twin.mesh import Material
-from pipeline.twin.noise import NoiseParams, depth_sigma_m, noisy_cloud
-from pipeline.twin.poses import (
+from pipeline.twin.noise import depth_sigma_m, noisy_cloud
+from pipeline.twin.params import (
+    FieldParams,
     MotionParams,
+    NoiseParams,
     OdometryParams,
-    odometry,
-    rotation_camera_in_robot,
-    trajectory,
+    RenderParams,
 )
-from pipeline.twin.render import RenderParams, Scene, render_view, sensor, sensor_noise
+from pipeline.twin.poses import odometry, rotation_camera_in_robot, trajectory
+from pipeline.twin.render import Scene, render_view, sensor, sensor_noise
 from pipeline.twin.specs import FieldGeometry, Ground, StalkSpec
 
 STALK_XY = (0.02, 0.40)

@@ -256,9 +256,7 @@ def noisy_mast_frames(
     dark background points) and odometry drifting about 3 cm / 1 deg by the fifth frame, as
     files: the clouds, the odometry JSON and the true poses."""
     from pipeline.twin import generate_dataset
-    from pipeline.twin.generate import TwinParams
-    from pipeline.twin.noise import NoiseParams
-    from pipeline.twin.poses import OdometryParams
+    from pipeline.twin.params import NoiseParams, OdometryParams, TwinParams
 
     root = tmp_path_factory.mktemp("mast")
     params = TwinParams(noise=NoiseParams.real_stereo(), odometry=OdometryParams.rough())
