@@ -8,15 +8,9 @@ from pipeline.lazy import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
-        "mcap_export": [
-            "CloudFrame",
-            "ForceTrace",
-            "LabelMark",
-            "McapParams",
-            "McapSummary",
-            "dataset_frames",
-            "write_mcap",
-        ],
+        "mcap_export": ["McapSummary", "dataset_frames", "write_mcap"],
+        "mcap_inputs": ["CloudFrame", "ForceTrace", "LabelMark"],
+        "params": ["McapParams"],
         "mcap_bench": ["McapBenchParams", "bench_dataset", "time_exports"],
         "bag": ["BagSummary", "list_topics", "open_bag"],
         "pointcloud2": ["DecodedCloud", "decode_pointcloud2"],

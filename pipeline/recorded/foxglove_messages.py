@@ -18,10 +18,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.cloud import PointCloud
+from pipeline.recorded.mcap_inputs import LabelMark
+from pipeline.recorded.params import RGBA, McapParams
 from pipeline.results import DetectionResult
 
 if TYPE_CHECKING:
-    from pipeline.recorded.mcap_export import RGBA, LabelMark, McapParams
     from pipeline.twin.dataset import JointStates
 
 

@@ -22,7 +22,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from pipeline.recorded.mcap_export import McapParams, write_mcap
+from pipeline.recorded.mcap_export import write_mcap
+from pipeline.recorded.params import McapParams
 from pipeline.results import DetectionResult
 
 if TYPE_CHECKING:

@@ -31,11 +31,12 @@ first frame's time, so they show from the start; a reading's force samples and t
 states during it at the reading's ``start_ns`` plus their time since the routine's first sample
 (a reading without a start follows the frames, one after another).
 
-The messages themselves are made in :mod:`pipeline.recorded.foxglove_messages`. The file is
-written beside the target and renamed onto it at the end, so a failed or cancelled export
-leaves nothing behind (and a file already there as it was). Each export logs through a
-:class:`foxglove.Context` of its own: nothing is logged to (or left in) the SDK's global
-context.
+The messages themselves are made in :mod:`pipeline.recorded.foxglove_messages`, from the
+export's inputs (:mod:`pipeline.recorded.mcap_inputs`) and settings
+(:mod:`pipeline.recorded.params`). The file is written beside the target and renamed onto it
+at the end, so a failed or cancelled export leaves nothing behind (and a file already there as
+it was). Each export logs through a :class:`foxglove.Context` of its own: nothing is logged to
+(or left in) the SDK's global context.
 """
 
 from __future__ import annotations
@@ -45,20 +46,20 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
 
-from pipeline.cloud import PointCloud, atomic_write
+from pipeline.cloud import atomic_write
 from pipeline.errors import StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.recorded import foxglove_messages as fm
+from pipeline.recorded.mcap_inputs import CloudFrame, ForceTrace, LabelMark
+from pipeline.recorded.params import McapParams
 from pipeline.results import DetectionResult
 
 if TYPE_CHECKING:  # the dataset module loads OpenCV: imported when a dataset is exported
-    from pipeline.twin.dataset import JointStates, TwinDataset
+    from pipeline.twin.dataset import TwinDataset
 
 WORLD_FRAME = "world"
 TOPIC_TF = "/tf"
@@ -69,8 +70,6 @@ TOPIC_LABELS = "/stalkbot/labels"
 TOPIC_JOINTS = "/stalkbot/joint_states"
 TOPIC_FORCE = "/stalkbot/force"
 TOPIC_READINGS = "/stalkbot/readings"
-
-RGBA = tuple[float, float, float, float]
 
 FORCE_SCHEMA: dict[str, Any] = {
     "title": "stalkbot.ForceSample",
@@ -96,74 +95,6 @@ READING_SCHEMA: dict[str, Any] = {
         "samples": {"type": "integer"},
     },
 }
-
-
-class McapParams(BaseModel):
-    """How an export times and draws things. Ours (no thesis table covers a viewer): a 0.1 s
-    frame spacing plays a twin row at the twin's 1 m/s over its 0.1 m frame steps; sizes are
-    what reads well around a 10 mm stalk at the mast camera's 1 m. Chunks are LZ4: float32
-    coordinates hardly compress, and zstd saves little of a twin s7 export's size for several
-    times the time (compare with ``stalkbot bench mcap --compression``)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    frame_spacing_s: float = Field(0.1, gt=0.0, le=3600.0, description="frames without stamps")
-    trace_gap_s: float = Field(1.0, ge=0.0, le=3600.0, description="between placed traces")
-    grasp_diameter_m: float = Field(0.03, gt=0.0, le=1.0)
-    radius_unknown_m: float = Field(0.01, gt=0.0, le=1.0, description="a stalk without radius")
-    line_px: float = Field(2.0, gt=0.0, le=50.0, description="axis lines, screen pixels")
-    text_px: float = Field(14.0, gt=0.0, le=200.0, description="text, screen pixels")
-    stalk_rgba: RGBA = (0.1, 0.6, 1.0, 0.6)
-    target_rgba: RGBA = (1.0, 0.85, 0.0, 0.8)
-    label_rgba: RGBA = (1.0, 0.2, 0.8, 0.45)
-    grasp_rgba: RGBA = (0.2, 1.0, 0.2, 1.0)
-    unreachable_rgba: RGBA = (1.0, 0.3, 0.1, 1.0)
-    compression: Literal["zstd", "lz4", "none"] = "lz4"
-
-
-@dataclass(frozen=True)
-class CloudFrame:
-    """One cloud to export: the cloud (or a function that reads it, so only one frame is in
-    memory at a time), its pose ``T_world_sensor`` (4x4), its time (ns, or None) and index."""
-
-    cloud: PointCloud | Callable[[], PointCloud]
-    pose: NDArray[np.float64]
-    stamp_ns: int | None = None
-    index: int = 0
-
-    def load(self) -> PointCloud:
-        return self.cloud if isinstance(self.cloud, PointCloud) else self.cloud()
-
-
-@dataclass(frozen=True)
-class LabelMark:
-    """A labelled stalk: axis ``base`` to ``top`` and radius (m) in the frame of dataset frame
-    ``frame`` (None: the result's frame)."""
-
-    base: tuple[float, float, float]
-    top: tuple[float, float, float]
-    radius_m: float
-    label_id: int | None = None
-    status: str = "accepted"
-    frame: int | None = None
-
-
-@dataclass(frozen=True)
-class ForceTrace:
-    """A penetrometer reading and its force trace (N at ``t_s`` seconds; empty for a manual
-    reading); ``start_ns``: when the routine began (None: placed after the frames);
-    ``joints``: the arm's joint states during the routine, stamped in nanoseconds on the force
-    trace's clock (``t_s`` * 1e9), or None."""
-
-    reading_id: int | None
-    force_n: Sequence[float] = ()
-    t_s: Sequence[float] = ()
-    start_ns: int | None = None
-    label_id: int | None = None
-    peak_force_n: float | None = None
-    diameter_m: float | None = None
-    outcome: str | None = None
-    joints: JointStates | None = None
 
 
 @dataclass

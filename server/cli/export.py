@@ -20,7 +20,8 @@ from typing import Annotated
 import typer
 
 from pipeline.recorded.mcap_bench import McapBenchParams
-from pipeline.recorded.mcap_export import McapParams, McapSummary
+from pipeline.recorded.mcap_export import McapSummary
+from pipeline.recorded.params import McapParams
 from server.bench.records import RECORDS_DIR
 from server.cli.bench_records import RecordOption, RecordsDir, record_run
 from server.cli.common import Data, build_model, default, fail, open_store

@@ -28,14 +28,9 @@ from sqlmodel import Session, col, select
 
 from pipeline.errors import StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback
-from pipeline.recorded.mcap_export import (
-    CloudFrame,
-    ForceTrace,
-    LabelMark,
-    McapParams,
-    McapSummary,
-    write_mcap,
-)
+from pipeline.recorded.mcap_export import McapSummary, write_mcap
+from pipeline.recorded.mcap_inputs import CloudFrame, ForceTrace, LabelMark
+from pipeline.recorded.params import McapParams
 from pipeline.results import DetectionResult
 from server.store.models import Cloud, Dataset, Job, JobStatus, Label, LabelStatus, Reading, Run
 

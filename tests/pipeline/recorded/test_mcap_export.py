@@ -18,12 +18,9 @@ from mcap_support import JOINTS, T0_NS, cloud_points, make_dataset, random_rotat
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken
 from pipeline.recorded.foxglove_messages import quaternion, quaternion_z_to
-from pipeline.recorded.mcap_export import (
-    ForceTrace,
-    LabelMark,
-    McapParams,
-    write_mcap,
-)
+from pipeline.recorded.mcap_export import write_mcap
+from pipeline.recorded.mcap_inputs import ForceTrace, LabelMark
+from pipeline.recorded.params import McapParams
 from pipeline.results import DetectionResult, GraspPoint, Stalk
 from pipeline.twin.dataset import (
     MANIFEST,
