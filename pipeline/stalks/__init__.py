@@ -14,9 +14,9 @@ __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
         "detect": ["detect_stalks", "extract_stalks"],
-        "params": ["PARAMETER_SETS", "SliceParams", "StalkParams"],
+        "params": ["PARAMETER_SETS", "RowMapParams", "SliceParams", "StalkParams", "TrackParams"],
         "slices": ["slice_histograms"],
-        "tracking": ["StalkMap", "TrackParams", "stalk_map", "track_stalks"],
-        "rowmap": ["RowMap", "RowMapParams", "row_map"],
+        "tracking": ["StalkMap", "stalk_map", "track_stalks"],
+        "rowmap": ["RowMap", "row_map"],
     },
 )

@@ -46,8 +46,8 @@ from pipeline.frontend.stitch import stitch_clouds
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import Stalk
 from pipeline.stalks.detect import detect_stalks
-from pipeline.stalks.params import PARAMETER_SETS, StalkParams
-from pipeline.stalks.tracking import StalkMap, TrackParams, stalk_map, track_stalks, tracked_stalks
+from pipeline.stalks.params import PARAMETER_SETS, StalkParams, TrackParams
+from pipeline.stalks.tracking import StalkMap, stalk_map, track_stalks, tracked_stalks
 from pipeline.twin.cameras import PROFILES
 from pipeline.twin.dataset import TwinDataset, TwinFrame, load_dataset
 from pipeline.twin.generate import generate_dataset

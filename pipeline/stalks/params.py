@@ -1,5 +1,7 @@
 """Parameters of pipeline B (thesis chapter 6, Table 6.1): :class:`StalkParams` and the models
-it holds (slices, clump splitting, the cylinder check, the ground), and the named sets.
+it holds (slices, clump splitting, the cylinder check, the ground), and the named sets; and of
+its continuous mode (6.2.2): the tracking's (:class:`TrackParams`) and a row map's
+(:class:`RowMapParams`).
 
 They live apart from the steps that use them so that every step module, and anything that
 only needs a parameter model (the command line, the API's schemas), can import them without
@@ -10,7 +12,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from pipeline.frontend.level import LevelParams
 
@@ -284,3 +286,57 @@ PARAMETER_SETS = {
 
 DEFAULT_SET = "default"
 """The set the command line, the server and the benchmark run unless told otherwise."""
+
+
+class TrackParams(BaseModel):
+    """How detections from overlapping clouds are merged (ours; the thesis gives no numbers)."""
+
+    merge_m: float = Field(default=0.03, gt=0.0, description="axis distance for one stalk, m")
+    low_m: float = Field(default=0.15, description="lower reference height, m")
+    high_m: float = Field(default=0.45, description="upper reference height, m")
+    min_observations: int = Field(default=1, ge=1, description="detections to report a track")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> TrackParams:
+        if self.low_m >= self.high_m:
+            raise ValueError(f"low_m ({self.low_m}) must be below high_m ({self.high_m})")
+        return self
+
+
+class RowMapParams(BaseModel):
+    """How a row map is made: pipeline B's set, stitching and windows (those of the row
+    benchmark, :class:`pipeline.stalks.bench.StalkBenchParams`), tracking, and what is reported
+    (ours: a breeder's bins of a metre; a gap is at least a missing plant, twice the twin's
+    widest plant spacing and more)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    stalk_set: str | None = Field(
+        None, description="pipeline B parameter set (None: the command line's default)"
+    )
+    stitch: Literal["icp", "poses"] = Field(
+        "icp", description="stitch each window by ICP from odometry, or place it by the poses"
+    )
+    window: int = Field(5, ge=1, le=50, description="frames per stitched cloud")
+    stride: int = Field(2, ge=1, le=50, description="frames between stitched clouds")
+    bin_m: float = Field(1.0, ge=0.05, le=1000.0, description="bin of the counts per metre, m")
+    min_gap_m: float = Field(0.3, gt=0.0, le=1000.0, description="least spacing reported, m")
+    row_halfwidth_m: float | None = Field(
+        0.25, gt=0.0, le=10.0, description="imaged row's half-width (as the benchmark's), m"
+    )
+    max_dataset_gap_m: float = Field(
+        1.0, ge=0.0, le=1000.0, description="most uncovered row between datasets, m"
+    )
+    max_path_offset_m: float = Field(
+        0.3, ge=0.0, le=10.0, description="most offset across between datasets' paths, m"
+    )
+    track: TrackParams = Field(default_factory=TrackParams)
+
+    @field_validator("stalk_set")
+    @classmethod
+    def _known_set(cls, v: str | None) -> str | None:
+        if v is not None and v not in PARAMETER_SETS:
+            raise ValueError(
+                f"unknown parameter set {v!r}; choose from {', '.join(PARAMETER_SETS)}"
+            )
+        return v

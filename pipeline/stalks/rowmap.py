@@ -33,63 +33,23 @@ import io
 import itertools
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, Field
 
 from pipeline.cloud import atomic_write
 from pipeline.errors import Cancelled, StalkbotError
 from pipeline.progress import CancelToken, ProgressCallback, check, report
 from pipeline.results import Stalk
-from pipeline.stalks.tracking import Track, TrackParams, axis_at
+from pipeline.stalks.params import DEFAULT_SET, PARAMETER_SETS, RowMapParams
+from pipeline.stalks.tracking import Track, axis_at, track_stalks
 
 if TYPE_CHECKING:
     from pipeline.twin.dataset import TwinDataset, TwinFrame
 
 F64 = NDArray[np.float64]
-
-
-class RowMapParams(BaseModel):
-    """How a row map is made: pipeline B's set, stitching and windows (those of the row
-    benchmark, :class:`pipeline.stalks.bench.StalkBenchParams`), tracking, and what is reported
-    (ours: a breeder's bins of a metre; a gap is at least a missing plant, twice the twin's
-    widest plant spacing and more)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    stalk_set: str | None = Field(
-        None, description="pipeline B parameter set (None: the command line's default)"
-    )
-    stitch: Literal["icp", "poses"] = Field(
-        "icp", description="stitch each window by ICP from odometry, or place it by the poses"
-    )
-    window: int = Field(5, ge=1, le=50, description="frames per stitched cloud")
-    stride: int = Field(2, ge=1, le=50, description="frames between stitched clouds")
-    bin_m: float = Field(1.0, ge=0.05, le=1000.0, description="bin of the counts per metre, m")
-    min_gap_m: float = Field(0.3, gt=0.0, le=1000.0, description="least spacing reported, m")
-    row_halfwidth_m: float | None = Field(
-        0.25, gt=0.0, le=10.0, description="imaged row's half-width (as the benchmark's), m"
-    )
-    max_dataset_gap_m: float = Field(
-        1.0, ge=0.0, le=1000.0, description="most uncovered row between datasets, m"
-    )
-    max_path_offset_m: float = Field(
-        0.3, ge=0.0, le=10.0, description="most offset across between datasets' paths, m"
-    )
-    track: TrackParams = Field(default_factory=TrackParams)
-
-    @field_validator("stalk_set")
-    @classmethod
-    def _known_set(cls, v: str | None) -> str | None:
-        from pipeline.stalks.params import PARAMETER_SETS
-
-        if v is not None and v not in PARAMETER_SETS:
-            raise ValueError(
-                f"unknown parameter set {v!r}; choose from {', '.join(PARAMETER_SETS)}"
-            )
-        return v
 
 
 class RowStalk(BaseModel):
@@ -419,9 +379,6 @@ def row_map(
 
     A stitched cloud pipeline B fails on (too few points, no ground) is left out with a
     warning; if every one fails, or no stalk of the imaged row is found, that is an error."""
-    from pipeline.stalks.params import DEFAULT_SET, PARAMETER_SETS
-    from pipeline.stalks.tracking import track_stalks
-
     p = params or RowMapParams()
     origin, u, covered = dataset_spans(datasets, p)
     stalk_params = PARAMETER_SETS[p.stalk_set or DEFAULT_SET]()

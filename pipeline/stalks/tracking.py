@@ -21,24 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, Field
 
 from pipeline.results import Stalk
-
-
-class TrackParams(BaseModel):
-    """How detections from overlapping clouds are merged (ours; the thesis gives no numbers)."""
-
-    merge_m: float = Field(default=0.03, gt=0.0, description="axis distance for one stalk, m")
-    low_m: float = Field(default=0.15, description="lower reference height, m")
-    high_m: float = Field(default=0.45, description="upper reference height, m")
-    min_observations: int = Field(default=1, ge=1, description="detections to report a track")
-
-    @model_validator(mode="after")
-    def _ordered(self) -> TrackParams:
-        if self.low_m >= self.high_m:
-            raise ValueError(f"low_m ({self.low_m}) must be below high_m ({self.high_m})")
-        return self
+from pipeline.stalks.params import TrackParams
 
 
 @dataclass

@@ -18,7 +18,7 @@ from typing import Annotated, Literal
 
 import typer
 
-from pipeline.stalks.rowmap import RowMapParams
+from pipeline.stalks.params import RowMapParams
 from server.cli.common import build_model, default, fail
 
 

@@ -272,7 +272,8 @@ def row_map_job(
 ) -> dict[str, Any]:
     """The stalk map of a row from the datasets in ``dataset_dirs`` (in order along it), its
     plot written to ``plot_path``; the map JSON and its summary."""
-    from pipeline.stalks.rowmap import RowMapParams, row_map
+    from pipeline.stalks.params import RowMapParams
+    from pipeline.stalks.rowmap import row_map
     from pipeline.stalks.rowmap_plot import plot_png
     from pipeline.twin.dataset import load_dataset
 

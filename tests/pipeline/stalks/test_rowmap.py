@@ -15,10 +15,10 @@ from rowmap_support import row_stalks, write_row_dataset
 from pipeline.errors import StalkbotError
 from pipeline.results import Stalk
 from pipeline.stalks.bench import ROW_HALFWIDTH_M
+from pipeline.stalks.params import RowMapParams
 from pipeline.stalks.rowmap import (
     CSV_COLUMNS,
     RowMap,
-    RowMapParams,
     covered_stretches,
     map_from_tracks,
     row_axis,

@@ -6,7 +6,8 @@ from pydantic import ValidationError
 
 from pipeline.evaluate import Truth, TruthStalk, match_stalks
 from pipeline.results import Stalk
-from pipeline.stalks.tracking import TrackParams, stalk_map, track_stalks, tracked_stalks
+from pipeline.stalks.params import TrackParams
+from pipeline.stalks.tracking import stalk_map, track_stalks, tracked_stalks
 
 
 def stalk(x: float, y: float, lean: float = 0.0, r: float | None = 0.01) -> Stalk:
