@@ -61,7 +61,9 @@ class BatchRequest(PipelineChoice):
 
     dataset_ids: list[Id] = Field(min_length=1, max_length=MAX_BATCH_DATASETS)
     engine: Literal["local", "ray"] = EngineParams.model_fields["engine"].default
-    workers: int = Field(EngineParams.model_fields["workers"].default, ge=1, le=MAX_API_WORKERS)
+    workers: int = Field(
+        EngineParams.model_fields["workers"].default, strict=True, ge=1, le=MAX_API_WORKERS
+    )
     address: str | None = Field(None, max_length=200, description="Ray cluster host:port")
 
 
@@ -211,7 +213,7 @@ def list_batches(session: SessionDep, user: CurrentUser, paging: PagingDep) -> P
     return Page(items=[_public(b, jobs.get(b.job_id)) for b in rows], total=total)
 
 
-@router.get("/{batch_id}", response_model=BatchDetail, responses=PATH_ID)
+@router.get("/{batch_id:int}", response_model=BatchDetail, responses=PATH_ID)
 def get_batch(
     batch_id: Annotated[int, Path(ge=1, le=MAX_ID)], session: SessionDep, user: CurrentUser
 ) -> BatchDetail:

@@ -24,7 +24,7 @@ from server.api.responses import (
     answers,
     binary_file,
 )
-from server.api.schemas import CloudCreated, CloudPublic, Id, Page
+from server.api.schemas import CloudCreated, CloudPublic, Page, QueryId
 from server.api.uploads import save_upload
 from server.services.tasks import cloud_facts
 from server.store.models import Cloud, utcnow
@@ -73,7 +73,7 @@ def list_clouds(
     session: SessionDep,
     user: CurrentUser,
     paging: PagingDep,
-    dataset_id: Annotated[Id | None, Query(description="only this dataset's clouds")] = None,
+    dataset_id: Annotated[QueryId | None, Query(description="only this dataset's clouds")] = None,
 ) -> Page[CloudPublic]:
     """Stored clouds, newest first."""
     query = select(Cloud).where(Cloud.deleted_at.is_(None)).order_by(Cloud.id.desc())  # type: ignore[union-attr]
@@ -83,14 +83,14 @@ def list_clouds(
     return Page(items=[CloudPublic.model_validate(c) for c in rows], total=total)
 
 
-@router.get("/{cloud_id}", response_model=CloudPublic, responses=PATH_ID)
+@router.get("/{cloud_id:int}", response_model=CloudPublic, responses=PATH_ID)
 def get_cloud(cloud: CloudDep, user: CurrentUser) -> CloudPublic:
     """A cloud's points, format, checksum and bounds (metres)."""
     return CloudPublic.model_validate(cloud)
 
 
 @router.get(
-    "/{cloud_id}/file",
+    "/{cloud_id:int}/file",
     response_class=FileResponse,
     responses=answers(
         binary_file("the cloud's file as stored (PLY, PCD or NPZ)"), PATH_ID, FILE_GONE
@@ -105,7 +105,7 @@ def cloud_file(cloud: CloudDep, user: CurrentUser, settings: SettingsDep) -> Fil
 
 
 @router.delete(
-    "/{cloud_id}", status_code=status.HTTP_204_NO_CONTENT, responses=answers(LABELLER, PATH_ID)
+    "/{cloud_id:int}", status_code=status.HTTP_204_NO_CONTENT, responses=answers(LABELLER, PATH_ID)
 )
 def delete_cloud(cloud: CloudDep, session: SessionDep, user: Labeller) -> None:
     """Hide a cloud: it is no longer listed and takes no new labels or runs; its labels,

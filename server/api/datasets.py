@@ -54,7 +54,7 @@ def list_datasets(session: SessionDep, user: CurrentUser, paging: PagingDep) -> 
     return Page(items=[DatasetPublic.model_validate(d) for d in rows], total=total)
 
 
-@router.get("/{dataset_id}", response_model=DatasetDetail, responses=PATH_ID)
+@router.get("/{dataset_id:int}", response_model=DatasetDetail, responses=PATH_ID)
 def get_dataset(
     dataset: DatasetDep, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> DatasetDetail:

@@ -31,14 +31,14 @@ def list_jobs(
     return Page(items=[JobPublic.model_validate(j) for j in rows], total=total)
 
 
-@router.get("/{job_id}", response_model=JobPublic, responses=PATH_ID)
+@router.get("/{job_id:int}", response_model=JobPublic, responses=PATH_ID)
 def get_job(job: JobDep, user: CurrentUser) -> JobPublic:
     """A job's kind, status, progress in [0, 1], result when done, error when failed."""
     return JobPublic.model_validate(job)
 
 
 @router.post(
-    "/{job_id}/cancel",
+    "/{job_id:int}/cancel",
     response_model=JobStarted,
     status_code=status.HTTP_202_ACCEPTED,
     responses=answers(

@@ -33,11 +33,11 @@ from server.api.responses import (
 from server.api.schemas import (
     MAX_ID,
     TYPICAL_RADIUS_M,
-    Id,
     LabelCreate,
     LabelPublic,
     LabelUpdate,
     Page,
+    QueryId,
 )
 from server.store.models import (
     Cloud,
@@ -83,8 +83,8 @@ def list_labels(
     session: SessionDep,
     user: CurrentUser,
     paging: PagingDep,
-    cloud_id: Annotated[Id | None, Query()] = None,
-    plot_id: Annotated[Id | None, Query()] = None,
+    cloud_id: Annotated[QueryId | None, Query()] = None,
+    plot_id: Annotated[QueryId | None, Query()] = None,
     label_status: Annotated[LabelStatus | None, Query(alias="status")] = None,
 ) -> Page[LabelPublic]:
     """Labels, oldest first."""
@@ -173,13 +173,13 @@ def export_labels(session: SessionDep, user: CurrentUser) -> Response:
     )
 
 
-@router.get("/labels/{label_id}", response_model=LabelPublic, responses=PATH_ID)
+@router.get("/labels/{label_id:int}", response_model=LabelPublic, responses=PATH_ID)
 def get_label(label: LabelDep, session: SessionDep, user: CurrentUser) -> LabelPublic:
     return label_public(session, label)
 
 
 @router.patch(
-    "/labels/{label_id}",
+    "/labels/{label_id:int}",
     response_model=LabelPublic,
     responses=answers(LABELLER, BODY, not_found("the label, or the plot named, does not exist")),
 )
@@ -207,7 +207,7 @@ def update_label(
 
 
 @router.delete(
-    "/labels/{label_id}",
+    "/labels/{label_id:int}",
     status_code=status.HTTP_204_NO_CONTENT,
     responses=answers(LABELLER, PATH_ID, conflict("readings belong to the label")),
 )
@@ -264,7 +264,7 @@ DetectionIndex = Annotated[
 
 
 @router.post(
-    "/runs/{run_id}/detections/{k}/accept",
+    "/runs/{run_id:int}/detections/{k:int}/accept",
     response_model=LabelPublic,
     status_code=status.HTTP_201_CREATED,
     tags=["runs"],
@@ -278,7 +278,7 @@ def accept_detection(
 
 
 @router.post(
-    "/runs/{run_id}/detections/{k}/reject",
+    "/runs/{run_id:int}/detections/{k:int}/reject",
     response_model=LabelPublic,
     status_code=status.HTTP_201_CREATED,
     tags=["runs"],

@@ -134,7 +134,7 @@ def start_map(
     return JobStarted(id=int(job.id or 0), status=job.status)
 
 
-@router.get("/{job_id}", response_model=MapPublic, responses=MAP)
+@router.get("/{job_id:int}", response_model=MapPublic, responses=MAP)
 def get_map(job: JobDep, user: CurrentUser) -> MapPublic:
     """A row map's state, and when done the map and its summary."""
     _map_job(job)
@@ -156,7 +156,7 @@ def get_map(job: JobDep, user: CurrentUser) -> MapPublic:
 
 
 @router.get(
-    "/{job_id}/plot.png",
+    "/{job_id:int}/plot.png",
     response_class=FileResponse,
     responses=answers(binary_file("the map's plot", "image/png"), MAP, NOT_DONE, FILE_GONE),
 )
@@ -170,7 +170,7 @@ def map_plot(job: JobDep, user: CurrentUser, settings: SettingsDep) -> FileRespo
 
 
 @router.get(
-    "/{job_id}/map.csv",
+    "/{job_id:int}/map.csv",
     response_class=Response,
     responses=answers(csv_file("the map's per-stalk table"), MAP, NOT_DONE),
 )

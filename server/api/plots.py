@@ -40,6 +40,6 @@ def create_plot(body: PlotCreate, session: SessionDep, user: Labeller) -> PlotPu
     return PlotPublic.model_validate(plot)
 
 
-@router.get("/{plot_id}", response_model=PlotPublic, responses=PATH_ID)
+@router.get("/{plot_id:int}", response_model=PlotPublic, responses=PATH_ID)
 def get_plot(plot: PlotDep, user: CurrentUser) -> PlotPublic:
     return PlotPublic.model_validate(plot)

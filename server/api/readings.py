@@ -7,7 +7,7 @@ a second one, so a client may retry after a dropped connection.
 
 import csv
 import io
-from datetime import UTC, datetime
+from datetime import UTC
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response, UploadFile, status
@@ -26,7 +26,7 @@ from server.api.responses import (
     invalid,
     not_found,
 )
-from server.api.schemas import Id, Page, ReadingCreate, ReadingDetail, ReadingPublic
+from server.api.schemas import Page, QueryId, ReadingCreate, ReadingDetail, ReadingPublic
 from server.store.models import Label, Plot, Reading, ReadingSource, User, utcnow
 
 router = APIRouter(prefix="/readings", tags=["readings"], responses=SIGNED_IN)
@@ -96,8 +96,8 @@ def list_readings(
     session: SessionDep,
     user: CurrentUser,
     paging: PagingDep,
-    label_id: Annotated[Id | None, Query()] = None,
-    plot_id: Annotated[Id | None, Query()] = None,
+    label_id: Annotated[QueryId | None, Query()] = None,
+    plot_id: Annotated[QueryId | None, Query()] = None,
     source: Annotated[ReadingSource | None, Query()] = None,
 ) -> Page[ReadingPublic]:
     """Readings, oldest first."""
@@ -131,12 +131,11 @@ def _row_to_body(session: Session, row: dict[str, str]) -> ReadingCreate:
         ).first()
         if plot is None:
             raise ValueError(f"no plot with row {row.get('row')!r} and plot {row.get('plot')!r}")
-        values["plot_id"] = plot.id
+        values["plot_id"] = str(plot.id)
     if "diameter_mm" in values:
-        values["diameter_m"] = float(values.pop("diameter_mm")) / 1000.0
-    if "taken_at" in values:
-        values["taken_at"] = datetime.fromisoformat(values["taken_at"].replace("Z", "+00:00"))
-    return ReadingCreate(source=ReadingSource.manual, **values)
+        values["diameter_m"] = str(float(values.pop("diameter_mm")) / 1000.0)
+    # a CSV's values are text: read as a query's are (a body's JSON is read strictly)
+    return ReadingCreate.model_validate_strings({**values, "source": ReadingSource.manual.value})
 
 
 @router.post("/import", response_model=ImportReport, responses=answers(LABELLER, BODY))
@@ -235,7 +234,7 @@ def export_readings(session: SessionDep, user: CurrentUser) -> Response:
     )
 
 
-@router.get("/{reading_id}", response_model=ReadingDetail, responses=PATH_ID)
+@router.get("/{reading_id:int}", response_model=ReadingDetail, responses=PATH_ID)
 def get_reading(reading: ReadingDep, user: CurrentUser) -> ReadingDetail:
     """A reading with its force trace (N against s), when it has one."""
     return ReadingDetail.model_validate(reading)

@@ -77,8 +77,12 @@ SIGNED_IN: Responses = {
 LABELLER: Responses = {403: error("the token's user is a viewer; this needs a labeller or above")}
 OPERATOR: Responses = {403: error("the token's user is not an operator")}
 
-PATH_ID: Responses = {404: error("the object the path's id names does not exist")}
-"""A route with an object's id in its path (the dependencies of :mod:`server.api.deps`)."""
+PATH_ID: Responses = {
+    404: error("the object the path's id names does not exist (or the id is not a whole number)")
+}
+"""A route with an object's id in its path (the dependencies of :mod:`server.api.deps`); the
+route's ``{name:int}`` takes digits only, so a literal path beside it (``/api/labels/export.csv``)
+is never read as an id."""
 
 BODY: Responses = {
     400: error("the body cannot be parsed (not JSON, or broken multipart), or its size is garbled"),

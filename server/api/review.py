@@ -39,7 +39,7 @@ def _up(cloud: Cloud | None) -> tuple[float, float, float]:
 
 
 @router.get(
-    "/runs/{run_id}",
+    "/runs/{run_id:int}",
     response_model=RunReview,
     responses=answers(
         PATH_ID, conflict("the run has not finished, or its cloud has no accepted labels")

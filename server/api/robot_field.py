@@ -45,9 +45,11 @@ class CaptureRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    frames: int = Field(TwinRequest.model_fields["frames"].default, ge=1, le=MAX_SWEEP_FRAMES)
-    scale: float = Field(TwinRequest.model_fields["scale"].default, gt=0.0, le=1.0)
-    stereo: bool = False
+    frames: int = Field(
+        TwinRequest.model_fields["frames"].default, strict=True, ge=1, le=MAX_SWEEP_FRAMES
+    )
+    scale: Finite = Field(TwinRequest.model_fields["scale"].default, gt=0.0, le=1.0)
+    stereo: bool = Field(False, strict=True)
 
 
 @router.post(

@@ -38,7 +38,7 @@ from server.api.responses import (
     conflict,
     not_found,
 )
-from server.api.schemas import Id, JobStarted, Page, RunCreate, RunPublic
+from server.api.schemas import JobStarted, Page, QueryId, RunCreate, RunPublic
 from server.services.tasks import detect_on_cloud, detect_on_dataset
 from server.store.models import Cloud, Dataset, Job, JobStatus, Run
 from server.store.runs import store_run_output
@@ -137,8 +137,8 @@ def list_runs(
     session: SessionDep,
     user: CurrentUser,
     paging: PagingDep,
-    cloud_id: Annotated[Id | None, Query()] = None,
-    dataset_id: Annotated[Id | None, Query()] = None,
+    cloud_id: Annotated[QueryId | None, Query()] = None,
+    dataset_id: Annotated[QueryId | None, Query()] = None,
     pipeline: Annotated[str | None, Query()] = None,
 ) -> Page[RunPublic]:
     """Runs, newest first."""
@@ -154,7 +154,7 @@ def list_runs(
     return Page(items=[run_public(r, j) for r, j in rows], total=total)
 
 
-@router.get("/{run_id}", response_model=RunPublic, responses=PATH_ID)
+@router.get("/{run_id:int}", response_model=RunPublic, responses=PATH_ID)
 def get_run(run: RunDep, session: SessionDep, user: CurrentUser) -> RunPublic:
     """A run: status, progress in [0, 1], the result JSON when done, the error when failed."""
     job = session.get(Job, run.id)
@@ -163,7 +163,7 @@ def get_run(run: RunDep, session: SessionDep, user: CurrentUser) -> RunPublic:
 
 
 @router.get(
-    "/{run_id}/mcap",
+    "/{run_id:int}/mcap",
     response_class=FileResponse,
     responses=answers(
         binary_file("the run as an MCAP file"), PATH_ID, conflict("the run has no result yet")

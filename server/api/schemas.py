@@ -25,8 +25,11 @@ stalk, 22 mm across (Appendix E); the labeller adjusts it."""
 MAX_ID = 2**31 - 1
 """The largest id (and count) a request may give: PostgreSQL's ``integer``, the store's id type
 (SQLite's are wider). A larger one is a 422 naming the field, not a database error."""
-Id = Annotated[int, Field(ge=1, le=MAX_ID)]
-"""A row id in a request."""
+Id = Annotated[int, Field(strict=True, ge=1, le=MAX_ID)]
+"""A row id in a request's body or path (a JSON number, not ``"3"``, ``3.0`` or ``true``; a
+path's id is a whole number by its route's ``{name:int}``)."""
+QueryId = Annotated[int, Field(ge=1, le=MAX_ID)]
+"""A row id in a request's query string (its text is the number)."""
 MAX_TWIN_FRAMES = 200
 """The most frames a twin job may render, at any scale: each grows its stretch of the field and
 writes its files."""
@@ -35,9 +38,12 @@ MAX_TWIN_MEGAPIXELS = 1000
 x the camera's width x height at ``scale``. 54 frames of the flash camera (9 MP) at full
 resolution fit, so the console's largest twin (50 frames at scale 1) does."""
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+"""A JSON number (an integer too), not a text, ``true`` or ``false``, NaN or an infinity: a
+request's body is read as strictly as its schema is written, where pydantic alone would take
+``"1.5"`` or ``false`` for a number."""
 Vec3 = tuple[Finite, Finite, Finite]
-"""x, y, z in metres; NaN and infinities are refused."""
+"""x, y, z in metres."""
 
 
 def given(*fields: str, absent: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -156,13 +162,18 @@ class TwinCreate(TwinRequest):
     (``MAX_TWIN_MEGAPIXELS``: frames x 2 views x the profile's width x height at ``scale``; the
     flash camera is 9 MP at scale 1, the S7 and the DUO3D smaller), a 422 naming ``frames``."""
 
-    # the request's own bounds, stated here so the schema holds them (its validators still run)
+    # the request's own bounds and types, stated here so the schema holds them and a body is
+    # read strictly (its validators still run)
     profile: str = Field(
         TwinRequest.model_fields["profile"].default, json_schema_extra={"enum": list(PROFILES)}
     )
-    seed: int = Field(TwinRequest.model_fields["seed"].default, ge=0, le=MAX_ID)
-    frames: int = Field(TwinRequest.model_fields["frames"].default, ge=1, le=MAX_TWIN_FRAMES)
-    scale: float = Field(TwinRequest.model_fields["scale"].default, gt=0.0, le=1.0)
+    seed: int = Field(TwinRequest.model_fields["seed"].default, strict=True, ge=0, le=MAX_ID)
+    frames: int = Field(
+        TwinRequest.model_fields["frames"].default, strict=True, ge=1, le=MAX_TWIN_FRAMES
+    )
+    row_length_m: Finite | None = TwinRequest.model_fields["row_length_m"].default
+    scale: Finite = Field(TwinRequest.model_fields["scale"].default, gt=0.0, le=1.0)
+    stereo: bool = Field(TwinRequest.model_fields["stereo"].default, strict=True)
     variant: str = Field(
         TwinRequest.model_fields["variant"].default, json_schema_extra={"enum": list(VARIANTS)}
     )
@@ -348,6 +359,14 @@ class ReadingCreate(BaseModel):
         forces = info.data["force_trace_n"]
         if (v is None) != (forces is None) or (v is not None and len(v) != len(forces)):
             raise ValueError("force_trace_n and trace_t_s go together, one time per force")
+        return v
+
+    @field_validator("taken_at", mode="before")
+    @classmethod
+    def _text(cls, v: Any) -> Any:
+        # pydantic alone would take a number as seconds since 1970
+        if v is not None and not isinstance(v, str | datetime):
+            raise ValueError("taken_at is a date and time in text, e.g. 2026-06-01T10:00:00Z")
         return v
 
     @field_validator("taken_at")

@@ -191,7 +191,7 @@ def list_studies(session: SessionDep, user: CurrentUser, paging: PagingDep) -> P
     return Page(items=[StudySummary(**_summary(j)) for j in rows], total=total)
 
 
-@router.get("/{job_id}", response_model=StudyPublic, responses=STUDY)
+@router.get("/{job_id:int}", response_model=StudyPublic, responses=STUDY)
 def get_study(
     job_id: StudyId, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> StudyPublic:
@@ -213,7 +213,7 @@ def get_study(
 
 
 @router.get(
-    "/{job_id}/best",
+    "/{job_id:int}/best",
     response_model=StudyBest,
     responses=answers(STUDY, conflict("the study has not finished")),
 )

@@ -119,7 +119,7 @@ def api_routes(app: FastAPI) -> tuple[set[tuple[str, str]], set[str]]:
     http: set[tuple[str, str]] = set()
     sockets: set[str] = set()
     for route in iter_route_contexts(app.routes):
-        path = route.path or ""
+        path = route.path_format or ""  # without the id's :int, as the document has it
         if not path.startswith("/api"):
             continue  # the OpenAPI document and its viewers are public
         methods = route.methods
