@@ -13,10 +13,11 @@ near the ground (the false positive of thesis Figure 6.7). Vines optionally spir
 The ground is an uneven, slightly tilted heightfield with low ridges along the rows. The parts
 of a plant are drawn in :mod:`pipeline.twin.organs`.
 
-Three hard cases (issue 16, :mod:`pipeline.twin.hard_cases`), each from its own random stream:
-blades standing near-vertical a few centimetres from a stalk at any height, tight clumps of
-2-3 near-parallel stalks 2-4 cm apart, and row-0 stalks that leaves hide from the cameras but
-for a 10-25 cm window. :mod:`pipeline.twin.variants` names mixes of them.
+Three hard cases (issue 16, :mod:`pipeline.twin.hard_cases`, :mod:`pipeline.twin.hidden_stalks`),
+each from its own random stream: blades standing near-vertical a few centimetres from a stalk
+at any height, tight clumps of 2-3 near-parallel stalks 2-4 cm apart, and row-0 stalks that
+leaves hide from the cameras but for a 10-25 cm window. :mod:`pipeline.twin.variants` names
+mixes of them.
 
 :func:`generate_field` draws all of that from a seed; :func:`mesh_field` turns it into one
 :class:`pipeline.twin.mesh.FieldMesh`, only over the x span and up to the height the cameras
@@ -30,7 +31,7 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.twin import hard_cases, labels, organs
+from pipeline.twin import hard_cases, hidden_stalks, labels, organs
 from pipeline.twin.mesh import FieldMesh, Material, MeshBuilder, heightfield, strip, tube
 from pipeline.twin.organs import Organs
 from pipeline.twin.params import FieldParams
@@ -116,7 +117,7 @@ def generate_field(
     leaves = grown.leaves
     leaves += organs.weeds(params, extra, ground, x_range_m, (params.robot_clearance_m, y_range[1]))
     leaves += hard_cases.standing_leaves(params, r_standing, ground, view, grown.stalks)
-    hiding, hidden = hard_cases.hide_stalks(
+    hiding, hidden = hidden_stalks.hide_stalks(
         params, r_hidden, ground, view, grown.stalks, max_height_m
     )
     leaves += hiding

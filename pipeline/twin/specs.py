@@ -130,8 +130,8 @@ class ClumpSpec:
 class FieldGeometry:
     """All objects of a field; the truth is ``stalks``. ``clumps`` and ``hidden_m`` record
     two of the hard cases (:mod:`pipeline.twin.hard_cases`): the tight clumps, and the stalks
-    leaves hide from the cameras but for a window (stalk id: the window's lowest and highest
-    world z)."""
+    leaves hide from the cameras but for a window (:mod:`pipeline.twin.hidden_stalks`; stalk
+    id: the window's lowest and highest world z)."""
 
     stalks: list[StalkSpec]
     leaves: list[LeafSpec]
