@@ -1,19 +1,16 @@
-"""Pinned twin output: the same seed must keep giving the same data, bit for bit.
+"""Pinned twin output: the same seed must keep giving the same data.
 
 Speed work on the generator (rendering, texturing, writing, threading) must not change what it
-makes. These tests pin sha256 checksums of ``truth.json`` and of decoded data (cloud xyz/rgb
-arrays, image pixels), not of PLY/PNG files, so a writer change that keeps the data passes.
-The checksums were taken with the generator before the speed work (and are the same after);
-they hold for the installed numpy/Open3D/OpenCV versions. If a dependency upgrade changes them,
-check the twin's quality figures (``stalkbot bench twin``) before re-pinning.
-
-They are pinned per CPU level: numpy's SIMD kernels (sin, exp, power...) and OpenBLAS's differ
-in the last bits between a CPU with AVX-512 (numpy's ``X86_V4``) and one without
-(``X86_V3``), and a float32 render then differs in a few pixels. Seen: the same commit on a
-fresh machine without AVX-512 (numpy 2.4.6, OpenCV 5.1.0.95, Open3D 0.20.0; the first pins'
-versions were not recorded) gave identical labels and every other checksum different. A
-machine of a level with no pins skips these tests with that reason; take its checksums with
-``_digest`` and add them.
+makes. The label images are pinned bit for bit (sha256 of the decoded array: integers, the same
+on every machine seen); the truth and the float outputs (the rendered cloud, the stereo cloud,
+the left image) are pinned as fingerprints within float noise: the truth's numbers (how many,
+their sum and sum of squares), each cloud's size, mean position and mean colour, the image's
+mean. numpy's SIMD kernels (sin, exp, power...), OpenBLAS and OpenCV differ in the last bits
+between CPUs (AVX-512 or not, one vendor's or another's), so a float32 render differs in a few
+pixels and points from machine to machine: exact checksums of those held on one machine and
+failed on the next. A change to what the generator makes moves these fingerprints past the
+tolerances (a draw from another random stream, a texture's brightness, a point in a hundred
+dropped); the last bits do not. Take a new pin with :func:`fingerprint`.
 
 ``flash`` and ``duo3d`` are the field before the hard cases of issue 16 (variant ``baseline``):
 the hard cases draw from their own streams, so with them off the output is still the one pinned
@@ -21,8 +18,9 @@ before they existed. ``flash_mixed`` pins the default mix.
 """
 
 import hashlib
-import platform
+import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,101 +30,119 @@ from pipeline.twin.dataset import TwinDataset
 
 pytestmark = pytest.mark.slow
 
+POINTS_RTOL = 2e-3
+"""A cloud's size may move by this share (a few points of a float32 render's edges)."""
+MEAN_ATOL_M = 5e-4
+"""A cloud's mean position may move this far (m)."""
+COLOUR_ATOL = 0.1
+"""A mean colour or an image's mean may move this much (0-255)."""
+TRUTH_RTOL = 1e-9
+"""The truth's sums may move by this share (its numbers are float64 from the same draws)."""
 
-def _sha(*arrays: np.ndarray) -> str:
-    """The first 16 hex digits of the sha256 of the arrays' dtypes, shapes and bytes."""
-    h = hashlib.sha256()
-    for a in arrays:
-        h.update(str(a.dtype).encode())
-        h.update(str(a.shape).encode())
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()[:16]
+
+def _numbers(value: Any) -> list[float]:
+    if isinstance(value, bool):
+        return []
+    if isinstance(value, int | float):
+        return [float(value)]
+    if isinstance(value, dict):
+        return [x for v in value.values() for x in _numbers(v)]
+    if isinstance(value, list):
+        return [x for v in value for x in _numbers(v)]
+    return []
 
 
-def _digest(ds: TwinDataset) -> dict[str, str]:
-    """Checksums of the truth and of one frame's decoded outputs."""
+def fingerprint(ds: TwinDataset) -> dict[str, Any]:
+    """The pinned facts of a dataset's truth and of its last frame's outputs."""
     f = ds.frames[-1]
     cloud, stereo = f.cloud(), f.stereo_cloud()
     assert stereo is not None and cloud.rgb is not None and stereo.rgb is not None
+    numbers = np.array(_numbers(json.loads((ds.root / "truth.json").read_text())))
+    labels = np.ascontiguousarray(f.labels())
+    digest = hashlib.sha256(str(labels.dtype).encode() + str(labels.shape).encode())
+    digest.update(labels.tobytes())
     return {
-        "truth": hashlib.sha256((ds.root / "truth.json").read_bytes()).hexdigest()[:16],
-        "cloud": _sha(cloud.xyz, cloud.rgb),
-        "labels": _sha(f.labels()),
-        "stereo": _sha(stereo.xyz, stereo.rgb),
-        "left": _sha(f.left_image()),
+        "truth": [len(numbers), float(numbers.sum()), float((numbers**2).sum())],
+        "labels": digest.hexdigest()[:16],
+        "cloud": [len(cloud), *cloud.xyz.mean(0).tolist(), float(cloud.rgb.mean())],
+        "stereo": [len(stereo), *stereo.xyz.mean(0).tolist(), float(stereo.rgb.mean())],
+        "left": float(f.left_image().mean()),
     }
 
 
-PINS: dict[str, dict[str, dict[str, str]]] = {
-    "X86_V4": {
-        "flash": {
-            "truth": "dc8033309af5a022",
-            "cloud": "446438361149b922",
-            "labels": "e64ed7d055961634",
-            "stereo": "40e4d76eddf0e62d",
-            "left": "64e4074cfbb48121",
-        },
-        "duo3d": {
-            "truth": "7796eea0ecb5d5a1",
-            "cloud": "c2661e43b2ae600a",
-            "labels": "705626d57dfcde0c",
-            "stereo": "d8a319e47316332d",
-            "left": "6142ee1023753325",
-        },
-        "flash_mixed": {
-            "truth": "c399a3d7c48b0217",
-            "cloud": "1ed6278f99fdef3c",
-            "labels": "11b8168a0cc354c2",
-            "stereo": "719306b67bbbaa9f",
-            "left": "c19937518eadb16e",
-        },
+def _assert_pinned(found: dict[str, Any], pin: dict[str, Any]) -> None:
+    assert found["labels"] == pin["labels"]
+    assert found["truth"][0] == pin["truth"][0]
+    assert found["truth"][1:] == pytest.approx(pin["truth"][1:], rel=TRUTH_RTOL)
+    for name in ("cloud", "stereo"):
+        (n, *mean, colour), (pin_n, *pin_mean, pin_colour) = found[name], pin[name]
+        assert n == pytest.approx(pin_n, rel=POINTS_RTOL), name
+        assert mean == pytest.approx(pin_mean, abs=MEAN_ATOL_M), name
+        assert colour == pytest.approx(pin_colour, abs=COLOUR_ATOL), name
+    assert found["left"] == pytest.approx(pin["left"], abs=COLOUR_ATOL)
+
+
+PINS: dict[str, dict[str, Any]] = {
+    "flash": {
+        "truth": [1792, 621491.5714750437, 7814834804.309648],
+        "labels": "e64ed7d055961634",
+        "cloud": [
+            359073,
+            0.028051639866627707,
+            -0.019215625846679067,
+            0.6306524612533762,
+            52.1922014000867,
+        ],
+        "stereo": [
+            160284,
+            0.06215715531223711,
+            -0.0014083010584427288,
+            0.5630744330640597,
+            62.776409373362284,
+        ],
+        "left": 51.40190684831474,
     },
-    "X86_V3": {
-        "flash": {
-            "truth": "a59f59767d3362ff",
-            "cloud": "500663fd9ce79aac",
-            "labels": "e64ed7d055961634",
-            "stereo": "81157208f38a09ab",
-            "left": "2b74bf84896966b6",
-        },
-        "duo3d": {
-            "truth": "7796eea0ecb5d5a1",
-            "cloud": "237cf986b521910d",
-            "labels": "705626d57dfcde0c",
-            "stereo": "c54a9f1429fd9a22",
-            "left": "94a745ac7c2dab89",
-        },
-        "flash_mixed": {
-            "truth": "1bc7b9c877706951",
-            "cloud": "1f08d96f3761748e",
-            "labels": "11b8168a0cc354c2",
-            "stereo": "6ba3897c0cee0d1c",
-            "left": "0e5460c5118b385a",
-        },
+    "duo3d": {
+        "truth": [1309, 230126.08709049798, 3267010230.841068],
+        "labels": "705626d57dfcde0c",
+        "cloud": [
+            351545,
+            0.008224976675198609,
+            0.0041602653577056045,
+            0.4349724990583506,
+            61.31935883030622,
+        ],
+        "stereo": [
+            133178,
+            0.011848336888029224,
+            -0.0037430871297852797,
+            0.30411409491663016,
+            83.09392692486747,
+        ],
+        "left": 59.84920489804964,
+    },
+    "flash_mixed": {
+        "truth": [2122, 285918.8408124649, 1925860377.4859385],
+        "labels": "11b8168a0cc354c2",
+        "cloud": [
+            363398,
+            0.018568225169171188,
+            -0.011566823379467663,
+            0.5140965439660653,
+            53.43708734408738,
+        ],
+        "stereo": [
+            175928,
+            0.03142814557825794,
+            0.0012688356266546505,
+            0.4619764333133399,
+            65.17730738332348,
+        ],
+        "left": 53.20179639898679,
     },
 }
-"""Checksums by CPU level (module docstring): ``flash`` and ``duo3d`` are the baseline
-field, ``flash_mixed`` the default mix."""
-
-
-def _cpu_level() -> str:
-    """The highest x86-64 level numpy dispatches its kernels at (``X86_V4``, ``X86_V3``...),
-    or the machine's architecture elsewhere."""
-    try:
-        from numpy._core._multiarray_umath import __cpu_features__ as found
-    except ImportError:  # another numpy layout: no level, so no pins
-        return platform.machine()
-    for level in ("X86_V4", "X86_V3", "X86_V2"):
-        if found.get(level):
-            return level
-    return platform.machine()
-
-
-def _pinned(name: str) -> dict[str, str]:
-    level = _cpu_level()
-    if level not in PINS:
-        pytest.skip(f"no twin checksums pinned for CPU level {level} (module docstring)")
-    return PINS[level][name]
+"""Fingerprints (module docstring): ``flash`` and ``duo3d`` are the baseline field,
+``flash_mixed`` the default mix."""
 
 
 def _flash(out: Path) -> TwinDataset:
@@ -139,7 +155,7 @@ def flash(tmp_path_factory: pytest.TempPathFactory) -> TwinDataset:
 
 
 def test_flash_output_is_pinned(flash: TwinDataset) -> None:
-    assert _digest(flash) == _pinned("flash")
+    _assert_pinned(fingerprint(flash), PINS["flash"])
 
 
 def test_duo3d_output_is_pinned(tmp_path: Path) -> None:
@@ -147,13 +163,13 @@ def test_duo3d_output_is_pinned(tmp_path: Path) -> None:
     ds = generate_dataset(
         tmp_path / "duo3d", "duo3d", 4, frames=1, scale=1.0, params=variant_params("baseline")
     )
-    assert _digest(ds) == _pinned("duo3d")
+    _assert_pinned(fingerprint(ds), PINS["duo3d"])
 
 
 def test_default_mix_output_is_pinned(tmp_path: Path) -> None:
     ds = generate_dataset(tmp_path / "mixed", "flash", 4, frames=2, scale=0.2)  # no params
-    assert _digest(ds) == _pinned("flash_mixed")
+    _assert_pinned(fingerprint(ds), PINS["flash_mixed"])
 
 
 def test_generation_is_deterministic(flash: TwinDataset, tmp_path: Path) -> None:
-    assert _digest(_flash(tmp_path / "again")) == _digest(flash)
+    assert fingerprint(_flash(tmp_path / "again")) == fingerprint(flash)
