@@ -33,7 +33,7 @@ from server.api.responses import (
     invalid,
     not_found,
 )
-from server.api.schemas import MAX_ID, Id, Page
+from server.api.schemas import MAX_ID, Id, Integer, Page
 from server.services.batch.engines import EngineParams, error_text
 from server.store.models import Batch, BatchItem, Dataset, Job, JobStatus
 
@@ -61,9 +61,7 @@ class BatchRequest(PipelineChoice):
 
     dataset_ids: list[Id] = Field(min_length=1, max_length=MAX_BATCH_DATASETS)
     engine: Literal["local", "ray"] = EngineParams.model_fields["engine"].default
-    workers: int = Field(
-        EngineParams.model_fields["workers"].default, strict=True, ge=1, le=MAX_API_WORKERS
-    )
+    workers: Integer = Field(EngineParams.model_fields["workers"].default, ge=1, le=MAX_API_WORKERS)
     address: str | None = Field(None, max_length=200, description="Ray cluster host:port")
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Form, HTTPException, UploadFile, status
-from pydantic import ValidationError
+from pydantic import ValidationError, WithJsonSchema
 from sqlmodel import Session
 
 from pipeline.recorded.ingest import IngestParams
@@ -31,6 +31,8 @@ UPLOAD_SUFFIXES = (".bag", ".mcap")
 """Single-file recordings an upload may be (a ROS 2 bag folder is not one file)."""
 
 Topic = Annotated[str | None, Form(max_length=256)]
+FormNumber = Annotated[float | None, Form(), WithJsonSchema({"type": "number"})]
+"""A number a form may give (a form has no null: a field left out is None)."""
 FORM_FIELDS = {"sync_tolerance_s": "tolerance_s", "max_range_m": "max_range_m"}
 """The form's field of each :class:`IngestParams` field it sets."""
 
@@ -54,8 +56,8 @@ def ingest(
     ] = None,
     odometry_topic: Topic = None,
     joint_topic: Topic = None,
-    tolerance_s: Annotated[float | None, Form()] = None,
-    max_range_m: Annotated[float | None, Form()] = None,
+    tolerance_s: FormNumber = None,
+    max_range_m: FormNumber = None,
 ) -> JobStarted:
     """Ingest a recording (multipart ``file``: a ROS 1 .bag or an .mcap) into a dataset as a
     job; topics are picked from the recording unless named (``camera_info_topic`` twice: the

@@ -16,6 +16,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from sqlmodel import Session
 
+from pipeline.stalks.params import PARAMETER_SETS
 from pipeline.stalks.rowmap import RowMap, RowMapParams, csv_text
 from server.api.deps import (
     CurrentUser,
@@ -51,14 +52,27 @@ MAX_MAP_DATASETS = 100
 """Datasets one map may combine: a long row is a few drives, not hundreds."""
 
 
+class MapParams(RowMapParams):
+    """:class:`pipeline.stalks.rowmap.RowMapParams` with the names of pipeline B's sets in its
+    schema (its validator still runs)."""
+
+    stalk_set: str | None = Field(
+        RowMapParams.model_fields["stalk_set"].default,
+        description=RowMapParams.model_fields["stalk_set"].description,
+        json_schema_extra={"enum": [*PARAMETER_SETS, None]},
+    )
+
+
 class MapCreate(BaseModel):
     """A row map of stored datasets, given in order along the row; ``params`` as
     :class:`pipeline.stalks.rowmap.RowMapParams` (absent fields: its defaults)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    dataset_ids: list[Id] = Field(min_length=1, max_length=MAX_MAP_DATASETS)
-    params: RowMapParams = Field(default_factory=RowMapParams)
+    dataset_ids: list[Id] = Field(
+        min_length=1, max_length=MAX_MAP_DATASETS, json_schema_extra={"uniqueItems": True}
+    )
+    params: MapParams = Field(default_factory=MapParams)
 
     @field_validator("dataset_ids")
     @classmethod

@@ -22,7 +22,7 @@ from server.api.deps import JobsDep, Operator, SessionDep, SettingsDep, one_or_4
 from server.api.responses import BODY, JOB, OPERATOR, SIGNED_IN, answers, conflict, not_found
 from server.api.robot_deps import log_event, robot_service, started
 from server.api.robot_models import RobotState
-from server.api.schemas import Finite, Id, JobStarted
+from server.api.schemas import Finite, Id, Integer, JobStarted
 from server.store.datasets import record_dataset
 from server.store.models import Dataset, Job
 
@@ -45,9 +45,7 @@ class CaptureRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    frames: int = Field(
-        TwinRequest.model_fields["frames"].default, strict=True, ge=1, le=MAX_SWEEP_FRAMES
-    )
+    frames: Integer = Field(TwinRequest.model_fields["frames"].default, ge=1, le=MAX_SWEEP_FRAMES)
     scale: Finite = Field(TwinRequest.model_fields["scale"].default, gt=0.0, le=1.0)
     stereo: bool = Field(False, strict=True)
 

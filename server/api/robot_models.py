@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from server.api.schemas import MAX_ID, Finite, Id, Vec3, given
+from server.api.schemas import Finite, Id, Index, Integer, Vec3, given
 
 
 class LoopHealth(BaseModel):
@@ -108,8 +108,8 @@ class MoveRequest(BaseModel):
 class JogRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    joint: int = Field(
-        strict=True, ge=0, le=2, description="0 the stage (m), 1 the shoulder, 2 the elbow (rad)"
+    joint: Integer = Field(
+        ge=0, le=2, description="0 the stage (m), 1 the shoulder, 2 the elbow (rad)"
     )
     delta: Finite = Field(ge=-0.5, le=0.5, description="how far: m for the stage, rad otherwise")
 
@@ -130,7 +130,7 @@ class MeasureRequest(BaseModel):
 
     target: Vec3 | None = None
     run_id: Id | None = None
-    grasp_index: int | None = Field(None, strict=True, ge=0, le=MAX_ID)
+    grasp_index: Index | None = None
     label_id: Id | None = None
     plot_id: Id | None = None
 

@@ -7,7 +7,15 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from pipeline.registry import PipelineChoice, with_params
 from pipeline.results import DetectionResult, PipelineName
@@ -25,9 +33,23 @@ stalk, 22 mm across (Appendix E); the labeller adjusts it."""
 MAX_ID = 2**31 - 1
 """The largest id (and count) a request may give: PostgreSQL's ``integer``, the store's id type
 (SQLite's are wider). A larger one is a 422 naming the field, not a database error."""
-Id = Annotated[int, Field(strict=True, ge=1, le=MAX_ID)]
-"""A row id in a request's body or path (a JSON number, not ``"3"``, ``3.0`` or ``true``; a
-path's id is a whole number by its route's ``{name:int}``)."""
+
+
+def whole(v: Any) -> Any:
+    """A whole float as the integer it is (JSON Schema's ``integer`` holds ``3.0``); anything
+    else as it came, for a strict ``int`` to take or refuse."""
+    return int(v) if isinstance(v, float) and v.is_integer() else v
+
+
+# a bound on an Integer goes inside its Annotated, before whole(): after it, the schema's
+# minimum and maximum would be lost
+Integer = Annotated[int, Field(strict=True), BeforeValidator(whole)]
+"""A JSON integer: JSON Schema's (``3`` or ``3.0``), not ``"3"``, ``3.5`` or ``true``, which
+pydantic alone would take (a request's body is read as strictly as its schema is written)."""
+Id = Annotated[int, Field(strict=True, ge=1, le=MAX_ID), BeforeValidator(whole)]
+"""A row id in a request's body or path (a path's by its route's ``{name:int}``)."""
+Index = Annotated[int, Field(strict=True, ge=0, le=MAX_ID), BeforeValidator(whole)]
+"""An index into a list, from 0."""
 QueryId = Annotated[int, Field(ge=1, le=MAX_ID)]
 """A row id in a request's query string (its text is the number)."""
 MAX_TWIN_FRAMES = 200
@@ -39,9 +61,7 @@ x the camera's width x height at ``scale``. 54 frames of the flash camera (9 MP)
 resolution fit, so the console's largest twin (50 frames at scale 1) does."""
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-"""A JSON number (an integer too), not a text, ``true`` or ``false``, NaN or an infinity: a
-request's body is read as strictly as its schema is written, where pydantic alone would take
-``"1.5"`` or ``false`` for a number."""
+"""A JSON number (an integer too), not ``"1.5"``, ``false``, NaN or an infinity."""
 Vec3 = tuple[Finite, Finite, Finite]
 """x, y, z in metres."""
 
@@ -167,10 +187,8 @@ class TwinCreate(TwinRequest):
     profile: str = Field(
         TwinRequest.model_fields["profile"].default, json_schema_extra={"enum": list(PROFILES)}
     )
-    seed: int = Field(TwinRequest.model_fields["seed"].default, strict=True, ge=0, le=MAX_ID)
-    frames: int = Field(
-        TwinRequest.model_fields["frames"].default, strict=True, ge=1, le=MAX_TWIN_FRAMES
-    )
+    seed: Integer = Field(TwinRequest.model_fields["seed"].default, ge=0, le=MAX_ID)
+    frames: Integer = Field(TwinRequest.model_fields["frames"].default, ge=1, le=MAX_TWIN_FRAMES)
     row_length_m: Finite | None = TwinRequest.model_fields["row_length_m"].default
     scale: Finite = Field(TwinRequest.model_fields["scale"].default, gt=0.0, le=1.0)
     stereo: bool = Field(TwinRequest.model_fields["stereo"].default, strict=True)

@@ -66,23 +66,19 @@ class TuneParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     pipeline: PipelineName = "stalks"
-    trials: int = Field(20, strict=True, ge=1, le=MAX_TRIALS)
+    trials: int = Field(20, ge=1, le=MAX_TRIALS)
     metric: Metric | None = None
     held_out: float = Field(
         1 / 3, strict=True, gt=0.0, lt=1.0, description="share of clouds kept out"
     )
-    seed: int = Field(0, strict=True, ge=0, le=2**32 - 1)
+    seed: int = Field(0, ge=0, le=2**32 - 1)
     fields: list[str] | None = Field(None, max_length=64)
     spread: float = Field(
         3.0, strict=True, gt=1.0, le=100.0, description="search start/spread..start*spread"
     )
-    startup_trials: int = Field(
-        5, strict=True, ge=1, le=MAX_TRIALS, description="random trials before TPE"
-    )
+    startup_trials: int = Field(5, ge=1, le=MAX_TRIALS, description="random trials before TPE")
     engine: Engine = "local"
-    workers: int = Field(
-        2, strict=True, ge=1, le=64, description="trials at once on the ray engine"
-    )
+    workers: int = Field(2, ge=1, le=64, description="trials at once on the ray engine")
     trial_timeout_s: float = Field(600.0, strict=True, gt=0.0, le=86_400.0)
 
     @model_validator(mode="after")

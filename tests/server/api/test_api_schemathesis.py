@@ -15,6 +15,7 @@ description, and only there may a schema-valid request be refused, with the stat
 
 from __future__ import annotations
 
+import secrets
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,14 +26,21 @@ import schemathesis
 from api_support import CYLINDER_FAST, Api, live_server, open_api, stalk_cloud, upload
 from hypothesis import HealthCheck, settings
 from schemathesis.config import SchemathesisConfig
+from sqlmodel import Session
 
 from pipeline.cloud import PointCloud, write_cloud
 from server.app import create_app
 from server.settings import Settings
+from server.store.models import Role, User
+from server.store.users import hash_token
 
 EXAMPLES = 12
 """Per operation; 67 operations with positive and negative examples keep the test near a
 minute."""
+
+TOKEN = secrets.token_urlsafe(32)
+"""An operator's bearer token, on every case but those schemathesis makes to go without one
+(they must answer 401); the cases are made before the app is, so the token is made first."""
 
 JOB_ROUTES = {
     ("POST", "/api/datasets/twin"),
@@ -75,7 +83,8 @@ def _config() -> SchemathesisConfig:
         }
         for (method, path), (statuses, _) in UNSTATED.items()
     ]
-    return SchemathesisConfig.from_dict({"operations": operations})
+    auth = {"openapi": {"HTTPBearer": {"bearer": TOKEN}}}
+    return SchemathesisConfig.from_dict({"operations": operations, "auth": auth})
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +103,9 @@ def fuzzed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Api, str]
         plot_id = api.ok("POST", "/api/plots", "labeller", json={"row": "1", "plot": "1"})["id"]
         reading = {"label_id": label_id, "plot_id": plot_id, "force_n": 70.0}
         api.ok("POST", "/api/readings", "labeller", json=reading)
+        with Session(api.app.state.engine) as session:
+            session.add(User(name="fuzzer", role=Role.operator, token_hash=hash_token(TOKEN)))
+            session.commit()
         with live_server(api.app) as url:
             yield api, url
 
@@ -118,7 +130,7 @@ schema = schemathesis.openapi.from_dict(_document(), config=_config())
 def test_every_operation_answers_as_documented(case: Any, fuzzed: tuple[Api, str]) -> None:
     api, url = fuzzed
     # no checks named: every check schemathesis has (its configuration enables them all)
-    response = case.call_and_validate(base_url=url, headers=api.auth("operator"), timeout=30)
+    response = case.call_and_validate(base_url=url, timeout=30)
     if (case.method.upper(), case.path) in JOB_ROUTES and response.status_code == 202:
         job_id = response.json()["id"]
         api.client.post(f"/api/jobs/{job_id}/cancel", headers=api.auth())
