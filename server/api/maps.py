@@ -9,7 +9,7 @@ PNG are then read by the job's id.
 
 import uuid
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Response, status
 from fastapi.responses import FileResponse
@@ -39,7 +39,7 @@ from server.api.responses import (
     csv_file,
     not_found,
 )
-from server.api.schemas import Id, JobStarted
+from server.api.schemas import Id, JobStarted, StrictJson
 from server.services.tasks import row_map_job
 from server.store.models import Dataset, Job, JobStatus
 
@@ -72,7 +72,7 @@ class MapCreate(BaseModel):
     dataset_ids: list[Id] = Field(
         min_length=1, max_length=MAX_MAP_DATASETS, json_schema_extra={"uniqueItems": True}
     )
-    params: MapParams = Field(default_factory=MapParams)
+    params: Annotated[MapParams, StrictJson()] = Field(default_factory=MapParams)
 
     @field_validator("dataset_ids")
     @classmethod

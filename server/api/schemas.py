@@ -12,10 +12,13 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    GetCoreSchemaHandler,
+    TypeAdapter,
     ValidationInfo,
     field_validator,
     model_validator,
 )
+from pydantic_core import core_schema, to_json
 
 from pipeline.registry import PipelineChoice, with_params
 from pipeline.results import DetectionResult, PipelineName
@@ -41,6 +44,15 @@ def whole(v: Any) -> Any:
     return int(v) if isinstance(v, float) and v.is_integer() else v
 
 
+def wholes(value: Any) -> Any:
+    """:func:`whole` through dicts, lists and tuples."""
+    if isinstance(value, dict):
+        return {k: wholes(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [wholes(v) for v in value]
+    return whole(value)
+
+
 # a bound on an Integer goes inside its Annotated, before whole(): after it, the schema's
 # minimum and maximum would be lost
 Integer = Annotated[int, Field(strict=True), BeforeValidator(whole)]
@@ -64,6 +76,29 @@ Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 """A JSON number (an integer too), not ``"1.5"``, ``false``, NaN or an infinity."""
 Vec3 = tuple[Finite, Finite, Finite]
 """x, y, z in metres."""
+
+
+class StrictJson:
+    """``Annotated[Model, StrictJson()]``: a model of another package's (a pipeline's parameter
+    model) in a request, read as strictly as its schema is written: the value is validated as
+    the JSON it is, in pydantic's strict mode (a number is a JSON number, an array a tuple's
+    items), where the model's own lax fields would take ``false`` or ``"1"`` for a number. The
+    model must take its own JSON back (no validator before its fields': they would see Python
+    values, which strict mode reads as Python's)."""
+
+    def __get_pydantic_core_schema__(
+        self, source: Any, handler: GetCoreSchemaHandler
+    ) -> core_schema.CoreSchema:
+        adapter: TypeAdapter[Any] = TypeAdapter(source)
+
+        def validate(value: Any, inner: core_schema.ValidatorFunctionWrapHandler) -> Any:
+            if not isinstance(value, dict):
+                return inner(value)  # a model already, or refused by the model as it is
+            # NaN stays NaN, to be refused; 3.0 is JSON Schema's integer, as Integer takes it
+            text = to_json(wholes(value), inf_nan_mode="constants")
+            return adapter.validate_json(text, strict=True)
+
+        return core_schema.no_info_wrap_validator_function(validate, handler(source))
 
 
 def given(*fields: str, absent: tuple[str, ...] = ()) -> dict[str, Any]:

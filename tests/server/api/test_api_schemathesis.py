@@ -10,12 +10,16 @@ the examples do not queue minutes of work; a drive or a measurement nobody sends
 stops itself within the supervisor's 0.5 s. Some objects exist before the examples run (a
 cloud, a label, a plot, a reading, a finished run), so small ids reach past the 404s.
 
-A few rules are beyond JSON Schema (:data:`UNSTATED`); each is stated in its operation's
-description, and only there may a schema-valid request be refused, with the status named."""
+A few rules are beyond JSON Schema (schemathesis.toml beside this file, which a command-line
+run reads too); each is stated in its operation's description, and only there may a
+schema-valid request be refused, with the status named."""
 
 from __future__ import annotations
 
 import secrets
+import subprocess
+import sys
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -34,13 +38,17 @@ from server.settings import Settings
 from server.store.models import Role, User
 from server.store.users import hash_token
 
-EXAMPLES = 12
+EXAMPLES = 8
 """Per operation; 67 operations with positive and negative examples keep the test near a
 minute."""
 
 TOKEN = secrets.token_urlsafe(32)
 """An operator's bearer token, on every case but those schemathesis makes to go without one
 (they must answer 401); the cases are made before the app is, so the token is made first."""
+
+SEQUENCES = 20
+"""Sequences of calls along the document's links (schemathesis's examples of its stateful
+phase)."""
 
 JOB_ROUTES = {
     ("POST", "/api/datasets/twin"),
@@ -55,36 +63,28 @@ JOB_ROUTES = {
     ("POST", "/api/datasets/ingest"),
 }
 
-UNSTATED: dict[tuple[str, str], tuple[list[int], str]] = {
-    ("POST", "/api/labels"): ([422], "base and top at least 0.1 mm apart"),
-    ("PATCH", "/api/labels/{label_id}"): ([422], "base and top at least 0.1 mm apart"),
-    ("POST", "/api/readings"): ([422], "force_trace_n and trace_t_s of the same length"),
-    ("POST", "/api/datasets/twin"): ([422], "at most MAX_TWIN_MEGAPIXELS rendered"),
-    ("POST", "/api/readings/import"): ([422], "the file is UTF-8 CSV with a known header"),
-    ("POST", "/api/clouds"): ([400, 415], "the file is a PLY, PCD or NPZ cloud"),
-    ("POST", "/api/runs"): ([422], "the parameter model's rules across its fields"),
-    ("POST", "/api/batches"): ([422], "the parameter model's rules across its fields"),
-    ("POST", "/api/studies"): ([422], "the parameter model's rules across its fields"),
-    ("POST", "/api/datasets/ingest"): ([415], "the file is a .bag or an .mcap"),
-}
-"""What a schema-valid request may still be refused for: (method, path) -> (statuses, rule)."""
+CONFIG = Path(__file__).with_name("schemathesis.toml")
+"""The rules beyond JSON Schema: for each operation with one, the statuses a schema-valid
+request may still get (read by the command line's run too)."""
+ALWAYS = {"2xx", "3xx", "401", "403", "404", "409", "429"}
+"""What a schema-valid request may get anywhere."""
+
+
+def unstated() -> dict[tuple[str, str], list[int]]:
+    """(method, path) -> the statuses its rules beyond JSON Schema answer (CONFIG's)."""
+    out = {}
+    for op in tomllib.loads(CONFIG.read_text())["operations"]:
+        method, path = op["include-name"].split(" ", 1)
+        expected = op["checks"]["positive_data_acceptance"]["expected-statuses"]
+        assert set(expected) >= ALWAYS, op
+        out[(method, path)] = sorted(int(s) for s in set(expected) - ALWAYS)
+    return out
 
 
 def _config() -> SchemathesisConfig:
-    operations = [
-        {
-            "include-name": f"{method} {path}",  # method and path filters would be either
-            "checks": {
-                "positive_data_acceptance": {
-                    "expected-statuses": ["2xx", "3xx", "401", "403", "404", "409", "429"]
-                    + [str(s) for s in statuses]
-                }
-            },
-        }
-        for (method, path), (statuses, _) in UNSTATED.items()
-    ]
-    auth = {"openapi": {"HTTPBearer": {"bearer": TOKEN}}}
-    return SchemathesisConfig.from_dict({"operations": operations, "auth": auth})
+    data = tomllib.loads(CONFIG.read_text())
+    data["auth"] = {"openapi": {"HTTPBearer": {"bearer": TOKEN}}}
+    return SchemathesisConfig.from_dict(data)
 
 
 @pytest.fixture(scope="module")
@@ -131,9 +131,31 @@ def test_every_operation_answers_as_documented(case: Any, fuzzed: tuple[Api, str
     api, url = fuzzed
     # no checks named: every check schemathesis has (its configuration enables them all)
     response = case.call_and_validate(base_url=url, timeout=30)
+    _cancel_job(api, case, response)
+
+
+def _cancel_job(api: Api, case: Any, response: Any) -> None:
     if (case.method.upper(), case.path) in JOB_ROUTES and response.status_code == 202:
         job_id = response.json()["id"]
         api.client.post(f"/api/jobs/{job_id}/cancel", headers=api.auth())
+
+
+@pytest.mark.slow
+def test_operations_in_sequence_answer_as_documented(fuzzed: tuple[Api, str]) -> None:
+    """Sequences of calls along the links schemathesis infers from the document (an id one
+    answer gives, another's path or body takes: a label made, read, changed, deleted, read
+    again), every check on each call, the stateful ones too: what was made can be read, what
+    was deleted is gone. schemathesis's own runner (its command line) makes the sequences:
+    hypothesis's state machine cannot replay a sequence against a server whose state moved."""
+    _, url = fuzzed
+    command = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(CONFIG)]
+    command += ["--no-color", "run"]
+    command += [f"{url}/openapi.json", "--phases", "stateful", "--checks", "all"]
+    command += ["-H", f"Authorization: Bearer {TOKEN}", "--seed", "1", "--workers", "1"]
+    command += ["-n", str(SEQUENCES)]
+    out = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+    assert out.returncode == 0, out.stdout[-6000:] + out.stderr[-2000:]
+    assert "Scenarios:" in out.stdout, out.stdout[-2000:]  # the sequences ran
 
 
 def test_the_document_has_every_operation(fuzzed: tuple[Api, str]) -> None:
@@ -165,7 +187,8 @@ def test_the_document_has_every_operation(fuzzed: tuple[Api, str]) -> None:
 def test_each_unstated_rule_is_in_its_description(fuzzed: tuple[Api, str]) -> None:
     api, _ = fuzzed
     paths = api.app.openapi()["paths"]
-    for (method, path), (statuses, _) in UNSTATED.items():
+    for (method, path), statuses in unstated().items():
         op = paths[path][method.lower()]
+        assert statuses, (method, path)
         for status in statuses:
             assert str(status) in op["responses"], (method, path, status)

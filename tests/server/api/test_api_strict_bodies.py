@@ -1,7 +1,8 @@
-"""A request is read as its schema is written (server/api/schemas.py's Integer, Id, Finite): a
-body's number is a JSON number and its integer JSON Schema's (``3`` or ``3.0``), never ``true``,
-``"3"`` or a text where a date is due; and a literal path beside an id's (``/api/labels/
-export.csv``) answers 405 with its own methods, never a 422 for an id that is not a number."""
+"""A request is read as its schema is written (server/api/schemas.py's Integer, Id, Finite,
+StrictJson): a body's number is a JSON number and its integer JSON Schema's (``3`` or ``3.0``),
+never ``true``, ``"3"`` or a text where a date is due, a pipeline's parameters too; and a
+literal path beside an id's (``/api/labels/export.csv``) answers 405 with its own methods, never
+a 422 for an id that is not a number."""
 
 from __future__ import annotations
 
@@ -23,6 +24,11 @@ from api_support import Api
         ("/api/readings", {"plot_id": 1, "force_n": 70, "taken_at": 0}, ["body", "taken_at"]),
         ("/api/readings", {"plot_id": True, "force_n": 70}, ["body", "plot_id"]),
         ("/api/datasets/twin", {"frames": 1, "stereo": 0}, ["body", "stereo"]),
+        (
+            "/api/maps",
+            {"dataset_ids": [1], "params": {"track": {"low_m": False}}},
+            ["body", "params", "track", "low_m"],
+        ),
     ],
 )
 def test_a_body_of_the_wrong_json_type_is_422_naming_it(
