@@ -4,6 +4,7 @@ frame of the cloud they belong to. Every list answers ``{"items": [...], "total"
 
 from __future__ import annotations
 
+import contextlib
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
@@ -44,6 +45,14 @@ def whole(v: Any) -> Any:
     return int(v) if isinstance(v, float) and v.is_integer() else v
 
 
+def _integer(v: Any, info: ValidationInfo) -> Any:
+    # where text is read (model_validate_strings: a CSV's values), a text that is an integer
+    if info.mode == "string" and isinstance(v, str):
+        with contextlib.suppress(ValueError):
+            return int(v)
+    return whole(v)
+
+
 def wholes(value: Any) -> Any:
     """:func:`whole` through dicts, lists and tuples."""
     if isinstance(value, dict):
@@ -53,14 +62,15 @@ def wholes(value: Any) -> Any:
     return whole(value)
 
 
-# a bound on an Integer goes inside its Annotated, before whole(): after it, the schema's
+# a bound on an Integer goes inside its Annotated, before its validator: after it, the schema's
 # minimum and maximum would be lost
-Integer = Annotated[int, Field(strict=True), BeforeValidator(whole)]
+Integer = Annotated[int, Field(strict=True), BeforeValidator(_integer)]
 """A JSON integer: JSON Schema's (``3`` or ``3.0``), not ``"3"``, ``3.5`` or ``true``, which
-pydantic alone would take (a request's body is read as strictly as its schema is written)."""
-Id = Annotated[int, Field(strict=True, ge=1, le=MAX_ID), BeforeValidator(whole)]
+pydantic alone would take (a request's body is read as strictly as its schema is written; a
+text read as text, ``model_validate_strings``, gives its number)."""
+Id = Annotated[int, Field(strict=True, ge=1, le=MAX_ID), BeforeValidator(_integer)]
 """A row id in a request's body or path (a path's by its route's ``{name:int}``)."""
-Index = Annotated[int, Field(strict=True, ge=0, le=MAX_ID), BeforeValidator(whole)]
+Index = Annotated[int, Field(strict=True, ge=0, le=MAX_ID), BeforeValidator(_integer)]
 """An index into a list, from 0."""
 QueryId = Annotated[int, Field(ge=1, le=MAX_ID)]
 """A row id in a request's query string (its text is the number)."""
