@@ -65,7 +65,8 @@ class MapParams(RowMapParams):
 
 class MapCreate(BaseModel):
     """A row map of stored datasets, given in order along the row; ``params`` as
-    :class:`pipeline.stalks.rowmap.RowMapParams` (absent fields: its defaults)."""
+    :class:`pipeline.stalks.rowmap.RowMapParams` (absent fields: its defaults), whose
+    ``track.low_m`` is below its ``track.high_m`` (a 422 naming ``params.track`` otherwise)."""
 
     model_config = ConfigDict(extra="forbid")
 

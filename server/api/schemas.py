@@ -327,8 +327,8 @@ class RunPublic(BaseModel):
 
 
 class LabelCreate(BaseModel):
-    """A true stalk in a cloud: axis from ``base`` to ``top`` (metres, the cloud's frame),
-    ``radius`` in metres."""
+    """A true stalk in a cloud: axis from ``base`` to ``top`` (metres, the cloud's frame; at
+    least 0.1 mm apart, a 422 naming ``top`` otherwise), ``radius`` in metres."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -341,7 +341,8 @@ class LabelCreate(BaseModel):
 
 
 class LabelUpdate(BaseModel):
-    """What a labeller may change; absent fields stay."""
+    """What a labeller may change; absent fields stay (``base`` and ``top`` stay at least 0.1
+    mm apart, a 422 naming ``top`` otherwise)."""
 
     model_config = ConfigDict(extra="forbid")
 
