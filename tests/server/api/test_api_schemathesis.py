@@ -141,7 +141,9 @@ def _cancel_job(api: Api, case: Any, response: Any) -> None:
 
 
 @pytest.mark.slow
-def test_operations_in_sequence_answer_as_documented(fuzzed: tuple[Api, str]) -> None:
+def test_operations_in_sequence_answer_as_documented(
+    fuzzed: tuple[Api, str], tmp_path: Path
+) -> None:
     """Sequences of calls along the links schemathesis infers from the document (an id one
     answer gives, another's path or body takes: a label made, read, changed, deleted, read
     again), every check on each call, the stateful ones too: what was made can be read, what
@@ -153,7 +155,10 @@ def test_operations_in_sequence_answer_as_documented(fuzzed: tuple[Api, str]) ->
     command += [f"{url}/openapi.json", "--phases", "stateful", "--checks", "all"]
     command += ["-H", f"Authorization: Bearer {TOKEN}", "--seed", "1", "--workers", "1"]
     command += ["-n", str(SEQUENCES)]
-    out = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+    # in a folder of its own: the runner keeps a cache (.schemathesis/) where it runs
+    out = subprocess.run(
+        command, capture_output=True, text=True, timeout=600, check=False, cwd=tmp_path
+    )
     assert out.returncode == 0, out.stdout[-6000:] + out.stderr[-2000:]
     assert "Scenarios:" in out.stdout, out.stdout[-2000:]  # the sequences ran
 
