@@ -34,6 +34,7 @@ from pydantic import BaseModel, Field, ValidationError, create_model, model_vali
 
 from pipeline.errors import StalkbotError
 from pipeline.results import DetectionResult, PipelineName, Vec3, first_validation_error
+from pipeline.strict import StrictJson
 
 if TYPE_CHECKING:
     import numpy as np
@@ -542,7 +543,8 @@ def with_params(base: type[PipelineChoice], name: str) -> Any:
                     Field(None, description=f"named parameter set (default: {entry.default_set})"),
                 ),
                 params=(
-                    entry.params_model,
+                    # a request's params read as strictly as their schema (pipeline.strict)
+                    Annotated[entry.params_model, StrictJson()],
                     Field(
                         default_factory=lambda e=entry: e.preset(None),
                         description="over the named set's values (top-level fields)",

@@ -16,8 +16,9 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from sqlmodel import Session
 
-from pipeline.stalks.params import PARAMETER_SETS
-from pipeline.stalks.rowmap import RowMap, RowMapParams, csv_text
+from pipeline.stalks.params import PARAMETER_SETS, RowMapParams
+from pipeline.stalks.rowmap import RowMap, csv_text
+from pipeline.strict import StrictJson
 from server.api.deps import (
     CurrentUser,
     JobDep,
@@ -39,7 +40,7 @@ from server.api.responses import (
     csv_file,
     not_found,
 )
-from server.api.schemas import Id, JobStarted, StrictJson
+from server.api.schemas import Id, JobStarted
 from server.services.tasks import row_map_job
 from server.store.models import Dataset, Job, JobStatus
 
@@ -53,7 +54,7 @@ MAX_MAP_DATASETS = 100
 
 
 class MapParams(RowMapParams):
-    """:class:`pipeline.stalks.rowmap.RowMapParams` with the names of pipeline B's sets in its
+    """:class:`pipeline.stalks.params.RowMapParams` with the names of pipeline B's sets in its
     schema (its validator still runs)."""
 
     stalk_set: str | None = Field(
@@ -65,7 +66,7 @@ class MapParams(RowMapParams):
 
 class MapCreate(BaseModel):
     """A row map of stored datasets, given in order along the row; ``params`` as
-    :class:`pipeline.stalks.rowmap.RowMapParams` (absent fields: its defaults), whose
+    :class:`pipeline.stalks.params.RowMapParams` (absent fields: its defaults), whose
     ``track.low_m`` is below its ``track.high_m`` (a 422 naming ``params.track`` otherwise)."""
 
     model_config = ConfigDict(extra="forbid")

@@ -13,16 +13,14 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
-    GetCoreSchemaHandler,
-    TypeAdapter,
     ValidationInfo,
     field_validator,
     model_validator,
 )
-from pydantic_core import core_schema, to_json
 
 from pipeline.registry import PipelineChoice, with_params
 from pipeline.results import DetectionResult, PipelineName
+from pipeline.strict import whole
 from pipeline.twin.cameras import PROFILES
 from pipeline.twin.request import TwinRequest
 from pipeline.twin.variants import VARIANTS
@@ -39,27 +37,12 @@ MAX_ID = 2**31 - 1
 (SQLite's are wider). A larger one is a 422 naming the field, not a database error."""
 
 
-def whole(v: Any) -> Any:
-    """A whole float as the integer it is (JSON Schema's ``integer`` holds ``3.0``); anything
-    else as it came, for a strict ``int`` to take or refuse."""
-    return int(v) if isinstance(v, float) and v.is_integer() else v
-
-
 def _integer(v: Any, info: ValidationInfo) -> Any:
     # where text is read (model_validate_strings: a CSV's values), a text that is an integer
     if info.mode == "string" and isinstance(v, str):
         with contextlib.suppress(ValueError):
             return int(v)
     return whole(v)
-
-
-def wholes(value: Any) -> Any:
-    """:func:`whole` through dicts, lists and tuples."""
-    if isinstance(value, dict):
-        return {k: wholes(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [wholes(v) for v in value]
-    return whole(value)
 
 
 # a bound on an Integer goes inside its Annotated, before its validator: after it, the schema's
@@ -86,29 +69,6 @@ Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 """A JSON number (an integer too), not ``"1.5"``, ``false``, NaN or an infinity."""
 Vec3 = tuple[Finite, Finite, Finite]
 """x, y, z in metres."""
-
-
-class StrictJson:
-    """``Annotated[Model, StrictJson()]``: a model of another package's (a pipeline's parameter
-    model) in a request, read as strictly as its schema is written: the value is validated as
-    the JSON it is, in pydantic's strict mode (a number is a JSON number, an array a tuple's
-    items), where the model's own lax fields would take ``false`` or ``"1"`` for a number. The
-    model must take its own JSON back (no validator before its fields': they would see Python
-    values, which strict mode reads as Python's)."""
-
-    def __get_pydantic_core_schema__(
-        self, source: Any, handler: GetCoreSchemaHandler
-    ) -> core_schema.CoreSchema:
-        adapter: TypeAdapter[Any] = TypeAdapter(source)
-
-        def validate(value: Any, inner: core_schema.ValidatorFunctionWrapHandler) -> Any:
-            if not isinstance(value, dict):
-                return inner(value)  # a model already, or refused by the model as it is
-            # NaN stays NaN, to be refused; 3.0 is JSON Schema's integer, as Integer takes it
-            text = to_json(wholes(value), inf_nan_mode="constants")
-            return adapter.validate_json(text, strict=True)
-
-        return core_schema.no_info_wrap_validator_function(validate, handler(source))
 
 
 def given(*fields: str, absent: tuple[str, ...] = ()) -> dict[str, Any]:

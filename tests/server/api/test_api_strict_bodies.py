@@ -25,6 +25,25 @@ from api_support import Api
         ("/api/readings", {"plot_id": True, "force_n": 70}, ["body", "plot_id"]),
         ("/api/datasets/twin", {"frames": 1, "stereo": 0}, ["body", "stereo"]),
         (
+            "/api/runs",
+            {
+                "cloud_id": 1,
+                "pipeline": "stalks",
+                "params": {"ground": {"fallback_percentile": False}},
+            },
+            ["body", "stalks", "params", "ground", "fallback_percentile"],
+        ),
+        (
+            "/api/runs",
+            {"cloud_id": 1, "pipeline": "cylinder", "params": {"min_inliers": "30"}},
+            ["body", "cylinder", "params", "min_inliers"],
+        ),
+        (
+            "/api/batches",
+            {"dataset_ids": [1], "pipeline": "grasp", "params": {"noise_factor": True}},
+            ["body", "grasp", "params", "noise_factor"],
+        ),
+        (
             "/api/maps",
             {"dataset_ids": [1], "params": {"track": {"low_m": False}}},
             ["body", "params", "track", "low_m"],
