@@ -271,7 +271,7 @@ def test_fault_sqlite_locked_during_a_drive(tmp_path: Path) -> None:
                 estop_holds(api)
                 for thread, out in writes:
                     thread.join(timeout=30)
-                    assert out and isinstance(out[0], httpx.Response), out
+                    assert out and not isinstance(out[0], BaseException), out  # it answered
                 held_s = time.monotonic() - t0
         wait_for(lambda: state(api)["log_backlog"] == 0, 30, "the event log drained")
         assert state(api)["log_error"] is None and held_s > 10

@@ -178,7 +178,8 @@ def test_values_a_database_cannot_keep_are_refused(backend_api: Api, tmp_path: P
     r = api.client.post("/api/plots", json={"row": "a\u0000b", "plot": "1"}, headers=api.auth())
     assert r.status_code == (201 if keeps else 422), r.text
     if not keeps:
-        assert "NUL" in r.json()["detail"]
+        assert [e["loc"] for e in r.json()["detail"]] == [["body"]], r.text
+        assert "NUL" in r.json()["detail"][0]["msg"], r.text
     xyz = np.random.default_rng(2).uniform(size=(50, 3))
     path = write_cloud(PointCloud(xyz), tmp_path / "n.ply")
     r = upload(api, path, name="n" * 300 + ".ply")
