@@ -128,9 +128,12 @@ schema = schemathesis.openapi.from_dict(_document(), config=_config())
     database=None,
 )
 def test_every_operation_answers_as_documented(case: Any, fuzzed: tuple[Api, str]) -> None:
+    """Each case's answer passes every check schemathesis has (no checks named: its
+    configuration enables them all); ``call_and_validate`` raises naming each check that
+    failed."""
     api, url = fuzzed
-    # no checks named: every check schemathesis has (its configuration enables them all)
     response = case.call_and_validate(base_url=url, timeout=30)
+    assert response.status_code < 500, (case.method, case.path, response.text[:300])
     _cancel_job(api, case, response)
 
 
